@@ -1,0 +1,46 @@
+"""Every message mobigrasp exchanges, and the one codec that turns them into bytes.
+
+Importing this package registers all message types (``REGISTRY``, by ``mg.<Name>.v<N>``).
+"""
+
+from common.schemas.action import ActionStatus, CancelRequest, CancelResponse, GoalResponse
+from common.schemas.arm import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
+from common.schemas.camera import CameraIntrinsics, FrameRef, RGBDFrame
+from common.schemas.grasp import GraspFeedback, GraspGoal, GraspResult
+from common.schemas.gripper import GripperCommand, GripperState
+from common.schemas.health import Heartbeat, ServiceEvent
+from common.schemas.message import REGISTRY, Message, Struct, message_type
+from common.schemas.mobile_base import (
+    LidarScan,
+    NavigationFeedback,
+    NavigationGoal,
+    NavigationResult,
+    Odometry,
+    VelocityCommand,
+)
+from common.schemas.operator import EStop, OperatorPrompt, VoiceTranscript
+from common.schemas.types import PixelBox, Pose2D, Pose3D
+from common.schemas.vision import (
+    PromptPoint,
+    PromptStroke,
+    SegmentationPrompt,
+    SegmentationRequest,
+    SegmentationResult,
+    SegmentMask,
+    TrackUpdate,
+)
+
+__all__ = [
+    "REGISTRY", "Message", "Struct", "message_type",
+    "ActionStatus", "CancelRequest", "CancelResponse", "GoalResponse",
+    "ArmCommand", "JointSetpoint", "JointState", "JointTrajectory", "TrajectoryPoint",
+    "CameraIntrinsics", "FrameRef", "RGBDFrame",
+    "GraspFeedback", "GraspGoal", "GraspResult",
+    "GripperCommand", "GripperState",
+    "Heartbeat", "ServiceEvent",
+    "LidarScan", "NavigationFeedback", "NavigationGoal", "NavigationResult", "Odometry", "VelocityCommand",
+    "EStop", "OperatorPrompt", "VoiceTranscript",
+    "PixelBox", "Pose2D", "Pose3D",
+    "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",
+    "SegmentMask", "TrackUpdate",
+]

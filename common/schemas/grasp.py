@@ -1,0 +1,65 @@
+"""The grasp action: goal, feedback and result (served by the motion service)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from common.schemas.message import Message
+from common.schemas.types import Fraction, GripProfile, Identifier, Pose2D, Stamp, Vec3
+from common.schemas.vision import SegmentationPrompt
+
+GraspPhase = Literal[
+    "locate", "approach_base", "ik", "plan", "precheck", "execute",
+    "pregrasp", "approach", "grasp", "verify", "lift", "done",
+]
+
+
+class GraspGoal(Message):
+    """Pick up an object: the one tracked as ``track_id``, or the one ``prompt`` points out."""
+
+    SCHEMA = "GraspGoal"
+    VERSION = 1
+
+    track_id: Identifier | None = None
+    prompt: SegmentationPrompt | None = None
+    profile: GripProfile = "normal"
+    approach: Literal["auto", "top", "front"] = "auto"
+    lift_height_m: float = Field(default=0.10, ge=0.0, le=0.5)
+    allow_base_motion: bool = True
+    speed_scale: Fraction = 1.0
+
+    @model_validator(mode="after")
+    def _target(self) -> "GraspGoal":
+        if (self.track_id is None) == (self.prompt is None):
+            raise ValueError("give exactly one of track_id and prompt")
+        return self
+
+
+class GraspFeedback(Message):
+    """Progress of a grasp: the phase it is in and how far the gripper is from the target."""
+
+    SCHEMA = "GraspFeedback"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    phase: GraspPhase
+    detail: str = ""
+    target_base_m: Vec3 | None = None
+    distance_to_target_m: float | None = Field(default=None, ge=0.0)
+
+
+class GraspResult(Message):
+    """How a grasp ended. ``out_of_reach`` comes with the ``standoff`` pose (in the map frame)
+    where the base should stand; ``held`` is verified from gripper current and finger width."""
+
+    SCHEMA = "GraspResult"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    outcome: Literal["succeeded", "failed", "canceled", "out_of_reach", "lost_target"]
+    phase: GraspPhase
+    reason: str = ""
+    held: bool = False
+    standoff: Pose2D | None = None

@@ -1,0 +1,111 @@
+"""Mobile base messages: odometry, lidar scans, velocity commands, the navigation action."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from common.schemas.message import Message
+from common.schemas.types import Float32Vector, Identifier, Pose2D, Sequence, Stamp
+
+
+class Odometry(Message):
+    """The base pose in ``frame_id`` (``odom``: wheel odometry, drifts; ``map``: localized), with
+    body-frame velocities (m/s forward, rad/s counter-clockwise)."""
+
+    SCHEMA = "Odometry"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    frame_id: Literal["odom", "map"] = "odom"
+    pose: Pose2D
+    linear_m_s: float
+    angular_rad_s: float
+
+
+class LidarScan(Message):
+    """A planar scan. Beam i points at ``angle_min_rad + i * angle_increment_rad`` in the lidar
+    frame; ``ranges_m`` has NaN where there was no return. ``intensities`` may be empty."""
+
+    SCHEMA = "LidarScan"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    sequence: Sequence
+    frame_id: str = "lidar"
+    angle_min_rad: float
+    angle_increment_rad: float = Field(gt=0.0)
+    range_min_m: float = Field(ge=0.0)
+    range_max_m: float = Field(gt=0.0)
+    scan_time_s: float = Field(ge=0.0)
+    ranges_m: Float32Vector
+    intensities: Float32Vector | None = None
+
+    @model_validator(mode="after")
+    def _beams(self) -> "LidarScan":
+        if not 1 <= self.ranges_m.shape[0] <= 100_000:
+            raise ValueError(f"ranges_m has {self.ranges_m.shape[0]} beams")
+        if self.intensities is not None and self.intensities.shape != self.ranges_m.shape:
+            raise ValueError("intensities and ranges_m differ in length")
+        return self
+
+
+class VelocityCommand(Message):
+    """A body-frame velocity for the skid-steer base; the driver stops it when commands stop
+    arriving (its watchdog)."""
+
+    SCHEMA = "VelocityCommand"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    linear_m_s: float = Field(ge=-5.0, le=5.0)
+    angular_rad_s: float = Field(ge=-10.0, le=10.0)
+    source: str = "navigation"
+
+
+class NavigationGoal(Message):
+    """Drive to ``pose`` (map frame), or ``approach`` the tracked target ``track_id``: stand
+    ``standoff_m`` from it facing it, keeping it in the camera's view."""
+
+    SCHEMA = "NavigationGoal"
+    VERSION = 1
+
+    mode: Literal["pose", "approach"]
+    pose: Pose2D | None = None
+    track_id: Identifier | None = None
+    standoff_m: float = Field(default=0.45, gt=0.0, le=5.0)
+    position_tolerance_m: float = Field(default=0.05, gt=0.0)
+    yaw_tolerance_rad: float = Field(default=0.1, gt=0.0)
+
+    @model_validator(mode="after")
+    def _target(self) -> "NavigationGoal":
+        if self.mode == "pose" and self.pose is None:
+            raise ValueError("mode 'pose' needs pose")
+        if self.mode == "approach" and self.track_id is None:
+            raise ValueError("mode 'approach' needs track_id")
+        return self
+
+
+class NavigationFeedback(Message):
+    """Progress of a navigation goal."""
+
+    SCHEMA = "NavigationFeedback"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    phase: Literal["planning", "driving", "recovering", "aligning"]
+    pose: Pose2D
+    distance_remaining_m: float = Field(ge=0.0)
+
+
+class NavigationResult(Message):
+    """How a navigation goal ended, and where the base stands (map frame)."""
+
+    SCHEMA = "NavigationResult"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    outcome: Literal["succeeded", "failed", "canceled", "blocked", "lost_target"]
+    pose: Pose2D
+    reason: str = ""

@@ -1,0 +1,65 @@
+"""Field types shared by the messages: arrays with their wire packing, small geometric structs."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import Field
+
+from common.schemas.message import ArraySpec, Struct
+
+ColorImage = Annotated[np.ndarray, ArraySpec("uint8", 3, channels=3, wire="color")]
+"""H x W x 3 uint8, RGB channel order. Packed as JPEG (default) or PNG on the wire."""
+
+DepthImage = Annotated[np.ndarray, ArraySpec("uint16", 2, wire="depth")]
+"""H x W uint16 depth in device units (multiply by the frame's ``depth_scale_m``); 0 = no data.
+Always packed losslessly."""
+
+MaskImage = Annotated[np.ndarray, ArraySpec("bool", 2, wire="mask")]
+"""H x W boolean mask, bit-packed and compressed on the wire."""
+
+Float32Vector = Annotated[np.ndarray, ArraySpec("float32", 1)]
+"""A 1-D float32 array, sent as raw little-endian bytes."""
+
+Vec3 = tuple[float, float, float]
+"""x, y, z; the unit and frame are in the field name (``point_base_m``)."""
+
+Quaternion = tuple[float, float, float, float]
+"""w, x, y, z, unit norm."""
+
+Stamp = Annotated[int, Field(ge=0, description="nanoseconds on the robot clock (the twin's sim time in simulation)")]
+Sequence = Annotated[int, Field(ge=0, description="monotonic counter of the producer, +1 per message")]
+Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+
+Identifier = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:@-]+$")]
+"""A short id: service names, goal ids, track ids. Safe to embed in a key expression."""
+
+GripProfile = Literal["fragile", "normal", "firm"]
+"""Force class of the object: picks the gripper's current target."""
+
+
+class Pose2D(Struct):
+    """A planar pose of the base: position in metres, heading in radians (counter-clockwise)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+
+class Pose3D(Struct):
+    """A rigid pose: translation in metres and orientation as a unit quaternion (w, x, y, z)."""
+
+    position_m: Vec3
+    orientation_wxyz: Quaternion = (1.0, 0.0, 0.0, 0.0)
+
+
+class PixelBox(Struct):
+    """An axis-aligned box in image pixels, (x0, y0) top-left inclusive, (x1, y1) exclusive."""
+
+    x0_px: float
+    y0_px: float
+    x1_px: float
+    y1_px: float
+
+

@@ -1,0 +1,118 @@
+"""Vision messages: operator prompts for segmentation, segmentation results, track updates."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from common.schemas.camera import FrameRef, RGBDFrame
+from common.schemas.message import Message, Struct
+from common.schemas.types import Fraction, Identifier, MaskImage, PixelBox, Stamp, Vec3
+
+
+class PromptPoint(Struct):
+    """A click in image pixels; ``positive`` False marks background (SAM's label 0)."""
+
+    x_px: float
+    y_px: float
+    positive: bool = True
+
+
+class PromptStroke(Struct):
+    """A free-hand stroke in image pixels: a ``scribble`` over the object (or the background when
+    not ``positive``), or a closed ``lasso`` around it."""
+
+    kind: Literal["scribble", "lasso"] = "scribble"
+    points_px: tuple[tuple[float, float], ...] = Field(min_length=2, max_length=4096)
+    positive: bool = True
+
+
+class SegmentationPrompt(Struct):
+    """What the operator pointed out. Any combination; at least one part must be given."""
+
+    points: tuple[PromptPoint, ...] = Field(default=(), max_length=64)
+    box: PixelBox | None = None
+    strokes: tuple[PromptStroke, ...] = Field(default=(), max_length=16)
+    text: str | None = Field(default=None, max_length=256)
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> "SegmentationPrompt":
+        if not (self.points or self.box or self.strokes or self.text):
+            raise ValueError("a prompt needs points, a box, a stroke or text")
+        return self
+
+
+class SegmentationRequest(Message):
+    """Ask the segmentation server for masks: on a cached frame (``frame_ref``) or on an inline
+    ``frame`` (exactly one of the two)."""
+
+    SCHEMA = "SegmentationRequest"
+    VERSION = 1
+
+    request_id: Identifier
+    frame_ref: FrameRef | None = None
+    frame: RGBDFrame | None = None
+    prompt: SegmentationPrompt
+    multimask: bool = False
+    """Return several candidate masks (SAM's multimask output) instead of the best one."""
+
+    @model_validator(mode="after")
+    def _one_frame(self) -> "SegmentationRequest":
+        if (self.frame_ref is None) == (self.frame is None):
+            raise ValueError("give exactly one of frame_ref and frame")
+        return self
+
+
+class SegmentMask(Struct):
+    """One candidate mask with its predicted quality and its bounding box."""
+
+    mask: MaskImage
+    score: float
+    box: PixelBox
+    area_px: int = Field(ge=0)
+
+
+class SegmentationResult(Message):
+    """The masks for a request, best first. Timings in milliseconds; ``embedding_cached`` tells
+    whether the image encoder was skipped because the frame's embedding was cached."""
+
+    SCHEMA = "SegmentationResult"
+    VERSION = 1
+
+    request_id: Identifier
+    frame_ref: FrameRef
+    masks: tuple[SegmentMask, ...] = Field(max_length=16)
+    backend: str
+    embedding_cached: bool = False
+    encoder_ms: float = Field(default=0.0, ge=0.0)
+    decoder_ms: float = Field(default=0.0, ge=0.0)
+
+
+class TrackUpdate(Message):
+    """The tracked target in one frame.
+
+    ``point_camera_m`` is the target's 3D point in the camera optical frame, ``point_base_m`` the
+    same point in the arm base frame (``T_base_camera`` applied with the joint state at capture).
+    ``extent_m`` is the object's size along its principal axes (major, minor, height) and
+    ``major_axis_base`` the unit direction of the major axis in the base frame, for the wrist roll.
+    ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
+    """
+
+    SCHEMA = "TrackUpdate"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    track_id: Identifier
+    frame_ref: FrameRef
+    mask: MaskImage | None = None
+    box: PixelBox | None = None
+    point_camera_m: Vec3 | None = None
+    point_base_m: Vec3 | None = None
+    camera_frame: str = "camera_color_optical"
+    base_frame: str = "arm_base"
+    extent_m: Vec3 | None = None
+    major_axis_base: Vec3 | None = None
+    confidence: Fraction
+    age_ms: float = Field(ge=0.0)
+    lost: bool = False
