@@ -12,6 +12,7 @@ key, the schema and the field.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -77,6 +78,7 @@ def schema_of_encoding(encoding: str) -> str | None:
 # ---------------------------------------------------------------------------------------- encode
 
 _ARRAY_HEAD = struct.Struct("<B")
+_MAX_NDIM = 32  # numpy refuses more than 64; no message field has more than 3
 
 
 def _pack_array(array: np.ndarray) -> bytes:
@@ -97,7 +99,9 @@ def _unpack_array(data: bytes, limits: DecodeLimits) -> np.ndarray:
         raise images.ImageCodecError(f"corrupt array header: {exc}") from exc
     if dtype.hasobject or dtype.kind not in "biuf":
         raise images.ImageCodecError(f"array dtype {dtype} is not allowed")
-    count = int(np.prod(shape, dtype=np.int64))
+    if ndim > _MAX_NDIM:
+        raise images.ImageCodecError(f"array of {ndim} dimensions exceeds {_MAX_NDIM}")
+    count = math.prod(shape)  # exact: np.prod in int64 wraps to 0 for shapes like 65536**4
     if count > limits.max_array_elements:
         raise images.ImageCodecError(f"array of {count} elements exceeds {limits.max_array_elements}")
     body = data[2 + n + 4 * ndim :]

@@ -36,7 +36,8 @@ class ArraySpec:
         if not isinstance(value, np.ndarray):
             try:
                 value = np.asarray(value, dtype=self.dtype)
-            except (TypeError, ValueError) as exc:
+            except (TypeError, ValueError, OverflowError) as exc:
+                # OverflowError: an int out of the dtype's range (-1 or 2**64-1 into uint16)
                 raise ValueError(f"expected an array of {self.dtype}: {exc}") from exc
         if value.dtype != np.dtype(self.dtype):
             raise ValueError(f"expected dtype {self.dtype}, got {value.dtype}")
@@ -80,8 +81,10 @@ def _values_equal(a: Any, b: Any) -> bool:
             and isinstance(b, np.ndarray)
             and a.dtype == b.dtype
             and a.shape == b.shape
-            and bool(np.array_equal(a, b))
+            and bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
         )
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True  # NaN is a value here (no lidar return): equality must stay reflexive
     if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
         return len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b))
     return bool(a == b)

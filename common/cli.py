@@ -1,0 +1,151 @@
+"""The ``mobigrasp`` command: run services, the router and the supervisor; look at the bus.
+
+  mobigrasp run NAME [service options]    one service in the foreground (= python -m services.NAME)
+  mobigrasp router [--listen EP]          the zenoh router
+  mobigrasp up [--services a,b] [--no-router]   router + services under the supervisor
+  mobigrasp status [--json]               live services, their health and publish rates
+  mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
+  mobigrasp hz KEY [--duration S] [--json]      rates per key
+  mobigrasp keys                          every declared key and its schema
+  mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+from common.bus import BusConfig, BusConnectError
+from common.errors import ConfigError
+
+SERVICE_NAMES = ("vision", "motion", "base", "gripper", "voice")
+
+
+def _bus_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", help="robot name (env MOBIGRASP_ROBOT, default mg1)")
+    parser.add_argument("--connect", action="append", help="router endpoint (env MOBIGRASP_ZENOH_CONNECT)")
+
+
+def _bus_config(args: argparse.Namespace) -> BusConfig:
+    return BusConfig.from_env(robot=args.robot, connect=tuple(args.connect) if args.connect else None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["run"]:
+        return _run(argv[1:])
+    if argv[:1] == ["router"]:
+        from common.bus.router import main as router_main
+
+        return router_main(argv[1:])
+    parser = argparse.ArgumentParser(prog="mobigrasp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("run", help="run one service (mobigrasp run NAME --help)")
+    sub.add_parser("router", help="run the zenoh router")
+
+    up = sub.add_parser("up", help="router + services under the supervisor")
+    _bus_options(up)
+    up.add_argument("--services", help=f"comma-separated subset of {','.join(SERVICE_NAMES)}")
+    up.add_argument("--no-router", action="store_true", help="connect to an existing router instead")
+    up.add_argument("--listen", action="append", help="router listen endpoint (default: the connect endpoint)")
+    up.add_argument("--config", type=Path, help="supervisor settings YAML")
+    up.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+
+    status = sub.add_parser("status", help="live services and their health")
+    _bus_options(status)
+    status.add_argument("--json", action="store_true")
+    status.add_argument("--wait", type=float, default=1.5, help="listen for heartbeats this long, s")
+
+    echo = sub.add_parser("echo", help="print decoded samples of a key")
+    _bus_options(echo)
+    echo.add_argument("key", help="key expression; 'arm/joint_state' means mg/<robot>/arm/joint_state")
+    echo.add_argument("--count", type=int)
+    echo.add_argument("--json", action="store_true", help="one JSON object per line instead of YAML")
+    echo.add_argument("--timeout", type=float, help="give up when nothing arrives for this long, s")
+
+    hz = sub.add_parser("hz", help="measure the rate of a key")
+    _bus_options(hz)
+    hz.add_argument("key")
+    hz.add_argument("--duration", type=float, help="stop after this long, s")
+    hz.add_argument("--json", action="store_true", help="print one JSON object at the end")
+
+    sub.add_parser("keys", help="every declared key")
+    schema = sub.add_parser("schema", help="the message contract")
+    schema.add_argument("action", choices=("export", "check"))
+
+    args = parser.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except (ConfigError, BusConnectError) as exc:
+        print(f"mobigrasp {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from common import introspect
+
+    if args.command == "keys":
+        introspect.print_keys()
+        return 0
+    if args.command == "schema":
+        from common.schemas import contract
+
+        if args.action == "export":
+            for path in contract.export():
+                print(path)
+            return 0
+        problems = contract.check_contracts(contract.CONTRACT_DIR)
+        for line in problems:
+            print(line)
+        return 1 if problems else 0
+    if args.command == "status":
+        rows = introspect.run(introspect.collect_status(_bus_config(args), args.wait))
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            introspect.print_status(rows)
+        return 0 if rows else 1
+    if args.command == "echo":
+        return introspect.run(introspect.echo(_bus_config(args), args.key, count=args.count,
+                                              fmt="json" if args.json else "yaml", timeout_s=args.timeout))
+    if args.command == "hz":
+        return introspect.run(introspect.hz(_bus_config(args), args.key, duration_s=args.duration, as_json=args.json))
+    if args.command == "up":
+        return _up(args)
+    raise AssertionError(args.command)  # argparse only lets known commands through
+
+
+def _up(args: argparse.Namespace) -> int:
+    from common.logs import configure_logging
+    from common.runtime.main import run_async
+    from common.runtime.settings import load_settings
+    from common.runtime.supervisor import SupervisorSettings, run_up
+
+    overrides = list(args.set)
+    if args.services:
+        names = [n.strip() for n in args.services.split(",") if n.strip()]
+        overrides.append(f"services={json.dumps(names)}")
+    settings = load_settings(SupervisorSettings, "supervisor", config_file=args.config, overrides=overrides)
+    configure_logging("supervisor", settings.log_level, settings.log_format)
+    bus_config = _bus_config(args)
+    return run_async(run_up(settings, bus_config, with_router=not args.no_router, listen=tuple(args.listen or ())))
+
+
+def _run(argv: list[str]) -> int:
+    if not argv or argv[0] not in SERVICE_NAMES:
+        print(f"usage: mobigrasp run {{{','.join(SERVICE_NAMES)}}} [options]", file=sys.stderr)
+        return 2
+    from common.runtime.main import run_service
+
+    module = importlib.import_module(f"services.{argv[0]}.service")
+    service_cls = next(v for v in vars(module).values() if isinstance(v, type) and getattr(v, "name", None) == argv[0])
+    return run_service(service_cls, argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""The service runtime: one asyncio process per service, owning its tasks in a TaskGroup and its
+resources in an AsyncExitStack, with a liveliness token, a heartbeat and a graceful stop.
+
+A service subclasses :class:`Service`, sets ``name`` and ``settings_type``, and implements
+``run()``: it declares its publishers/subscribers on ``self.bus`` and starts its loops with
+``self.tasks.create_task``. ``run()`` may return (its tasks keep going) or run forever. A crash in
+any task tears the whole process down (exit code 1) so the supervisor restarts it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+import time
+from typing import ClassVar, Generic, TypeVar
+
+from common.bus import Bus, BusConfig, keys, now_ns
+from common.runtime.settings import ServiceSettings
+from common.schemas import Heartbeat
+from common.schemas.health import ServiceState
+
+log = logging.getLogger("mobigrasp.runtime")
+
+S = TypeVar("S", bound=ServiceSettings)
+VERSION = "0.1.0"
+
+
+class _Stop(Exception):
+    """Raised inside the task group to stop every task on a signal."""
+
+
+def default_instance() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+class Service(Generic[S]):
+    """Base class of every mobigrasp service process."""
+
+    name: ClassVar[str]
+    settings_type: ClassVar[type[ServiceSettings]] = ServiceSettings
+
+    def __init__(self, settings: S, bus: Bus, tasks: asyncio.TaskGroup, resources: contextlib.AsyncExitStack) -> None:
+        self.settings = settings
+        self.bus = bus
+        self.tasks = tasks
+        self.resources = resources
+        self._state: ServiceState = "starting"
+        self._detail = ""
+
+    def set_health(self, state: ServiceState, detail: str = "") -> None:
+        """What the next heartbeat reports (``ready``, ``degraded`` with a reason, ``fault``)."""
+        if (state, detail) != (self._state, self._detail):
+            log.info("health", extra={"state": state, "detail": detail})
+        self._state, self._detail = state, detail
+
+    @property
+    def health(self) -> tuple[ServiceState, str]:
+        return self._state, self._detail
+
+    async def run(self) -> None:
+        """Set the service up and start its tasks. Override."""
+        raise NotImplementedError
+
+
+class _Heartbeat:
+    """Publishes the service's :class:`Heartbeat`, with the rates of what it published since the
+    last one."""
+
+    def __init__(self, service: Service, instance: str) -> None:
+        self._service = service
+        self._instance = instance
+        self._pub = service.bus.publisher(keys.HEARTBEAT, service=service.name, instance=instance)
+        self._started = time.monotonic()
+        self._sequence = 0
+        self._last_counts: dict[str, int] = {}
+        self._last_t = self._started
+        self._host = socket.gethostname()[:255]
+
+    def send(self) -> None:
+        now = time.monotonic()
+        counts = self._service.bus.publish_counts()
+        dt = max(now - self._last_t, 1e-6)
+        rates = {k: round((v - self._last_counts.get(k, 0)) / dt, 2) for k, v in counts.items() if k != self._pub.key}
+        self._last_counts, self._last_t = counts, now
+        state, detail = self._service.health
+        self._pub.put(Heartbeat(
+            stamp_ns=now_ns(), sequence=self._sequence, service=self._service.name, instance=self._instance,
+            state=state, host=self._host, pid=os.getpid(), uptime_s=now - self._started,
+            period_s=self._service.settings.heartbeat_period_s, version=VERSION, rates_hz=rates, detail=detail,
+        ))
+        self._sequence += 1
+
+    async def loop(self) -> None:
+        while True:
+            self.send()
+            await asyncio.sleep(self._service.settings.heartbeat_period_s)
+
+
+async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfig) -> int:
+    """Run one service until SIGINT/SIGTERM (exit 0) or a crash (exit 1)."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    instance = settings.instance or default_instance()
+    async with contextlib.AsyncExitStack() as resources:
+        bus = await Bus.open(bus_config, retry_until_s=settings.connect_retry_s)
+        resources.push_async_callback(bus.close)
+        bus.declare_token(keys.ALIVE.key(bus.robot, service=service_cls.name, instance=instance))
+        log.info("service starting", extra={"instance": instance, "robot": bus.robot, "connect": ",".join(bus_config.connect)})
+        service: Service[S] | None = None
+        heartbeat: _Heartbeat | None = None
+        crashed = False
+
+        async def wait_stop() -> None:
+            await stop.wait()
+            raise _Stop
+
+        try:
+            async with asyncio.TaskGroup() as tasks:
+                service = service_cls(settings, bus, tasks, resources)
+                tasks.create_task(wait_stop(), name="stop")
+                heartbeat = _Heartbeat(service, instance)
+                tasks.create_task(heartbeat.loop(), name="heartbeat")
+                await service.run()
+                if service.health[0] == "starting":
+                    service.set_health("ready")
+        except* _Stop:
+            log.info("service stopping (signal)")
+        except* Exception as group:
+            for exc in group.exceptions:
+                log.error("service crashed", exc_info=exc)
+            crashed = True
+        finally:
+            if service is not None and heartbeat is not None:
+                service.set_health("stopping")
+                with contextlib.suppress(Exception):
+                    heartbeat.send()
+    log.info("service stopped", extra={"crashed": crashed})
+    return 1 if crashed else 0

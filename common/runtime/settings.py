@@ -1,0 +1,89 @@
+"""Service settings: defaults, then a YAML file, then the environment, then the command line.
+
+Every service declares a pydantic model derived from :class:`ServiceSettings`; each field has its
+unit in its name or description. ``mobigrasp run <service> --print-settings`` shows them all with
+their defaults. Environment variables are ``MOBIGRASP_<SERVICE>_<FIELD>`` (upper case), values in
+JSON or plain strings; ``--set field=value`` does the same on the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from common.errors import ConfigError
+
+S = TypeVar("S", bound="ServiceSettings")
+
+
+class ServiceSettings(BaseModel):
+    """Settings every service has."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    heartbeat_period_s: float = Field(default=1.0, gt=0.0, le=60.0, description="period of the heartbeat message, s")
+    connect_retry_s: float = Field(default=30.0, ge=0.0, description="keep trying to reach the router this long at start, s")
+    log_level: Literal["debug", "info", "warning", "error"] = Field(default="info", description="log threshold")
+    log_format: Literal["json", "text"] = Field(default="json", description="json lines (machines) or text (humans)")
+    instance: str | None = Field(default=None, description="instance id in keys; default <host>-<pid>")
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def load_settings(
+    cls: type[S],
+    service: str,
+    *,
+    config_file: Path | None = None,
+    env: Mapping[str, str] | None = None,
+    overrides: Sequence[str] = (),
+) -> S:
+    """Build ``cls`` from the layers above. Raises :class:`ConfigError` naming the bad setting."""
+    env = os.environ if env is None else env
+    values: dict[str, Any] = {}
+    if config_file is not None:
+        try:
+            loaded = yaml.safe_load(config_file.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"settings file {config_file}: {exc}") from exc
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"settings file {config_file}: expected a mapping at the top")
+        values.update(loaded)
+    prefix = f"MOBIGRASP_{service.upper()}_"
+    for name in cls.model_fields:
+        if (text := env.get(prefix + name.upper())) is not None:
+            values[name] = _parse_value(text)
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--set {item!r}: expected field=value")
+        values[name.strip()] = _parse_value(text)
+    unknown = sorted(set(values) - set(cls.model_fields))
+    if unknown:
+        raise ConfigError(f"{service}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(cls.model_fields)}")
+    try:
+        return cls.model_validate(values)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        field = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"{service}: setting {field}: {first['msg']}") from exc
+
+
+def describe_settings(cls: type[ServiceSettings]) -> str:
+    """One line per setting: name, type, default, description (for --print-settings)."""
+    lines = []
+    for name, info in cls.model_fields.items():
+        annotation = info.annotation.__name__ if isinstance(info.annotation, type) else str(info.annotation).replace("typing.", "")
+        lines.append(f"{name}: {annotation} = {info.default!r}  # {info.description or ''}")
+    return "\n".join(lines)

@@ -1,0 +1,166 @@
+"""The supervisor: starts the router and the services as child processes, restarts a crashed one
+with exponential back-off, and reports every start, exit and restart on the bus
+(``mg/<robot>/supervisor/events``). ``deploy/up``, ``deploy/robot`` and ``deploy/gpu-node`` run it.
+
+It stops children in reverse order on SIGINT/SIGTERM (SIGTERM, then SIGKILL after a grace period),
+the router last, so services can still say goodbye on the bus.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydantic import Field
+
+from common.bus import keys, now_ns
+from common.runtime.service import Service
+from common.runtime.settings import ServiceSettings
+from common.schemas import ServiceEvent
+
+log = logging.getLogger("mobigrasp.supervisor")
+
+SERVICES = ("vision", "motion", "base", "gripper", "voice")
+
+
+@dataclass
+class ChildSpec:
+    """One supervised process: its name and command line (the module after ``python -m``)."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str] = field(default_factory=dict)
+
+
+class SupervisorSettings(ServiceSettings):
+    """What to run and how to restart it."""
+
+    services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name")
+    service_args: dict[str, list[str]] = Field(default_factory=dict, description="extra command-line arguments per service")
+    log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
+    backoff_initial_s: float = Field(default=0.5, gt=0.0, description="first restart delay, s; doubles per quick crash")
+    backoff_max_s: float = Field(default=10.0, gt=0.0, description="longest restart delay, s")
+    stable_after_s: float = Field(default=10.0, gt=0.0, description="a child up this long resets the back-off, s")
+    max_quick_restarts: int = Field(default=8, ge=0, description="give up after this many crashes in a row, each before stable_after_s")
+    stop_grace_s: float = Field(default=5.0, gt=0.0, description="SIGTERM to SIGKILL, s")
+
+
+def service_child(name: str, extra: list[str] | None = None) -> ChildSpec:
+    return ChildSpec(name, [sys.executable, "-m", f"services.{name}", *(extra or [])])
+
+
+async def start_process(spec: ChildSpec, log_dir: Path) -> asyncio.subprocess.Process:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / f"{spec.name}.log", "ab") as out:
+        return await asyncio.create_subprocess_exec(
+            *spec.argv, stdout=out, stderr=asyncio.subprocess.STDOUT, stdin=asyncio.subprocess.DEVNULL,
+            env={**os.environ, **spec.env}, start_new_session=True,
+        )
+
+
+async def stop_process(proc: asyncio.subprocess.Process, grace_s: float) -> int:
+    """SIGTERM, wait ``grace_s``, then SIGKILL. Returns the exit code."""
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            await asyncio.wait_for(proc.wait(), grace_s)
+        except asyncio.TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+    return proc.returncode  # type: ignore[return-value]
+
+
+class SupervisorService(Service[SupervisorSettings]):
+    """Runs and restarts the services of this machine."""
+
+    name = "supervisor"
+    settings_type = SupervisorSettings
+
+    async def run(self) -> None:
+        unknown = set(self.settings.services) - set(SERVICES)
+        if unknown:
+            raise ValueError(f"unknown services {sorted(unknown)}; known: {SERVICES}")
+        self._events = self.bus.publisher(keys.SUPERVISOR_EVENTS)
+        self.processes: dict[str, asyncio.subprocess.Process] = {}
+        for name in self.settings.services:
+            spec = service_child(name, self.settings.service_args.get(name))
+            self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")
+        self.resources.push_async_callback(self._stop_all)
+        self.set_health("ready", f"supervising {', '.join(self.settings.services)}")
+
+    def _event(self, service: str, event: str, restarts: int, **fields: object) -> None:
+        self._events.put(ServiceEvent(stamp_ns=now_ns(), service=service, event=event, restarts=restarts, **fields))
+        log.info("child %s", event, extra={"child": service, "restarts": restarts, **fields})
+
+    async def _keep_running(self, spec: ChildSpec) -> None:
+        s = self.settings
+        restarts = quick = 0
+        while True:
+            proc = await start_process(spec, s.log_dir)
+            self.processes[spec.name] = proc
+            self._event(spec.name, "started", restarts, pid=proc.pid)
+            started = time.monotonic()
+            code = await proc.wait()
+            ran_s = time.monotonic() - started
+            self._event(spec.name, "exited", restarts, pid=proc.pid, exit_code=code, detail=f"ran {ran_s:.1f} s")
+            quick = 0 if ran_s >= s.stable_after_s else quick + 1
+            if quick > s.max_quick_restarts:
+                self._event(spec.name, "gave_up", restarts, exit_code=code, detail=f"{quick} crashes in a row")
+                self.set_health("degraded", f"gave up on {spec.name}")
+                return
+            backoff = min(s.backoff_initial_s * 2 ** max(quick - 1, 0), s.backoff_max_s)
+            restarts += 1
+            self._event(spec.name, "restarting", restarts, backoff_s=backoff)
+            await asyncio.sleep(backoff)
+
+    async def _stop_all(self) -> None:
+        for name in reversed(list(self.processes)):
+            proc = self.processes[name]
+            if proc.returncode is None:
+                code = await stop_process(proc, self.settings.stop_grace_s)
+                with contextlib.suppress(Exception):
+                    self._event(name, "stopped", 0, pid=proc.pid, exit_code=code)
+
+
+async def wait_for_port(host: str, port: int, timeout_s: float) -> None:
+    """Wait until something accepts TCP connections on host:port (the router is up)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            _, writer = await asyncio.open_connection(host, port)
+            writer.close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing listens on {host}:{port} after {timeout_s} s") from None
+            await asyncio.sleep(0.05)
+
+
+async def run_up(settings: SupervisorSettings, bus_config, *, with_router: bool, listen: tuple[str, ...]) -> int:
+    """Start the router (optionally), then supervise the services until a signal."""
+    from common.runtime.service import serve
+
+    router = None
+    if with_router:
+        endpoints = listen or bus_config.connect
+        argv = [sys.executable, "-m", "common.bus.router"]
+        for endpoint in endpoints:
+            argv += ["--listen", endpoint]
+        router = await start_process(ChildSpec("router", argv), settings.log_dir)
+        host, _, port = endpoints[0].partition("/")[2].rpartition(":")
+        await wait_for_port(host.strip("[]"), int(port), 10.0)
+        log.info("router started", extra={"pid": router.pid, "listen": ",".join(endpoints)})
+    try:
+        return await serve(SupervisorService, settings, bus_config)
+    finally:
+        if router is not None:
+            await stop_process(router, settings.stop_grace_s)

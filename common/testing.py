@@ -1,0 +1,239 @@
+"""Sample data and test doubles for mobigrasp's tests (and services' tests); never imported by
+production code.
+
+``sample_messages()`` holds one deterministic, realistic instance of every registered message: the
+codec's round-trip table, the golden payloads and the fuzzers all start from it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.schemas import (
+    REGISTRY,
+    ActionStatus,
+    ArmCommand,
+    CancelRequest,
+    CancelResponse,
+    EStop,
+    GoalResponse,
+    GraspFeedback,
+    GraspGoal,
+    GraspResult,
+    GripperCommand,
+    GripperState,
+    Heartbeat,
+    JointSetpoint,
+    JointState,
+    JointTrajectory,
+    LidarScan,
+    Message,
+    NavigationFeedback,
+    NavigationGoal,
+    NavigationResult,
+    Odometry,
+    OperatorPrompt,
+    RGBDFrame,
+    SegmentationRequest,
+    SegmentationResult,
+    ServiceEvent,
+    TrackUpdate,
+    VelocityCommand,
+    VoiceTranscript,
+)
+from common.schemas.camera import CameraIntrinsics, FrameRef
+from common.schemas.types import PixelBox, Pose2D
+from common.schemas.arm import TrajectoryPoint
+from common.schemas.vision import PromptPoint, PromptStroke, SegmentationPrompt, SegmentMask
+
+STAMP_NS = 1_718_000_000_123_456_789
+"""A fixed robot-clock time the samples are stamped around."""
+
+ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5")
+
+# (x0, y0, x1, y1) as fractions of the image, RGB, distance in mm: a mug, a box, a bottle.
+_OBJECTS = (
+    ((0.18, 0.45, 0.34, 0.78), (200, 40, 35), 520),
+    ((0.45, 0.35, 0.70, 0.72), (40, 90, 190), 610),
+    ((0.76, 0.20, 0.86, 0.80), (30, 160, 70), 560),
+)
+
+
+def _joint_state(stamp_ns: int) -> JointState:
+    return JointState(
+        stamp_ns=stamp_ns,
+        names=ARM_JOINTS,
+        position=(0.12, -0.85, 1.31, 0.42, 0.031),
+        velocity=(0.0, 0.01, -0.02, 0.0, 0.0),
+        effort=(0.05, 1.9, 0.8, 0.12, 2.5),
+    )
+
+
+def sample_rgbd_frame(width: int = 640, height: int = 480, seed: int = 0) -> RGBDFrame:
+    """A D415-like frame of a table with three box-shaped objects: smooth shading, sensor noise,
+    and 2-3 % depth holes (zeros) at object edges and scattered. Depth in mm (``depth_scale_m``
+    0.001); intrinsics scaled from fx = 615 px at 640 px wide."""
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    u, v = xs / width, ys / height
+    # A tilted table: farther at the top of the image, a slight left-right slope.
+    depth_mm = 900.0 - 350.0 * v + 40.0 * u
+    shade = 0.75 + 0.25 * (1.0 - v)
+    color = np.empty((height, width, 3), np.float32)
+    color[..., 0] = 150.0 * shade + 30.0 * u
+    color[..., 1] = 120.0 * shade
+    color[..., 2] = 90.0 * shade + 20.0 * v
+    edges = np.zeros((height, width), bool)
+    for (fx0, fy0, fx1, fy1), rgb, dist in _OBJECTS:
+        x0, x1 = int(fx0 * width), max(int(fx1 * width), int(fx0 * width) + 2)
+        y0, y1 = int(fy0 * height), max(int(fy1 * height), int(fy0 * height) + 2)
+        light = (0.85 + 0.15 * (1.0 - u[y0:y1, x0:x1]))[..., None]
+        color[y0:y1, x0:x1] = np.asarray(rgb, np.float32) * light
+        depth_mm[y0:y1, x0:x1] = dist + 15.0 * (v[y0:y1, x0:x1] - fy0)
+        edges[y0:y1, x0] = edges[y0:y1, x1 - 1] = True
+    color += rng.normal(0.0, 1.5, color.shape).astype(np.float32)
+    depth_mm += rng.normal(0.0, 1.5, depth_mm.shape).astype(np.float32)
+    depth = np.clip(np.rint(depth_mm), 0, 65535).astype(np.uint16)
+    # Holes: the shadow side of every object and 2 % scattered speckle, as stereo depth shows.
+    holes = edges | (rng.random(depth.shape) < 0.02)
+    depth[holes] = 0
+    scale = width / 640.0
+    intrinsics = CameraIntrinsics(
+        width_px=width,
+        height_px=height,
+        fx_px=615.3 * scale,
+        fy_px=615.6 * (height / 480.0),
+        cx_px=width / 2.0 - 0.5 + 4.2 * scale,
+        cy_px=height / 2.0 - 0.5 - 2.7 * scale,
+        model="inverse_brown_conrady",
+        distortion=(0.0, 0.0, 0.0, 0.0, 0.0),
+    )
+    return RGBDFrame(
+        stamp_ns=STAMP_NS + seed,
+        sequence=1200 + seed,
+        camera_id="wrist",
+        frame_id="camera_color_optical",
+        color=np.clip(np.rint(color), 0, 255).astype(np.uint8),
+        depth=depth,
+        depth_scale_m=0.001,
+        intrinsics=intrinsics,
+        joint_state=_joint_state(STAMP_NS + seed - 2_000_000),
+    )
+
+
+def _box_mask(height: int, width: int, box: PixelBox, rng: np.random.Generator) -> np.ndarray:
+    mask = np.zeros((height, width), bool)
+    mask[int(box.y0_px) : int(box.y1_px), int(box.x0_px) : int(box.x1_px)] = True
+    return mask & (rng.random(mask.shape) > 0.03)  # a ragged, not quite solid mask
+
+
+def _vision_samples(frame: RGBDFrame, rng: np.random.Generator) -> list[Message]:
+    h, w = frame.depth.shape
+    ref = FrameRef(camera_id="wrist", sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    prompt = SegmentationPrompt(
+        points=(PromptPoint(x_px=18.5, y_px=30.0), PromptPoint(x_px=5.0, y_px=4.0, positive=False)),
+        box=PixelBox(x0_px=10.0, y0_px=20.0, x1_px=23.0, y1_px=38.0),
+        strokes=(PromptStroke(kind="lasso", points_px=((9.0, 19.0), (24.0, 19.5), (24.0, 39.0))),),
+        text="the red mug",
+    )
+    boxes = (PixelBox(x0_px=11.0, y0_px=21.0, x1_px=22.0, y1_px=37.0),
+             PixelBox(x0_px=28.0, y0_px=16.0, x1_px=45.0, y1_px=35.0))
+    masks = tuple(
+        SegmentMask(mask=(m := _box_mask(h, w, b, rng)), score=s, box=b, area_px=int(m.sum()))
+        for b, s in zip(boxes, (0.953, 0.412))
+    )
+    return [
+        SegmentationRequest(request_id="seg-0042", frame=frame, prompt=prompt, multimask=True),
+        SegmentationResult(
+            request_id="seg-0042", frame_ref=ref, masks=masks, backend="sam2-hiera-tiny",
+            embedding_cached=True, encoder_ms=41.7, decoder_ms=6.25,
+        ),
+        TrackUpdate(
+            stamp_ns=STAMP_NS + 33_000_000, track_id="track-7", frame_ref=ref, mask=masks[0].mask,
+            box=boxes[0], point_camera_m=(-0.061, 0.048, 0.523), point_base_m=(0.412, 0.087, 0.035),
+            extent_m=(0.095, 0.082, 0.11), major_axis_base=(0.98, 0.199, 0.0),
+            confidence=0.87, age_ms=33.3, lost=False,
+        ),
+        OperatorPrompt(
+            stamp_ns=STAMP_NS, prompt_id="op-13", source="draw", intent="select", prompt=prompt,
+            frame_ref=ref, profile="fragile", operator_id="console-alice", needs_confirmation=True,
+        ),
+        GraspGoal(prompt=prompt, profile="fragile", approach="top", lift_height_m=0.15,
+                  allow_base_motion=False, speed_scale=0.6),
+    ]
+
+
+def _lidar_scan(rng: np.random.Generator) -> LidarScan:
+    beams = 1081  # a 270 degree scan at 0.25 degree, like a Hokuyo UST-10LX
+    angles = np.linspace(-3 * np.pi / 4, 3 * np.pi / 4, beams)
+    ranges = (2.0 + 0.8 * np.cos(2 * angles) + rng.normal(0.0, 0.01, beams)).astype(np.float32)
+    ranges[rng.random(beams) < 0.05] = np.nan  # no return
+    intensities = rng.uniform(200.0, 3000.0, beams).astype(np.float32)
+    return LidarScan(
+        stamp_ns=STAMP_NS + 25_000_000, sequence=88, frame_id="lidar", angle_min_rad=float(angles[0]),
+        angle_increment_rad=float(angles[1] - angles[0]), range_min_m=0.06, range_max_m=10.0,
+        scan_time_s=0.025, ranges_m=ranges, intensities=intensities,
+    )
+
+
+def sample_messages() -> dict[str, Message]:
+    """One deterministic, realistic instance of every registered message, by schema id."""
+    rng = np.random.default_rng(20240611)
+    frame = sample_rgbd_frame(64, 48, seed=1)
+    pose = Pose2D(x_m=1.25, y_m=-0.4, yaw_rad=0.785)
+    t = STAMP_NS
+    samples: list[Message] = [
+        frame,
+        *_vision_samples(frame, rng),
+        _lidar_scan(rng),
+        _joint_state(t),
+        GoalResponse(stamp_ns=t, goal_id="grasp-0001", accepted=False, reason="arm is in fault"),
+        ActionStatus(stamp_ns=t, goal_id="grasp-0001", state="succeeded", detail="held", has_result=True),
+        CancelRequest(stamp_ns=t, goal_id="nav-0002", reason="operator pressed stop"),
+        CancelResponse(stamp_ns=t, goal_id="nav-0002", accepted=True, reason="stopping"),
+        JointSetpoint(
+            stamp_ns=t, sequence=5001, names=ARM_JOINTS, position=(0.1, -0.8, 1.3, 0.4, 0.02),
+            velocity=(0.1, 0.0, -0.1, 0.0, 0.0), acceleration=(0.5, 0.0, -0.5, 0.0, 0.0), clamped=True,
+        ),
+        JointTrajectory(
+            stamp_ns=t, plan_id="plan-17", names=ARM_JOINTS,
+            points=tuple(
+                TrajectoryPoint(
+                    time_from_start_s=0.1 * i, position=tuple(0.05 * i + 0.01 * j for j in range(5)),
+                    velocity=(0.5,) * 5, acceleration=(0.0,) * 5,
+                )
+                for i in range(4)
+            ),
+        ),
+        ArmCommand(stamp_ns=t, command_id="cmd-9", mode="point", point_base_m=(0.35, -0.05, 0.12),
+                   approach="front", speed_scale=0.5),
+        GraspFeedback(stamp_ns=t, phase="approach", detail="closing in", target_base_m=(0.41, 0.09, 0.03),
+                      distance_to_target_m=0.062),
+        GraspResult(stamp_ns=t, outcome="out_of_reach", phase="ik", reason="0.9 m beyond reach",
+                    held=False, standoff=pose),
+        GripperCommand(stamp_ns=t, command_id="grip-3", mode="grip", width_m=0.04, speed_m_s=0.02,
+                       profile="firm", current_target_a=1.8),
+        GripperState(stamp_ns=t, width_m=0.0412, velocity_m_s=-0.003, current_a=1.62, current_setpoint_a=1.8,
+                     phase="holding", contact=True, holding=True, faults=("overcurrent_warning",)),
+        Heartbeat(
+            stamp_ns=t, sequence=314, service="vision", instance="vision@robot1", state="degraded",
+            host="robot1.local", pid=4242, uptime_s=3600.5, period_s=0.5, version="0.1.0",
+            rates_hz={"mg/vision/track": 29.7, "mg/vision/segment": 2.0}, detail="camera frames late",
+        ),
+        ServiceEvent(stamp_ns=t, service="gripper", event="restarting", pid=4311, exit_code=-11,
+                     restarts=2, backoff_s=4.0, detail="segfault in can driver"),
+        Odometry(stamp_ns=t, frame_id="map", pose=pose, linear_m_s=0.21, angular_rad_s=-0.05),
+        VelocityCommand(stamp_ns=t, linear_m_s=0.3, angular_rad_s=-0.4, source="teleop"),
+        NavigationGoal(mode="approach", pose=pose, track_id="track-7", standoff_m=0.5,
+                       position_tolerance_m=0.03, yaw_tolerance_rad=0.05),
+        NavigationFeedback(stamp_ns=t, phase="aligning", pose=pose, distance_remaining_m=0.35),
+        NavigationResult(stamp_ns=t, outcome="blocked", pose=pose, reason="person in the way"),
+        VoiceTranscript(stamp_ns=t, utterance_id="utt-55", text="pick up the red mug", confidence=0.91,
+                        is_final=True, backend="whisper-small", speech_end_ns=t - 150_000_000),
+        EStop(stamp_ns=t, engaged=True, source="console", reason="operator e-stop button"),
+    ]
+    table = {m.schema_id(): m for m in samples}
+    missing = sorted(set(REGISTRY) - set(table))
+    if missing:
+        raise LookupError(f"common.testing.sample_messages has no sample for {missing}")
+    return table

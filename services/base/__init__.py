@@ -1,0 +1,1 @@
+"""Mobile base: lidar, SLAM, navigation, target approach."""

@@ -1,0 +1,1 @@
+"""Gripper over CAN with current-feedback PID."""

@@ -1,0 +1,1 @@
+"""Motion control: IK, reachability, streamed jerk-limited motion, the grasp action."""

@@ -1,0 +1,20 @@
+"""The motion service process: wiring between the bus and the motion logic.
+
+Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
+itself lands with issue #6, and until then the heartbeat says so (state ``degraded``).
+"""
+
+from __future__ import annotations
+
+from common.runtime.service import Service
+from services.motion.config import MotionSettings
+
+
+class MotionService(Service[MotionSettings]):
+    """Motion control: IK, reachability, streamed jerk-limited motion, the grasp action."""
+
+    name = "motion"
+    settings_type = MotionSettings
+
+    async def run(self) -> None:
+        self.set_health("degraded", "runtime only: the motion capability lands with issue #6")

@@ -1,0 +1,1 @@
+"""Visual interpretation: camera capture, promptable segmentation, 3D localization, tracking."""

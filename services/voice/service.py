@@ -1,0 +1,20 @@
+"""The voice service process: wiring between the bus and the voice logic.
+
+Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
+itself lands with issue #8, and until then the heartbeat says so (state ``degraded``).
+"""
+
+from __future__ import annotations
+
+from common.runtime.service import Service
+from services.voice.config import VoiceSettings
+
+
+class VoiceService(Service[VoiceSettings]):
+    """Voice: speech to operator prompts."""
+
+    name = "voice"
+    settings_type = VoiceSettings
+
+    async def run(self) -> None:
+        self.set_health("degraded", "runtime only: the voice capability lands with issue #8")
