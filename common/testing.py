@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from common.schemas import (
-    REGISTRY,
     ActionStatus,
     ArmCommand,
     CancelRequest,
@@ -41,9 +40,9 @@ from common.schemas import (
     VelocityCommand,
     VoiceTranscript,
 )
+from common.schemas.arm import TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef
 from common.schemas.types import PixelBox, Pose2D
-from common.schemas.arm import TrajectoryPoint
 from common.schemas.vision import PromptPoint, PromptStroke, SegmentationPrompt, SegmentMask
 
 STAMP_NS = 1_718_000_000_123_456_789
@@ -177,7 +176,8 @@ def _lidar_scan(rng: np.random.Generator) -> LidarScan:
 
 
 def sample_messages() -> dict[str, Message]:
-    """One deterministic, realistic instance of every registered message, by schema id."""
+    """One deterministic, realistic instance of every registered message, by schema id (the
+    round-trip test fails for a message in ``REGISTRY`` that has none here)."""
     rng = np.random.default_rng(20240611)
     frame = sample_rgbd_frame(64, 48, seed=1)
     pose = Pose2D(x_m=1.25, y_m=-0.4, yaw_rad=0.785)
@@ -232,8 +232,4 @@ def sample_messages() -> dict[str, Message]:
                         is_final=True, backend="whisper-small", speech_end_ns=t - 150_000_000),
         EStop(stamp_ns=t, engaged=True, source="console", reason="operator e-stop button"),
     ]
-    table = {m.schema_id(): m for m in samples}
-    missing = sorted(set(REGISTRY) - set(table))
-    if missing:
-        raise LookupError(f"common.testing.sample_messages has no sample for {missing}")
-    return table
+    return {m.schema_id(): m for m in samples}

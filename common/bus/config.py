@@ -79,8 +79,11 @@ class BusConfig(BaseModel):
             raise ConfigError(f"bus configuration: {exc}") from exc
 
     def to_zenoh(self):  # -> zenoh.Config; zenoh imported lazily (nothing heavy at import time)
+        """The zenoh configuration. With ``zenoh_config`` the file is the base and only settings
+        given explicitly (environment, command line) override it; otherwise loopback defaults."""
         import zenoh
 
+        explicit = self.model_fields_set
         if self.zenoh_config is not None:
             if not self.zenoh_config.is_file():
                 raise ConfigError(f"zenoh_config: no such file {self.zenoh_config}")
@@ -92,16 +95,25 @@ class BusConfig(BaseModel):
             conf = zenoh.Config()
             # Loopback only, no multicast: never announce ourselves on a network we were not told of.
             conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("mode", json.dumps(self.mode))
+            explicit = set(type(self).model_fields)
+
+        def put(path: str, value: object) -> None:
+            conf.insert_json5(path, json.dumps(value))
+
+        if "mode" in explicit:
+            put("mode", self.mode)
         if self.mode == "router":
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen or (DEFAULT_ENDPOINT,))))
-            if self.connect and self.connect != (DEFAULT_ENDPOINT,):
-                conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        else:
-            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-            conf.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout_s * 1000)))
-            if self.listen:
-                conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-            elif self.mode == "peer":
-                conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+            if "listen" in explicit or self.zenoh_config is None:
+                put("listen/endpoints", list(self.listen or (DEFAULT_ENDPOINT,)))
+            if "connect" in self.model_fields_set:
+                put("connect/endpoints", list(self.connect))
+            return conf
+        if "connect" in explicit:
+            put("connect/endpoints", list(self.connect))
+        if "connect_timeout_s" in explicit:
+            put("connect/timeout_ms", int(self.connect_timeout_s * 1000))
+        if self.listen and "listen" in explicit:
+            put("listen/endpoints", list(self.listen))
+        elif self.mode == "peer" and self.zenoh_config is None:
+            put("listen/endpoints", ["tcp/127.0.0.1:0"])
         return conf

@@ -1,0 +1,8 @@
+# Supervisor settings for the robot computer: everything except segmentation, which the GPU box
+# serves (deploy/gpu-node). Units in the names; see `mobigrasp run <service> --print-settings`.
+services: [vision, motion, base, gripper, voice]
+service_args:
+  vision: ["--set", "role=capture"]
+log_dir: run/logs
+backoff_initial_s: 0.5
+backoff_max_s: 10.0
