@@ -13,6 +13,7 @@ Measured round trips (ping publishes, pong echoes on another key, ping receives)
   small_bytes  our layer, the same 64 bytes pre-encoded: ``Publisher.put_bytes`` /
                ``subscribe_raw`` (transport + hand-off, no codec).
   small_iter   as ``small`` but ping takes replies with ``async for`` (no ``wait_for`` per recv).
+  small_tmo    as ``small_iter``, each reply bounded by ``asyncio.timeout`` (no extra task).
   raw_small    raw zenoh-python, the same 64 bytes: callbacks; pong's callback puts straight back;
                ping waits on a ``threading.Event``.
   frame_bytes  our layer, one 640x480 RGBDFrame encoded once (JPEG q90 + zstd depth), carried as
@@ -21,12 +22,16 @@ Measured round trips (ping publishes, pong echoes on another key, ping receives)
                ping decodes (4 codec passes per round trip).      -> ``frame_rtt_typed_ms``
   raw_frame    raw zenoh-python, the same frame bytes.
 
+``--diag`` adds raw-ping variants whose pong echoes with raw zenoh but copies the payload
+(``copy``), hands it to the event loop first (``hop``), or both (``hopcopy``): they attribute our
+layer's overhead to the copy, the thread hop and the rest.
+
 Variants are run in interleaved blocks (order rotated every round) after a warm-up, timed with
 ``time.perf_counter_ns``. The frame codec's own cost (encode + decode) is measured in the parent
 process, with no bus traffic running.
 
 Usage: ``.venv/bin/python bench/bus.py [--n 2000] [--frames 200] [--mode client|peer]
-[--loop auto|uvloop|asyncio]``. The last line printed is one JSON object.
+[--loop auto|uvloop|asyncio] [--diag]``. The last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -72,6 +77,15 @@ FRAMEB_PING = Topic("mg/{robot}/bench/ping/framebytes", "bench: frame ping, byte
 FRAMEB_PONG = Topic("mg/{robot}/bench/pong/framebytes", "bench: frame pong, bytes", RGBDFrame, policy="fifo", depth=16, priority="interactive")
 # Raw zenoh keys, declared with the same QoS as the matching topic above.
 RAW_KEYS = {"small": SMALL_PING, "frame": FRAME_PING}
+# --diag: raw ping, and a pong that echoes with raw zenoh but does part of what our layer does:
+# "copy" = payload.to_bytes() in the callback, "hop" = hand the sample to the event loop with
+# call_soon_threadsafe and put from there, "hopcopy" = both (our layer's pong, minus RawSample/channel).
+DIAG_ECHOES = ("copy", "hop", "hopcopy")
+DIAG_KINDS = tuple(f"{size}_{how}" for size in ("small", "frame") for how in DIAG_ECHOES)
+
+
+def _qos_topic(kind: str) -> Topic:
+    return RAW_KEYS[kind.split("_", 1)[0]]
 
 
 def raw_ping_key(kind: str) -> str:
@@ -190,7 +204,7 @@ def router_main(port: int, stop: Any, ready: Any, parent_pid: int, deadline: flo
 # ------------------------------------------------------------------------------------------ pong
 
 
-def pong_main(port: int, mode: str, loop_kind: str, stop: Any, ready: Any, parent_pid: int, deadline: float) -> None:
+def pong_main(port: int, mode: str, loop_kind: str, diag: bool, stop: Any, ready: Any, parent_pid: int, deadline: float) -> None:
     _watchdog(parent_pid, deadline)
     import zenoh
 
@@ -208,6 +222,18 @@ def pong_main(port: int, mode: str, loop_kind: str, stop: Any, ready: Any, paren
 
     async def main() -> None:
         bus = await Bus.open(config)
+        loop = asyncio.get_running_loop()
+        if diag:
+            for kind in DIAG_KINDS:
+                put = _raw_publisher(raw, raw_pong_key(kind), _qos_topic(kind)).put
+                how = kind.split("_", 1)[1]
+                if how == "copy":
+                    fn = lambda s, put=put: put(s.payload.to_bytes())  # noqa: E731
+                elif how == "hop":
+                    fn = lambda s, put=put: loop.call_soon_threadsafe(put, s.payload)  # noqa: E731
+                else:
+                    fn = lambda s, put=put: loop.call_soon_threadsafe(put, s.payload.to_bytes())  # noqa: E731
+                raw_subs.append(raw.declare_subscriber(raw_ping_key(kind), zenoh.handlers.Callback(fn, indirect=False)))
         try:
             async def echo_typed(ping: Topic, pong: Topic) -> None:
                 pub = bus.publisher(pong)
@@ -250,7 +276,7 @@ class RawPinger:
     """Raw zenoh ping for one key: put, then wait on a threading.Event set by the reply callback."""
 
     def __init__(self, session: Any, kind: str) -> None:
-        self._pub = _raw_publisher(session, raw_ping_key(kind), RAW_KEYS[kind])
+        self._pub = _raw_publisher(session, raw_ping_key(kind), _qos_topic(kind))
         self._event = threading.Event()
         self._lock = threading.Lock()
         self.replies = 0
@@ -287,15 +313,15 @@ class RawPinger:
         self._pub.undeclare()
 
 
-def ping_main(port: int, mode: str, loop_kind: str, n: int, frames: int, results: Any, parent_pid: int, deadline: float) -> None:
+def ping_main(port: int, mode: str, loop_kind: str, n: int, frames: int, diag: bool, results: Any, parent_pid: int, deadline: float) -> None:
     _watchdog(parent_pid, deadline)
     try:
-        results.put(("ping", _run_async(lambda: _ping(port, mode, n, frames, deadline), loop_kind)))
+        results.put(("ping", _run_async(lambda: _ping(port, mode, n, frames, diag, deadline), loop_kind)))
     except BaseException:
         results.put(("error", traceback.format_exc()))
 
 
-async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> dict[str, Any]:
+async def _ping(port: int, mode: str, n: int, frames: int, diag: bool, deadline: float) -> dict[str, Any]:
     import zenoh
 
     from common.bus.session import Bus
@@ -310,6 +336,7 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
     bus = await Bus.open(config)
     raw_small = RawPinger(raw, "small")
     raw_frame = RawPinger(raw, "frame")
+    diag_pingers = {kind: RawPinger(raw, kind) for kind in DIAG_KINDS} if diag else {}
     lost: dict[str, int] = {}
     try:
         pub_small, sub_small = bus.publisher(SMALL_PING), bus.subscribe(SMALL_PONG)
@@ -326,14 +353,20 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
                 except (TimeoutError, asyncio.TimeoutError):
                     return
 
-        async def typed_rt(pub: Any, sub: Any, make: Any, match: Any, iterate: bool = False) -> int | None:
+        async def typed_rt(pub: Any, sub: Any, make: Any, match: Any, how: str = "recv") -> int | None:
             s = seq[0] = seq[0] + 1
             message = make(s)
             t0 = time.perf_counter_ns()
             pub.put(message)
             while True:
-                if iterate:  # async for style: no wait_for per message (bounded by the watchdog)
+                if how == "iter":  # async for style: no wait_for per message (bounded by the watchdog)
                     reply = await sub.__anext__()
+                elif how == "timeout":  # the same, bounded with asyncio.timeout (no extra task)
+                    try:
+                        async with asyncio.timeout(REPLY_TIMEOUT_S):
+                            reply = await sub.__anext__()
+                    except (TimeoutError, asyncio.TimeoutError):
+                        return None
                 else:
                     try:
                         reply = await sub.recv(timeout_s=REPLY_TIMEOUT_S)
@@ -361,12 +394,17 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
             # name: (size class, one round trip (async), what to drain after a loss)
             "small": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE), sub_small),
             "small_bytes": ("small", lambda: bytes_rt(pub_smallb, sub_smallb, small_bytes), sub_smallb),
-            "small_iter": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE, True), sub_small),
+            "small_iter": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE, "iter"), sub_small),
+            "small_tmo": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE, "timeout"), sub_small),
             "raw_small": ("small", lambda: raw_small.round_trip(small_bytes, REPLY_TIMEOUT_S), raw_small),
             "frame_bytes": ("frame", lambda: bytes_rt(pub_frameb, sub_frameb, frame_bytes), sub_frameb),
             "frame_typed": ("frame", lambda: typed_rt(pub_frame, sub_frame, make_frame, lambda m: m.sequence), sub_frame),
             "raw_frame": ("frame", lambda: raw_frame.round_trip(frame_bytes, REPLY_TIMEOUT_S), raw_frame),
         }
+        for kind, pinger in diag_pingers.items():
+            size = kind.split("_", 1)[0]
+            payload = small_bytes if size == "small" else frame_bytes
+            variants[f"raw_{kind}"] = (size, lambda p=pinger, b=payload: p.round_trip(b, REPLY_TIMEOUT_S), pinger)
 
         async def one(name: str) -> int | None:
             _, fn, _ = variants[name]
@@ -395,7 +433,9 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
                     if time.monotonic() > deadline - 30:
                         raise RuntimeError(f"pong never answered on {name}")
             await drain(sub)
-        for pinger, payload in ((raw_small, small_bytes), (raw_frame, frame_bytes)):
+        for pinger, payload in [(raw_small, small_bytes), (raw_frame, frame_bytes)] + [
+            (p, small_bytes if k.startswith("small") else frame_bytes) for k, p in diag_pingers.items()
+        ]:
             while pinger.round_trip(payload, 0.25) is None:
                 if time.monotonic() > deadline - 30:
                     raise RuntimeError("raw pong never answered")
@@ -413,8 +453,9 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
         lost.clear()
 
         # Measurement: interleaved blocks, the order rotated every round.
-        rounds = 10
+        rounds = max(1, min(20, frames // 5, n // 50))
         samples: dict[str, list[int]] = {name: [] for name in variants}
+        blocks: dict[str, list[float]] = {name: [] for name in variants}  # per-block p50, us
         names = list(variants)
         t_meas = time.monotonic()
         for r in range(rounds):
@@ -425,6 +466,7 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
                 size = variants[name][0]
                 count = (n if size == "small" else frames) // rounds
                 gc.collect()
+                start = len(samples[name])
                 for _ in range(count):
                     if time.monotonic() > deadline - 10:
                         raise RuntimeError("overall timeout during measurement")
@@ -433,8 +475,11 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
                         await recover(name)
                     else:
                         samples[name].append(dt)
+                if len(samples[name]) > start:
+                    blocks[name].append(round(float(np.median(samples[name][start:])) / 1e3, 1))
         return {
             "samples_ns": samples,
+            "blocks_us": blocks,
             "lost": lost,
             "ready_s": round(ready_s, 3),
             "measure_s": round(time.monotonic() - t_meas, 3),
@@ -444,6 +489,8 @@ async def _ping(port: int, mode: str, n: int, frames: int, deadline: float) -> d
     finally:
         raw_small.close()
         raw_frame.close()
+        for pinger in diag_pingers.values():
+            pinger.close()
         await bus.close()
         raw.close()
 
@@ -515,6 +562,8 @@ def summarize(ping: dict[str, Any], codec: dict[str, Any], args: argparse.Namesp
         "small_bytes_overhead_us": r(_pct(s["small_bytes"], 50, us) - out["raw_small_rtt_us"]),
         "small_iter_rtt_us": r(_pct(s["small_iter"], 50, us)),
         "small_iter_rtt_p99_us": r(_pct(s["small_iter"], 99, us)),
+        "small_tmo_rtt_us": r(_pct(s["small_tmo"], 50, us)),
+        "small_tmo_rtt_p99_us": r(_pct(s["small_tmo"], 99, us)),
         "frame_rtt_typed_ms": r(_pct(s["frame_typed"], 50, ms)),
         "frame_rtt_typed_p99_ms": r(_pct(s["frame_typed"], 99, ms)),
         "frame_typed_ratio": round(_pct(s["frame_typed"], 50, ms) / _pct(s["raw_frame"], 50, ms), 3),
@@ -537,6 +586,21 @@ def summarize(ping: dict[str, Any], codec: dict[str, Any], args: argparse.Namesp
         "zenoh": _zenoh_version(),
         "cpus": os.cpu_count(),
     })
+    for name in s:
+        if name.startswith("raw_") and name.endswith(DIAG_ECHOES):
+            scale, unit = (us, "us") if name.startswith("raw_small") else (ms, "ms")
+            out[f"{name}_rtt_{unit}"] = r(_pct(s[name], 50, scale))
+            out[f"{name}_rtt_p99_{unit}"] = r(_pct(s[name], 99, scale))
+    # Paired per round (ours and raw ran back to back in the same round): robust to load that
+    # drifts during the run. The median over rounds of the per-round difference / ratio.
+    b = ping["blocks_us"]
+    if len(b["small"]) == len(b["raw_small"]) and len(b["frame_bytes"]) == len(b["raw_frame"]):
+        out["small_overhead_paired_us"] = r(float(np.median(np.subtract(b["small"], b["raw_small"]))))
+        out["small_bytes_overhead_paired_us"] = r(float(np.median(np.subtract(b["small_bytes"], b["raw_small"]))))
+        out["frame_ratio_paired"] = round(float(np.median(np.divide(b["frame_bytes"], b["raw_frame"]))), 3)
+    out["rounds"] = len(b["small"])
+    if args.diag:
+        out["block_p50_us"] = b
     out["targets_met"] = {
         "small_overhead_us<=100": out["small_overhead_us"] <= 100,
         "frame_ratio<=1.10": out["frame_ratio"] <= 1.10,
@@ -559,6 +623,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=2000, help="small round trips per variant")
     parser.add_argument("--frames", type=int, default=200, help="frame round trips per variant")
     parser.add_argument("--mode", choices=("client", "peer"), default="client", help="how ping and pong join (router always)")
+    parser.add_argument("--diag", action="store_true", help="also run raw echoes that copy and/or hop to the loop (attribution)")
     parser.add_argument("--loop", choices=("auto", "uvloop", "asyncio"), default="auto", help="event loop of the our-layer processes")
     args = parser.parse_args(argv)
     loop_kind = args.loop
@@ -589,11 +654,11 @@ def main(argv: list[str] | None = None) -> int:
         router.start()
         procs.append(router)
         _wait_ready(ready, "router", deadline, procs)
-        pong = ctx.Process(target=pong_main, args=(port, args.mode, loop_kind, stop, ready, me, deadline), name="bench-pong", daemon=True)
+        pong = ctx.Process(target=pong_main, args=(port, args.mode, loop_kind, args.diag, stop, ready, me, deadline), name="bench-pong", daemon=True)
         pong.start()
         procs.append(pong)
         _wait_ready(ready, "pong", deadline, procs)
-        ping = ctx.Process(target=ping_main, args=(port, args.mode, loop_kind, args.n, args.frames, results, me, deadline), name="bench-ping", daemon=True)
+        ping = ctx.Process(target=ping_main, args=(port, args.mode, loop_kind, args.n, args.frames, args.diag, results, me, deadline), name="bench-ping", daemon=True)
         ping.start()
         procs.append(ping)
         kind, payload = _wait_ready(results, "ping", deadline, procs, allow_error=True)

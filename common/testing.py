@@ -32,6 +32,7 @@ from common.schemas import (
     NavigationResult,
     Odometry,
     OperatorPrompt,
+    Probe,
     RGBDFrame,
     SegmentationRequest,
     SegmentationResult,
@@ -231,5 +232,7 @@ def sample_messages() -> dict[str, Message]:
         VoiceTranscript(stamp_ns=t, utterance_id="utt-55", text="pick up the red mug", confidence=0.91,
                         is_final=True, backend="whisper-small", speech_end_ns=t - 150_000_000),
         EStop(stamp_ns=t, engaged=True, source="console", reason="operator e-stop button"),
+        Probe(stamp_ns=t, sequence=77, origin="bench@gpu-box",
+              payload=rng.integers(0, 256, 300, dtype=np.uint8).tobytes()),
     ]
     return {m.schema_id(): m for m in samples}

@@ -36,6 +36,7 @@ from common.schemas import (
     NavigationResult,
     Odometry,
     OperatorPrompt,
+    Probe,
     RGBDFrame,
     SegmentationRequest,
     SegmentationResult,
@@ -191,6 +192,9 @@ ESTOP = Topic(f"{ROOT}/{{robot}}/safety/estop", "emergency stop (highest priorit
 # ------------------------------------------------------------------------------------- health
 HEARTBEAT = Topic(f"{ROOT}/{{robot}}/health/{{service}}/{{instance}}", "heartbeat of each service process", Heartbeat, policy="fifo", depth=256, priority="background")
 SUPERVISOR_EVENTS = Topic(f"{ROOT}/{{robot}}/supervisor/events", "child process started / crashed / restarted", ServiceEvent, policy="fifo", depth=256, reliable_block=True, priority="background")
+PROBE_PING = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/ping", "round-trip probe to a service (diagnostics, tests, bench)", Probe, policy="fifo", depth=1024)
+PROBE_PONG = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/pong", "a service's answer to a probe", Probe, policy="fifo", depth=1024)
+PROBE_QUERY = Query(f"{ROOT}/{{robot}}/diag/{{service}}/echo", "probe a service by query", Probe, Probe)
 ALIVE = Liveliness(f"{ROOT}/{{robot}}/alive/{{service}}/{{instance}}", "liveliness token of each service process")
 
 

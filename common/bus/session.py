@@ -29,6 +29,9 @@ M = TypeVar("M", bound=Message)
 Req = TypeVar("Req", bound=Message)
 Resp = TypeVar("Resp", bound=Message)
 
+ERROR_ENCODING = "text/plain;mg.error"
+"""Encoding of our error replies, told apart from zenoh's own (a timeout)."""
+
 _PRIORITY_NAMES = {"realtime": "REAL_TIME", "interactive": "INTERACTIVE_HIGH", "data": "DATA", "background": "BACKGROUND"}
 
 
@@ -185,6 +188,7 @@ class Queryable:
         self._spec = spec
         self._handler = handler
         self._encoding = zenoh.Encoding(encoding_of(spec.response))
+        self._error_encoding = zenoh.Encoding(ERROR_ENCODING)
         self._tasks: set[asyncio.Task[None]] = set()
         loop = bus.loop
 
@@ -210,7 +214,7 @@ class Queryable:
                 request = decode(payload, self._spec.request, key=key)
             except DecodeError as exc:
                 self._bus._malformed_log.warning(key, f"rejected malformed request: {exc}", key=key, field=exc.field)
-                query.reply_err(f"DecodeError: {exc}")
+                query.reply_err(f"DecodeError: {exc}", encoding=self._error_encoding)
                 return
             try:
                 response = await self._handler(request, key)
@@ -218,10 +222,10 @@ class Queryable:
                     raise EncodeError(f"handler returned {type(response).__name__}, expected {self._spec.response.__name__}", key=key)
                 query.reply(key, encode(response, key=key), encoding=self._encoding)
             except MobigraspError as exc:
-                query.reply_err(f"{type(exc).__name__}: {exc}")
+                query.reply_err(f"{type(exc).__name__}: {exc}", encoding=self._error_encoding)
             except Exception as exc:  # a bug in the handler must not take the service down
                 log.exception("query handler failed", extra={"key": key})
-                query.reply_err(f"internal error: {type(exc).__name__}: {exc}")
+                query.reply_err(f"internal error: {type(exc).__name__}: {exc}", encoding=self._error_encoding)
         finally:
             query.drop()
 
@@ -353,7 +357,12 @@ class Bus:
 
         def on_reply(reply: Any) -> None:  # zenoh thread
             ok = reply.ok
-            value = (True, ok.payload.to_bytes()) if ok is not None else (False, reply.err.payload.to_bytes())
+            if ok is not None:
+                value: tuple[bool, bytes] | None = (True, ok.payload.to_bytes())
+            elif str(reply.err.encoding) == ERROR_ENCODING:
+                value = (False, reply.err.payload.to_bytes())
+            else:  # zenoh's own error reply: the query timed out before an answer came
+                value = None
             try:
                 loop.call_soon_threadsafe(settle, value)
             except RuntimeError:

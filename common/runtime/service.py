@@ -3,7 +3,8 @@ resources in an AsyncExitStack, with a liveliness token, a heartbeat and a grace
 
 A service subclasses :class:`Service`, sets ``name`` and ``settings_type``, and implements
 ``run()``: it declares its publishers/subscribers on ``self.bus`` and starts its loops with
-``self.tasks.create_task``. ``run()`` may return (its tasks keep going) or run forever. A crash in
+``self.tasks.create_task``, then returns (its tasks keep going); the liveliness token is declared
+when it returns, so a live token means the service's keys are declared. A crash in
 any task tears the whole process down (exit code 1) so the supervisor restarts it.
 """
 
@@ -16,11 +17,11 @@ import os
 import signal
 import socket
 import time
-from typing import ClassVar, Generic, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 from common.bus import Bus, BusConfig, keys, now_ns
 from common.runtime.settings import ServiceSettings
-from common.schemas import Heartbeat
+from common.schemas import Heartbeat, Probe
 from common.schemas.health import ServiceState
 
 log = logging.getLogger("mobigrasp.runtime")
@@ -101,6 +102,24 @@ class _Heartbeat:
             await asyncio.sleep(self._service.settings.heartbeat_period_s)
 
 
+def _answer_probes(bus: Bus, name: str) -> Any:
+    """Echo round-trip probes (``mobigrasp ping``): by query, and pub/sub ping -> pong. Declares
+    both at once and returns the pub/sub loop to run as a task."""
+
+    async def echo(probe: Probe) -> Probe:
+        return probe
+
+    bus.serve(keys.PROBE_QUERY, echo, service=name)
+    pong = bus.publisher(keys.PROBE_PONG, service=name)
+    pings = bus.subscribe(keys.PROBE_PING, service=name)
+
+    async def relay() -> None:
+        async for probe in pings:
+            pong.put(probe)
+
+    return relay()
+
+
 async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfig) -> int:
     """Run one service until SIGINT/SIGTERM (exit 0) or a crash (exit 1)."""
     loop = asyncio.get_running_loop()
@@ -111,7 +130,6 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
     async with contextlib.AsyncExitStack() as resources:
         bus = await Bus.open(bus_config, retry_until_s=settings.connect_retry_s)
         resources.push_async_callback(bus.close)
-        bus.declare_token(keys.ALIVE.key(bus.robot, service=service_cls.name, instance=instance))
         log.info("service starting", extra={"instance": instance, "robot": bus.robot, "connect": ",".join(bus_config.connect)})
         service: Service[S] | None = None
         heartbeat: _Heartbeat | None = None
@@ -127,7 +145,10 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
                 tasks.create_task(wait_stop(), name="stop")
                 heartbeat = _Heartbeat(service, instance)
                 tasks.create_task(heartbeat.loop(), name="heartbeat")
+                tasks.create_task(_answer_probes(bus, service_cls.name), name="probes")  # declared now
                 await service.run()
+                # The token goes up once run() has declared the service's keys: alive means serving.
+                bus.declare_token(keys.ALIVE.key(bus.robot, service=service_cls.name, instance=instance))
                 if service.health[0] == "starting":
                     service.set_health("ready")
         except* _Stop:

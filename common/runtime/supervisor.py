@@ -21,6 +21,7 @@ from pathlib import Path
 from pydantic import Field
 
 from common.bus import keys, now_ns
+from common.errors import ConfigError
 from common.runtime.service import Service
 from common.runtime.settings import ServiceSettings
 from common.schemas import ServiceEvent
@@ -43,6 +44,7 @@ class SupervisorSettings(ServiceSettings):
     """What to run and how to restart it."""
 
     services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name")
+    modules: dict[str, str] = Field(default_factory=dict, description="python module of a service not under services/ (name -> module)")
     service_args: dict[str, list[str]] = Field(default_factory=dict, description="extra command-line arguments per service")
     log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
     backoff_initial_s: float = Field(default=0.5, gt=0.0, description="first restart delay, s; doubles per quick crash")
@@ -52,8 +54,8 @@ class SupervisorSettings(ServiceSettings):
     stop_grace_s: float = Field(default=5.0, gt=0.0, description="SIGTERM to SIGKILL, s")
 
 
-def service_child(name: str, extra: list[str] | None = None) -> ChildSpec:
-    return ChildSpec(name, [sys.executable, "-m", f"services.{name}", *(extra or [])])
+def service_child(name: str, module: str | None = None, extra: list[str] | None = None) -> ChildSpec:
+    return ChildSpec(name, [sys.executable, "-m", module or f"services.{name}", *(extra or [])])
 
 
 async def start_process(spec: ChildSpec, log_dir: Path) -> asyncio.subprocess.Process:
@@ -86,13 +88,13 @@ class SupervisorService(Service[SupervisorSettings]):
     settings_type = SupervisorSettings
 
     async def run(self) -> None:
-        unknown = set(self.settings.services) - set(SERVICES)
+        unknown = set(self.settings.services) - set(SERVICES) - set(self.settings.modules)
         if unknown:
-            raise ValueError(f"unknown services {sorted(unknown)}; known: {SERVICES}")
+            raise ConfigError(f"unknown services {sorted(unknown)}; known: {SERVICES} and settings.modules")
         self._events = self.bus.publisher(keys.SUPERVISOR_EVENTS)
         self.processes: dict[str, asyncio.subprocess.Process] = {}
         for name in self.settings.services:
-            spec = service_child(name, self.settings.service_args.get(name))
+            spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name))
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")
         self.resources.push_async_callback(self._stop_all)
         self.set_health("ready", f"supervising {', '.join(self.settings.services)}")

@@ -8,7 +8,7 @@ from common.schemas.arm import ArmCommand, JointSetpoint, JointState, JointTraje
 from common.schemas.camera import CameraIntrinsics, FrameRef, RGBDFrame
 from common.schemas.grasp import GraspFeedback, GraspGoal, GraspResult
 from common.schemas.gripper import GripperCommand, GripperState
-from common.schemas.health import Heartbeat, ServiceEvent
+from common.schemas.health import Heartbeat, Probe, ServiceEvent
 from common.schemas.message import REGISTRY, Message, Struct, message_type
 from common.schemas.mobile_base import (
     LidarScan,
@@ -37,7 +37,7 @@ __all__ = [
     "CameraIntrinsics", "FrameRef", "RGBDFrame",
     "GraspFeedback", "GraspGoal", "GraspResult",
     "GripperCommand", "GripperState",
-    "Heartbeat", "ServiceEvent",
+    "Heartbeat", "Probe", "ServiceEvent",
     "LidarScan", "NavigationFeedback", "NavigationGoal", "NavigationResult", "Odometry", "VelocityCommand",
     "EStop", "OperatorPrompt", "VoiceTranscript",
     "PixelBox", "Pose2D", "Pose3D",

@@ -48,3 +48,16 @@ class ServiceEvent(Message):
     restarts: int = Field(ge=0)
     backoff_s: float = Field(default=0.0, ge=0.0)
     detail: str = ""
+
+
+class Probe(Message):
+    """A round-trip probe: ``mobigrasp``'s diagnostics echo it back (tests, benchmarks,
+    latency checks between the robot computer and the GPU box). ``payload`` pads it to a size."""
+
+    SCHEMA = "Probe"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    sequence: Sequence
+    origin: str = Field(default="", max_length=64)
+    payload: bytes = Field(default=b"", max_length=16 * 1024 * 1024)
