@@ -80,8 +80,11 @@ RAW_KEYS = {"small": SMALL_PING, "frame": FRAME_PING}
 # --diag: raw ping, and a pong that echoes with raw zenoh but does part of what our layer does:
 # "copy" = payload.to_bytes() in the callback, "hop" = hand the sample to the event loop with
 # call_soon_threadsafe and put from there, "hopcopy" = both (our layer's pong, minus RawSample/channel).
+# And our layer's ping (put_bytes / subscribe_raw) against a raw pong that puts straight back
+# ("direct"): the ping side's share of the overhead.
 DIAG_ECHOES = ("copy", "hop", "hopcopy")
 DIAG_KINDS = tuple(f"{size}_{how}" for size in ("small", "frame") for how in DIAG_ECHOES)
+DIRECT_KINDS = ("small_direct", "frame_direct")
 
 
 def _qos_topic(kind: str) -> Topic:
@@ -224,10 +227,12 @@ def pong_main(port: int, mode: str, loop_kind: str, diag: bool, stop: Any, ready
         bus = await Bus.open(config)
         loop = asyncio.get_running_loop()
         if diag:
-            for kind in DIAG_KINDS:
+            for kind in DIAG_KINDS + DIRECT_KINDS:
                 put = _raw_publisher(raw, raw_pong_key(kind), _qos_topic(kind)).put
                 how = kind.split("_", 1)[1]
-                if how == "copy":
+                if how == "direct":
+                    fn = lambda s, put=put: put(s.payload)  # noqa: E731
+                elif how == "copy":
                     fn = lambda s, put=put: put(s.payload.to_bytes())  # noqa: E731
                 elif how == "hop":
                     fn = lambda s, put=put: loop.call_soon_threadsafe(put, s.payload)  # noqa: E731
@@ -353,63 +358,71 @@ async def _ping(port: int, mode: str, n: int, frames: int, diag: bool, deadline:
                 except (TimeoutError, asyncio.TimeoutError):
                     return
 
-        async def typed_rt(pub: Any, sub: Any, make: Any, match: Any, how: str = "recv") -> int | None:
+        async def typed_rt(pub: Any, sub: Any, make: Any, match: Any, how: str, timeout_s: float) -> int | None:
             s = seq[0] = seq[0] + 1
             message = make(s)
             t0 = time.perf_counter_ns()
             pub.put(message)
             while True:
-                if how == "iter":  # async for style: no wait_for per message (bounded by the watchdog)
-                    reply = await sub.__anext__()
-                elif how == "timeout":  # the same, bounded with asyncio.timeout (no extra task)
-                    try:
-                        async with asyncio.timeout(REPLY_TIMEOUT_S):
+                try:
+                    if how == "iter":  # async for style: no timeout per message (bounded by the watchdog)
+                        reply = await sub.__anext__()
+                    elif how == "timeout":  # bounded with asyncio.timeout (a timer, no extra task)
+                        async with asyncio.timeout(timeout_s):
                             reply = await sub.__anext__()
-                    except (TimeoutError, asyncio.TimeoutError):
-                        return None
-                else:
-                    try:
-                        reply = await sub.recv(timeout_s=REPLY_TIMEOUT_S)
-                    except (TimeoutError, asyncio.TimeoutError):
-                        return None
+                    else:  # the API: Subscription.recv(timeout_s) (asyncio.wait_for inside)
+                        reply = await sub.recv(timeout_s=timeout_s)
+                except (TimeoutError, asyncio.TimeoutError):
+                    return None
                 if match(reply) == s:
                     return time.perf_counter_ns() - t0
                 # a late reply of an earlier, timed-out round: skip it
 
-        async def bytes_rt(pub: Any, sub: Any, payload: bytes) -> int | None:
+        async def bytes_rt(pub: Any, sub: Any, payload: bytes, timeout_s: float) -> int | None:
             t0 = time.perf_counter_ns()
             pub.put_bytes(payload)
             try:
-                sample = await sub.next_raw(REPLY_TIMEOUT_S)
+                sample = await sub.next_raw(timeout_s)
             except (TimeoutError, asyncio.TimeoutError):
                 return None
             dt = time.perf_counter_ns() - t0
             assert len(sample.payload) == len(payload)
             return dt
 
+        async def raw_rt(pinger: RawPinger, payload: bytes, timeout_s: float) -> int | None:
+            return pinger.round_trip(payload, timeout_s)  # blocks the loop: nothing else runs on it
+
         def make_frame(s: int) -> RGBDFrame:
             return frame.model_copy(update={"sequence": s})
 
+        small_seq = lambda m: m.stamp_ns - SMALL_BASE  # noqa: E731
+        # name: (size class, one round trip: timeout_s -> awaitable ns | None, what to drain after a loss)
         variants: dict[str, tuple[str, Any, Any]] = {
-            # name: (size class, one round trip (async), what to drain after a loss)
-            "small": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE), sub_small),
-            "small_bytes": ("small", lambda: bytes_rt(pub_smallb, sub_smallb, small_bytes), sub_smallb),
-            "small_iter": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE, "iter"), sub_small),
-            "small_tmo": ("small", lambda: typed_rt(pub_small, sub_small, small_message, lambda m: m.stamp_ns - SMALL_BASE, "timeout"), sub_small),
-            "raw_small": ("small", lambda: raw_small.round_trip(small_bytes, REPLY_TIMEOUT_S), raw_small),
-            "frame_bytes": ("frame", lambda: bytes_rt(pub_frameb, sub_frameb, frame_bytes), sub_frameb),
-            "frame_typed": ("frame", lambda: typed_rt(pub_frame, sub_frame, make_frame, lambda m: m.sequence), sub_frame),
-            "raw_frame": ("frame", lambda: raw_frame.round_trip(frame_bytes, REPLY_TIMEOUT_S), raw_frame),
+            "small": ("small", lambda t: typed_rt(pub_small, sub_small, small_message, small_seq, "recv", t), sub_small),
+            "small_bytes": ("small", lambda t: bytes_rt(pub_smallb, sub_smallb, small_bytes, t), sub_smallb),
+            "small_iter": ("small", lambda t: typed_rt(pub_small, sub_small, small_message, small_seq, "iter", t), sub_small),
+            "small_tmo": ("small", lambda t: typed_rt(pub_small, sub_small, small_message, small_seq, "timeout", t), sub_small),
+            "raw_small": ("small", lambda t: raw_rt(raw_small, small_bytes, t), raw_small),
+            "frame_bytes": ("frame", lambda t: bytes_rt(pub_frameb, sub_frameb, frame_bytes, t), sub_frameb),
+            "frame_typed": ("frame", lambda t: typed_rt(pub_frame, sub_frame, make_frame, lambda m: m.sequence, "recv", t), sub_frame),
+            "raw_frame": ("frame", lambda t: raw_rt(raw_frame, frame_bytes, t), raw_frame),
         }
-        for kind, pinger in diag_pingers.items():
-            size = kind.split("_", 1)[0]
-            payload = small_bytes if size == "small" else frame_bytes
-            variants[f"raw_{kind}"] = (size, lambda p=pinger, b=payload: p.round_trip(b, REPLY_TIMEOUT_S), pinger)
+        if diag:
+            for kind in DIRECT_KINDS:
+                size = kind.split("_", 1)[0]
+                payload = small_bytes if size == "small" else frame_bytes
+                base = _qos_topic(kind)
+                topic = Topic(raw_ping_key(kind).replace(f"/{ROBOT}/", "/{robot}/", 1), "bench: our ping, raw pong", base.message,
+                              policy="fifo", depth=base.depth, reliable_block=base.reliable_block, express=base.express, priority=base.priority)
+                pub, sub = bus.publisher(topic), bus.subscribe_raw(raw_pong_key(kind))
+                variants[f"{size}_bytes_rawpong"] = (size, lambda t, pub=pub, sub=sub, b=payload: bytes_rt(pub, sub, b, t), sub)
+            for kind, pinger in diag_pingers.items():
+                size = kind.split("_", 1)[0]
+                payload = small_bytes if size == "small" else frame_bytes
+                variants[f"raw_{kind}"] = (size, lambda t, p=pinger, b=payload: raw_rt(p, b, t), pinger)
 
-        async def one(name: str) -> int | None:
-            _, fn, _ = variants[name]
-            out = fn()
-            return await out if asyncio.iscoroutine(out) else out
+        async def one(name: str, timeout_s: float = REPLY_TIMEOUT_S) -> int | None:
+            return await variants[name][1](timeout_s)
 
         async def recover(name: str) -> None:
             lost[name] = lost.get(name, 0) + 1
@@ -420,29 +433,14 @@ async def _ping(port: int, mode: str, n: int, frames: int, diag: bool, deadline:
                 await drain(target)
 
         # Readiness: the pong's subscriptions must have reached us (and, in peer mode, the peers
-        # must be connected directly): retry each variant with short timeouts.
+        # must be connected directly): probe each variant with short timeouts, then drain late replies.
         t_ready = time.monotonic()
-        for name in ("small_bytes", "frame_bytes"):
-            sub = variants[name][2]
-            while True:
-                (pub_smallb if name == "small_bytes" else pub_frameb).put_bytes(small_bytes if name == "small_bytes" else frame_bytes)
-                try:
-                    await sub.next_raw(0.25)
-                    break
-                except (TimeoutError, asyncio.TimeoutError):
-                    if time.monotonic() > deadline - 30:
-                        raise RuntimeError(f"pong never answered on {name}")
-            await drain(sub)
-        for pinger, payload in [(raw_small, small_bytes), (raw_frame, frame_bytes)] + [
-            (p, small_bytes if k.startswith("small") else frame_bytes) for k, p in diag_pingers.items()
-        ]:
-            while pinger.round_trip(payload, 0.25) is None:
+        for name in variants:
+            while await one(name, 0.25) is None:
                 if time.monotonic() > deadline - 30:
-                    raise RuntimeError("raw pong never answered")
-            pinger.drain()
-        for name in ("small", "frame_typed"):
-            while await one(name) is None:
-                pass
+                    raise RuntimeError(f"pong never answered on {name}")
+            await recover(name)
+        lost.clear()
         ready_s = time.monotonic() - t_ready
 
         # Warm-up: every variant, discarded.

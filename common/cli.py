@@ -6,6 +6,7 @@
   mobigrasp status [--json]               live services, their health and publish rates
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
   mobigrasp hz KEY [--duration S] [--json]      rates per key
+  mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
 """
@@ -72,6 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     hz.add_argument("--duration", type=float, help="stop after this long, s")
     hz.add_argument("--json", action="store_true", help="print one JSON object at the end")
 
+    ping = sub.add_parser("ping", help="round-trip time to a service")
+    _bus_options(ping)
+    ping.add_argument("service")
+    ping.add_argument("--count", type=int, default=20)
+    ping.add_argument("--size", type=int, default=64, help="probe payload, bytes")
+    ping.add_argument("--timeout", type=float, default=1.0, help="per probe, s")
+
     sub.add_parser("keys", help="every declared key")
     schema = sub.add_parser("schema", help="the message contract")
     schema.add_argument("action", choices=("export", "check"))
@@ -115,6 +123,10 @@ def _dispatch(args: argparse.Namespace) -> int:
                                               fmt="json" if args.json else "yaml", timeout_s=args.timeout))
     if args.command == "hz":
         return introspect.run(introspect.hz(_bus_config(args), args.key, duration_s=args.duration, as_json=args.json))
+    if args.command == "ping":
+        report = introspect.run(introspect.ping(_bus_config(args), args.service, count=args.count, size_b=args.size, timeout_s=args.timeout))
+        print(json.dumps(report))
+        return 0 if report["lost"] < args.count else 1
     if args.command == "up":
         return _up(args)
     raise AssertionError(args.command)  # argparse only lets known commands through

@@ -171,6 +171,34 @@ def print_status(rows: list[dict[str, Any]]) -> None:
         print(f"{r['service']:<11}{r['instance']:<26}{'yes' if r['alive'] else 'NO':<7}{r['state']:<10}{uptime:>8}  {tail}")
 
 
+async def ping(config: BusConfig, service: str, *, count: int, size_b: int, timeout_s: float) -> dict[str, Any]:
+    """Round trips of a ``size_b``-byte probe to ``service`` by query: p50/p99/max in ms."""
+    from common.bus import now_ns
+    from common.schemas import Probe
+
+    async with await Bus.open(config) as bus:
+        rtts = []
+        lost = 0
+        for i in range(count):
+            probe = Probe(stamp_ns=now_ns(), sequence=i, origin="mobigrasp-ping", payload=b"\0" * size_b)
+            t0 = time.perf_counter()
+            try:
+                answer = await bus.query(keys.PROBE_QUERY, probe, timeout_s=timeout_s, service=service)
+            except TimeoutError:
+                lost += 1
+                continue
+            rtts.append((time.perf_counter() - t0) * 1e3)
+            if answer != probe:
+                raise DecodeError("probe came back different", key=keys.PROBE_QUERY.key(bus.robot, service=service))
+    report: dict[str, Any] = {"service": service, "count": count, "lost": lost, "size_b": size_b,
+                              "rtt_p50_ms": None, "rtt_p99_ms": None, "rtt_max_ms": None}
+    if rtts:
+        arr = np.array(rtts)
+        report.update(rtt_p50_ms=round(float(np.percentile(arr, 50)), 3), rtt_p99_ms=round(float(np.percentile(arr, 99)), 3),
+                      rtt_max_ms=round(float(arr.max()), 3))
+    return report
+
+
 def print_keys() -> None:
     for decl in keys.all_keys():
         kind = type(decl).__name__.lower()

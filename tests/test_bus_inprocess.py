@@ -1,0 +1,161 @@
+"""The bus layer in one process (two sessions through a router process): malformed samples,
+buffering policies, typed errors from publishers and queryables, router restarts."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from common.bus import Bus, RemoteError, keys, now_ns
+from common.bus.channel import Channel
+from common.errors import EncodeError
+from common.schemas import Heartbeat, JointState, Probe
+from common.schemas.codec import encode, encoding_of
+from tests.conftest import ROOT, free_port, wait_port
+
+
+def _joints(i: int) -> JointState:
+    return JointState(stamp_ns=i, names=("joint0", "joint1"), position=(0.1 * i, -0.2))
+
+
+async def _settle(pub_bus: Bus, sub, topic, message, **parts: str) -> None:
+    """Publish until the subscriber sees one (declarations propagate asynchronously), then drain."""
+    for _ in range(200):
+        await pub_bus.publish(topic, message, **parts)
+        try:
+            await sub.recv(timeout_s=0.05)
+            break
+        except TimeoutError:
+            continue
+    while sub._channel.get_nowait() is not None:
+        pass
+
+
+async def test_malformed_sample_is_logged_dropped_and_the_subscriber_goes_on(bus, bus_config, caplog):
+    sender = await Bus.open(bus_config)
+    try:
+        sub = bus.subscribe(keys.JOINT_STATE, policy="fifo")
+        await _settle(sender, sub, keys.JOINT_STATE, _joints(0))
+        key = keys.JOINT_STATE.key(bus.robot)
+        enc = zenoh.Encoding(encoding_of(JointState))
+        bad_field = msgpack.packb(["mg.JointState.v1", {"stamp_ns": 1, "names": ["a"], "position": ["not a number"]}])
+        wrong_schema = encode(Heartbeat(stamp_ns=1, sequence=0, service="x", instance="y", state="ready", host="h", pid=1, uptime_s=0, period_s=1))
+        with caplog.at_level(logging.WARNING, logger="mobigrasp.bus"):
+            sender.session.put(key, b"\xc1\xc1 not msgpack", encoding=enc)
+            sender.session.put(key, bad_field, encoding=enc)
+            sender.session.put(key, wrong_schema, encoding=enc)
+            await sender.publish(keys.JOINT_STATE, _joints(7))
+            got = await sub.recv(timeout_s=5)
+            with pytest.raises(TimeoutError):  # realtime priority may overtake the raw puts: drain them
+                await sub.recv(timeout_s=0.5)
+        assert got == _joints(7)
+        assert sub.malformed == 3
+        logged = [r for r in caplog.records if "malformed" in r.getMessage()]
+        assert logged, "the drop must be logged"
+        assert logged[0].key == key and logged[0].schema == "mg.JointState.v1"
+        # rate limiting: three bad samples on one key within the period give one record
+        assert len(logged) == 1 and logged[0].suppressed == 0
+    finally:
+        await sender.close()
+
+
+async def test_latest_policy_keeps_only_the_newest(bus, bus_config):
+    sender = await Bus.open(bus_config)
+    try:
+        sub = bus.subscribe(keys.JOINT_STATE, policy="latest")
+        await _settle(sender, sub, keys.JOINT_STATE, _joints(0))
+        for i in range(1, 51):
+            await sender.publish(keys.JOINT_STATE, _joints(i))
+        deadline = time.monotonic() + 5
+        while sub.received < 51 and time.monotonic() < deadline:  # all 50 delivered, none taken yet
+            await asyncio.sleep(0.01)
+        last = await sub.recv(timeout_s=1)
+        assert last.stamp_ns == 50 and sub.dropped == 49
+        with pytest.raises(TimeoutError):
+            await sub.recv(timeout_s=0.1)
+    finally:
+        await sender.close()
+
+
+async def test_channel_policies_count_drops():
+    loop = asyncio.get_running_loop()
+    fifo: Channel[int] = Channel(loop, "fifo", depth=3)
+    latest: Channel[int] = Channel(loop, "latest")
+    for i in range(5):
+        fifo._push(i)
+        latest._push(i)
+    assert [await fifo.get() for _ in range(3)] == [2, 3, 4] and fifo.dropped == 2
+    assert await latest.get() == 4 and latest.dropped == 4
+    fifo.close()
+    with pytest.raises(Exception):
+        await fifo.get()
+
+
+async def test_publishing_the_wrong_type_is_a_typed_error(bus):
+    with pytest.raises(EncodeError) as info:
+        await bus.publish(keys.JOINT_STATE, Probe(stamp_ns=1, sequence=1))
+    assert info.value.key == keys.JOINT_STATE.key(bus.robot)
+
+
+async def test_handler_exception_becomes_a_remote_error_and_serving_goes_on(bus, bus_config):
+    calls = []
+
+    async def flaky(probe: Probe) -> Probe:
+        calls.append(probe.sequence)
+        if probe.sequence == 1:
+            raise ZeroDivisionError("boom")
+        return probe
+
+    bus.serve(keys.PROBE_QUERY, flaky, service="flaky")
+    client = await Bus.open(bus_config)
+    try:
+        with pytest.raises(RemoteError, match="internal error: ZeroDivisionError: boom"):
+            await client.query(keys.PROBE_QUERY, Probe(stamp_ns=1, sequence=1), service="flaky")
+        answer = await client.query(keys.PROBE_QUERY, Probe(stamp_ns=2, sequence=2), service="flaky")
+        assert answer.sequence == 2 and calls == [1, 2]
+    finally:
+        await client.close()
+
+
+@pytest.mark.slow
+async def test_clients_recover_when_the_router_restarts(robot, tmp_path):
+    from common.bus import BusConfig
+
+    port = free_port()
+
+    def start_router() -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wait_port(port)
+        return p
+
+    router = start_router()
+    config = BusConfig(robot=robot, connect=(f"tcp/127.0.0.1:{port}",))
+    a, b = await Bus.open(config), await Bus.open(config)
+    try:
+        sub = b.subscribe(keys.PROBE_PING, service="x", policy="fifo")
+        await _settle(a, sub, keys.PROBE_PING, Probe(stamp_ns=now_ns(), sequence=0), service="x")
+        router.terminate()
+        router.wait(5)
+        router = start_router()
+        got = None
+        for i in range(1, 200):  # the clients reconnect by themselves (about 2 s)
+            await a.publish(keys.PROBE_PING, Probe(stamp_ns=now_ns(), sequence=i), service="x")
+            try:
+                got = await sub.recv(timeout_s=0.1)
+                break
+            except TimeoutError:
+                continue
+        assert got is not None and got.sequence > 0
+    finally:
+        await a.close()
+        await b.close()
+        router.terminate()
+        router.wait(5)
