@@ -71,13 +71,17 @@ async def test_latest_policy_keeps_only_the_newest(bus, bus_config):
     try:
         sub = bus.subscribe(keys.JOINT_STATE, policy="latest")
         await _settle(sender, sub, keys.JOINT_STATE, _joints(0))
+        await asyncio.sleep(0.2)  # let stray settle samples land before counting
+        while sub._channel.get_nowait() is not None:
+            pass
+        received, dropped = sub.received, sub.dropped
         for i in range(1, 51):
             await sender.publish(keys.JOINT_STATE, _joints(i))
         deadline = time.monotonic() + 5
-        while sub.received < 51 and time.monotonic() < deadline:  # all 50 delivered, none taken yet
+        while sub.received - received < 50 and time.monotonic() < deadline:  # delivered, none taken yet
             await asyncio.sleep(0.01)
         last = await sub.recv(timeout_s=1)
-        assert last.stamp_ns == 50 and sub.dropped == 49
+        assert last.stamp_ns == 50 and sub.dropped - dropped == 49
         with pytest.raises(TimeoutError):
             await sub.recv(timeout_s=0.1)
     finally:
