@@ -51,7 +51,7 @@ async def test_samples_name_codec_and_schema(bus, procs):
 
 
 async def test_query_timeout_and_late_answer(bus, procs):
-    procs.start("-m", "common.doubles", "slowseg", "--set", "reply_delay_s=1.0", name="slowseg")
+    procs.start("-m", "common.testing", "slowseg", "--set", "reply_delay_s=1.0", name="slowseg")
     await wait_alive(bus, "slowseg")
     with pytest.raises(QueryTimeout) as info:
         await bus.query(keys.SEGMENT, _request(1), timeout_s=0.3)
@@ -66,7 +66,7 @@ async def test_query_with_no_server_times_out(bus):
 
 
 async def test_malformed_request_gets_a_typed_error_and_the_server_goes_on(bus, procs):
-    procs.start("-m", "common.doubles", "slowseg", name="slowseg")
+    procs.start("-m", "common.testing", "slowseg", name="slowseg")
     await wait_alive(bus, "slowseg")
     with pytest.raises(RemoteError) as info:
         await bus._get(keys.SEGMENT.key(bus.robot), b"\x93garbage", encoding_of(SegmentationRequest), 5.0)
@@ -75,7 +75,7 @@ async def test_malformed_request_gets_a_typed_error_and_the_server_goes_on(bus, 
 
 
 async def test_action_feedback_cancel_and_result(bus, procs):
-    procs.start("-m", "common.doubles", "navdouble", "--set", "steps=200", "--set", "step_s=0.02", name="navdouble")
+    procs.start("-m", "common.testing", "navdouble", "--set", "steps=200", "--set", "step_s=0.02", name="navdouble")
     await wait_alive(bus, "navdouble")
     client = ActionClient(bus, keys.NAVIGATE)
     goal = NavigationGoal(mode="pose", pose=Pose2D(x_m=2.0, y_m=0.0, yaw_rad=0.0))
@@ -94,7 +94,7 @@ async def test_action_feedback_cancel_and_result(bus, procs):
 
 
 async def test_action_rejects_and_completes(bus, procs):
-    procs.start("-m", "common.doubles", "navdouble", "--set", "steps=5", "--set", "step_s=0.01", name="navdouble")
+    procs.start("-m", "common.testing", "navdouble", "--set", "steps=5", "--set", "step_s=0.01", name="navdouble")
     await wait_alive(bus, "navdouble")
     client = ActionClient(bus, keys.NAVIGATE)
     with pytest.raises(GoalRejected, match="only drives to poses"):

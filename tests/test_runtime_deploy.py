@@ -1,0 +1,103 @@
+"""Service processes, the supervisor and the deployed stack, driven through their command lines."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from common.bus import keys
+from tests.conftest import ROOT, free_port, wait_port
+
+pytestmark = pytest.mark.slow
+
+MG = [sys.executable, "-m", "common.cli"]
+
+
+def test_bad_setting_exits_2_naming_it(child_env):
+    out = subprocess.run([sys.executable, "-m", "services.gripper", "--set", "heartbeat_period_s=-1"], cwd=ROOT,
+                         env=child_env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and "heartbeat_period_s" in out.stderr
+
+
+def test_no_router_exits_3_naming_the_endpoint(child_env):
+    port = free_port()
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "MOBIGRASP_GRIPPER_CONNECT_RETRY_S": "0.5"}
+    out = subprocess.run([sys.executable, "-m", "services.gripper"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 3 and f"127.0.0.1:{port}" in out.stderr
+
+
+def test_print_settings_lists_units(child_env):
+    out = subprocess.run([*MG, "run", "vision", "--print-settings"], cwd=ROOT, env=child_env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and "heartbeat_period_s: float = 1.0" in out.stdout and "role:" in out.stdout
+
+
+async def test_supervisor_restarts_a_crashed_service_with_backoff_and_reports_it(bus, procs, tmp_path):
+    settings = {
+        "services": ["crashy"], "modules": {"crashy": "common.testing"},
+        "service_args": {"crashy": ["crashy", "--set", "crash_after_s=0.2"]},
+        "backoff_initial_s": 0.2, "backoff_max_s": 0.4, "stable_after_s": 30, "max_quick_restarts": 3,
+        "log_dir": str(tmp_path / "logs"),
+    }
+    config = tmp_path / "supervisor.yaml"
+    config.write_text(yaml.safe_dump(settings))
+    events = bus.subscribe(keys.SUPERVISOR_EVENTS, policy="fifo", depth=256)
+    procs.start("-m", "common.cli", "up", "--no-router", "--config", str(config), name="supervisor")
+    seen = []
+    while not seen or seen[-1].event != "gave_up":
+        seen.append(await events.recv(timeout_s=20))
+    kinds = [e.event for e in seen]
+    assert kinds[:3] == ["started", "exited", "restarting"]
+    assert kinds.count("started") == 4 and kinds[-1] == "gave_up"  # 1 start + 3 restarts
+    assert all(e.exit_code == 1 for e in seen if e.event == "exited")
+    assert [e.backoff_s for e in seen if e.event == "restarting"] == [0.2, 0.4, 0.4]
+    assert "crashy crashed on purpose" in (tmp_path / "logs" / "crashy.log").read_text()
+
+
+async def _run_cli(env: dict[str, str], *args: str, timeout_s: float = 30) -> subprocess.CompletedProcess:
+    return await asyncio.to_thread(subprocess.run, [*MG, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s)
+
+
+async def test_deployed_stack_status_echo_hz_ping(robot, tmp_path):
+    """`mobigrasp up` as deploy/up runs it: the router and two services, then the tools."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOBIGRASP_")}
+    env.update(MOBIGRASP_ROBOT=robot, MOBIGRASP_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
+    log = open(tmp_path / "up.log", "wb")
+    up = subprocess.Popen([*MG, "up", "--services", "gripper,motion", "--set", f'log_dir="{tmp_path}/logs"'], cwd=ROOT, env=env,
+                          stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        wait_port(port, 20)
+        rows: list[dict] = []
+        for _ in range(30):  # until both services answer
+            out = await _run_cli(env, "status", "--json", "--wait", "1.2")
+            rows = json.loads(out.stdout) if out.returncode == 0 else []
+            if {r["service"] for r in rows if r["alive"] and r["state"] != "unknown"} >= {"gripper", "motion", "supervisor"}:
+                break
+        services = {r["service"]: r for r in rows}
+        assert {"router", "supervisor", "gripper", "motion"} <= set(services)
+        assert services["gripper"]["state"] == "degraded" and "issue #5" in services["gripper"]["detail"]
+
+        ping = json.loads((await _run_cli(env, "ping", "motion", "--count", "10")).stdout)
+        assert ping["lost"] == 0 and ping["rtt_p50_ms"] > 0
+
+        echo = await _run_cli(env, "echo", "health/gripper/*", "--count", "1", "--timeout", "10")
+        doc = yaml.safe_load(echo.stdout.split("---", 1)[1])
+        assert doc["schema"] == "mg.Heartbeat.v1" and doc["message"]["service"] == "gripper"
+
+        hz = json.loads((await _run_cli(env, "hz", "health/*/*", "--duration", "3.5", "--json")).stdout.splitlines()[-1])
+        rates = {k.split("/")[3]: v["rate_hz"] for k, v in hz["keys"].items()}
+        assert rates["gripper"] == pytest.approx(1.0, rel=0.2) and rates["motion"] == pytest.approx(1.0, rel=0.2)
+    finally:
+        os.killpg(up.pid, signal.SIGTERM)
+        code = up.wait(30)
+        log.close()
+    assert code == 0
+    text = (tmp_path / "up.log").read_text()
+    assert "child stopped" in text
