@@ -95,7 +95,7 @@ async def hz(config: BusConfig, key: str, *, duration_s: float | None, as_json: 
                 try:
                     raw = await sub.next_raw(0.1)
                     stamps.setdefault(raw.key, []).append(time.monotonic())
-                    sizes[raw.key] = sizes.get(raw.key, 0) + len(raw.payload)
+                    sizes[raw.key] = sizes.get(raw.key, 0) + len(raw.zbytes)
                 except TimeoutError:
                     pass
                 if not as_json and time.monotonic() >= next_report:

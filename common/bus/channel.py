@@ -11,25 +11,51 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from dataclasses import dataclass
-from typing import Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
 T = TypeVar("T")
 
 
-@dataclass(frozen=True, slots=True)
 class RawSample:
     """What a subscriber received, before decoding: the key, the bytes and the zenoh encoding.
-    ``deleted`` is True for a DELETE sample (a liveliness token going away, for instance)."""
+    ``deleted`` is True for a DELETE sample (a liveliness token going away, for instance).
 
-    key: str
-    payload: bytes
-    encoding: str
-    deleted: bool = False
+    It wraps the zenoh sample and reads it lazily on the event loop, so the zenoh thread only hands
+    it over; ``zbytes`` is zenoh's own buffer, which a relay can publish again without a copy."""
+
+    __slots__ = ("_sample", "_payload", "deleted")
+
+    def __init__(self, sample: Any, deleted: bool = False) -> None:
+        self._sample = sample
+        self._payload: bytes | None = None
+        self.deleted = deleted
+
+    @property
+    def key(self) -> str:
+        return str(self._sample.key_expr)
+
+    @property
+    def encoding(self) -> str:
+        return str(self._sample.encoding)
+
+    @property
+    def zbytes(self) -> Any:
+        return self._sample.payload
+
+    @property
+    def payload(self) -> bytes:
+        if self._payload is None:
+            self._payload = self._sample.payload.to_bytes()
+        return self._payload
 
 
 class ChannelClosed(Exception):
     """The channel was closed while waiting (the subscription was undeclared)."""
+
+
+def _expire(waiter: asyncio.Future[None]) -> None:
+    if not waiter.done():
+        waiter.set_result(None)
 
 
 class Channel(Generic[T]):
@@ -66,16 +92,27 @@ class Channel(Generic[T]):
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
 
-    async def get(self) -> T:
-        while not self._items:
-            if self._closed:
-                raise ChannelClosed
-            self._waiter = self._loop.create_future()
-            try:
-                await self._waiter
-            finally:
-                self._waiter = None
-        return self._items.popleft()
+    async def get(self, timeout_s: float | None = None) -> T:
+        """The next item; ``TimeoutError`` after ``timeout_s``; ``ChannelClosed`` once closed and
+        empty. (A timer on the waiter, not ``asyncio.wait_for``: no task per call.)"""
+        if self._items:
+            return self._items.popleft()
+        if self._closed:
+            raise ChannelClosed
+        waiter = self._loop.create_future()
+        self._waiter = waiter
+        timer = self._loop.call_later(timeout_s, _expire, waiter) if timeout_s is not None else None
+        try:
+            await waiter
+        finally:
+            self._waiter = None
+            if timer is not None:
+                timer.cancel()
+        if self._items:
+            return self._items.popleft()
+        if self._closed:
+            raise ChannelClosed
+        raise TimeoutError
 
     def get_nowait(self) -> T | None:
         return self._items.popleft() if self._items else None

@@ -40,6 +40,17 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+def qos(topic: Topic) -> dict[str, Any]:
+    """The zenoh publisher options a topic declares (congestion control, priority, express)."""
+    import zenoh
+
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK if topic.reliable_block else zenoh.CongestionControl.DROP,
+        "priority": getattr(zenoh.Priority, _PRIORITY_NAMES[topic.priority]),
+        "express": topic.express,
+    }
+
+
 class Publisher(Generic[M]):
     """A declared zenoh publisher for one topic key; ``put`` encodes and sends one message."""
 
@@ -51,13 +62,7 @@ class Publisher(Generic[M]):
         self._bus = bus
         self._options = options
         self._encoding = zenoh.Encoding(encoding_of(topic.message))
-        self._publisher = bus.session.declare_publisher(
-            key,
-            encoding=self._encoding,
-            congestion_control=zenoh.CongestionControl.BLOCK if topic.reliable_block else zenoh.CongestionControl.DROP,
-            priority=getattr(zenoh.Priority, _PRIORITY_NAMES[topic.priority]),
-            express=topic.express,
-        )
+        self._publisher = bus.session.declare_publisher(key, encoding=self._encoding, **qos(topic))
         self.sent = 0
 
     def put(self, message: M) -> None:
@@ -70,8 +75,9 @@ class Publisher(Generic[M]):
             )
         self.put_bytes(encode(message, self._options, key=self.key))
 
-    def put_bytes(self, payload: bytes) -> None:
-        """Send bytes already encoded for this topic (a relay, a benchmark)."""
+    def put_bytes(self, payload: Any) -> None:
+        """Send bytes already encoded for this topic: ``bytes``, or a received ``RawSample.zbytes``
+        (a relay forwards zenoh's buffer without copying it)."""
         self._publisher.put(payload)
         self.sent += 1
         self._bus._count(self.key)
@@ -91,8 +97,8 @@ class _Subscriber:
         push = self._channel.push_threadsafe
         delete = zenoh.SampleKind.DELETE
 
-        def on_sample(sample: Any) -> None:  # zenoh thread: copy out, hand over, return
-            push(RawSample(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), sample.kind == delete))
+        def on_sample(sample: Any) -> None:  # zenoh thread: hand over and return; read on the loop
+            push(RawSample(sample, sample.kind == delete))
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
         if liveliness:
@@ -112,9 +118,7 @@ class _Subscriber:
     async def next_raw(self, timeout_s: float | None = None) -> RawSample:
         """The next raw sample; ``TimeoutError`` after ``timeout_s``; ``StopAsyncIteration`` once closed."""
         try:
-            if timeout_s is None:
-                return await self._channel.get()
-            return await asyncio.wait_for(self._channel.get(), timeout_s)
+            return await self._channel.get(timeout_s)
         except ChannelClosed:
             raise StopAsyncIteration from None
 
@@ -164,8 +168,7 @@ class Subscription(_Subscriber, Generic[M]):
         """The next well-formed message. ``TimeoutError`` if none within ``timeout_s``."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            raw = await self.next_raw(remaining)
+            raw = await self.next_raw(None if deadline is None else max(0.0, deadline - time.monotonic()))
             try:
                 message = decode(raw.payload, self.topic.message, key=raw.key)
             except DecodeError as exc:

@@ -93,6 +93,7 @@ class SupervisorService(Service[SupervisorSettings]):
             raise ConfigError(f"unknown services {sorted(unknown)}; known: {SERVICES} and settings.modules")
         self._events = self.bus.publisher(keys.SUPERVISOR_EVENTS)
         self.processes: dict[str, asyncio.subprocess.Process] = {}
+        self._restarts: dict[str, int] = {}
         for name in self.settings.services:
             spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name))
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")
@@ -121,6 +122,9 @@ class SupervisorService(Service[SupervisorSettings]):
                 return
             backoff = min(s.backoff_initial_s * 2 ** max(quick - 1, 0), s.backoff_max_s)
             restarts += 1
+            self._restarts[spec.name] = restarts
+            counts = ", ".join(f"{n}={c}" for n, c in sorted(self._restarts.items()))
+            self.set_health("ready", f"supervising {', '.join(s.services)}; restarts: {counts}")
             self._event(spec.name, "restarting", restarts, backoff_s=backoff)
             await asyncio.sleep(backoff)
 

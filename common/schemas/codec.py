@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import struct
+import threading
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -48,10 +49,11 @@ class CodecOptions:
 
 @dataclass(frozen=True)
 class DecodeLimits:
-    """Bounds for untrusted bytes. The defaults fit a 1280x720 RGB-D frame with room to spare."""
+    """Bounds for untrusted bytes. The defaults fit a 1280x720 RGB-D frame with room to spare.
+    Nesting is bounded by msgpack's own stack (1024 levels, then a DecodeError) and then by the
+    schema: no message field admits more than a few levels."""
 
     max_bytes: int = 32 * 1024 * 1024
-    max_depth: int = 12
     max_str_len: int = 1024 * 1024
     max_bin_len: int = 32 * 1024 * 1024
     max_array_len: int = 200_000
@@ -135,6 +137,16 @@ def _array_specs(cls: type[Struct]) -> dict[str, ArraySpec]:
     return specs
 
 
+def _plan(cls: type[Struct]) -> tuple[tuple[str, ArraySpec | None], ...]:
+    """The fields of ``cls`` in order, with their array spec (computed once per class)."""
+    cached = cls.__dict__.get("_mg_plan")
+    if cached is None:
+        specs = _array_specs(cls)
+        cached = tuple((name, specs.get(name)) for name in cls.model_fields)
+        type.__setattr__(cls, "_mg_plan", cached)
+    return cached
+
+
 def _find_spec(annotation: Any, metadata: list[Any]) -> ArraySpec | None:
     for item in metadata:
         if isinstance(item, ArraySpec):
@@ -149,15 +161,31 @@ def _find_spec(annotation: Any, metadata: list[Any]) -> ArraySpec | None:
     return None
 
 
-def _to_wire(value: Any, options: CodecOptions, spec: ArraySpec | None = None) -> Any:
+_NESTED = (Struct, np.ndarray, tuple, list, dict)
+
+
+def _struct_to_wire(value: Struct, options: CodecOptions) -> dict[str, Any]:
+    fields = value.__dict__
+    out = {}
+    for name, spec in _plan(type(value)):
+        v = fields[name]
+        if isinstance(v, np.ndarray):
+            v = _array_to_wire(v, spec, options)
+        elif isinstance(v, Struct):
+            v = _struct_to_wire(v, options)
+        elif type(v) is tuple and v and isinstance(v[0], _NESTED):
+            v = [_to_wire(x, options) for x in v]
+        elif type(v) is dict and any(isinstance(x, _NESTED) for x in v.values()):
+            v = {k: _to_wire(x, options) for k, x in v.items()}
+        out[name] = v  # scalars and tuples of scalars: msgpack packs them as they are
+    return out
+
+
+def _to_wire(value: Any, options: CodecOptions) -> Any:
     if isinstance(value, Struct):
-        specs = _array_specs(type(value))
-        return {
-            name: _to_wire(getattr(value, name), options, specs.get(name))
-            for name in type(value).model_fields
-        }
+        return _struct_to_wire(value, options)
     if isinstance(value, np.ndarray):
-        return _array_to_wire(value, spec, options)
+        return _array_to_wire(value, None, options)
     if isinstance(value, (tuple, list)):
         return [_to_wire(v, options) for v in value]
     if isinstance(value, dict):
@@ -165,13 +193,25 @@ def _to_wire(value: Any, options: CodecOptions, spec: ArraySpec | None = None) -
     return value
 
 
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """One Packer per thread (a Packer is not thread-safe; building one per call costs more than
+    packing a small message)."""
+    packer = getattr(_local, "packer", None)
+    if packer is None:
+        packer = _local.packer = msgpack.Packer(use_bin_type=True)
+    return packer
+
+
 def encode(message: Message, options: CodecOptions = DEFAULT_OPTIONS, *, key: str | None = None) -> bytes:
     """Pack ``message`` to bytes; raises :class:`EncodeError` naming the field that failed."""
     if not isinstance(message, Message):
         raise EncodeError(f"expected a Message, got {type(message).__name__}", key=key)
     try:
-        body = _to_wire(message, options)
-        return msgpack.packb([message.schema_id(), body], use_bin_type=True)
+        body = _struct_to_wire(message, options)
+        return _packer().pack((message.schema_id(), body))
     except (images.ImageCodecError, cv2_error(), TypeError, ValueError, OverflowError) as exc:
         raise EncodeError(str(exc), key=key, schema=message.schema_id()) from exc
 
@@ -185,7 +225,38 @@ def cv2_error() -> type[Exception]:
 # ---------------------------------------------------------------------------------------- decode
 
 
+def _decode_ext(code: int, data: bytes, limits: DecodeLimits) -> np.ndarray:
+    if code == EXT_ARRAY:
+        array = _unpack_array(data, limits)
+    elif code == EXT_COLOR:
+        array = images.decode_color(data, limits.max_image_pixels)
+    elif code == EXT_DEPTH:
+        array = images.decode_depth(data, limits.max_image_pixels)
+    elif code == EXT_MASK:
+        array = images.decode_mask(data, limits.max_image_pixels)
+    else:
+        raise images.ImageCodecError(f"unknown extension type {code}")
+    return _readonly(array)
+
+
+class _ExtHook:
+    """msgpack's ext_hook: decodes arrays and images while unpacking (no second pass)."""
+
+    __slots__ = ("limits",)
+
+    def __init__(self, limits: DecodeLimits) -> None:
+        self.limits = limits
+
+    def __call__(self, code: int, data: bytes) -> np.ndarray:
+        return _decode_ext(code, data, self.limits)
+
+
+_DEFAULT_HOOK = _ExtHook(DEFAULT_LIMITS)
+
+
 class _Ext:
+    """An undecoded extension, for the slow pass that finds which field a bad one is in."""
+
     __slots__ = ("code", "data")
 
     def __init__(self, code: int, data: bytes) -> None:
@@ -193,27 +264,20 @@ class _Ext:
         self.data = data
 
 
-def _from_wire(value: Any, path: str, depth: int, limits: DecodeLimits) -> Any:
-    if depth > limits.max_depth:
-        raise DecodeError(f"nesting deeper than {limits.max_depth}", field=path or None)
+def _locate_bad_ext(value: Any, path: str, limits: DecodeLimits) -> DecodeError | None:
+    """The error of the first extension in ``value`` that fails to decode, naming its field."""
     if isinstance(value, _Ext):
         try:
-            if value.code == EXT_ARRAY:
-                return _readonly(_unpack_array(value.data, limits))
-            if value.code == EXT_COLOR:
-                return _readonly(images.decode_color(value.data, limits.max_image_pixels))
-            if value.code == EXT_DEPTH:
-                return _readonly(images.decode_depth(value.data, limits.max_image_pixels))
-            if value.code == EXT_MASK:
-                return _readonly(images.decode_mask(value.data, limits.max_image_pixels))
+            _decode_ext(value.code, value.data, limits)
         except (images.ImageCodecError, cv2_error()) as exc:
-            raise DecodeError(str(exc), field=path or None) from exc
-        raise DecodeError(f"unknown extension type {value.code}", field=path or None)
-    if isinstance(value, dict):
-        return {k: _from_wire(v, f"{path}.{k}" if path else str(k), depth + 1, limits) for k, v in value.items()}
-    if isinstance(value, tuple):
-        return tuple(_from_wire(v, f"{path}[{i}]", depth + 1, limits) for i, v in enumerate(value))
-    return value
+            return DecodeError(str(exc), field=path or None)
+        return None
+    children: Any = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, tuple) else ()
+    for k, v in children:
+        found = _locate_bad_ext(v, f"{path}.{k}" if path and isinstance(k, str) else f"{path}[{k}]" if path else str(k), limits)
+        if found is not None:
+            return found
+    return None
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -234,7 +298,7 @@ def peek_schema(data: bytes, limits: DecodeLimits = DEFAULT_LIMITS) -> str:
     return _unpack(data, None, None, limits)[0]
 
 
-def _unpack(data: bytes, key: str | None, expected: str | None, limits: DecodeLimits) -> tuple[str, Any]:
+def _unpack(data: bytes, key: str | None, expected: str | None, limits: DecodeLimits, hook: Any = None) -> tuple[str, Any]:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise DecodeError(f"expected bytes, got {type(data).__name__}", key=key, schema=expected)
     if len(data) > limits.max_bytes:
@@ -245,15 +309,17 @@ def _unpack(data: bytes, key: str | None, expected: str | None, limits: DecodeLi
             use_list=False,
             raw=False,
             strict_map_key=True,
-            ext_hook=_Ext,
+            ext_hook=hook or _Ext,
             max_str_len=limits.max_str_len,
             max_bin_len=limits.max_bin_len,
             max_array_len=limits.max_array_len,
             max_map_len=limits.max_map_len,
             max_ext_len=limits.max_bin_len,
         )
+    except (images.ImageCodecError, cv2_error()):
+        raise  # a bad image or array: decode() finds its field
     except (msgpack.UnpackException, ValueError, TypeError, OverflowError, RecursionError) as exc:
-        raise DecodeError(f"not valid msgpack: {exc}", key=key, schema=expected) from exc
+        raise DecodeError(f"not valid msgpack: {exc or type(exc).__name__}", key=key, schema=expected) from exc
     if not (isinstance(top, tuple) and len(top) == 2 and isinstance(top[0], str) and isinstance(top[1], dict)):
         raise DecodeError("expected [schema_id, body]", key=key, schema=expected)
     return top
@@ -269,7 +335,14 @@ def decode(
     """Unpack bytes into a message of type ``cls`` (or of the schema the payload names, when
     ``cls`` is None). Raises :class:`DecodeError` for anything wrong, never another exception."""
     expected = cls.schema_id() if cls is not None else None
-    schema, body = _unpack(data, key, expected, limits)
+    hook = _DEFAULT_HOOK if limits is DEFAULT_LIMITS else _ExtHook(limits)
+    try:
+        schema, fields = _unpack(data, key, expected, limits, hook)
+    except (images.ImageCodecError, cv2_error()) as exc:
+        # Slow path, only for bad bytes: unpack again without decoding to name the field.
+        schema, raw_body = _unpack(data, key, expected, limits)
+        located = _locate_bad_ext(raw_body, "", limits) or DecodeError(str(exc))
+        raise located.with_context(key=key, schema=schema) from exc
     if cls is None:
         found = REGISTRY.get(schema)
         if found is None:
@@ -278,10 +351,7 @@ def decode(
     elif schema != expected:
         raise DecodeError(f"payload is {schema!r}, expected {expected!r}", key=key, schema=expected)
     try:
-        fields = _from_wire(body, "", 1, limits)
-        return cls.model_validate(fields, strict=True)  # type: ignore[union-attr,return-value]
-    except DecodeError as exc:
-        raise exc.with_context(key=key, schema=schema) from exc.__cause__
+        return cls.__pydantic_validator__.validate_python(fields, strict=True)  # type: ignore[union-attr,return-value]
     except pydantic.ValidationError as exc:
         raise _validation_error(exc, key, schema) from exc
     except RecursionError as exc:
