@@ -155,7 +155,7 @@ class Subscription(_Subscriber, Generic[M]):
         super().__init__(bus, keyexpr, policy, depth)
         self.topic = topic
         self.malformed = 0
-        self.last_key: str | None = None
+        self._last: RawSample | None = None
         self._warn = bus._malformed_log
 
     def __aiter__(self) -> AsyncIterator[M]:
@@ -170,13 +170,19 @@ class Subscription(_Subscriber, Generic[M]):
         while True:
             raw = await self.next_raw(None if deadline is None else max(0.0, deadline - time.monotonic()))
             try:
-                message = decode(raw.payload, self.topic.message, key=raw.key)
-            except DecodeError as exc:
+                message = decode(raw.payload, self.topic.message)
+            except DecodeError as exc:  # the key is read only here: each read crosses into zenoh
                 self.malformed += 1
-                self._warn.warning(raw.key, f"dropped malformed sample: {exc}", key=raw.key, schema=exc.schema, field=exc.field)
+                err = exc.with_context(key=raw.key)
+                self._warn.warning(err.key, f"dropped malformed sample: {err}", key=err.key, schema=err.schema, field=err.field)
                 continue
-            self.last_key = raw.key
+            self._last = raw
             return message
+
+    @property
+    def last_key(self) -> str | None:
+        """The key of the last message returned (useful with wildcard subscriptions)."""
+        return self._last.key if self._last is not None else None
 
 
 class Queryable:
