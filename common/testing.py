@@ -328,7 +328,37 @@ class Crashy(Service[CrashySettings]):
         raise RuntimeError("crashy crashed on purpose")
 
 
-DOUBLES: dict[str, type[Service]] = {cls.name: cls for cls in (SlowSegmenter, NavigateDouble, Crashy)}
+class ProberSettings(ServiceSettings):
+    target: str = Field(default="gripper", description="service to probe")
+    period_s: float = Field(default=0.2, gt=0.0, description="time between probes, s")
+
+
+class Prober(Service[ProberSettings]):
+    """Probes another service by query, over and over, and reports the last round trip in its
+    health: two services talking through the router."""
+
+    name = "prober"
+    settings_type = ProberSettings
+
+    async def run(self) -> None:
+        self.set_health("degraded", f"no answer from {self.settings.target} yet")
+        self.tasks.create_task(self._probe())
+
+    async def _probe(self) -> None:
+        sequence = 0
+        while True:
+            probe = Probe(stamp_ns=now_ns(), sequence=sequence, origin=self.name)
+            try:
+                answer = await self.bus.query(keys.PROBE_QUERY, probe, timeout_s=1.0, service=self.settings.target)
+                rtt_ms = (now_ns() - answer.stamp_ns) / 1e6
+                self.set_health("ready", f"{self.settings.target} answered probe {answer.sequence} in {rtt_ms:.2f} ms")
+            except TimeoutError:
+                self.set_health("degraded", f"no answer from {self.settings.target}")
+            sequence += 1
+            await asyncio.sleep(self.settings.period_s)
+
+
+DOUBLES: dict[str, type[Service]] = {cls.name: cls for cls in (SlowSegmenter, NavigateDouble, Crashy, Prober)}
 
 
 def main(argv: list[str]) -> int:

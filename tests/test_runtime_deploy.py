@@ -60,6 +60,60 @@ async def test_supervisor_restarts_a_crashed_service_with_backoff_and_reports_it
     assert "crashy crashed on purpose" in (tmp_path / "logs" / "crashy.log").read_text()
 
 
+def _status_until(env: dict[str, str], done, attempts: int = 30) -> list[dict]:
+    """Run ``mobigrasp status --json`` until ``done(rows)`` holds; returns the last rows."""
+    rows: list[dict] = []
+    for _ in range(attempts):
+        out = subprocess.run([*MG, "status", "--json", "--wait", "1.2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        rows = json.loads(out.stdout) if out.returncode == 0 else []
+        if done(rows):
+            break
+    return rows
+
+
+async def test_two_services_talk_through_the_deployed_router(child_env, tmp_path):
+    """Under the supervisor, as deployed: one service (prober) queries another (gripper)."""
+    settings = {"services": ["gripper", "prober"], "modules": {"prober": "common.testing"},
+                "service_args": {"prober": ["prober", "--set", "target=gripper"]}, "log_dir": str(tmp_path / "logs")}
+    config = tmp_path / "supervisor.yaml"
+    config.write_text(yaml.safe_dump(settings))
+    port = free_port()
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+    up = subprocess.Popen([*MG, "up", "--config", str(config)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_port(port, 20)
+
+        def prober_ready(rows: list[dict]) -> bool:
+            return any(r["service"] == "prober" and r["state"] == "ready" for r in rows)
+
+        rows = await asyncio.to_thread(_status_until, env, prober_ready)
+        prober = next(r for r in rows if r["service"] == "prober")
+        assert prober["state"] == "ready" and "gripper answered probe" in prober["detail"]
+    finally:
+        os.killpg(up.pid, signal.SIGTERM)
+        assert up.wait(30) == 0
+
+
+def test_split_deployment_robot_and_gpu_node(child_env, tmp_path):
+    """deploy/robot and deploy/gpu-node on one machine: vision runs twice, in its two roles."""
+    port = free_port()
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+    robot_env = {**env, "MOBIGRASP_RUN_DIR": str(tmp_path / "robot")}
+    gpu_env = {k: v for k, v in env.items() if k != "MOBIGRASP_ZENOH_CONNECT"} | {"MOBIGRASP_RUN_DIR": str(tmp_path / "gpu")}
+    try:
+        subprocess.run(["deploy/robot"], cwd=ROOT, env=robot_env, check=True, capture_output=True, timeout=120)
+        subprocess.run(["deploy/gpu-node", "--router", f"tcp/127.0.0.1:{port}"], cwd=ROOT, env=gpu_env, check=True,
+                       capture_output=True, timeout=120)
+        rows = _status_until(env, lambda rows: sum(r["service"] == "vision" and r["state"] != "unknown" for r in rows) >= 2)
+        roles = sorted(r["detail"].split("(role ")[1].split(")")[0] for r in rows if r["service"] == "vision")
+        assert roles == ["capture", "segment"]
+        assert {"motion", "base", "gripper", "voice", "router"} <= {r["service"] for r in rows}
+    finally:
+        for run_env in (gpu_env, robot_env):
+            subprocess.run(["deploy/down"], cwd=ROOT, env=run_env, capture_output=True, timeout=60)
+
+
 async def _run_cli(env: dict[str, str], *args: str, timeout_s: float = 30) -> subprocess.CompletedProcess:
     return await asyncio.to_thread(subprocess.run, [*MG, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s)
 

@@ -55,7 +55,7 @@ class Service(Generic[S]):
 
     def set_health(self, state: ServiceState, detail: str = "") -> None:
         """What the next heartbeat reports (``ready``, ``degraded`` with a reason, ``fault``)."""
-        if (state, detail) != (self._state, self._detail):
+        if state != self._state:  # a detail may change every cycle (a measured rtt): not logged
             log.info("health", extra={"state": state, "detail": detail})
         self._state, self._detail = state, detail
 
