@@ -106,7 +106,7 @@ def test_split_deployment_robot_and_gpu_node(child_env, tmp_path):
         subprocess.run(["deploy/gpu-node", "--router", f"tcp/127.0.0.1:{port}"], cwd=ROOT, env=gpu_env, check=True,
                        capture_output=True, timeout=120)
         rows = _status_until(env, lambda rows: sum(r["service"] == "vision" and r["state"] != "unknown" for r in rows) >= 2)
-        roles = sorted(r["detail"].split("(role ")[1].split(")")[0] for r in rows if r["service"] == "vision")
+        roles = sorted(r["detail"].rsplit("(role ", 1)[1].rstrip(")") for r in rows if r["service"] == "vision")
         assert roles == ["capture", "segment"]
         assert {"motion", "base", "gripper", "voice", "router"} <= {r["service"] for r in rows}
     finally:

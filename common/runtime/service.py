@@ -63,9 +63,15 @@ class Service(Generic[S]):
     def health(self) -> tuple[ServiceState, str]:
         return self._state, self._detail
 
+    capability_issue: ClassVar[int | None] = None
+    """While a service is only its runtime, the issue that brings its capability (its heartbeat
+    says so, as ``degraded``)."""
+
     async def run(self) -> None:
-        """Set the service up and start its tasks. Override."""
-        raise NotImplementedError
+        """Set the service up and start its tasks. Override; the default is the runtime alone."""
+        if self.capability_issue is None:
+            raise NotImplementedError(f"{type(self).__name__}.run")
+        self.set_health("degraded", f"runtime only: the {self.name} capability lands with issue #{self.capability_issue}")
 
 
 class _Heartbeat:

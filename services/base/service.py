@@ -1,7 +1,7 @@
 """The base service process: wiring between the bus and the base logic.
 
-Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
-itself lands with issue #7, and until then the heartbeat says so (state ``degraded``).
+Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
+capability lands with issue #7, and until then the heartbeat says so (``degraded``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,4 @@ class BaseService(Service[BaseSettings]):
 
     name = "base"
     settings_type = BaseSettings
-
-    async def run(self) -> None:
-        self.set_health("degraded", "runtime only: the base capability lands with issue #7")
+    capability_issue = 7

@@ -1,7 +1,7 @@
 """The gripper service process: wiring between the bus and the gripper logic.
 
-Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
-itself lands with issue #5, and until then the heartbeat says so (state ``degraded``).
+Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
+capability lands with issue #5, and until then the heartbeat says so (``degraded``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,4 @@ class GripperService(Service[GripperSettings]):
 
     name = "gripper"
     settings_type = GripperSettings
-
-    async def run(self) -> None:
-        self.set_health("degraded", "runtime only: the gripper capability lands with issue #5")
+    capability_issue = 5

@@ -1,7 +1,7 @@
 """The motion service process: wiring between the bus and the motion logic.
 
-Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
-itself lands with issue #6, and until then the heartbeat says so (state ``degraded``).
+Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
+capability lands with issue #6, and until then the heartbeat says so (``degraded``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,4 @@ class MotionService(Service[MotionSettings]):
 
     name = "motion"
     settings_type = MotionSettings
-
-    async def run(self) -> None:
-        self.set_health("degraded", "runtime only: the motion capability lands with issue #6")
+    capability_issue = 6

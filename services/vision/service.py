@@ -1,7 +1,8 @@
 """The vision service process: wiring between the bus and the vision logic.
 
-Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
-itself lands with issue #4, and until then the heartbeat says so (state ``degraded``).
+Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
+capability lands with issue #4, and until then the heartbeat says so (``degraded``), naming the
+role this process plays.
 """
 
 from __future__ import annotations
@@ -15,6 +16,9 @@ class VisionService(Service[VisionSettings]):
 
     name = "vision"
     settings_type = VisionSettings
+    capability_issue = 4
 
     async def run(self) -> None:
-        self.set_health("degraded", f"runtime only (role {self.settings.role}): the vision capability lands with issue #4")
+        await super().run()
+        state, detail = self.health
+        self.set_health(state, f"{detail} (role {self.settings.role})")

@@ -1,7 +1,7 @@
 """The voice service process: wiring between the bus and the voice logic.
 
-Only the runtime (liveliness, heartbeat, settings, graceful stop) is here so far; the capability
-itself lands with issue #8, and until then the heartbeat says so (state ``degraded``).
+Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
+capability lands with issue #8, and until then the heartbeat says so (``degraded``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,4 @@ class VoiceService(Service[VoiceSettings]):
 
     name = "voice"
     settings_type = VoiceSettings
-
-    async def run(self) -> None:
-        self.set_health("degraded", "runtime only: the voice capability lands with issue #8")
+    capability_issue = 8
