@@ -81,7 +81,8 @@ async def test_latest_policy_keeps_only_the_newest(bus, bus_config):
         while sub.received - received < 50 and time.monotonic() < deadline:  # delivered, none taken yet
             await asyncio.sleep(0.01)
         last = await sub.recv(timeout_s=1)
-        assert last.stamp_ns == 50 and sub.dropped - dropped == 49
+        # one slot: of everything that arrived since, all but the one taken were overwritten
+        assert last.stamp_ns == 50 and sub.dropped - dropped == sub.received - received - 1 >= 49
         with pytest.raises(TimeoutError):
             await sub.recv(timeout_s=0.1)
     finally:
