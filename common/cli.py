@@ -9,6 +9,7 @@
   mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
+  mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
 """
 
 from __future__ import annotations
@@ -80,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     ping.add_argument("--size", type=int, default=64, help="probe payload, bytes")
     ping.add_argument("--timeout", type=float, default=1.0, help="per probe, s")
 
+    robot = sub.add_parser("robot", help="the robot description")
+    robot.add_argument("action", choices=("generate",), help="rewrite the URDF and MJCF in common/robot/generated/")
+
     sub.add_parser("keys", help="every declared key")
     schema = sub.add_parser("schema", help="the message contract")
     schema.add_argument("action", choices=("export", "check"))
@@ -99,6 +103,12 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     if args.command == "keys":
         introspect.print_keys()
+        return 0
+    if args.command == "robot":
+        from common.robot import write_generated
+
+        for path in write_generated():
+            print(path)
         return 0
     if args.command == "schema":
         from common.schemas import contract
