@@ -16,7 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from common.bus import Bus, BusConfig
+os.environ.setdefault("MUJOCO_GL", "egl")  # the twin renders headless on the CPU; set before mujoco loads
+
+from common.bus import Bus, BusConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -39,6 +39,12 @@ from common.schemas import (
     Probe,
     RGBDFrame,
     SegmentationRequest,
+    GripperMotorCommand,
+    GripperMotorState,
+    SimClock,
+    SimGroundTruth,
+    SimReset,
+    SimResetDone,
     SegmentationResult,
     ServiceEvent,
     TrackUpdate,
@@ -192,6 +198,21 @@ ESTOP = Topic(f"{ROOT}/{{robot}}/safety/estop", "emergency stop (highest priorit
 # ------------------------------------------------------------------------------------- health
 HEARTBEAT = Topic(f"{ROOT}/{{robot}}/health/{{service}}/{{instance}}", "heartbeat of each service process", Heartbeat, policy="fifo", depth=256, priority="background")
 SUPERVISOR_EVENTS = Topic(f"{ROOT}/{{robot}}/supervisor/events", "child process started / crashed / restarted", ServiceEvent, policy="fifo", depth=256, reliable_block=True, priority="background")
+# ------------------------------------------------------------------------------------- the twin
+# Device-level keys between the twin and the services' sim drivers (a real robot has no such keys),
+# the twin's clock, and ground truth (tests and benchmarks only: no service reads it).
+SIM_CLOCK = Topic(f"{ROOT}/{{robot}}/sim/clock", "the twin's time (services' clock in sim deployments)", SimClock, priority="realtime")
+SIM_CAMERA = Topic(f"{ROOT}/{{robot}}/sim/camera/{{camera}}/rgbd", "simulated D415 frames (to the vision sim driver)", RGBDFrame, priority="interactive")
+SIM_LIDAR = Topic(f"{ROOT}/{{robot}}/sim/lidar", "simulated UTM-30LX scans (to the base sim driver)", LidarScan, priority="interactive")
+SIM_ARM_STATE = Topic(f"{ROOT}/{{robot}}/sim/arm/state", "simulated arm servos' measured state", JointState, priority="realtime")
+SIM_ARM_COMMAND = Topic(f"{ROOT}/{{robot}}/sim/arm/command", "position setpoints to the simulated servos", JointSetpoint, priority="realtime", express=True)
+SIM_BASE_ODOM = Topic(f"{ROOT}/{{robot}}/sim/base/odom", "simulated wheel odometry (drifts)", Odometry, priority="realtime")
+SIM_BASE_COMMAND = Topic(f"{ROOT}/{{robot}}/sim/base/command", "velocity commands to the simulated tracks", VelocityCommand, priority="realtime", express=True)
+SIM_GRIPPER_STATE = Topic(f"{ROOT}/{{robot}}/sim/gripper/state", "simulated gripper motor: width, current", GripperMotorState, priority="realtime")
+SIM_GRIPPER_COMMAND = Topic(f"{ROOT}/{{robot}}/sim/gripper/command", "commands to the simulated gripper motor", GripperMotorCommand, priority="realtime", express=True)
+SIM_TRUTH = Topic(f"{ROOT}/{{robot}}/sim/truth", "ground truth: object poses, crushed flags (tests only)", SimGroundTruth, priority="background")
+SIM_RESET = Query(f"{ROOT}/{{robot}}/sim/reset", "rebuild the twin's world from a seed", SimReset, SimResetDone, timeout_s=30.0)
+
 PROBE_PING = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/ping", "round-trip probe to a service (diagnostics, tests, bench)", Probe, policy="fifo", depth=1024)
 PROBE_PONG = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/pong", "a service's answer to a probe", Probe, policy="fifo", depth=1024)
 PROBE_QUERY = Query(f"{ROOT}/{{robot}}/diag/{{service}}/echo", "probe a service by query", Probe, Probe)

@@ -143,6 +143,7 @@ def generate_mjcf(robot: Robot = ROBOT) -> str:
         '    <exclude body1="base_link" body2="link0"/>',
         '    <exclude body1="base_link" body2="link1"/>',
         '    <exclude body1="finger_left" body2="finger_right"/>',
+        '    <exclude body1="link2" body2="link4"/>',
         '  </contact>',
         '  <actuator>',
         _indent(robot_actuators(robot), 4),

@@ -19,6 +19,15 @@ from common.schemas.mobile_base import (
     VelocityCommand,
 )
 from common.schemas.operator import EStop, OperatorPrompt, VoiceTranscript
+from common.schemas.sim import (
+    GripperMotorCommand,
+    GripperMotorState,
+    SimClock,
+    SimGroundTruth,
+    SimObject,
+    SimReset,
+    SimResetDone,
+)
 from common.schemas.types import PixelBox, Pose2D, Pose3D
 from common.schemas.vision import (
     PromptPoint,
@@ -40,6 +49,7 @@ __all__ = [
     "Heartbeat", "Probe", "ServiceEvent",
     "LidarScan", "NavigationFeedback", "NavigationGoal", "NavigationResult", "Odometry", "VelocityCommand",
     "EStop", "OperatorPrompt", "VoiceTranscript",
+    "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimReset", "SimResetDone",
     "PixelBox", "Pose2D", "Pose3D",
     "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",
     "SegmentMask", "TrackUpdate",

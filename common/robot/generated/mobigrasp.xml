@@ -68,6 +68,7 @@
     <exclude body1="base_link" body2="link0"/>
     <exclude body1="base_link" body2="link1"/>
     <exclude body1="finger_left" body2="finger_right"/>
+    <exclude body1="link2" body2="link4"/>
   </contact>
   <actuator>
     <velocity name="base_x" joint="base_x" kv="4000" forcerange="-2000 2000" ctrlrange="-1.2 1.2"/>

@@ -1,0 +1,107 @@
+"""Messages of the digital twin: its clock, device-level commands and states of the simulated
+hardware (what the services' sim drivers exchange with it), and ground truth. Ground truth is for
+tests and benchmarks only: no service may read it."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from common.schemas.message import Message, Struct
+from common.schemas.types import Identifier, Quaternion, Sequence, Stamp, Vec3
+
+
+class SimClock(Message):
+    """The twin's time. In sim deployments services take their time from it (ROS's use_sim_time),
+    so results hold when this machine cannot keep real time. ``realtime_factor`` is sim seconds
+    per wall second over the last second."""
+
+    SCHEMA = "SimClock"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    sim_time_ns: Stamp
+    realtime_factor: float = Field(ge=0.0)
+    paused: bool = False
+
+
+class GripperMotorCommand(Message):
+    """A command to the simulated gripper motor: ``force`` applies ``force_n`` on the fingers
+    (closing positive); ``velocity`` drives the opening at ``velocity_m_s`` (torque-limited to
+    ``force_limit_n``); ``position`` drives to ``width_m``; ``off`` lets the motor go limp."""
+
+    SCHEMA = "GripperMotorCommand"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    mode: Literal["off", "force", "velocity", "position"]
+    force_n: float = Field(default=0.0, ge=-200.0, le=200.0)
+    velocity_m_s: float = Field(default=0.0, ge=-1.0, le=1.0)
+    width_m: float = Field(default=0.0, ge=0.0, le=0.5)
+    force_limit_n: float = Field(default=40.0, ge=0.0, le=200.0)
+
+
+class GripperMotorState(Message):
+    """What the simulated gripper motor measures: the finger opening (m), its rate (m/s), the
+    motor current (A: from the squeeze force, plus friction, plus noise) and the force it applies."""
+
+    SCHEMA = "GripperMotorState"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    sequence: Sequence
+    width_m: float
+    velocity_m_s: float
+    current_a: float
+    applied_force_n: float
+
+
+class SimObject(Struct):
+    """One graspable object's true state: pose in the world frame, whether it is crushed (it was
+    squeezed past its crush force), its segmentation id in rendered images."""
+
+    name: Identifier
+    kind: str
+    position_m: Vec3
+    orientation_wxyz: Quaternion
+    segmentation_id: int = Field(ge=0)
+    crushed: bool = False
+    peak_squeeze_n: float = Field(default=0.0, ge=0.0)
+    crush_force_n: float = Field(gt=0.0)
+
+
+class SimGroundTruth(Message):
+    """The true state of the world: the robot base pose (world frame) and every object."""
+
+    SCHEMA = "SimGroundTruth"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    sim_time_ns: Stamp
+    seed: int
+    base_position_m: Vec3
+    base_yaw_rad: float
+    objects: tuple[SimObject, ...] = Field(max_length=256)
+
+
+class SimReset(Message):
+    """Rebuild the world from ``seed`` (same seed, same scene); ``variant`` picks the room."""
+
+    SCHEMA = "SimReset"
+    VERSION = 1
+
+    seed: int = Field(ge=0)
+    variant: Literal["indoor", "outdoor"] = "indoor"
+
+
+class SimResetDone(Message):
+    """The answer to a reset: the scene that was built."""
+
+    SCHEMA = "SimResetDone"
+    VERSION = 1
+
+    stamp_ns: Stamp
+    seed: int
+    variant: str
+    objects: tuple[str, ...]

@@ -1,0 +1,199 @@
+"""The digital twin's physics and devices, without any bus: a MuJoCo world stepped at the physics
+rate, the commands each simulated device accepts, and what each one measures.
+
+Devices, as the real ones behave:
+- arm: position servos whose setpoint moves towards the target at each joint's speed limit, with
+  the torque limited to the joint's effort;
+- base: body-frame velocity commands with acceleration limits, track slip, a 0.5 s command
+  timeout (the motor controllers stop by themselves), and wheel odometry that drifts;
+- gripper: one motor on the fingers (force, velocity or position mode, force-limited); its current
+  is ``|force| / (N per A) + friction + noise``, so it rises on contact; an object squeezed past
+  its crush force is marked crushed;
+- the wrist D415 and the lidar are in ``sensors.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from common.robot import ROBOT
+from services.sim.scene import SceneSpec, build_mjcf
+
+BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
+
+
+@dataclass
+class GripperCommand:
+    mode: str = "off"  # off | force | velocity | position
+    force_n: float = 0.0
+    velocity_m_s: float = 0.0
+    width_m: float = 0.0
+    force_limit_n: float = ROBOT.gripper.max_force_n
+
+
+class Twin:
+    """One simulated world. Not thread-safe: the sim service drives it from one task."""
+
+    def __init__(self, spec: SceneSpec, physics_hz: float = 500.0, noise_seed: int | None = None) -> None:
+        self.spec = spec
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(spec, physics_hz))
+        self.model.vis.quality.offsamples = 0
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.rng = np.random.default_rng(spec.seed + 1 if noise_seed is None else noise_seed)
+        m = self.model
+        self.arm_names = ROBOT.arm_joint_names
+        self._arm_qpos = np.array([m.joint(n).qposadr[0] for n in self.arm_names])
+        self._arm_qvel = np.array([m.joint(n).dofadr[0] for n in self.arm_names])
+        self._arm_act = np.array([m.actuator(n).id for n in self.arm_names])
+        self._arm_speed = np.array([j.velocity_rad_s for j in ROBOT.joints])
+        self._base_qpos = [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_yaw")]
+        self._base_qvel = [m.joint(n).dofadr[0] for n in ("base_x", "base_y", "base_yaw")]
+        self._base_act = [m.actuator(n).id for n in ("base_x", "base_y", "base_yaw")]
+        self._finger_qpos = m.joint("joint5").qposadr[0]
+        self._finger_qvel = m.joint("joint5").dofadr[0]
+        self._gripper_act = m.actuator("joint5").id
+        self._pads = {m.geom("pad_left").id, m.geom("pad_right").id}
+        self.object_names = [o.name for o in spec.objects]
+        self._object_geom = {m.geom(o.name).id: i for i, o in enumerate(spec.objects)}
+        self.crushed = [False] * len(spec.objects)
+        self.peak_squeeze_n = [0.0] * len(spec.objects)
+        self.arm_target = np.zeros(len(self.arm_names))
+        self.gripper = GripperCommand()
+        self.applied_force_n = 0.0
+        self._base_cmd = (0.0, 0.0)
+        self._base_cmd_time = -math.inf
+        self._base_vel = np.zeros(2)  # body-frame (v, w) after acceleration limits
+        self.odom = np.zeros(3)  # x, y, yaw from wheel odometry
+        self._odom_scale = 1.0 + ROBOT.base.odom_drift_linear * float(self.rng.choice([-1.0, 1.0]))
+        self._contact_force = np.zeros(6)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ---------------------------------------------------------------- time
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def time_ns(self) -> int:
+        return int(round(self.data.time * 1e9))
+
+    # ---------------------------------------------------------------- commands
+    def set_arm_target(self, positions_rad: np.ndarray | list[float]) -> np.ndarray:
+        """Clamp to the joint limits; returns the target that will be applied."""
+        lower = [j.lower_rad for j in ROBOT.joints]
+        upper = [j.upper_rad for j in ROBOT.joints]
+        self.arm_target = np.clip(np.asarray(positions_rad, dtype=float), lower, upper)
+        return self.arm_target.copy()
+
+    def set_base_velocity(self, linear_m_s: float, angular_rad_s: float) -> tuple[float, float]:
+        b = ROBOT.base
+        cmd = (float(np.clip(linear_m_s, -b.max_linear_m_s, b.max_linear_m_s)),
+               float(np.clip(angular_rad_s, -b.max_angular_rad_s, b.max_angular_rad_s)))
+        self._base_cmd, self._base_cmd_time = cmd, self.time_s
+        return cmd
+
+    def set_gripper(self, command: GripperCommand) -> None:
+        self.gripper = command
+
+    # ---------------------------------------------------------------- stepping
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self._apply_arm()
+            self._apply_base()
+            self._apply_gripper()
+            mujoco.mj_step(self.model, self.data)
+            self._integrate_odometry()
+            self._check_squeeze()
+
+    def _apply_arm(self) -> None:
+        ctrl = self.data.ctrl[self._arm_act]
+        step = self._arm_speed * self.dt
+        self.data.ctrl[self._arm_act] = ctrl + np.clip(self.arm_target - ctrl, -step, step)
+
+    def _apply_base(self) -> None:
+        b = ROBOT.base
+        want = np.array(self._base_cmd if self.time_s - self._base_cmd_time <= BASE_COMMAND_TIMEOUT_S else (0.0, 0.0))
+        limits = np.array([b.max_linear_accel_m_s2, b.max_angular_accel_rad_s2]) * self.dt
+        self._base_vel += np.clip(want - self._base_vel, -limits, limits)
+        v, w = self._base_vel[0] * b.slip_linear, self._base_vel[1] * b.slip_angular
+        yaw = self.data.qpos[self._base_qpos[2]]
+        self.data.ctrl[self._base_act] = (v * math.cos(yaw), v * math.sin(yaw), w)
+
+    def _apply_gripper(self) -> None:
+        g, cmd = ROBOT.gripper, self.gripper
+        q, qd = self.data.qpos[self._finger_qpos], self.data.qvel[self._finger_qvel]
+        if cmd.mode == "force":
+            force = -cmd.force_n  # closing is towards smaller opening
+        elif cmd.mode == "velocity":
+            force = 400.0 * (cmd.velocity_m_s / 2 - qd)
+        elif cmd.mode == "position":
+            force = 2000.0 * (cmd.width_m / 2 - q) - 60.0 * qd
+        else:
+            force = 0.0
+        limit = min(cmd.force_limit_n, g.max_force_n)
+        self.applied_force_n = float(np.clip(force, -limit, limit))
+        self.data.ctrl[self._gripper_act] = self.applied_force_n
+
+    def _integrate_odometry(self) -> None:
+        b = ROBOT.base
+        v, w = self._base_vel  # what the wheels turn: the slip is not seen by the encoders
+        ds = v * self.dt * self._odom_scale
+        yaw = self.odom[2] + w * self.dt + b.odom_drift_yaw_rad_m * abs(ds)
+        self.odom += (ds * math.cos(yaw), ds * math.sin(yaw), 0.0)
+        self.odom[2] = math.atan2(math.sin(yaw), math.cos(yaw))
+
+    def _check_squeeze(self) -> None:
+        d = self.data
+        squeeze = [0.0] * len(self.crushed)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in self._pads and g2 in self._object_geom:
+                obj = self._object_geom[g2]
+            elif g2 in self._pads and g1 in self._object_geom:
+                obj = self._object_geom[g1]
+            else:
+                continue
+            mujoco.mj_contactForce(self.model, d, i, self._contact_force)
+            squeeze[obj] += abs(self._contact_force[0])
+        for obj, force in enumerate(squeeze):
+            if force <= 0.0:
+                continue
+            # both pads press: the squeeze is what one side applies
+            per_side = force / 2
+            self.peak_squeeze_n[obj] = max(self.peak_squeeze_n[obj], per_side)
+            if per_side > self.spec.objects[obj].crush_force_n and not self.crushed[obj]:
+                self.crushed[obj] = True
+                self.model.geom_rgba[self.model.geom(self.object_names[obj]).id] = (0.25, 0.2, 0.15, 1.0)
+
+    # ---------------------------------------------------------------- measurements
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arm joint positions (rad), velocities (rad/s), efforts (N*m), with encoder noise."""
+        q = self.data.qpos[self._arm_qpos] + self.rng.normal(0.0, 1e-4, len(self.arm_names))
+        return q, self.data.qvel[self._arm_qvel].copy(), self.data.actuator_force[self._arm_act].copy()
+
+    def gripper_state(self) -> tuple[float, float, float, float]:
+        """Opening (m), its rate (m/s), motor current (A), applied force (N)."""
+        g = ROBOT.gripper
+        qd = float(self.data.qvel[self._finger_qvel])
+        friction = g.friction_current_a * (math.copysign(1.0, qd) if abs(qd) > 1e-3 else 0.0)
+        current = abs(self.applied_force_n) / g.force_per_amp_n_a + abs(friction) + float(self.rng.normal(0.0, 0.01))
+        return 2 * float(self.data.qpos[self._finger_qpos]), 2 * qd, max(current, 0.0), self.applied_force_n
+
+    def base_pose(self) -> tuple[float, float, float]:
+        """True base pose in the world (x, y, yaw)."""
+        x, y, yaw = (float(self.data.qpos[i]) for i in self._base_qpos)
+        return x, y, yaw
+
+    def base_velocity(self) -> tuple[float, float]:
+        """Body-frame (v, w) the wheels report."""
+        return float(self._base_vel[0]), float(self._base_vel[1])
+
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        body = self.data.body(name)
+        return body.xpos.copy(), body.xquat.copy()
