@@ -62,8 +62,11 @@ class Gripper:
     pad_friction: float = 1.2
     palm_length_m: float = 0.045
     mass_kg: float = 0.35
-    tcp_from_flange_m: float = 0.125
-    """Flange to the point between the fingertips' centres, along the flange z axis."""
+
+    @property
+    def tcp_from_flange_m(self) -> float:
+        """Flange to the point between the finger pads' centres, along the flange z axis."""
+        return self.palm_length_m + self.finger_length_m / 2
 
 
 @dataclass(frozen=True)
@@ -174,9 +177,9 @@ ROBOT = Robot(
     joints=(
         #      name      a      alpha  d      offset  lower            upper           vel  acc  jerk  effort mass radius
         Joint("joint0", 0.0, -_PI2, 0.12, 0.0, math.radians(-170), math.radians(170), 1.5, 4.0, 40.0, 30.0, 1.3, 0.055),
-        Joint("joint1", 0.26, 0.0, 0.0, -_PI2, math.radians(-100), math.radians(100), 1.2, 3.0, 30.0, 40.0, 1.1, 0.045),
-        Joint("joint2", 0.24, 0.0, 0.0, 0.0, math.radians(-140), math.radians(140), 1.5, 4.0, 40.0, 20.0, 0.8, 0.040),
-        Joint("joint3", 0.0, -_PI2, 0.0, -_PI2, math.radians(-110), math.radians(110), 2.0, 6.0, 60.0, 8.0, 0.4, 0.035),
+        Joint("joint1", 0.28, 0.0, 0.0, -_PI2, math.radians(-100), math.radians(100), 1.2, 3.0, 30.0, 40.0, 1.1, 0.045),
+        Joint("joint2", 0.26, 0.0, 0.0, 0.0, math.radians(-140), math.radians(140), 1.5, 4.0, 40.0, 20.0, 0.8, 0.040),
+        Joint("joint3", 0.0, -_PI2, 0.0, -_PI2, math.radians(-125), math.radians(125), 2.0, 6.0, 60.0, 8.0, 0.4, 0.035),
         Joint("joint4", 0.0, 0.0, 0.08, 0.0, math.radians(-175), math.radians(175), 2.5, 8.0, 80.0, 4.0, 0.3, 0.035),
     ),
     gripper=Gripper(),

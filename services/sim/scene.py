@@ -84,13 +84,14 @@ def _table(name: str, x: float, y: float, yaw: float, length: float, width: floa
 
 
 def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_objects: int | None = None) -> SceneSpec:
-    """The scene for ``seed``: the robot at the origin facing +x, a work table within reach in
-    front of it with the objects, a second table out of reach, walls or outdoor obstacles."""
+    """The scene for ``seed``: the robot at the origin facing +x, a work table in front of it with
+    the objects where a top-down grasp reaches them, a second table out of reach, walls or
+    outdoor obstacles."""
     rng = np.random.default_rng(seed)
     boxes: list[BoxSpec] = []
-    table_h = float(rng.uniform(0.32, 0.50))
-    table_x = float(rng.uniform(0.55, 0.65))
-    boxes += _table("work_table", table_x + 0.2, float(rng.uniform(-0.1, 0.1)), 0.0, 0.5, 0.8, table_h)
+    table_h = float(rng.uniform(0.28, 0.42))
+    table_x = float(rng.uniform(0.36, 0.42))  # near edge: just in front of the base (its front is at 0.31 m)
+    boxes += _table("work_table", table_x + 0.25, float(rng.uniform(-0.1, 0.1)), 0.0, 0.5, 0.8, table_h)
     far_y = float(rng.choice([-1, 1]) * rng.uniform(1.2, 1.8))
     boxes += _table("far_table", float(rng.uniform(1.5, 2.5)), far_y, float(rng.uniform(-0.5, 0.5)), 0.8, 0.5, table_h)
     if variant == "indoor":
@@ -121,7 +122,7 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
     count = n_objects if n_objects is not None else int(rng.integers(3, 7))
     kinds = list(OBJECT_KINDS)
     names = list(COLORS)
-    taken: list[tuple[float, float]] = []
+    taken: list[tuple[float, float, float]] = []
     for i in range(count):
         kind = kinds[0] if i == 0 else str(rng.choice(kinds))  # there is always a cube to grasp
         shape, size_range, mass_range, crush, friction_range = OBJECT_KINDS[kind]
@@ -134,13 +135,16 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
             half = (r * 1.35, r, r)  # lying on its side
         else:
             half = (r, r, r)
-        for _ in range(100):  # a free spot on the table, in the robot's reach
-            x, y = float(rng.uniform(table_x + 0.03, table_x + 0.2)), float(rng.uniform(-0.25, 0.25))
-            if all(math.hypot(x - a, y - b) > 0.1 for a, b in taken):
+        footprint = math.hypot(half[0], half[1])
+        for _ in range(200):  # a free spot on the table, in the robot's reach
+            x, y = float(rng.uniform(table_x + 0.05, table_x + 0.15)), float(rng.uniform(-0.22, 0.22))
+            if all(math.hypot(x - a, y - b) > footprint + r_other + 0.03 for a, b, r_other in taken):
                 break
-        taken.append((x, y))
+        else:
+            continue  # the table is full: fewer objects this time
+        taken.append((x, y, footprint))
         objects.append(ObjectSpec(
-            name=f"obj{i}_{kind}", kind=kind, shape=shape, half_size_m=half, mass_kg=float(rng.uniform(*mass_range)),
+            name=f"obj{len(objects)}_{kind}", kind=kind, shape=shape, half_size_m=half, mass_kg=float(rng.uniform(*mass_range)),
             friction=float(rng.uniform(*friction_range)), crush_force_n=crush,
             color=names[int(rng.integers(len(names)))], position_m=(x, y, table_h + half[2] + 0.002),
             yaw_rad=float(rng.uniform(-math.pi, math.pi)),
@@ -161,7 +165,7 @@ def _geom(obj: ObjectSpec) -> str:
     size = {"box": (hx, hy, hz), "cylinder": (hx, hz), "sphere": (hx,), "ellipsoid": (hx, hy, hz)}[obj.shape]
     rgba = (*COLORS[obj.color], 1.0)
     # round things get rolling friction (condim 6) so that they settle on the table instead of rolling off
-    contact = 'friction="{:.4g} 0.02 0.005" condim="6"' if obj.shape in ("sphere", "ellipsoid") else 'friction="{:.4g} 0.01 0.001" condim="4"'
+    contact = 'friction="{:.4g} 0.03 0.02" condim="6"' if obj.shape in ("sphere", "ellipsoid") else 'friction="{:.4g} 0.01 0.001" condim="4"'
     return (f'<geom name="{obj.name}" type="{obj.shape}" size="{_v(size)}" rgba="{_v(rgba)}" group="{OBJECTS}" '
             f'{contact.format(obj.friction)} contype="1" conaffinity="3" solref="0.004 1"/>')
 
@@ -183,7 +187,7 @@ def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0) -> str:
     d = spec.light_diffuse
     return f"""<mujoco model="mobigrasp_twin_seed{spec.seed}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{1.0 / physics_hz:.6g}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="2"/>
+  <option timestep="{1.0 / physics_hz:.6g}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="2"><flag multiccd="enable"/></option>
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="0"/><headlight ambient="0.35 0.35 0.35" diffuse="0.3 0.3 0.3"/></visual>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 4" dir="{_v(spec.light_direction)}" diffuse="{d:.3g} {d:.3g} {d:.3g}" castshadow="false"/>

@@ -65,6 +65,7 @@ class Twin:
         self.arm_target = np.zeros(len(self.arm_names))
         self.gripper = GripperCommand()
         self.applied_force_n = 0.0
+        self._velocity_integral = 0.0
         self._base_cmd = (0.0, 0.0)
         self._base_cmd_time = -math.inf
         self._base_vel = np.zeros(2)  # body-frame (v, w) after acceleration limits
@@ -127,15 +128,21 @@ class Twin:
     def _apply_gripper(self) -> None:
         g, cmd = ROBOT.gripper, self.gripper
         q, qd = self.data.qpos[self._finger_qpos], self.data.qvel[self._finger_qvel]
-        if cmd.mode == "force":
-            force = -cmd.force_n  # closing is towards smaller opening
-        elif cmd.mode == "velocity":
-            force = 400.0 * (cmd.velocity_m_s / 2 - qd)
-        elif cmd.mode == "position":
-            force = 2000.0 * (cmd.width_m / 2 - q) - 60.0 * qd
-        else:
-            force = 0.0
         limit = min(cmd.force_limit_n, g.max_force_n)
+        if cmd.mode == "velocity":
+            # the motor controller's velocity loop: PI, so that at a stall (the fingers on an object)
+            # the force keeps rising to the limit, as a real one does; the integral is clamped (no windup)
+            error = cmd.velocity_m_s / 2 - qd
+            self._velocity_integral = float(np.clip(self._velocity_integral + 4000.0 * error * self.dt, -limit, limit))
+            force = 30.0 * error + self._velocity_integral
+        else:
+            self._velocity_integral = 0.0
+            if cmd.mode == "force":
+                force = -cmd.force_n  # closing is towards smaller opening
+            elif cmd.mode == "position":
+                force = 800.0 * (cmd.width_m / 2 - q) - 15.0 * qd
+            else:
+                force = 0.0
         self.applied_force_n = float(np.clip(force, -limit, limit))
         self.data.ctrl[self._gripper_act] = self.applied_force_n
 

@@ -21,14 +21,14 @@
           <geom name="link0_geom" type="capsule" fromto="0 0 0 0 0 0.12" size="0.055" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
           <body name="link1" pos="0 0 0.12" quat="0.5 -0.5 -0.5 -0.5">
             <joint name="joint1" type="hinge" axis="0 0 1" range="-1.74532925 1.74532925" damping="0.5" armature="0.01"/>
-            <inertial pos="0.13 0 0" mass="1.1" fullinertia="0.00111375 0.00675354167 0.00675354167 0 0 0"/>
-            <geom name="link1_geom" type="capsule" fromto="0 0 0 0.26 0 0" size="0.045" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
-            <body name="link2" pos="0.26 0 0" quat="1 0 0 0">
+            <inertial pos="0.14 0 0" mass="1.1" fullinertia="0.00111375 0.00774354167 0.00774354167 0 0 0"/>
+            <geom name="link1_geom" type="capsule" fromto="0 0 0 0.28 0 0" size="0.045" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
+            <body name="link2" pos="0.28 0 0" quat="1 0 0 0">
               <joint name="joint2" type="hinge" axis="0 0 1" range="-2.44346095 2.44346095" damping="0.5" armature="0.01"/>
-              <inertial pos="0.12 0 0" mass="0.8" fullinertia="0.00064 0.00416 0.00416 0 0 0"/>
-              <geom name="link2_geom" type="capsule" fromto="0 0 0 0.24 0 0" size="0.04" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
-              <body name="link3" pos="0.24 0 0" quat="0.707106781 0 0 -0.707106781">
-                <joint name="joint3" type="hinge" axis="0 0 1" range="-1.91986218 1.91986218" damping="0.5" armature="0.01"/>
+              <inertial pos="0.13 0 0" mass="0.8" fullinertia="0.00064 0.00482666667 0.00482666667 0 0 0"/>
+              <geom name="link2_geom" type="capsule" fromto="0 0 0 0.26 0 0" size="0.04" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
+              <body name="link3" pos="0.26 0 0" quat="0.707106781 0 0 -0.707106781">
+                <joint name="joint3" type="hinge" axis="0 0 1" range="-2.18166156 2.18166156" damping="0.5" armature="0.01"/>
                 <inertial pos="0 0 0.02" mass="0.4" fullinertia="0.000175833333 0.000175833333 0.000245 0 0 0"/>
                 <geom name="link3_geom" type="capsule" fromto="0 0 0 0 0 0.04" size="0.035" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
                 <body name="link4" pos="0 0 0" quat="0.707106781 -0.707106781 0 0">
@@ -38,7 +38,7 @@
                   <body name="flange" pos="0 0 0.08" quat="1 0 0 0">
                     <inertial pos="0 0 0.0225" mass="0.35" diaginertia="0.000131979167 0.0002953125 0.000309166667"/>
                     <geom name="palm" type="box" size="0.045 0.025 0.0225" pos="0 0 0.0225" rgba="0.3 0.3 0.35 1" contype="1" conaffinity="3"/>
-                    <site name="tcp" pos="0 0 0.125" size="0.008" rgba="1 0 0 1"/>
+                    <site name="tcp" pos="0 0 0.0725" size="0.008" rgba="1 0 0 1"/>
                     <body name="camera_color_optical" pos="0 0.065 0.02" quat="0.707106781 0 0 0.707106781">
                       <inertial pos="0 0 -0.0115" mass="0.072" diaginertia="5.574e-06 6.1206e-05 6.198e-05"/>
                       <geom name="camera_body" type="box" size="0.0495 0.01 0.0115" pos="0 0 -0.0125" rgba="0.1 0.1 0.1 1" contype="0" conaffinity="0"/>
@@ -77,7 +77,7 @@
     <position name="joint0" joint="joint0" kp="240" kv="36" forcerange="-30 30" ctrlrange="-2.96705973 2.96705973"/>
     <position name="joint1" joint="joint1" kp="320" kv="48" forcerange="-40 40" ctrlrange="-1.74532925 1.74532925"/>
     <position name="joint2" joint="joint2" kp="160" kv="24" forcerange="-20 20" ctrlrange="-2.44346095 2.44346095"/>
-    <position name="joint3" joint="joint3" kp="64" kv="9.6" forcerange="-8 8" ctrlrange="-1.91986218 1.91986218"/>
+    <position name="joint3" joint="joint3" kp="64" kv="9.6" forcerange="-8 8" ctrlrange="-2.18166156 2.18166156"/>
     <position name="joint4" joint="joint4" kp="32" kv="4.8" forcerange="-4 4" ctrlrange="-3.05432619 3.05432619"/>
     <motor name="joint5" joint="joint5" ctrlrange="-40 40" gear="1"/>
   </actuator>
