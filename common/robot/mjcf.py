@@ -2,7 +2,9 @@
 
 The base moves in the plane through three joints (``base_x``, ``base_y``, ``base_yaw``) driven by
 velocity actuators: the twin turns body-frame commands into them, with track slip. The arm joints
-are position servos limited to the description's efforts; the gripper is one motor on ``joint5``
+are position servos limited to the description's efforts, with the links' weight compensated
+through them (``actuatorgravcomp``: the compensation counts against the effort limit, so a payload
+beyond what the servos can hold still sags); the gripper is one motor on ``joint5``
 (the left finger) with the right finger tied to it by an equality. The wrist camera and the lidar
 are a MuJoCo camera and a site. Collision bits: 1 = robot/walls/objects, 2 = floor; the base does
 not touch the floor (it rides on its planar joints), everything else does.
@@ -64,9 +66,9 @@ def robot_body(robot: Robot = ROBOT) -> str:
     depth = 2
     for i, (joint, body) in enumerate(zip(robot.joints, arm_links(robot))):
         pad = "  " * depth
-        lines.append(f'{pad}<body name="{body.name}" {_frame(joint_origin(robot.joints, i))}>')
+        lines.append(f'{pad}<body name="{body.name}" {_frame(joint_origin(robot.joints, i))} gravcomp="1">')
         lines.append(f'{pad}  <joint name="{joint.name}" type="hinge" axis="0 0 1" range="{_f(joint.lower_rad)} {_f(joint.upper_rad)}" '
-                     f'damping="{_f(joint.damping_nms_rad)}" armature="0.01"/>')
+                     f'damping="{_f(joint.damping_nms_rad)}" armature="0.01" actuatorgravcomp="true"/>')
         lines.append(f'{pad}  {_inertial(body.mass_kg, body.com_m, body.inertia_kg_m2())}')
         lines.append(f'{pad}  <geom name="{body.name}_geom" type="capsule" fromto="{_v(body.start_m)} {_v(body.end_m)}" '
                      f'size="{_f(body.radius_m)}" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>')
@@ -74,7 +76,7 @@ def robot_body(robot: Robot = ROBOT) -> str:
     pad = "  " * depth
     last = robot.joints[-1]
     lines += [
-        f'{pad}<body name="flange" {_frame(dh_transform(0.0, last.d_m, last.a_m, last.alpha_rad))}>',
+        f'{pad}<body name="flange" {_frame(dh_transform(0.0, last.d_m, last.a_m, last.alpha_rad))} gravcomp="1">',
         f'{pad}  {_inertial(g.mass_kg, (0, 0, g.palm_length_m / 2), box_inertia(g.mass_kg, (0.09, 0.05, g.palm_length_m)))}',
         f'{pad}  <geom name="palm" type="box" size="{_v((0.045, 0.025, g.palm_length_m / 2))}" pos="0 0 {_f(g.palm_length_m / 2)}" '
         'rgba="0.3 0.3 0.35 1" contype="1" conaffinity="3"/>',
@@ -86,7 +88,7 @@ def robot_body(robot: Robot = ROBOT) -> str:
     T_mj[:3, :3] = T_cam[:3, :3] @ np.diag([1.0, -1.0, -1.0])
     vfov = math.degrees(cam.vfov_rad)
     lines += [
-        f'{pad}  <body name="camera_color_optical" {_frame(T_cam)}>',
+        f'{pad}  <body name="camera_color_optical" {_frame(T_cam)} gravcomp="1">',
         f'{pad}    {_inertial(cam.mass_kg, (0, 0, -cam.size_m[1] / 2), box_inertia(cam.mass_kg, cam.size_m))}',
         f'{pad}    <geom name="camera_body" type="box" size="{_v((cam.size_m[0] / 2, cam.size_m[2] / 2, cam.size_m[1] / 2))}" '
         f'pos="0 0 {_f(-cam.size_m[1] / 2 - 0.001)}" rgba="0.1 0.1 0.1 1" contype="0" conaffinity="0"/>',
@@ -96,7 +98,7 @@ def robot_body(robot: Robot = ROBOT) -> str:
     half = g.max_width_m / 2
     for side, sign, name in (("left", 1.0, "joint5"), ("right", -1.0, "joint5_right")):
         lines += [
-            f'{pad}  <body name="finger_{side}" pos="0 0 {_f(g.palm_length_m)}">',
+            f'{pad}  <body name="finger_{side}" pos="0 0 {_f(g.palm_length_m)}" gravcomp="1">',
             f'{pad}    <joint name="{name}" type="slide" axis="{_f(sign)} 0 0" range="0 {_f(half)}" damping="2" armature="0.05"/>',
             f'{pad}    {_inertial(0.03, (sign * g.finger_thickness_m / 2, 0, g.finger_length_m / 2), box_inertia(0.03, (g.finger_thickness_m, g.finger_depth_m, g.finger_length_m)))}',
             f'{pad}    <geom name="pad_{side}" type="box" size="{_v((g.finger_thickness_m / 2, g.finger_depth_m / 2, g.finger_length_m / 2))}" '
@@ -120,7 +122,7 @@ def robot_actuators(robot: Robot = ROBOT) -> str:
         f'<velocity name="base_yaw" joint="base_yaw" kv="800" forcerange="-800 800" ctrlrange="{_f(-b.max_angular_rad_s * 2)} {_f(b.max_angular_rad_s * 2)}"/>',
     ]
     for joint in robot.joints:
-        kp = 8.0 * joint.effort_nm
+        kp = 20.0 * joint.effort_nm  # stiff, as a servo's position loop; gravity is compensated through it
         lines.append(f'<position name="{joint.name}" joint="{joint.name}" kp="{_f(kp)}" kv="{_f(0.15 * kp)}" '
                      f'forcerange="{_f(-joint.effort_nm)} {_f(joint.effort_nm)}" ctrlrange="{_f(joint.lower_rad)} {_f(joint.upper_rad)}"/>')
     lines.append(f'<motor name="joint5" joint="joint5" ctrlrange="{_f(-g.max_force_n)} {_f(g.max_force_n)}" gear="1"/>')
