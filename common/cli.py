@@ -2,6 +2,7 @@
 
   mobigrasp run NAME [service options]    one service in the foreground (= python -m services.NAME)
   mobigrasp router [--listen EP]          the zenoh router
+  mobigrasp sim [--set seed=N] [--set record_dir=DIR]   the MuJoCo twin, headless
   mobigrasp up [--services a,b] [--no-router]   router + services under the supervisor
   mobigrasp status [--json]               live services, their health and publish rates
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
@@ -17,13 +18,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 
 from common.bus import BusConfig, BusConnectError
 from common.errors import ConfigError
 
-SERVICE_NAMES = ("vision", "motion", "base", "gripper", "voice")
+SERVICE_NAMES = ("sim", "vision", "motion", "base", "gripper", "voice")
 
 
 def _bus_options(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["run"]:
         return _run(argv[1:])
+    if argv[:1] == ["sim"]:
+        return _run(["sim", *argv[1:]])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
@@ -47,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("run", help="run one service (mobigrasp run NAME --help)")
     sub.add_parser("router", help="run the zenoh router")
+    sub.add_parser("sim", help="run the MuJoCo twin headless (mobigrasp sim --help)")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
     _bus_options(up)
@@ -164,6 +169,8 @@ def _run(argv: list[str]) -> int:
         return 2
     from common.runtime.main import run_service
 
+    if argv[0] == "sim":
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; set before mujoco loads
     module = importlib.import_module(f"services.{argv[0]}.service")
     service_cls = next(v for v in vars(module).values() if isinstance(v, type) and getattr(v, "name", None) == argv[0])
     return run_service(service_cls, argv[1:])

@@ -164,3 +164,29 @@ async def test_clients_recover_when_the_router_restarts(robot, tmp_path):
         await b.close()
         router.terminate()
         router.wait(5)
+
+
+async def test_sim_time_clock_follows_the_twin(bus, bus_config):
+    from common.runtime.clock import SimTimeClock
+    from common.schemas import SimClock
+
+    clock = SimTimeClock(bus)
+    follower = asyncio.ensure_future(clock.follow())
+    twin = await Bus.open(bus_config)
+    try:
+        assert clock.now_ns() == 0
+        for _ in range(200):  # until the subscription has propagated
+            await twin.publish(keys.SIM_CLOCK, SimClock(stamp_ns=now_ns(), sim_time_ns=5_000_000_000, realtime_factor=0.5))
+            try:
+                await clock.wait_ready(0.05)
+                break
+            except TimeoutError:
+                continue
+        t0 = clock.now_ns()
+        await asyncio.sleep(0.2)
+        advanced = clock.now_ns() - t0
+        assert 5_000_000_000 <= t0 < 5_100_000_000
+        assert 0.06e9 < advanced < 0.2e9  # half of the wall time: the twin runs at half speed
+    finally:
+        follower.cancel()
+        await twin.close()

@@ -20,6 +20,7 @@ import time
 from typing import Any, ClassVar, Generic, TypeVar
 
 from common.bus import Bus, BusConfig, keys, now_ns
+from common.runtime.clock import SimTimeClock, WallClock
 from common.runtime.settings import ServiceSettings
 from common.schemas import Heartbeat, Probe
 from common.schemas.health import ServiceState
@@ -52,6 +53,8 @@ class Service(Generic[S]):
         self.resources = resources
         self._state: ServiceState = "starting"
         self._detail = ""
+        self.clock: WallClock | SimTimeClock = SimTimeClock(bus) if settings.use_sim_time else WallClock()
+        """The service's time source: ``self.clock.now_ns()`` for every stamp and timeout."""
 
     def set_health(self, state: ServiceState, detail: str = "") -> None:
         """What the next heartbeat reports (``ready``, ``degraded`` with a reason, ``fault``)."""
@@ -149,6 +152,8 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
             async with asyncio.TaskGroup() as tasks:
                 service = service_cls(settings, bus, tasks, resources)
                 tasks.create_task(wait_stop(), name="stop")
+                if isinstance(service.clock, SimTimeClock):
+                    tasks.create_task(service.clock.follow(), name="sim-clock")
                 heartbeat = _Heartbeat(service, instance)
                 tasks.create_task(heartbeat.loop(), name="heartbeat")
                 tasks.create_task(_answer_probes(bus, service_cls.name), name="probes")  # declared now

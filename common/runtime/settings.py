@@ -32,6 +32,7 @@ class ServiceSettings(BaseModel):
     log_level: Literal["debug", "info", "warning", "error"] = Field(default="info", description="log threshold")
     log_format: Literal["json", "text"] = Field(default="json", description="json lines (machines) or text (humans)")
     instance: str | None = Field(default=None, description="instance id in keys; default <host>-<pid>")
+    use_sim_time: bool = Field(default=False, description="take time from the twin's clock (sim deployments; env MOBIGRASP_USE_SIM_TIME=1)")
 
 
 def _parse_value(text: str) -> Any:
@@ -60,6 +61,8 @@ def load_settings(
         if not isinstance(loaded, dict):
             raise ConfigError(f"settings file {config_file}: expected a mapping at the top")
         values.update(loaded)
+    if env.get("MOBIGRASP_USE_SIM_TIME", "").lower() in ("1", "true", "yes") and "use_sim_time" in cls.model_fields:
+        values.setdefault("use_sim_time", True)
     prefix = f"MOBIGRASP_{service.upper()}_"
     for name in cls.model_fields:
         if (text := env.get(prefix + name.upper())) is not None:

@@ -28,7 +28,8 @@ from common.schemas import ServiceEvent
 
 log = logging.getLogger("mobigrasp.supervisor")
 
-SERVICES = ("vision", "motion", "base", "gripper", "voice")
+SERVICES = ("sim", "vision", "motion", "base", "gripper", "voice")
+"""Every service; ``sim`` (the twin) plays the hardware in sim deployments, the default."""
 
 
 @dataclass
@@ -43,7 +44,7 @@ class ChildSpec:
 class SupervisorSettings(ServiceSettings):
     """What to run and how to restart it."""
 
-    services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name")
+    services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name (the twin included: a sim deployment)")
     modules: dict[str, str] = Field(default_factory=dict, description="python module of a service not under services/ (name -> module)")
     service_args: dict[str, list[str]] = Field(default_factory=dict, description="extra command-line arguments per service")
     log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
@@ -94,8 +95,11 @@ class SupervisorService(Service[SupervisorSettings]):
         self._events = self.bus.publisher(keys.SUPERVISOR_EVENTS)
         self.processes: dict[str, asyncio.subprocess.Process] = {}
         self._restarts: dict[str, int] = {}
+        sim_deployment = "sim" in self.settings.services
         for name in self.settings.services:
             spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name))
+            if sim_deployment and name != "sim":  # the twin plays the hardware: everyone runs on its clock
+                spec.env["MOBIGRASP_USE_SIM_TIME"] = "1"
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")
         self.resources.push_async_callback(self._stop_all)
         self.set_health("ready", f"supervising {', '.join(self.settings.services)}")
