@@ -2,7 +2,7 @@
 
   mobigrasp run NAME [service options]    one service in the foreground (= python -m services.NAME)
   mobigrasp router [--listen EP]          the zenoh router
-  mobigrasp sim [--set seed=N] [--set record_dir=DIR]   the MuJoCo twin, headless
+  mobigrasp sim [--set seed=N] [--record DIR]   the MuJoCo twin, headless (PNG snapshots to DIR)
   mobigrasp up [--services a,b] [--no-router]   router + services under the supervisor
   mobigrasp status [--json]               live services, their health and publish rates
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["run"]:
         return _run(argv[1:])
     if argv[:1] == ["sim"]:
-        return _run(["sim", *argv[1:]])
+        return _run(["sim", *_record_option(argv[1:])])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
@@ -161,6 +161,23 @@ def _up(args: argparse.Namespace) -> int:
     configure_logging("supervisor", settings.log_level, settings.log_format)
     bus_config = _bus_config(args)
     return run_async(run_up(settings, bus_config, with_router=not args.no_router, listen=tuple(args.listen or ())))
+
+
+def _record_option(argv: list[str]) -> list[str]:
+    """``mobigrasp sim --record DIR`` is ``--set record_dir=DIR`` (PNG snapshots of the overview
+    and wrist cameras, every ``record_period_s``)."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == "--record" and i + 1 < len(argv):
+            out += ["--set", f"record_dir={json.dumps(argv[i + 1])}"]
+            i += 2
+        elif argv[i].startswith("--record="):
+            out += ["--set", f"record_dir={json.dumps(argv[i].split('=', 1)[1])}"]
+            i += 1
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
 
 
 def _run(argv: list[str]) -> int:

@@ -14,14 +14,14 @@ from tests.conftest import wait_alive
 pytestmark = pytest.mark.slow
 
 
-async def test_twin_streams_commands_clock_truth_and_reset(bus, procs):
+async def test_twin_streams_commands_clock_truth_and_reset(bus, procs, tmp_path):
     frames = bus.subscribe(keys.SIM_CAMERA, camera="wrist")
     scans = bus.subscribe(keys.SIM_LIDAR)
     arm = bus.subscribe(keys.SIM_ARM_STATE)
     gripper = bus.subscribe(keys.SIM_GRIPPER_STATE)
     clock = bus.subscribe(keys.SIM_CLOCK)
     truth = bus.subscribe(keys.SIM_TRUTH)
-    procs.start("-m", "services.sim", "--set", "seed=3", name="sim")
+    procs.start("-m", "common.cli", "sim", "--set", "seed=3", "--record", str(tmp_path / "rec"), "--set", "record_period_s=0.5", name="sim")
     await wait_alive(bus, "sim", timeout_s=30)
 
     frame = await frames.recv(timeout_s=10)
@@ -65,3 +65,10 @@ async def test_twin_streams_commands_clock_truth_and_reset(bus, procs):
         if t.seed == 5:
             break
     assert t.seed == 5 and [o.name for o in t.objects] == list(done.objects)
+    import cv2
+
+    snapshots = sorted((tmp_path / "rec").glob("*.png"))
+    names = {p.name.rsplit("_", 1)[0] for p in snapshots}
+    assert {"overview", "wrist", "wrist_depth"} <= names
+    wrist = cv2.imread(str(next(p for p in snapshots if p.name.startswith("wrist_0"))))
+    assert wrist.shape == (480, 640, 3)
