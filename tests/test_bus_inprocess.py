@@ -16,7 +16,7 @@ import zenoh
 from common.bus import Bus, RemoteError, keys, now_ns
 from common.bus.channel import Channel
 from common.errors import EncodeError
-from common.schemas import Heartbeat, JointState, Probe
+from common.schemas import ArmCommand, Heartbeat, JointState, Probe
 from common.schemas.codec import encode, encoding_of
 from tests.conftest import ROOT, free_port, wait_port
 
@@ -66,25 +66,29 @@ async def test_malformed_sample_is_logged_dropped_and_the_subscriber_goes_on(bus
         await sender.close()
 
 
+def _halt(i: int) -> ArmCommand:
+    return ArmCommand(stamp_ns=i, command_id=f"c{i}", mode="halt")
+
+
 async def test_latest_policy_keeps_only_the_newest(bus, bus_config):
+    # A key published with congestion control BLOCK, so that the transport loses nothing and every
+    # drop counted is the subscriber's latest-value slot at work.
     sender = await Bus.open(bus_config)
     try:
-        sub = bus.subscribe(keys.JOINT_STATE, policy="latest")
-        await _settle(sender, sub, keys.JOINT_STATE, _joints(0))
+        sub = bus.subscribe(keys.ARM_COMMAND, policy="latest")
+        await _settle(sender, sub, keys.ARM_COMMAND, _halt(0))
         await asyncio.sleep(0.2)  # let stray settle samples land before counting
         while sub._channel.get_nowait() is not None:
             pass
         received, dropped = sub.received, sub.dropped
         for i in range(1, 51):
-            await sender.publish(keys.JOINT_STATE, _joints(i))
+            await sender.publish(keys.ARM_COMMAND, _halt(i))
         deadline = time.monotonic() + 5
         while sub.received - received < 50 and time.monotonic() < deadline:  # delivered, none taken yet
             await asyncio.sleep(0.01)
         last = await sub.recv(timeout_s=1)
-        # one slot: of everything that arrived since, all but the one taken were overwritten
-        assert last.stamp_ns == 50 and sub.dropped - dropped == sub.received - received - 1 >= 49
-        with pytest.raises(TimeoutError):
-            await sub.recv(timeout_s=0.1)
+        # one slot: of the 50 that arrived, all but the one taken were overwritten
+        assert last.stamp_ns == 50 and sub.received - received == 50 and sub.dropped - dropped == 49
     finally:
         await sender.close()
 

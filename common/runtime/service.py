@@ -53,6 +53,7 @@ class Service(Generic[S]):
         self.resources = resources
         self._state: ServiceState = "starting"
         self._detail = ""
+        self._devices: dict[str, tuple[bool, str]] = {}
         self.clock: WallClock | SimTimeClock = SimTimeClock(bus) if settings.use_sim_time else WallClock()
         """The service's time source: ``self.clock.now_ns()`` for every stamp and timeout."""
 
@@ -64,17 +65,27 @@ class Service(Generic[S]):
 
     @property
     def health(self) -> tuple[ServiceState, str]:
-        return self._state, self._detail
+        """The state and detail set by the service, with any quiet device making it degraded."""
+        quiet = [text for ok, text in self._devices.values() if not ok]
+        if not quiet or self._state in ("starting", "stopping", "fault"):
+            return self._state, self._detail
+        return "degraded", "; ".join(x for x in (*quiet, self._detail) if x)
+
+    def device_health(self, name: str, ok: bool, detail: str = "") -> None:
+        """Record whether a device (a driver's stream) delivers; a quiet one degrades the service."""
+        if self._devices.get(name, (None,))[0] != ok:
+            log.info("device", extra={"device": name, "ok": ok, "detail": detail})
+        self._devices[name] = (ok, detail)
 
     capability_issue: ClassVar[int | None] = None
-    """While a service is only its runtime, the issue that brings its capability (its heartbeat
+    """While a service's capability is still to come, the issue that brings it (its heartbeat
     says so, as ``degraded``)."""
 
     async def run(self) -> None:
         """Set the service up and start its tasks. Override; the default is the runtime alone."""
         if self.capability_issue is None:
             raise NotImplementedError(f"{type(self).__name__}.run")
-        self.set_health("degraded", f"runtime only: the {self.name} capability lands with issue #{self.capability_issue}")
+        self.set_health("degraded", f"the {self.name} capability lands with issue #{self.capability_issue}")
 
 
 class _Heartbeat:

@@ -16,3 +16,6 @@ class VisionSettings(ServiceSettings):
         default="all",
         description="capture runs on the robot computer, segment on the GPU box; all does both",
     )
+
+    camera_driver: str = Field(default="sim", description="camera driver: sim (the twin); the D415 joins with issue #4")
+    frame_timeout_s: float = Field(default=1.0, gt=0.0, description="no frame for this long: the camera is reported quiet, s")

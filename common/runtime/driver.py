@@ -1,0 +1,104 @@
+"""The lifecycle every hardware driver shares, and the registry that picks one by name.
+
+A driver is ``connect()``-ed, used, and ``close()``-d (or used as ``async with``); commands return
+what was actually applied after clamping, which the service publishes (LeRobot's
+``send_action``). Each service lists its drivers per hardware kind as ``{"sim": "module:Class",
+...}`` and imports the chosen one lazily (python-can's ``BACKENDS``), so a robot without a
+simulator and a laptop without a camera SDK both run.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, TypeVar
+
+from common.errors import ConfigError, MobigraspError
+
+D = TypeVar("D", bound="Driver")
+
+
+class DriverError(MobigraspError, ConnectionError):
+    """The device is not connected, went away, or refused a command; the message names it."""
+
+
+class Driver:
+    """Base lifecycle: ``connect``, ``close``, ``is_connected``, async context manager."""
+
+    kind: str = "device"
+
+    def __init__(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    async def connect(self) -> None:
+        self._connected = True
+
+    async def close(self) -> None:
+        self._connected = False
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise DriverError(f"{self.kind} driver {type(self).__name__} is not connected")
+
+    async def __aenter__(self: D) -> D:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+def load_driver(backends: dict[str, str], name: str, *args: Any, **kwargs: Any) -> Any:
+    """Instantiate the driver registered as ``name`` (``"module:Class"``), importing it only now."""
+    if name not in backends:
+        raise ConfigError(f"unknown driver {name!r}; available: {', '.join(sorted(backends))}")
+    module_name, _, class_name = backends[name].partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"driver {name!r} ({backends[name]}) cannot be loaded: {exc}") from exc
+    return cls(*args, **kwargs)
+
+
+class SubscribedStream:
+    """A sim driver's view of one device stream on the bus: subscribed on ``open``, closed with
+    the driver. State streams keep every sample (a short ``fifo``: a relay must pass them all);
+    camera frames keep the newest only (``latest``: an old frame is worth nothing)."""
+
+    def __init__(self, bus: Any, topic: Any, policy: str = "fifo", **parts: str) -> None:
+        self._bus, self._topic, self._policy, self._parts = bus, topic, policy, parts
+        self._sub: Any = None
+
+    def open(self) -> None:
+        self._sub = self._bus.subscribe(self._topic, policy=self._policy, depth=32, **self._parts)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None
+
+    async def next(self, timeout_s: float) -> Any:
+        if self._sub is None:
+            raise DriverError(f"stream {self._topic.pattern} is not open")
+        return await self._sub.recv(timeout_s=timeout_s)
+
+
+async def relay_stream(service: Any, name: str, read: Any, publish: Any, timeout_s: float) -> None:
+    """Publish every sample a driver reads; the service's health says when the device goes quiet
+    (``timeout_s`` without data) and when it is back."""
+    healthy: bool | None = None
+    while True:
+        try:
+            sample = await read(timeout_s)
+        except TimeoutError:
+            if healthy is not False:
+                service.device_health(name, False, f"no data from the {name} for {timeout_s:g} s")
+                healthy = False
+            continue
+        publish(sample)
+        if healthy is not True:
+            service.device_health(name, True)
+            healthy = True

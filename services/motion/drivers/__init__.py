@@ -1,0 +1,43 @@
+"""Arm drivers: one interface, a sim and (with issue #6) a real servo-bus implementation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.robot import ROBOT
+from common.runtime.driver import Driver
+from common.schemas import JointSetpoint, JointState
+
+BACKENDS = {"sim": "services.motion.drivers.sim:SimArm"}
+"""Driver name -> ``module:Class``; the real serial-bus servos join with issue #6."""
+
+
+class ArmDriver(Driver):
+    """Position-controlled arm joints (joint0..joint4)."""
+
+    kind = "arm"
+
+    async def read_state(self, timeout_s: float) -> JointState:
+        """The next measured joint state; ``TimeoutError`` if none within ``timeout_s``."""
+        raise NotImplementedError
+
+    def send(self, setpoint: JointSetpoint) -> JointSetpoint:
+        """Apply ``setpoint`` clamped to the joint limits; returns what was applied."""
+        raise NotImplementedError
+
+
+def clamp_setpoint(setpoint: JointSetpoint) -> JointSetpoint:
+    """``setpoint`` within the description's position and velocity limits (``clamped`` set if changed)."""
+    if tuple(setpoint.names) != ROBOT.arm_joint_names:
+        from common.runtime.driver import DriverError
+
+        raise DriverError(f"setpoint names {setpoint.names} are not the arm's joints {ROBOT.arm_joint_names}")
+    lower = np.array([j.lower_rad for j in ROBOT.joints])
+    upper = np.array([j.upper_rad for j in ROBOT.joints])
+    position = np.clip(setpoint.position, lower, upper)
+    velocity = setpoint.velocity
+    if velocity:
+        limit = np.array([j.velocity_rad_s for j in ROBOT.joints])
+        velocity = tuple(np.clip(velocity, -limit, limit).tolist())
+    clamped = not np.array_equal(position, setpoint.position) or velocity != setpoint.velocity
+    return setpoint.model_copy(update={"position": tuple(position.tolist()), "velocity": velocity, "clamped": clamped})

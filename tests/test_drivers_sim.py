@@ -1,0 +1,61 @@
+"""The sim drivers against the twin process: the same interface the real drivers will have
+(connect, read, command -> applied after clamping, close)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.bus import now_ns
+from common.errors import ConfigError
+from common.robot import ROBOT
+from common.runtime.driver import DriverError, load_driver
+from common.schemas import JointSetpoint, VelocityCommand
+from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS
+from services.motion.drivers import BACKENDS as ARM_BACKENDS
+from services.vision.drivers import BACKENDS as CAMERA_BACKENDS
+from tests.conftest import wait_alive
+
+
+def test_unknown_driver_is_a_config_error():
+    with pytest.raises(ConfigError, match="unknown driver 'd999'.*sim"):
+        load_driver(ARM_BACKENDS, "d999", None)
+
+
+async def test_a_driver_refuses_to_work_unconnected(bus):
+    arm = load_driver(ARM_BACKENDS, "sim", bus)
+    assert not arm.is_connected
+    with pytest.raises(DriverError, match="not connected"):
+        arm.send(JointSetpoint(stamp_ns=1, sequence=0, names=ROBOT.arm_joint_names, position=(0.0,) * 5))
+
+
+@pytest.mark.slow
+async def test_sim_drivers_against_the_twin(bus, procs):
+    procs.start("-m", "services.sim", "--set", "seed=2", name="sim")
+    await wait_alive(bus, "sim", timeout_s=30)
+    async with load_driver(CAMERA_BACKENDS, "sim", bus) as camera:
+        frame = await camera.next_frame(10.0)
+        assert frame.color.shape == (ROBOT.camera.color.height_px, ROBOT.camera.color.width_px, 3)
+    async with load_driver(LIDAR_BACKENDS, "sim", bus) as lidar:
+        assert (await lidar.next_scan(5.0)).ranges_m.shape == (ROBOT.lidar.beams,)
+
+    async with load_driver(ARM_BACKENDS, "sim", bus) as arm:
+        wanted = (0.2, 0.3, 0.5, 9.0, 0.0)  # joint3 beyond its limit
+        applied = arm.send(JointSetpoint(stamp_ns=now_ns(), sequence=1, names=ROBOT.arm_joint_names, position=wanted))
+        assert applied.clamped and applied.position[3] == pytest.approx(ROBOT.joints[3].upper_rad)
+        for _ in range(500):
+            state = await arm.read_state(5.0)
+            if np.allclose(state.position, applied.position, atol=0.02):
+                break
+        assert np.allclose(state.position, applied.position, atol=0.02)
+        with pytest.raises(DriverError, match="not the arm's joints"):
+            arm.send(JointSetpoint(stamp_ns=now_ns(), sequence=2, names=("a", "b"), position=(0.0, 0.0)))
+    assert not arm.is_connected
+
+    async with load_driver(BASE_BACKENDS, "sim", bus) as base:
+        applied = base.send_velocity(VelocityCommand(stamp_ns=now_ns(), linear_m_s=-3.0, angular_rad_s=0.0))
+        assert applied.linear_m_s == -ROBOT.base.max_linear_m_s
+        for _ in range(30):
+            base.send_velocity(VelocityCommand(stamp_ns=now_ns(), linear_m_s=-0.3, angular_rad_s=0.0))
+            odom = await base.read_odometry(5.0)
+        assert odom.pose.x_m < -0.02 and odom.linear_m_s < 0
