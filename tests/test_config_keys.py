@@ -118,3 +118,14 @@ def test_every_setting_is_documented():
         for name, info in cls.model_fields.items():
             assert info.description, f"{cls.__name__}.{name} has no description"
         assert "heartbeat_period_s" in describe_settings(cls)
+
+
+def test_ground_truth_is_read_by_no_service_and_sim_keys_only_by_drivers():
+    tracked = subprocess.run(["git", "ls-files", "services"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    for name in tracked:
+        if not name.endswith(".py") or name.startswith("services/sim/"):
+            continue
+        text = (ROOT / name).read_text()
+        assert "SIM_TRUTH" not in text, f"{name} reads ground truth"
+        if "/drivers/" not in name:
+            assert "keys.SIM_" not in text, f"{name} talks to the twin outside a driver"

@@ -28,15 +28,21 @@ class Driver:
 
     def __init__(self) -> None:
         self._connected = False
+        self._streams: list[SubscribedStream] = []
+        """Bus streams a sim driver reads; opened on connect, closed on close."""
 
     @property
     def is_connected(self) -> bool:
         return self._connected
 
     async def connect(self) -> None:
+        for stream in self._streams:
+            stream.open()
         self._connected = True
 
     async def close(self) -> None:
+        for stream in self._streams:
+            stream.close()
         self._connected = False
 
     def _require(self) -> None:

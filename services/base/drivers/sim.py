@@ -11,17 +11,9 @@ from services.base.drivers import BaseDriver, LidarDriver, clamp_velocity
 class SimBase(BaseDriver):
     def __init__(self, bus: Bus) -> None:
         super().__init__()
-        self._bus = bus
         self._odom = SubscribedStream(bus, keys.SIM_BASE_ODOM)
-
-    async def connect(self) -> None:
-        self._odom.open()
-        self._commands = self._bus.publisher(keys.SIM_BASE_COMMAND)
-        await super().connect()
-
-    async def close(self) -> None:
-        self._odom.close()
-        await super().close()
+        self._streams.append(self._odom)
+        self._commands = bus.publisher(keys.SIM_BASE_COMMAND)
 
     def send_velocity(self, command: VelocityCommand) -> VelocityCommand:
         self._require()
@@ -38,14 +30,7 @@ class SimLidar(LidarDriver):
     def __init__(self, bus: Bus) -> None:
         super().__init__()
         self._scans = SubscribedStream(bus, keys.SIM_LIDAR)
-
-    async def connect(self) -> None:
-        self._scans.open()
-        await super().connect()
-
-    async def close(self) -> None:
-        self._scans.close()
-        await super().close()
+        self._streams.append(self._scans)
 
     async def next_scan(self, timeout_s: float) -> LidarScan:
         self._require()

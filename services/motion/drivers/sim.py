@@ -11,17 +11,9 @@ from services.motion.drivers import ArmDriver, clamp_setpoint
 class SimArm(ArmDriver):
     def __init__(self, bus: Bus) -> None:
         super().__init__()
-        self._bus = bus
         self._state = SubscribedStream(bus, keys.SIM_ARM_STATE)
-
-    async def connect(self) -> None:
-        self._state.open()
-        self._commands = self._bus.publisher(keys.SIM_ARM_COMMAND)
-        await super().connect()
-
-    async def close(self) -> None:
-        self._state.close()
-        await super().close()
+        self._streams.append(self._state)
+        self._commands = bus.publisher(keys.SIM_ARM_COMMAND)
 
     async def read_state(self, timeout_s: float) -> JointState:
         self._require()

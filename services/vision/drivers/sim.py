@@ -12,14 +12,7 @@ class SimCamera(CameraDriver):
     def __init__(self, bus: Bus, camera: str = "wrist") -> None:
         super().__init__()
         self._frames = SubscribedStream(bus, keys.SIM_CAMERA, policy="latest", camera=camera)
-
-    async def connect(self) -> None:
-        self._frames.open()
-        await super().connect()
-
-    async def close(self) -> None:
-        self._frames.close()
-        await super().close()
+        self._streams.append(self._frames)
 
     async def next_frame(self, timeout_s: float) -> RGBDFrame:
         self._require()
