@@ -3,6 +3,7 @@
   mobigrasp run NAME [service options]    one service in the foreground (= python -m services.NAME)
   mobigrasp router [--listen EP]          the zenoh router
   mobigrasp sim [--set seed=N] [--record DIR]   the MuJoCo twin, headless (PNG snapshots to DIR)
+  mobigrasp sim --export-scene FILE [--seed N]  the scene of a seed as one MJCF file
   mobigrasp up [--services a,b] [--no-router]   router + services under the supervisor
   mobigrasp status [--json]               live services, their health and publish rates
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
@@ -42,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["run"]:
         return _run(argv[1:])
     if argv[:1] == ["sim"]:
+        if "--export-scene" in argv:
+            return _export_scene(argv[1:])
         return _run(["sim", *_record_option(argv[1:])])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
@@ -161,6 +164,18 @@ def _up(args: argparse.Namespace) -> int:
     configure_logging("supervisor", settings.log_level, settings.log_format)
     bus_config = _bus_config(args)
     return run_async(run_up(settings, bus_config, with_router=not args.no_router, listen=tuple(args.listen or ())))
+
+
+def _export_scene(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mobigrasp sim --export-scene")
+    parser.add_argument("--export-scene", required=True, metavar="FILE", help="write the scene's MJCF here")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--variant", choices=("indoor", "outdoor"), default="indoor")
+    args = parser.parse_args(argv)
+    from services.sim.scene import export_scene
+
+    print(export_scene(args.export_scene, args.seed, args.variant))
+    return 0
 
 
 def _record_option(argv: list[str]) -> list[str]:

@@ -10,8 +10,9 @@ from common.bus import now_ns
 from common.errors import ConfigError
 from common.robot import ROBOT
 from common.runtime.driver import DriverError, load_driver
-from common.schemas import JointSetpoint, VelocityCommand
+from common.schemas import GripperMotorCommand, JointSetpoint, VelocityCommand
 from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS
+from services.gripper.drivers import MOTOR_BACKENDS
 from services.motion.drivers import BACKENDS as ARM_BACKENDS
 from services.vision.drivers import BACKENDS as CAMERA_BACKENDS
 from tests.conftest import wait_alive
@@ -59,3 +60,18 @@ async def test_sim_drivers_against_the_twin(bus, procs):
             base.send_velocity(VelocityCommand(stamp_ns=now_ns(), linear_m_s=-0.3, angular_rad_s=0.0))
             odom = await base.read_odometry(5.0)
         assert odom.pose.x_m < -0.02 and odom.linear_m_s < 0
+
+    async with load_driver(MOTOR_BACKENDS, "sim", bus) as motor:
+        applied = motor.send(GripperMotorCommand(stamp_ns=now_ns(), mode="position", width_m=0.3, force_limit_n=100.0))
+        assert applied.width_m == ROBOT.gripper.max_width_m and applied.force_limit_n == ROBOT.gripper.max_force_n
+        for _ in range(500):
+            state = await motor.read_state(5.0)
+            if state.width_m > ROBOT.gripper.max_width_m - 0.004:
+                break
+        assert state.width_m > ROBOT.gripper.max_width_m - 0.004
+        motor.send(GripperMotorCommand(stamp_ns=now_ns(), mode="velocity", velocity_m_s=-0.05, force_limit_n=10.0))
+        for _ in range(600):  # closes on nothing until the fingers meet: the current rises at the stall
+            state = await motor.read_state(5.0)
+            if state.width_m < 0.002 and state.current_a > 0.4:
+                break
+        assert state.width_m < 0.002 and state.current_a == pytest.approx(10.0 / ROBOT.gripper.force_per_amp_n_a, abs=0.15)

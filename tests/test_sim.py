@@ -191,3 +191,17 @@ def test_squeezing_past_the_crush_force_marks_it_crushed():
     gentle.step(250)
     scripted_grasp(gentle, "obj0_cube", force_n=3.0)
     assert not gentle.crushed[0] and 0 < gentle.peak_squeeze_n[0] < 5.0
+
+
+def test_exported_scene_file_loads_in_mujoco(tmp_path):
+    import subprocess
+    import sys
+
+    import mujoco
+
+    from tests.conftest import ROOT
+
+    path = tmp_path / "scene.xml"
+    subprocess.run([sys.executable, "-m", "common.cli", "sim", "--export-scene", str(path), "--seed", "9"], cwd=ROOT, check=True, timeout=60)
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert model.body("obj0_cube").id > 0 and path.read_text() == build_mjcf(make_scene(9))

@@ -223,3 +223,11 @@ def _inertia(o: ObjectSpec) -> tuple[float, float, float]:
 
 def _indent(text: str, n: int) -> str:
     return "\n".join(" " * n + line for line in text.splitlines())
+
+
+def export_scene(path: str, seed: int, variant: Literal["indoor", "outdoor"] = "indoor") -> str:
+    """Write the scene of ``seed`` as one MJCF file (to look at in MuJoCo's viewer, or to start a
+    hand-made scene from). Returns the path."""
+    with open(path, "w") as f:
+        f.write(build_mjcf(make_scene(seed, variant)))
+    return path
