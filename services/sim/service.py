@@ -89,9 +89,7 @@ class SimService(Service[SimSettings]):
     def _build(self, seed: int, variant: str) -> None:
         s = self.settings
         self.twin = Twin(make_scene(seed, variant), s.physics_hz)  # type: ignore[arg-type]
-        self.twin.set_arm_target(s.start_pose_rad)
-        self.twin.data.ctrl[self.twin._arm_act] = s.start_pose_rad
-        self.twin.data.qpos[self.twin._arm_qpos] = s.start_pose_rad
+        self.twin.place_arm(s.start_pose_rad)
         self.camera = WristCamera(self.twin.model, noise_seed=seed + 2) if s.camera_hz > 0 else None
         self.overview = None
         self.lidar = LidarCaster(self.twin.model)
@@ -124,8 +122,9 @@ class SimService(Service[SimSettings]):
         self.twin.set_gripper(GripperCommand(cmd.mode, cmd.force_n, cmd.velocity_m_s, cmd.width_m, cmd.force_limit_n))
 
     async def _reset(self, request: SimReset) -> SimResetDone:
-        if self.camera is not None:
-            self.camera.close()
+        for renderer in (self.camera, self.overview):
+            if renderer is not None:
+                renderer.close()
         self._build(request.seed, request.variant)
         self._wall0 = time.monotonic()
         log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant})

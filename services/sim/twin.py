@@ -91,6 +91,13 @@ class Twin:
         self.arm_target = np.clip(np.asarray(positions_rad, dtype=float), lower, upper)
         return self.arm_target.copy()
 
+    def place_arm(self, positions_rad) -> None:
+        """Put the arm at ``positions_rad`` at once (a reset, not a motion) and hold it there."""
+        target = self.set_arm_target(positions_rad)
+        self.data.qpos[self._arm_qpos] = target
+        self.data.ctrl[self._arm_act] = target
+        mujoco.mj_forward(self.model, self.data)
+
     def set_base_velocity(self, linear_m_s: float, angular_rad_s: float) -> tuple[float, float]:
         b = ROBOT.base
         cmd = (float(np.clip(linear_m_s, -b.max_linear_m_s, b.max_linear_m_s)),
