@@ -129,6 +129,24 @@ def robot_actuators(robot: Robot = ROBOT) -> str:
     return "\n".join(lines)
 
 
+def robot_sections(robot: Robot = ROBOT) -> str:
+    """What goes after the ``<worldbody>`` for the robot: the finger equality, the contact
+    exclusions between neighbouring links, the actuators (shared by the robot-alone model and the
+    twin's scenes, so both simulate the same robot)."""
+    return "\n".join([
+        '<equality><joint name="finger_mimic" joint1="joint5_right" joint2="joint5" polycoef="0 1 0 0 0"/></equality>',
+        '<contact>',
+        '  <exclude body1="base_link" body2="link0"/>',
+        '  <exclude body1="base_link" body2="link1"/>',
+        '  <exclude body1="finger_left" body2="finger_right"/>',
+        '  <exclude body1="link2" body2="link4"/>',
+        '</contact>',
+        '<actuator>',
+        _indent(robot_actuators(robot), 2),
+        '</actuator>',
+    ])
+
+
 def generate_mjcf(robot: Robot = ROBOT) -> str:
     """The robot alone on a floor: what the kinematics tests load, and what scenes build on."""
     return "\n".join([
@@ -140,16 +158,7 @@ def generate_mjcf(robot: Robot = ROBOT) -> str:
         '    <geom name="floor" type="plane" size="20 20 0.1" rgba="0.6 0.6 0.6 1" contype="2" conaffinity="2"/>',
         _indent(robot_body(robot), 4),
         '  </worldbody>',
-        '  <equality><joint name="finger_mimic" joint1="joint5_right" joint2="joint5" polycoef="0 1 0 0 0"/></equality>',
-        '  <contact>',
-        '    <exclude body1="base_link" body2="link0"/>',
-        '    <exclude body1="base_link" body2="link1"/>',
-        '    <exclude body1="finger_left" body2="finger_right"/>',
-        '    <exclude body1="link2" body2="link4"/>',
-        '  </contact>',
-        '  <actuator>',
-        _indent(robot_actuators(robot), 4),
-        '  </actuator>',
+        _indent(robot_sections(robot), 2),
         '</mujoco>',
         "",
     ])

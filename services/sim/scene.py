@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 
 from common.robot import ROBOT
-from common.robot.mjcf import robot_actuators, robot_body
+from common.robot.mjcf import robot_body, robot_sections
 
 # Geom groups: 0 environment, 1 robot, 2 objects. The lidar sees 0 and 2, the camera everything.
 ENV, ROBOT_GROUP, OBJECTS = 0, 1, 2
@@ -197,16 +197,7 @@ def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0) -> str:
 {objects}
 {_indent(robot, 4)}
   </worldbody>
-  <equality><joint name="finger_mimic" joint1="joint5_right" joint2="joint5" polycoef="0 1 0 0 0"/></equality>
-  <contact>
-    <exclude body1="base_link" body2="link0"/>
-    <exclude body1="base_link" body2="link1"/>
-    <exclude body1="finger_left" body2="finger_right"/>
-    <exclude body1="link2" body2="link4"/>
-  </contact>
-  <actuator>
-{_indent(robot_actuators(ROBOT), 4)}
-  </actuator>
+{_indent(robot_sections(ROBOT), 2)}
 </mujoco>
 """
 
