@@ -69,9 +69,29 @@ async def test_sim_drivers_against_the_twin(bus, procs):
             if state.width_m > ROBOT.gripper.max_width_m - 0.004:
                 break
         assert state.width_m > ROBOT.gripper.max_width_m - 0.004
-        motor.send(GripperMotorCommand(stamp_ns=now_ns(), mode="velocity", velocity_m_s=-0.05, force_limit_n=10.0))
-        for _ in range(600):  # closes on nothing until the fingers meet: the current rises at the stall
+        close = GripperMotorCommand(stamp_ns=now_ns(), mode="velocity", velocity_m_s=-0.05, force_limit_n=10.0)
+        for i in range(600):  # closes on nothing until the fingers meet: the current rises at the stall
+            if i % 10 == 0:
+                motor.send(close)  # commands keep coming, or the controller's watchdog holds
             state = await motor.read_state(5.0)
             if state.width_m < 0.002 and state.current_a > 0.4:
                 break
         assert state.width_m < 0.002 and state.current_a == pytest.approx(10.0 / ROBOT.gripper.force_per_amp_n_a, abs=0.15)
+        for _ in range(200):  # commands stop: after the watchdog the squeeze falls to a light hold
+            state = await motor.read_state(5.0)
+        assert abs(state.applied_force_n) <= 5.0 + 1e-6
+
+
+def test_non_finite_setpoints_never_reach_a_driver():
+    import msgpack
+
+    from common.errors import DecodeError
+    from common.schemas.codec import decode
+
+    with pytest.raises(ValueError, match="finite"):
+        JointSetpoint(stamp_ns=1, sequence=0, names=ROBOT.arm_joint_names, position=(0.0, float("nan"), 0.0, 0.0, 0.0))
+    payload = msgpack.packb(["mg.JointSetpoint.v1", {"stamp_ns": 1, "sequence": 0, "names": list(ROBOT.arm_joint_names),
+                                                      "position": [0.0, float("nan"), 0.0, 0.0, 0.0]}])
+    with pytest.raises(DecodeError) as info:
+        decode(payload, JointSetpoint, key="mg/x/sim/arm/command")
+    assert info.value.field == "position.1"

@@ -56,8 +56,12 @@ def align_fingers(q: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
 
 
 def run_arm(twin: Twin, target, seconds: float) -> None:
+    """Move the arm for ``seconds``, re-sending the gripper command every 0.1 s as a controller
+    client does (the twin's gripper watchdog holds after 0.5 s without one)."""
     twin.set_arm_target(target)
-    twin.step(int(seconds / twin.dt))
+    for _ in range(int(seconds / 0.1)):
+        twin.set_gripper(twin.gripper)
+        twin.step(int(0.1 / twin.dt))
 
 
 def scripted_grasp(twin: Twin, obj: str, force_n: float, lift_m: float = 0.10) -> float:
@@ -72,7 +76,7 @@ def scripted_grasp(twin: Twin, obj: str, force_n: float, lift_m: float = 0.10) -
     run_arm(twin, q_above, 2.0)
     run_arm(twin, q_grasp, 1.5)
     twin.set_gripper(GripperCommand("velocity", velocity_m_s=-0.05, force_limit_n=force_n))
-    twin.step(int(0.8 / twin.dt))
+    run_arm(twin, q_grasp, 0.8)
     run_arm(twin, q_above, 2.0)
     return float(twin.object_pose(obj)[0][2] - z0)
 
@@ -178,6 +182,19 @@ def test_scripted_grasp_lifts_the_cube_and_current_rises_on_contact():
     assert current > 3 * free_current and current == pytest.approx(15.0 / ROBOT.gripper.force_per_amp_n_a, abs=0.15)
     assert width < 2 * twin.spec.objects[0].half_size_m[0] + 0.01  # the fingers are on the cube
     assert not twin.crushed[0]
+
+
+def test_gripper_watchdog_holds_when_commands_stop():
+    twin = Twin(make_scene(1, n_objects=1))
+    twin.set_gripper(GripperCommand("position", width_m=0.08))
+    twin.step(250)
+    twin.set_gripper(GripperCommand("velocity", velocity_m_s=-0.05, force_limit_n=30.0))
+    twin.step(int(0.4 / twin.dt))  # still commanded: closing
+    closing_width = twin.gripper_state()[0]
+    assert closing_width < 0.07
+    twin.step(int(1.0 / twin.dt))  # no command for a second: the controller holds where it is
+    width, velocity, _, force = twin.gripper_state()
+    assert abs(velocity) < 1e-3 and abs(force) <= 5.0 and width > 0.0
 
 
 def test_squeezing_past_the_crush_force_marks_it_crushed():

@@ -8,7 +8,7 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.robot import ROBOT
-from common.schemas import GripperMotorCommand, JointSetpoint, SimReset, VelocityCommand
+from common.schemas import GripperMotorCommand, JointSetpoint, Probe, SimReset, VelocityCommand
 from tests.conftest import wait_alive
 
 pytestmark = pytest.mark.slow
@@ -65,6 +65,10 @@ async def test_twin_streams_commands_clock_truth_and_reset(bus, procs, tmp_path)
         if t.seed == 5:
             break
     assert t.seed == 5 and [o.name for o in t.objects] == list(done.objects)
+    for _ in range(30):  # the twin lives on after a reset: its clock restarted near 0
+        tick = await clock.recv(timeout_s=5)
+    assert tick.sim_time_ns < 5e9 and tick.realtime_factor >= 0
+    assert (await bus.query(keys.PROBE_QUERY, Probe(stamp_ns=now_ns(), sequence=1), service="sim")).sequence == 1
     import cv2
 
     snapshots = sorted((tmp_path / "rec").glob("*.png"))

@@ -121,7 +121,12 @@ class ActionServer(Generic[G, F, R]):
                 log.exception("action failed", extra={"goal_id": goal_id})
                 await self._status(goal_id, "aborted", f"{type(exc).__name__}: {exc}")
                 return
-            await self._bus.publish(self.action.result_topic, result, goal_id=goal_id)
+            try:
+                await self._bus.publish(self.action.result_topic, result, goal_id=goal_id)
+            except Exception as exc:  # a result that cannot be sent: the goal still ends, aborted
+                log.exception("action result not sent", extra={"goal_id": goal_id})
+                await self._status(goal_id, "aborted", f"result not sent: {type(exc).__name__}: {exc}")
+                return
             final = "canceled" if ctx.cancel_requested.is_set() else "succeeded"
             await self._status(goal_id, final, has_result=True)
         finally:

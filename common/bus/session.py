@@ -421,13 +421,22 @@ class Bus:
         def on_reply(reply: Any) -> None:
             if reply.ok is not None:
                 key = str(reply.ok.key_expr)
-                loop.call_soon_threadsafe(found.append, key)
+                try:
+                    loop.call_soon_threadsafe(found.append, key)
+                except RuntimeError:  # loop closed during shutdown
+                    pass
 
         def on_done() -> None:
-            loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            try:
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            except RuntimeError:
+                pass
 
         self.session.liveliness().get(keyexpr, zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s)
-        await asyncio.wait_for(done, timeout_s + 1.0)
+        try:
+            await asyncio.wait_for(done, timeout_s + 1.0)
+        except asyncio.TimeoutError:
+            raise QueryTimeout(keyexpr, timeout_s) from None
         return sorted(set(found))
 
     # ------------------------------------------------------------------ rates

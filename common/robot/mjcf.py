@@ -68,7 +68,8 @@ def robot_body(robot: Robot = ROBOT) -> str:
         pad = "  " * depth
         lines.append(f'{pad}<body name="{body.name}" {_frame(joint_origin(robot.joints, i))} gravcomp="1">')
         lines.append(f'{pad}  <joint name="{joint.name}" type="hinge" axis="0 0 1" range="{_f(joint.lower_rad)} {_f(joint.upper_rad)}" '
-                     f'damping="{_f(joint.damping_nms_rad)}" armature="0.01" actuatorgravcomp="true"/>')
+                     f'damping="{_f(joint.damping_nms_rad)}" armature="0.01" actuatorgravcomp="true" '
+                     f'actuatorfrcrange="{_f(-joint.effort_nm)} {_f(joint.effort_nm)}"/>')
         lines.append(f'{pad}  {_inertial(body.mass_kg, body.com_m, body.inertia_kg_m2())}')
         lines.append(f'{pad}  <geom name="{body.name}_geom" type="capsule" fromto="{_v(body.start_m)} {_v(body.end_m)}" '
                      f'size="{_f(body.radius_m)}" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>')

@@ -35,12 +35,16 @@ class SimTimeClock:
         self._received = 0.0
         self._rate = 1.0
         self._ready = asyncio.Event()
+        self.resets = 0
+        """How often sim time jumped back (a twin reset); code that keeps sim timestamps checks it."""
 
     async def follow(self) -> None:
         async for tick in self._sub:
             self.update(tick)
 
     def update(self, tick: SimClock) -> None:
+        if tick.sim_time_ns < self._sim_ns:  # the twin was reset: time starts again
+            self.resets += 1
         self._sim_ns, self._received = tick.sim_time_ns, time.monotonic()
         self._rate = min(max(tick.realtime_factor, 0.0), 10.0) if not tick.paused else 0.0
         self._ready.set()

@@ -74,12 +74,17 @@ class SubscribedStream:
     the driver. State streams keep every sample (a short ``fifo``: a relay must pass them all);
     camera frames keep the newest only (``latest``: an old frame is worth nothing)."""
 
-    def __init__(self, bus: Any, topic: Any, policy: str = "fifo", **parts: str) -> None:
-        self._bus, self._topic, self._policy, self._parts = bus, topic, policy, parts
+    def __init__(self, bus: Any, topic: Any, policy: str = "fifo", raw: bool = False, **parts: str) -> None:
+        self._bus, self._topic, self._policy, self._raw, self._parts = bus, topic, policy, raw, parts
         self._sub: Any = None
 
     def open(self) -> None:
-        self._sub = self._bus.subscribe(self._topic, policy=self._policy, depth=32, **self._parts)
+        if self._sub is not None:
+            return
+        if self._raw:  # encoded samples, for a relay that forwards them without decoding
+            self._sub = self._bus.subscribe_raw(self._topic.key(self._bus.robot, **self._parts), policy=self._policy, depth=32)
+        else:
+            self._sub = self._bus.subscribe(self._topic, policy=self._policy, depth=32, **self._parts)
 
     def close(self) -> None:
         if self._sub is not None:
@@ -89,6 +94,8 @@ class SubscribedStream:
     async def next(self, timeout_s: float) -> Any:
         if self._sub is None:
             raise DriverError(f"stream {self._topic.pattern} is not open")
+        if self._raw:
+            return await self._sub.next_raw(timeout_s)
         return await self._sub.recv(timeout_s=timeout_s)
 
 

@@ -64,14 +64,21 @@ def load_settings(
     if env.get("MOBIGRASP_USE_SIM_TIME", "").lower() in ("1", "true", "yes") and "use_sim_time" in cls.model_fields:
         values.setdefault("use_sim_time", True)
     prefix = f"MOBIGRASP_{service.upper()}_"
+    def parsed(name: str, text: str) -> Any:
+        info = cls.model_fields.get(name)
+        value = _parse_value(text)
+        if info is not None and info.annotation in (str, str | None) and not isinstance(value, str) and value is not None:
+            return text  # a text setting that happens to look like a number: keep the text
+        return value
+
     for name in cls.model_fields:
         if (text := env.get(prefix + name.upper())) is not None:
-            values[name] = _parse_value(text)
+            values[name] = parsed(name, text)
     for item in overrides:
         name, sep, text = item.partition("=")
         if not sep or not name:
             raise ConfigError(f"--set {item!r}: expected field=value")
-        values[name.strip()] = _parse_value(text)
+        values[name.strip()] = parsed(name.strip(), text)
     unknown = sorted(set(values) - set(cls.model_fields))
     if unknown:
         raise ConfigError(f"{service}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(cls.model_fields)}")

@@ -166,10 +166,11 @@ async def run_up(settings: SupervisorSettings, bus_config, *, with_router: bool,
         for endpoint in endpoints:
             argv += ["--listen", endpoint]
         router = await start_process(ChildSpec("router", argv), settings.log_dir)
-        host, _, port = endpoints[0].partition("/")[2].rpartition(":")
-        await wait_for_port(host.strip("[]"), int(port), 10.0)
-        log.info("router started", extra={"pid": router.pid, "listen": ",".join(endpoints)})
     try:
+        if router is not None:
+            host, _, port = endpoints[0].partition("/")[2].rpartition(":")
+            await wait_for_port(host.strip("[]"), int(port), 10.0)
+            log.info("router started", extra={"pid": router.pid, "listen": ",".join(endpoints)})
         return await serve(SupervisorService, settings, bus_config)
     finally:
         if router is not None:

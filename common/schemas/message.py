@@ -98,6 +98,7 @@ class Struct(BaseModel):
         extra="forbid",
         arbitrary_types_allowed=True,
         validate_default=True,
+        allow_inf_nan=False,  # a NaN setpoint would reach the motors: float fields must be finite
         ser_json_inf_nan="strings",
     )
 

@@ -51,6 +51,20 @@ class WristCamera:
         z = self._d / (self._depth[::-1] + self._c)
         return color, d415_depth(z, color, self.spec, self._noise)
 
+    def render_truth(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth for tests and benchmarks: (ideal depth H x W float32 m, geom id per pixel
+        H x W int32, -1 where no geom). Never published to services."""
+        r = self._renderer
+        r.update_scene(data, camera="wrist")
+        r.enable_depth_rendering()
+        z = r.render().copy()
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        seg = r.render()
+        r.disable_segmentation_rendering()
+        geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1).astype(np.int32)
+        return z, geom
+
     def close(self) -> None:
         self._renderer.close()
 

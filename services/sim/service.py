@@ -127,6 +127,7 @@ class SimService(Service[SimSettings]):
                 renderer.close()
         self._build(request.seed, request.variant)
         self._wall0 = time.monotonic()
+        self._rtf_window = []  # sim time starts again at 0
         log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant})
         self.set_health("ready", f"seed {request.seed} ({request.variant}), {len(self.twin.object_names)} objects")
         return SimResetDone(stamp_ns=now_ns(), seed=request.seed, variant=request.variant, objects=tuple(self.twin.object_names))
@@ -135,8 +136,10 @@ class SimService(Service[SimSettings]):
     async def _physics(self) -> None:
         s = self.settings
         self._wall0 = time.monotonic()
-        rtf_window: list[tuple[float, float]] = []
+        self._rtf_window: list[tuple[float, float]] = []
         while True:
+            await asyncio.sleep(0)  # let commands, queries and heartbeats in, even when behind real time
+            rtf_window = self._rtf_window
             twin = self.twin
             now = time.monotonic()
             if s.realtime_factor > 0:
@@ -157,8 +160,6 @@ class SimService(Service[SimSettings]):
             while rtf_window and now - rtf_window[0][0] > 1.0:
                 rtf_window.pop(0)
             self._publish_due(rtf_window)
-            if s.realtime_factor == 0:
-                await asyncio.sleep(0)
 
     def _publish_due(self, rtf_window: list[tuple[float, float]]) -> None:
         twin, t = self.twin, self.twin.time_s

@@ -24,6 +24,7 @@ from common.robot import ROBOT
 from services.sim.scene import SceneSpec, build_mjcf
 
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
+GRIPPER_COMMAND_TIMEOUT_S = 0.5  # the gripper controller's watchdog: no command -> hold where it is, no squeeze
 
 
 @dataclass
@@ -66,6 +67,7 @@ class Twin:
         self.gripper = GripperCommand()
         self.applied_force_n = 0.0
         self._velocity_integral = 0.0
+        self._gripper_cmd_time = 0.0
         self._base_cmd = (0.0, 0.0)
         self._base_cmd_time = -math.inf
         self._base_vel = np.zeros(2)  # body-frame (v, w) after acceleration limits
@@ -107,6 +109,7 @@ class Twin:
 
     def set_gripper(self, command: GripperCommand) -> None:
         self.gripper = command
+        self._gripper_cmd_time = self.time_s
 
     # ---------------------------------------------------------------- stepping
     def step(self, n: int = 1) -> None:
@@ -134,6 +137,10 @@ class Twin:
 
     def _apply_gripper(self) -> None:
         g, cmd = ROBOT.gripper, self.gripper
+        if cmd.mode in ("force", "velocity") and self.time_s - self._gripper_cmd_time > GRIPPER_COMMAND_TIMEOUT_S:
+            # watchdog: commands stopped; hold the present opening with no more than a light grip
+            width = 2 * float(self.data.qpos[self._finger_qpos])
+            cmd = self.gripper = GripperCommand("position", width_m=width, force_limit_n=min(cmd.force_limit_n, 5.0))
         q, qd = self.data.qpos[self._finger_qpos], self.data.qvel[self._finger_qvel]
         limit = min(cmd.force_limit_n, g.max_force_n)
         if cmd.mode == "velocity":
@@ -189,7 +196,8 @@ class Twin:
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arm joint positions (rad), velocities (rad/s), efforts (N*m), with encoder noise."""
         q = self.data.qpos[self._arm_qpos] + self.rng.normal(0.0, 1e-4, len(self.arm_names))
-        return q, self.data.qvel[self._arm_qvel].copy(), self.data.actuator_force[self._arm_act].copy()
+        # the joint's total actuator torque: the servo's command plus the gravity it holds
+        return q, self.data.qvel[self._arm_qvel].copy(), self.data.qfrc_actuator[self._arm_qvel].copy()
 
     def gripper_state(self) -> tuple[float, float, float, float]:
         """Opening (m), its rate (m/s), motor current (A), applied force (N)."""

@@ -16,23 +16,23 @@
       <geom name="lidar_body" type="cylinder" size="0.03 0.04" pos="0.26 0 0.28" rgba="0.9 0.4 0.1 1" contype="0" conaffinity="0"/>
       <body name="arm_base" pos="0.02 0 0.26" quat="1 0 0 0">
         <body name="link0" pos="0 0 0" quat="1 0 0 0" gravcomp="1">
-          <joint name="joint0" type="hinge" axis="0 0 1" range="-2.96705973 2.96705973" damping="0.5" armature="0.01" actuatorgravcomp="true"/>
+          <joint name="joint0" type="hinge" axis="0 0 1" range="-2.96705973 2.96705973" damping="0.5" armature="0.01" actuatorgravcomp="true" actuatorfrcrange="-30 30"/>
           <inertial pos="0 0 0.06" mass="1.3" fullinertia="0.002543125 0.002543125 0.00196625 0 0 0"/>
           <geom name="link0_geom" type="capsule" fromto="0 0 0 0 0 0.12" size="0.055" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
           <body name="link1" pos="0 0 0.12" quat="0.5 -0.5 -0.5 -0.5" gravcomp="1">
-            <joint name="joint1" type="hinge" axis="0 0 1" range="-1.74532925 1.74532925" damping="0.5" armature="0.01" actuatorgravcomp="true"/>
+            <joint name="joint1" type="hinge" axis="0 0 1" range="-1.74532925 1.74532925" damping="0.5" armature="0.01" actuatorgravcomp="true" actuatorfrcrange="-40 40"/>
             <inertial pos="0.14 0 0" mass="1.1" fullinertia="0.00111375 0.00774354167 0.00774354167 0 0 0"/>
             <geom name="link1_geom" type="capsule" fromto="0 0 0 0.28 0 0" size="0.045" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
             <body name="link2" pos="0.28 0 0" quat="1 0 0 0" gravcomp="1">
-              <joint name="joint2" type="hinge" axis="0 0 1" range="-2.44346095 2.44346095" damping="0.5" armature="0.01" actuatorgravcomp="true"/>
+              <joint name="joint2" type="hinge" axis="0 0 1" range="-2.44346095 2.44346095" damping="0.5" armature="0.01" actuatorgravcomp="true" actuatorfrcrange="-20 20"/>
               <inertial pos="0.13 0 0" mass="0.8" fullinertia="0.00064 0.00482666667 0.00482666667 0 0 0"/>
               <geom name="link2_geom" type="capsule" fromto="0 0 0 0.26 0 0" size="0.04" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
               <body name="link3" pos="0.26 0 0" quat="0.707106781 0 0 -0.707106781" gravcomp="1">
-                <joint name="joint3" type="hinge" axis="0 0 1" range="-2.18166156 2.18166156" damping="0.5" armature="0.01" actuatorgravcomp="true"/>
+                <joint name="joint3" type="hinge" axis="0 0 1" range="-2.18166156 2.18166156" damping="0.5" armature="0.01" actuatorgravcomp="true" actuatorfrcrange="-8 8"/>
                 <inertial pos="0 0 0.02" mass="0.4" fullinertia="0.000175833333 0.000175833333 0.000245 0 0 0"/>
                 <geom name="link3_geom" type="capsule" fromto="0 0 0 0 0 0.04" size="0.035" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
                 <body name="link4" pos="0 0 0" quat="0.707106781 -0.707106781 0 0" gravcomp="1">
-                  <joint name="joint4" type="hinge" axis="0 0 1" range="-3.05432619 3.05432619" damping="0.5" armature="0.01" actuatorgravcomp="true"/>
+                  <joint name="joint4" type="hinge" axis="0 0 1" range="-3.05432619 3.05432619" damping="0.5" armature="0.01" actuatorgravcomp="true" actuatorfrcrange="-4 4"/>
                   <inertial pos="0 0 0.04" mass="0.3" fullinertia="0.000251875 0.000251875 0.00018375 0 0 0"/>
                   <geom name="link4_geom" type="capsule" fromto="0 0 0 0 0 0.08" size="0.035" rgba="0.85 0.55 0.1 1" contype="1" conaffinity="3"/>
                   <body name="flange" pos="0 0 0.08" quat="1 0 0 0" gravcomp="1">

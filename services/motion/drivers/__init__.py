@@ -32,6 +32,10 @@ def clamp_setpoint(setpoint: JointSetpoint) -> JointSetpoint:
         from common.runtime.driver import DriverError
 
         raise DriverError(f"setpoint names {setpoint.names} are not the arm's joints {ROBOT.arm_joint_names}")
+    if not np.isfinite(setpoint.position).all() or not np.isfinite(setpoint.velocity or [0.0]).all():
+        from common.runtime.driver import DriverError
+
+        raise DriverError(f"setpoint {setpoint.sequence} has a non-finite position or velocity: refused")
     lower = np.array([j.lower_rad for j in ROBOT.joints])
     upper = np.array([j.upper_rad for j in ROBOT.joints])
     position = np.clip(setpoint.position, lower, upper)

@@ -17,3 +17,7 @@ class CameraDriver(Driver):
     async def next_frame(self, timeout_s: float) -> RGBDFrame:
         """The next frame; ``TimeoutError`` if none within ``timeout_s``."""
         raise NotImplementedError
+
+    next_encoded = None
+    """Optional: ``async (timeout_s) -> RawSample`` for a camera whose frames arrive encoded with
+    our codec (the twin's); the service then relays them without decoding."""

@@ -1,0 +1,100 @@
+"""3D localization of a segmented object: a robust depth over the mask, deprojected with the
+frame's own intrinsics, moved into the arm base frame with FK at the frame's capture joint state
+and the hand-eye transform; and the object's extent, principal axes and width across its narrow
+side, for choosing the grasp. When the depth is not good enough it refuses, with the reason: it
+never guesses a point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from common.errors import MobigraspError
+from common.robot.kinematics import T_flange_camera, fk
+from common.schemas import RGBDFrame
+
+MIN_VALID_PX = 50
+TRIM = (10.0, 90.0)  # percentiles of depth kept: drops background bleed and flying pixels
+
+
+class LocalizationError(MobigraspError, ValueError):
+    """The mask's depth cannot give a trustworthy 3D point; the message says why."""
+
+
+@dataclass(frozen=True)
+class Localization:
+    point_camera_m: tuple[float, float, float]
+    """Centroid of the trusted points, camera optical frame."""
+    point_base_m: tuple[float, float, float] | None
+    """The same in the arm base frame (None when the frame carries no joint state)."""
+    quality: float
+    """In [0, 1]: share of the mask with trusted depth, lowered by depth spread."""
+    valid_px: int
+    extent_m: tuple[float, float, float]
+    """Size along the principal axes (major, minor horizontal, vertical), arm base frame when known."""
+    major_axis: tuple[float, float, float]
+    """Unit direction of the major horizontal axis, same frame as ``extent_m``."""
+    width_m: float
+    """Across the narrow side: what the gripper must open to (before its margin). The larger of
+    the points' horizontal minor extent and the mask's narrow side at the object's depth."""
+
+
+def localize(frame: RGBDFrame, mask: np.ndarray, erode_px: int = 3) -> Localization:
+    """Locate the object under ``mask`` (H x W bool) in ``frame``. Raises LocalizationError."""
+    if mask.shape != frame.depth.shape:
+        raise LocalizationError(f"mask {mask.shape} does not match the frame {frame.depth.shape}")
+    core = cv2.erode(mask.astype(np.uint8), np.ones((2 * erode_px + 1,) * 2, np.uint8)).astype(bool) if erode_px else mask
+    if core.sum() < MIN_VALID_PX:  # a thin object: use the mask as it is
+        core = mask
+    z = frame.depth[core].astype(np.float64) * frame.depth_scale_m
+    ys, xs = np.nonzero(core)
+    ok = z > 0
+    if ok.sum() < MIN_VALID_PX:
+        raise LocalizationError(f"only {int(ok.sum())} of {int(core.sum())} mask pixels have depth (need {MIN_VALID_PX})")
+    z, xs, ys = z[ok], xs[ok], ys[ok]
+    lo, hi = np.percentile(z, TRIM)
+    keep = (z >= lo) & (z <= hi)
+    if keep.sum() < MIN_VALID_PX:
+        raise LocalizationError("the mask's depth is too scattered to trust")
+    z, xs, ys = z[keep], xs[keep], ys[keep]
+    k = frame.intrinsics
+    pts = np.stack([(xs - k.cx_px) / k.fx_px * z, (ys - k.cy_px) / k.fy_px * z, z], axis=1)
+    centroid = pts.mean(axis=0)
+    spread = float(np.std(z))
+    quality = float(np.clip(ok.mean() * (1.0 - min(spread / max(centroid[2] * 0.1, 1e-6), 1.0) * 0.5), 0.0, 1.0))
+    point_base = None
+    frame_pts = pts
+    if frame.joint_state is not None:
+        T = fk(frame.joint_state.position)  # flange in the arm base at capture
+        T_arm_camera = T @ T_flange_camera()
+        frame_pts = pts @ T_arm_camera[:3, :3].T + T_arm_camera[:3, 3]
+        point_base = tuple(float(v) for v in frame_pts.mean(axis=0))
+    extent, major, width = _shape(frame_pts, vertical_known=point_base is not None)
+    # From one oblique view the trusted points may be a single face (a line seen from above):
+    # the mask's own narrow side, at the object's depth, bounds the width from the other side.
+    (_, _), (rw, rh), _ = cv2.minAreaRect(np.column_stack(np.nonzero(mask)[::-1]).astype(np.float32))
+    width = max(width, min(rw, rh) * float(centroid[2]) / k.fx_px)
+    return Localization(tuple(float(v) for v in centroid), point_base, quality, int(len(z)), extent, major, width)  # type: ignore[arg-type]
+
+
+def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+    """Principal axes: in the base frame, PCA in the horizontal plane (z up) plus the height;
+    in the camera frame, plain PCA."""
+    if vertical_known:
+        xy = points[:, :2] - points[:, :2].mean(axis=0)
+        cov = np.cov(xy.T) if len(xy) > 2 else np.eye(2)
+        vals, vecs = np.linalg.eigh(cov)
+        major2 = vecs[:, 1]
+        minor2 = vecs[:, 0]
+        a = xy @ major2
+        b = xy @ minor2
+        extent = (float(np.ptp(a)), float(np.ptp(b)), float(np.ptp(points[:, 2])))
+        return extent, (float(major2[0]), float(major2[1]), 0.0), extent[1]
+    centred = points - points.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    proj = centred @ vt.T
+    extent = tuple(float(v) for v in np.ptp(proj, axis=0))
+    return extent, tuple(float(v) for v in vt[0]), float(extent[1])  # type: ignore[return-value]

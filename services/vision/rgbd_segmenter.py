@@ -1,0 +1,220 @@
+"""The embedded segmentation backend: promptable RGB-D segmentation with no weights.
+
+Per frame (``set_image``): metric depth, the 3D point of every pixel, depth discontinuities, the
+dominant support plane (the table or the floor, by RANSAC), and each pixel's height above it.
+Per prompt (``predict``): the objects are what stands above the plane, split from each other at
+depth discontinuities; the prompt picks among those connected pieces (the one under a click, the
+one filling a box, the ones a scribble crosses, the one inside a lasso), negative clicks remove
+pieces, and the mask is closed over depth holes (dark surfaces, edges) by colour similarity.
+Good on uncluttered tabletops; SAM/MobileSAM are for the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from common.schemas import RGBDFrame, SegmentationPrompt
+from services.vision.segmentation import Candidate, SegmentationError, check_prompt, stroke_mask
+
+MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
+EDGE_RATIO = 0.02  # a depth jump above 2% of the depth separates two surfaces
+MIN_AREA_PX = 40
+
+
+@dataclass
+class RGBDEmbedding:
+    shape: tuple[int, int]
+    z: np.ndarray  # H x W metres, 0 = no data
+    points: np.ndarray  # H x W x 3 camera frame
+    valid: np.ndarray
+    edges: np.ndarray
+    height: np.ndarray  # above the support plane (m); NaN where unknown
+    plane_inliers: float
+    lab: np.ndarray
+    labels: np.ndarray  # connected pieces above the plane (0 = none)
+    areas: np.ndarray
+
+
+def _fit_plane(points: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.006) -> tuple[np.ndarray, float, float]:
+    """RANSAC: (unit normal towards the camera, offset, inlier fraction) of the largest plane."""
+    best = (np.array([0.0, 0.0, -1.0]), 0.0, 0.0)
+    if len(points) < 50:
+        return best
+    for _ in range(iters):
+        a, b, c = points[rng.choice(len(points), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        d = -n @ a
+        inliers = np.abs(points @ n + d) < tol
+        frac = float(inliers.mean())
+        if frac > best[2]:
+            if n @ a > 0:  # orient the normal towards the camera (at the origin)
+                n, d = -n, -d
+            best = (n, float(d), frac)
+    n, d, _ = best
+    near = np.abs(points @ n + d) < tol  # refine on the inliers by least squares
+    if near.sum() >= 3:
+        centroid = points[near].mean(axis=0)
+        _, _, vt = np.linalg.svd(points[near] - centroid, full_matrices=False)
+        n = vt[2] if vt[2] @ centroid < 0 else -vt[2]
+        d = float(-n @ centroid)
+    return n, d, best[2]
+
+
+class RGBDSegmenter:
+    """Depth-and-colour segmentation of what stands on a support plane."""
+
+    name = "rgbd"
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def set_image(self, frame: RGBDFrame) -> RGBDEmbedding:
+        k = frame.intrinsics
+        h, w = frame.depth.shape
+        z = frame.depth.astype(np.float32) * np.float32(frame.depth_scale_m)
+        valid = z > 0
+        xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        points = np.stack([(xs - k.cx_px) / k.fx_px * z, (ys - k.cy_px) / k.fy_px * z, z], axis=-1)
+        jump = np.zeros_like(z)
+        jump[:, 1:] = np.abs(z[:, 1:] - z[:, :-1])
+        jump[1:] = np.maximum(jump[1:], np.abs(z[1:] - z[:-1]))
+        edges = valid & (jump > EDGE_RATIO * np.maximum(z, 0.1))
+        sample = points[valid][:: max(1, int(valid.sum()) // 4000)]
+        n, d, inliers = _fit_plane(sample.astype(np.float64), self._rng)
+        height = np.where(valid, points @ n.astype(np.float32) + np.float32(d), np.nan)
+        above = valid & (height > MIN_HEIGHT_M) & ~edges
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(above.astype(np.uint8), connectivity=4)
+        lab = cv2.cvtColor(frame.color, cv2.COLOR_RGB2LAB).astype(np.float32)
+        return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, labels, stats[:, cv2.CC_STAT_AREA])
+
+    # ------------------------------------------------------------------------------------ prompts
+    def predict(self, emb: RGBDEmbedding, prompt: SegmentationPrompt, multimask: bool = False) -> list[Candidate]:
+        h, w = emb.shape
+        check_prompt(prompt, w, h)
+        pieces = self._chosen_pieces(emb, prompt)
+        raw = np.isin(emb.labels, list(pieces)) if pieces else np.zeros((h, w), bool)
+        for p in prompt.points:  # dark or shiny objects leave depth holes: grow those by colour
+            x, y = int(p.x_px), int(p.y_px)
+            sparse = emb.valid[max(0, y - 7):y + 8, max(0, x - 7):x + 8].mean() < 0.7
+            dark = emb.lab[y, x, 0] < 50  # where stereo depth fails most (L* below ~20)
+            if p.positive and (not emb.labels[y, x] or sparse or dark):
+                raw |= self._grow_by_colour(emb, x, y)
+        if not raw.any():
+            raise SegmentationError("nothing stands out from the support plane where the prompt points")
+        for p in prompt.points:
+            if not p.positive:
+                neg = emb.labels[int(p.y_px), int(p.x_px)]
+                if neg:
+                    raw &= emb.labels != neg
+        for s in prompt.strokes:
+            if not s.positive:
+                raw &= ~np.isin(emb.labels, list(self._pieces_under(emb, stroke_mask(s.points_px, (h, w), s.kind == "lasso"))))
+        if raw.sum() < MIN_AREA_PX:
+            raise SegmentationError("the selected region is too small to be an object")
+        refined = self._close_holes(emb, raw)
+        if prompt.box is not None:
+            b = prompt.box
+            keep = np.zeros_like(refined)
+            keep[int(b.y0_px):int(b.y1_px), int(b.x0_px):int(b.x1_px)] = True
+            refined &= keep
+        holes = float((~emb.valid & refined).mean() / max(refined.mean(), 1e-9))
+        score = float(np.clip(0.5 + 0.5 * emb.plane_inliers * 2, 0, 1) * (1.0 - 0.5 * holes))
+        candidates = [Candidate(refined, score)]
+        if multimask:
+            candidates.append(Candidate(raw, score * 0.9))
+        return candidates
+
+    def pieces(self, emb: RGBDEmbedding) -> list[int]:
+        """Every object-sized piece above the support plane (for text grounding)."""
+        return [i for i in range(1, len(emb.areas)) if emb.areas[i] >= MIN_AREA_PX]
+
+    def piece_mask(self, emb: RGBDEmbedding, piece: int) -> np.ndarray:
+        return self._close_holes(emb, emb.labels == piece)
+
+    def _chosen_pieces(self, emb: RGBDEmbedding, prompt: SegmentationPrompt) -> set[int]:
+        h, w = emb.shape
+        chosen: set[int] = set()
+        for p in prompt.points:
+            if p.positive:
+                piece = self._piece_near(emb, int(p.x_px), int(p.y_px))
+                if piece:
+                    chosen.add(piece)
+        for s in prompt.strokes:
+            if s.positive:
+                region = stroke_mask(s.points_px, (h, w), s.kind == "lasso")
+                under = self._pieces_under(emb, region)
+                if s.kind == "lasso":  # the pieces mostly inside the loop
+                    under = {i for i in under if (region & (emb.labels == i)).sum() > 0.5 * emb.areas[i]}
+                chosen |= under
+        if prompt.box is not None and not chosen:
+            b = prompt.box
+            inside = emb.labels[int(b.y0_px):int(b.y1_px), int(b.x0_px):int(b.x1_px)]
+            ids, counts = np.unique(inside[inside > 0], return_counts=True)
+            if len(ids):
+                chosen.add(int(ids[np.argmax(counts)]))
+        return {i for i in chosen if emb.areas[i] >= MIN_AREA_PX}
+
+    @staticmethod
+    def _grow_by_colour(emb: RGBDEmbedding, x: int, y: int, tolerance: float = 14.0) -> np.ndarray:
+        """A colour-similar region from the click over pixels not known to be the support plane,
+        with the depth pieces it touches (for objects whose depth is mostly missing)."""
+        h, w = emb.shape
+        on_plane = emb.valid & (np.nan_to_num(emb.height, nan=1.0) < MIN_HEIGHT_M / 2)
+        if on_plane[y, x]:
+            return np.zeros((h, w), bool)
+        flood = np.zeros((h + 2, w + 2), np.uint8)
+        flood[1:-1, 1:-1] = on_plane | emb.edges & emb.valid & (np.nan_to_num(emb.height) < MIN_HEIGHT_M)
+        lab = np.ascontiguousarray(emb.lab)
+        cv2.floodFill(lab, flood, (x, y), 0, (tolerance,) * 3, (tolerance,) * 3,
+                      flags=4 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | (255 << 8))
+        region = flood[1:-1, 1:-1] == 255
+        if region.sum() > 0.25 * h * w:  # leaked into the background: no object there
+            return np.zeros((h, w), bool)
+        touched = {int(i) for i in np.unique(emb.labels[region]) if i}
+        return region | np.isin(emb.labels, list(touched))
+
+    @staticmethod
+    def _pieces_under(emb: RGBDEmbedding, region: np.ndarray) -> set[int]:
+        return {int(i) for i in np.unique(emb.labels[region]) if i}
+
+    @staticmethod
+    def _piece_near(emb: RGBDEmbedding, x: int, y: int, radius: int = 12) -> int:
+        """The piece under the click, or the nearest within ``radius`` px (a click on an edge or a hole)."""
+        if emb.labels[y, x]:
+            return int(emb.labels[y, x])
+        h, w = emb.shape
+        y0, y1, x0, x1 = max(0, y - radius), min(h, y + radius + 1), max(0, x - radius), min(w, x + radius + 1)
+        window = emb.labels[y0:y1, x0:x1]
+        ys, xs = np.nonzero(window)
+        if not len(ys):
+            return 0
+        k = np.argmin((ys + y0 - y) ** 2 + (xs + x0 - x) ** 2)
+        return int(window[ys[k], xs[k]])
+
+    @staticmethod
+    def _close_holes(emb: RGBDEmbedding, mask: np.ndarray) -> np.ndarray:
+        """Add the pixels the depth missed (edges, dark spots) that touch the mask and look like it,
+        then fill enclosed holes."""
+        m8 = mask.astype(np.uint8)
+        ring = cv2.dilate(m8, np.ones((7, 7), np.uint8)).astype(bool) & ~mask
+        unknown = ring & (~emb.valid | emb.edges | (emb.height > MIN_HEIGHT_M / 2))
+        if mask.any() and unknown.any():
+            mean = emb.lab[mask].mean(axis=0)
+            spread = max(float(np.linalg.norm(emb.lab[mask] - mean, axis=1).mean()) * 2.0, 12.0)
+            similar = np.linalg.norm(emb.lab[unknown] - mean, axis=1) < spread
+            grown = mask.copy()
+            grown[unknown] = similar
+        else:
+            grown = mask.copy()
+        grown = cv2.morphologyEx(grown.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        filled = grown.copy()
+        flood = np.zeros((filled.shape[0] + 2, filled.shape[1] + 2), np.uint8)
+        cv2.floodFill(filled, flood, (0, 0), 1)
+        return (grown | (1 - filled)).astype(bool)

@@ -1,0 +1,173 @@
+"""The embedded RGB-D segmenter and 3D localization on twin frames, scored against the twin's
+ground truth (rendered segmentation and noise-free depth: test-only)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from common.robot import ROBOT
+from common.robot.kinematics import fk
+from common.schemas import (
+    CameraIntrinsics,
+    FrameRef,
+    JointState,
+    PixelBox,
+    PromptPoint,
+    PromptStroke,
+    RGBDFrame,
+    SegmentationPrompt,
+    SegmentationRequest,
+)
+from services.sim.scene import make_scene
+from services.sim.sensors import WristCamera
+from services.sim.twin import Twin
+from services.vision.localization import LocalizationError, localize
+from services.vision.rgbd_segmenter import RGBDSegmenter
+from services.vision.segmentation import SegmentationError
+from services.vision.server import FrameCache, SegmentationServer
+
+LOOK = (0.0, -0.2, 0.9, 1.6, 0.0)
+C = ROBOT.camera.color
+K = CameraIntrinsics(width_px=C.width_px, height_px=C.height_px, fx_px=C.fx_px, fy_px=C.fy_px, cx_px=C.cx_px, cy_px=C.cy_px)
+
+
+def twin_view(seed: int):
+    """A twin frame of the work table and its ground truth: (frame, ideal depth, geom ids, twin)."""
+    twin = Twin(make_scene(seed))
+    twin.place_arm(LOOK)
+    twin.step(200)
+    camera = WristCamera(twin.model)
+    color, depth = camera.render(twin.data)
+    z, geoms = camera.render_truth(twin.data)
+    camera.close()
+    q, _, _ = twin.joint_state()
+    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=seed + 1, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
+                      intrinsics=K, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
+    return frame, z, geoms, twin
+
+
+def visible_objects(twin: Twin, geoms: np.ndarray, min_px: int = 200):
+    for obj in twin.spec.objects:
+        truth = geoms == twin.model.geom(obj.name).id
+        if truth.sum() >= min_px:
+            dist = cv2.distanceTransform(truth.astype(np.uint8), cv2.DIST_L2, 5)
+            y, x = np.unravel_index(np.argmax(dist), dist.shape)
+            yield obj, truth, (float(x), float(y))
+
+
+def click(x: float, y: float, positive: bool = True) -> SegmentationPrompt:
+    return SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y, positive=positive),))
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+@pytest.fixture(scope="module")
+def views():
+    return [twin_view(seed) for seed in range(6)]
+
+
+def test_clicks_segment_objects_and_localize_them(views):
+    segmenter = RGBDSegmenter()
+    ious, errors = [], []
+    for frame, z, geoms, twin in views:
+        emb = segmenter.set_image(frame)
+        T_arm_camera = fk(frame.joint_state.position, "camera")
+        for obj, truth, (x, y) in visible_objects(twin, geoms):
+            mask = segmenter.predict(emb, click(x, y))[0].mask
+            ious.append(iou(mask, truth))
+            if obj.color == "black":
+                continue  # dark surfaces leave most depth missing: localization may refuse, tested below
+            loc = localize(frame, mask)
+            ys, xs = np.nonzero(truth)
+            zz = z[truth]
+            pts = np.stack([(xs - C.cx_px) / C.fx_px * zz, (ys - C.cy_px) / C.fy_px * zz, zz], axis=1)
+            visible_centroid = (pts @ T_arm_camera[:3, :3].T + T_arm_camera[:3, 3]).mean(axis=0)
+            errors.append(np.linalg.norm(np.array(loc.point_base_m) - visible_centroid))
+            assert 0 < loc.quality <= 1 and loc.valid_px >= 50
+    assert len(ious) >= 15
+    assert np.median(ious) >= 0.90, f"median IoU {np.median(ious):.3f}"
+    assert np.median(errors) <= 0.01, f"median centroid error {np.median(errors) * 1000:.1f} mm"
+
+
+def test_box_scribble_lasso_and_negative_clicks(views):
+    frame, _, geoms, twin = views[1]
+    segmenter = RGBDSegmenter()
+    emb = segmenter.set_image(frame)
+    objects = list(visible_objects(twin, geoms))
+    (_, truth_a, (xa, ya)), (_, truth_b, (xb, yb)) = objects[0], objects[1]
+    ys, xs = np.nonzero(truth_a)
+    box = PixelBox(x0_px=float(xs.min()), y0_px=float(ys.min()), x1_px=float(xs.max() + 1), y1_px=float(ys.max() + 1))
+    assert iou(segmenter.predict(emb, SegmentationPrompt(box=box))[0].mask, truth_a) > 0.85
+    scribble = PromptStroke(kind="scribble", points_px=((xa - 3, ya), (xa + 3, ya + 2)))
+    assert iou(segmenter.predict(emb, SegmentationPrompt(strokes=(scribble,)))[0].mask, truth_a) > 0.85
+    pad = 6
+    lasso = PromptStroke(kind="lasso", points_px=((xs.min() - pad, ys.min() - pad), (xs.max() + pad, ys.min() - pad),
+                                                 (xs.max() + pad, ys.max() + pad), (xs.min() - pad, ys.max() + pad)))
+    assert iou(segmenter.predict(emb, SegmentationPrompt(strokes=(lasso,)))[0].mask, truth_a) > 0.85
+    both = SegmentationPrompt(points=(PromptPoint(x_px=xa, y_px=ya), PromptPoint(x_px=xb, y_px=yb)))
+    union = segmenter.predict(emb, both)[0].mask
+    assert iou(union, truth_a | truth_b) > 0.85
+    minus_b = SegmentationPrompt(points=(PromptPoint(x_px=xa, y_px=ya), PromptPoint(x_px=xb, y_px=yb),
+                                         PromptPoint(x_px=xb, y_px=yb, positive=False)))
+    assert iou(segmenter.predict(emb, minus_b)[0].mask, truth_a) > 0.85
+
+
+def test_bad_prompts_and_unusable_depth_are_refused_with_a_reason(views):
+    frame, _, _, _ = views[0]
+    segmenter = RGBDSegmenter()
+    emb = segmenter.set_image(frame)
+    with pytest.raises(SegmentationError, match="outside the 640x480 image"):
+        segmenter.predict(emb, click(700, 10))
+    with pytest.raises(SegmentationError, match="nothing stands out"):
+        segmenter.predict(emb, click(320, 470))  # the floor in front of the table
+    no_depth = frame.model_copy(update={"depth": np.zeros_like(frame.depth)})
+    mask = np.zeros(frame.depth.shape, bool)
+    mask[100:140, 100:140] = True
+    with pytest.raises(LocalizationError, match="have depth"):
+        localize(no_depth, mask)
+    with pytest.raises(LocalizationError, match="does not match"):
+        localize(frame, mask[:10])
+
+
+async def test_server_caches_the_embedding_and_serves_frames_by_reference(views):
+    frame = views[2][0]
+    cache = FrameCache()
+    cache.add_frame(frame)
+    server = SegmentationServer(RGBDSegmenter(), cache)
+    _, _, geoms, twin = views[2]
+    _, truth, (x, y) = next(visible_objects(twin, geoms))
+    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    first = await server.handle(SegmentationRequest(request_id="r1", frame_ref=ref, prompt=click(x, y)))
+    second = await server.handle(SegmentationRequest(request_id="r2", frame_ref=ref, prompt=click(x, y), multimask=True))
+    assert not first.embedding_cached and first.encoder_ms > 0 and second.embedding_cached and second.encoder_ms == 0
+    assert iou(first.masks[0].mask, truth) > 0.85 and len(second.masks) == 2 and first.backend == "rgbd"
+    other, _, other_geoms, other_twin = views[3]
+    _, _, (x3, y3) = next(visible_objects(other_twin, other_geoms))
+    inline = await server.handle(SegmentationRequest(request_id="r3", frame=other, prompt=click(x3, y3)))
+    assert inline.frame_ref.sequence == views[3][0].sequence
+    with pytest.raises(SegmentationError, match="not in the cache"):
+        await server.handle(SegmentationRequest(request_id="r4", frame_ref=FrameRef(sequence=999, stamp_ns=1), prompt=click(x, y)))
+    with pytest.raises(SegmentationError, match="stamp"):
+        await server.handle(SegmentationRequest(request_id="r5", frame_ref=FrameRef(sequence=frame.sequence, stamp_ns=1), prompt=click(x, y)))
+
+
+def test_frame_cache_keeps_encoded_frames_and_decodes_on_request(views):
+    from types import SimpleNamespace
+
+    from common.bus.channel import RawSample
+    from common.schemas.codec import encode
+
+    cache = FrameCache(size=3)
+    frames = [v[0] for v in views[:4]]
+    for frame in frames:
+        payload = SimpleNamespace(to_bytes=lambda data=encode(frame): data)
+        cache.add_raw(RawSample(SimpleNamespace(payload=payload, key_expr="mg/t/vision/camera/wrist/rgbd", encoding="")))
+    newest = frames[-1]
+    got = cache.get(FrameRef(sequence=newest.sequence, stamp_ns=newest.stamp_ns))
+    assert got.sequence == newest.sequence and got.depth.shape == newest.depth.shape
+    with pytest.raises(SegmentationError, match="not in the cache"):  # the oldest fell out
+        cache.get(FrameRef(sequence=frames[0].sequence, stamp_ns=frames[0].stamp_ns))

@@ -1,0 +1,45 @@
+"""The vision service on the bus with the twin: frames published with the joint state at capture,
+segmentation queries by frame reference, typed refusals."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from common.bus import RemoteError, keys
+from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest
+from services.vision.localization import localize
+from services.vision.rgbd_segmenter import RGBDSegmenter
+from tests.conftest import wait_alive
+
+pytestmark = pytest.mark.slow
+
+
+async def test_segment_a_live_frame_by_reference(bus, procs):
+    frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist")
+    procs.start("-m", "services.sim", "--set", "seed=1", name="sim")
+    procs.start("-m", "services.vision", name="vision")
+    await wait_alive(bus, "vision", timeout_s=30)
+    frame = await frames.recv(timeout_s=20)
+    assert frame.joint_state is not None and frame.camera_id == "wrist"
+    # click inside the largest object on the table (found here with the same embedded backend)
+    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    local = RGBDSegmenter()
+    emb = local.set_image(frame)
+    biggest = max(local.pieces(emb), key=lambda i: emb.areas[i])
+    inside = cv2.distanceTransform((emb.labels == biggest).astype(np.uint8), cv2.DIST_L2, 5)
+    y, x = np.unravel_index(np.argmax(inside), inside.shape)
+    prompt = SegmentationPrompt(points=(PromptPoint(x_px=float(x), y_px=float(y)),))
+    result = await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q1", frame_ref=ref, prompt=prompt))
+    assert result.masks and result.masks[0].area_px > 200 and result.masks[0].mask[y, x]
+    again = await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q2", frame_ref=ref, prompt=prompt))
+    assert again.embedding_cached and not result.embedding_cached
+    loc = localize(frame, result.masks[0].mask)
+    assert loc.point_base_m is not None and 0.3 < loc.point_base_m[0] < 0.8  # on the work table in front
+
+    with pytest.raises(RemoteError, match="SegmentationError.*not in the cache"):
+        await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q3", frame_ref=FrameRef(sequence=10**9, stamp_ns=1), prompt=prompt))
+    with pytest.raises(RemoteError, match="outside"):
+        bad = SegmentationPrompt(points=(PromptPoint(x_px=5000.0, y_px=1.0),))
+        await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q4", frame_ref=ref, prompt=bad))
