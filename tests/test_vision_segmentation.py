@@ -171,3 +171,38 @@ def test_frame_cache_keeps_encoded_frames_and_decodes_on_request(views):
     assert got.sequence == newest.sequence and got.depth.shape == newest.depth.shape
     with pytest.raises(SegmentationError, match="not in the cache"):  # the oldest fell out
         cache.get(FrameRef(sequence=frames[0].sequence, stamp_ns=frames[0].stamp_ns))
+
+
+def test_colour_words_pick_the_object(views):
+    segmenter = RGBDSegmenter()
+    hits = total = 0
+    for frame, _, geoms, twin in views:
+        emb = segmenter.set_image(frame)
+        visible = list(visible_objects(twin, geoms, 400))
+        for obj, truth, _ in visible:
+            if sum(o.color == obj.color for o, _, _ in visible) > 1:
+                continue  # ambiguous by colour alone
+            total += 1
+            try:
+                hits += iou(segmenter.predict(emb, SegmentationPrompt(text=f"pick up the {obj.color} one"))[0].mask, truth) > 0.7
+            except SegmentationError:
+                pass
+    assert total >= 10 and hits / total >= 0.8, f"{hits}/{total}"
+
+
+def test_size_position_and_distance_words():
+    from services.vision.grounding import Region, WordGrounder
+
+    def region(colour: str, area: int, x: float, depth: float, aspect: float = 1.0) -> Region:
+        return Region(np.zeros((2, 2), bool), colour, area, x, depth, aspect)
+
+    regions = [region("red", 900, 100, 0.7), region("red", 2500, 500, 0.6, 1.6), region("blue", 1600, 320, 0.5)]
+    g = WordGrounder()
+    assert g.ground("the biggest red box", regions)[0] == 1
+    assert g.ground("the small red one", regions)[0] == 0
+    assert g.ground("the red one on the left", regions)[0] == 0
+    assert g.ground("the rightmost object", regions)[0] == 1
+    assert g.ground("the nearest object", regions)[0] == 2
+    assert g.ground("the red cup", regions)[0] == 1  # tall
+    with pytest.raises(SegmentationError, match="nothing green"):
+        g.ground("the green ball", regions)

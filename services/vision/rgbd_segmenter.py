@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from common.schemas import RGBDFrame, SegmentationPrompt
+from services.vision.grounding import Grounder, WordGrounder, describe
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt, stroke_mask
 
 MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
@@ -34,6 +35,7 @@ class RGBDEmbedding:
     height: np.ndarray  # above the support plane (m); NaN where unknown
     plane_inliers: float
     lab: np.ndarray
+    rgb: np.ndarray
     labels: np.ndarray  # connected pieces above the plane (0 = none)
     areas: np.ndarray
 
@@ -72,8 +74,9 @@ class RGBDSegmenter:
 
     name = "rgbd"
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, grounder: Grounder | None = None) -> None:
         self._rng = np.random.default_rng(seed)
+        self.grounder: Grounder = grounder or WordGrounder()
 
     def set_image(self, frame: RGBDFrame) -> RGBDEmbedding:
         k = frame.intrinsics
@@ -92,12 +95,14 @@ class RGBDSegmenter:
         above = valid & (height > MIN_HEIGHT_M) & ~edges
         count, labels, stats, _ = cv2.connectedComponentsWithStats(above.astype(np.uint8), connectivity=4)
         lab = cv2.cvtColor(frame.color, cv2.COLOR_RGB2LAB).astype(np.float32)
-        return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, labels, stats[:, cv2.CC_STAT_AREA])
+        return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, frame.color, labels, stats[:, cv2.CC_STAT_AREA])
 
     # ------------------------------------------------------------------------------------ prompts
     def predict(self, emb: RGBDEmbedding, prompt: SegmentationPrompt, multimask: bool = False) -> list[Candidate]:
         h, w = emb.shape
         check_prompt(prompt, w, h)
+        if prompt.text and not (prompt.points or prompt.box or prompt.strokes):
+            return self._ground(emb, prompt.text, multimask)
         pieces = self._chosen_pieces(emb, prompt)
         raw = np.isin(emb.labels, list(pieces)) if pieces else np.zeros((h, w), bool)
         for p in prompt.points:  # dark or shiny objects leave depth holes: grow those by colour
@@ -131,9 +136,33 @@ class RGBDSegmenter:
             candidates.append(Candidate(raw, score * 0.9))
         return candidates
 
-    def pieces(self, emb: RGBDEmbedding) -> list[int]:
-        """Every object-sized piece above the support plane (for text grounding)."""
-        return [i for i in range(1, len(emb.areas)) if emb.areas[i] >= MIN_AREA_PX]
+    def _ground(self, emb: RGBDEmbedding, text: str, multimask: bool) -> list[Candidate]:
+        """A text prompt: every object on the support plane is a candidate; the grounder picks."""
+        masks = self.objects(emb)
+        if not masks:
+            raise SegmentationError("no object stands on the support plane in view")
+        regions = [describe(emb.rgb, emb.z, m) for m in masks]
+        order = self.grounder.ground(text, regions)
+        scores = np.linspace(0.9, 0.5, num=len(order)) if len(order) > 1 else [0.9]
+        chosen = [Candidate(masks[i], float(score)) for i, score in zip(order, scores)]
+        return chosen if multimask else chosen[:1]
+
+    def objects(self, emb: RGBDEmbedding) -> list[np.ndarray]:
+        """Every object on the support plane, as a mask: pieces a few pixels apart are joined
+        first (a dark object's depth comes in fragments), big pieces cut by the image border
+        (furniture, walls) are left out."""
+        h, w = emb.shape
+        above = emb.labels > 0
+        count, groups = cv2.connectedComponents(cv2.dilate(above.astype(np.uint8), np.ones((9, 9), np.uint8)), connectivity=8)
+        border = set(np.unique(np.concatenate([groups[0], groups[-1], groups[:, 0], groups[:, -1]])).tolist())
+        masks = []
+        for g in range(1, count):
+            piece = above & (groups == g)
+            area = int(piece.sum())
+            if area < 4 * MIN_AREA_PX or (g in border and area > 0.05 * h * w):
+                continue
+            masks.append(self._close_holes(emb, piece))
+        return masks
 
     def piece_mask(self, emb: RGBDEmbedding, piece: int) -> np.ndarray:
         return self._close_holes(emb, emb.labels == piece)
