@@ -198,7 +198,8 @@ def test_size_position_and_distance_words():
 
     regions = [region("red", 900, 100, 0.7), region("red", 2500, 500, 0.6, 1.6), region("blue", 1600, 320, 0.5)]
     g = WordGrounder()
-    assert g.ground("the biggest red box", regions)[0] == 1
+    assert g.ground("the biggest red object", regions)[0] == 1
+    assert g.ground("the red box", regions)[0] == 0  # a box is not tall: the cup is left out
     assert g.ground("the small red one", regions)[0] == 0
     assert g.ground("the red one on the left", regions)[0] == 0
     assert g.ground("the rightmost object", regions)[0] == 1
