@@ -9,6 +9,7 @@
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
   mobigrasp hz KEY [--duration S] [--json]      rates per key
   mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
+  mobigrasp segment --click X,Y | --box X0,Y0,X1,Y1 | --text "..."   segment the live frame
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
   mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
@@ -46,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         if "--export-scene" in argv:
             return _export_scene(argv[1:])
         return _run(["sim", *_record_option(argv[1:])])
+    if argv[:1] == ["segment"]:
+        from services.vision.cli import main as segment_main  # a vision tool: vision's own module
+
+        return segment_main(argv[1:])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("run", help="run one service (mobigrasp run NAME --help)")
     sub.add_parser("router", help="run the zenoh router")
     sub.add_parser("sim", help="run the MuJoCo twin headless (mobigrasp sim --help)")
+    sub.add_parser("segment", help="segment an object in the live camera (mobigrasp segment --help)")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
     _bus_options(up)

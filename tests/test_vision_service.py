@@ -27,8 +27,8 @@ async def test_segment_a_live_frame_by_reference(bus, procs):
     ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
     local = RGBDSegmenter()
     emb = local.set_image(frame)
-    biggest = max(local.pieces(emb), key=lambda i: emb.areas[i])
-    inside = cv2.distanceTransform((emb.labels == biggest).astype(np.uint8), cv2.DIST_L2, 5)
+    biggest = max(local.objects(emb), key=lambda m: m.sum())
+    inside = cv2.distanceTransform(biggest.astype(np.uint8), cv2.DIST_L2, 5)
     y, x = np.unravel_index(np.argmax(inside), inside.shape)
     prompt = SegmentationPrompt(points=(PromptPoint(x_px=float(x), y_px=float(y)),))
     result = await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q1", frame_ref=ref, prompt=prompt))
@@ -43,3 +43,27 @@ async def test_segment_a_live_frame_by_reference(bus, procs):
     with pytest.raises(RemoteError, match="outside"):
         bad = SegmentationPrompt(points=(PromptPoint(x_px=5000.0, y_px=1.0),))
         await bus.query(keys.SEGMENT, SegmentationRequest(request_id="q4", frame_ref=ref, prompt=bad))
+
+
+async def test_mobigrasp_segment_prints_the_result_and_saves_an_overlay(bus, procs, child_env, tmp_path):
+    import asyncio
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    procs.start("-m", "services.sim", "--set", "seed=2", name="sim")
+    procs.start("-m", "services.vision", name="vision")
+    await wait_alive(bus, "vision", timeout_s=30)
+    out = tmp_path / "overlay.png"
+    run = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "segment", "--text", "the biggest object",
+                                                   "--out", str(out)], cwd=ROOT, env=child_env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout.splitlines()[-1])
+    assert report["backend"] == "rgbd" and report["area_px"] > 200 and report["quality"] > 0
+    assert report["point_base_m"] is not None and 0.3 < report["point_base_m"][0] < 0.8
+    assert cv2.imread(str(out)).shape == (480, 640, 3)
+    bad = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "segment", "--click", "9000,1"],
+                                  cwd=ROOT, env=child_env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "outside" in bad.stderr

@@ -164,9 +164,6 @@ class RGBDSegmenter:
             masks.append(self._close_holes(emb, piece))
         return masks
 
-    def piece_mask(self, emb: RGBDEmbedding, piece: int) -> np.ndarray:
-        return self._close_holes(emb, emb.labels == piece)
-
     def _chosen_pieces(self, emb: RGBDEmbedding, prompt: SegmentationPrompt) -> set[int]:
         h, w = emb.shape
         chosen: set[int] = set()
