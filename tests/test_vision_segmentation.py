@@ -3,66 +3,29 @@ ground truth (rendered segmentation and noise-free depth: test-only)."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
-from common.robot import ROBOT
-from common.robot.kinematics import fk
 from common.schemas import (
-    CameraIntrinsics,
     FrameRef,
-    JointState,
     PixelBox,
     PromptPoint,
     PromptStroke,
-    RGBDFrame,
     SegmentationPrompt,
     SegmentationRequest,
 )
-from services.sim.scene import make_scene
-from services.sim.sensors import WristCamera
-from services.sim.twin import Twin
+from services.sim.truth import iou, view, visible_centroid_arm, visible_objects
 from services.vision.localization import LocalizationError, localize
 from services.vision.rgbd_segmenter import RGBDSegmenter
 from services.vision.segmentation import SegmentationError
 from services.vision.server import FrameCache, SegmentationServer
 
-LOOK = (0.0, -0.2, 0.9, 1.6, 0.0)
-C = ROBOT.camera.color
-K = CameraIntrinsics(width_px=C.width_px, height_px=C.height_px, fx_px=C.fx_px, fy_px=C.fy_px, cx_px=C.cx_px, cy_px=C.cy_px)
-
-
 def twin_view(seed: int):
-    """A twin frame of the work table and its ground truth: (frame, ideal depth, geom ids, twin)."""
-    twin = Twin(make_scene(seed))
-    twin.place_arm(LOOK)
-    twin.step(200)
-    camera = WristCamera(twin.model)
-    color, depth = camera.render(twin.data)
-    z, geoms = camera.render_truth(twin.data)
-    camera.close()
-    q, _, _ = twin.joint_state()
-    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=seed + 1, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
-                      intrinsics=K, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
-    return frame, z, geoms, twin
-
-
-def visible_objects(twin: Twin, geoms: np.ndarray, min_px: int = 200):
-    for obj in twin.spec.objects:
-        truth = geoms == twin.model.geom(obj.name).id
-        if truth.sum() >= min_px:
-            dist = cv2.distanceTransform(truth.astype(np.uint8), cv2.DIST_L2, 5)
-            y, x = np.unravel_index(np.argmax(dist), dist.shape)
-            yield obj, truth, (float(x), float(y))
+    return view(seed)
 
 
 def click(x: float, y: float, positive: bool = True) -> SegmentationPrompt:
     return SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y, positive=positive),))
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
 
 
 @pytest.fixture(scope="module")
@@ -75,18 +38,13 @@ def test_clicks_segment_objects_and_localize_them(views):
     ious, errors = [], []
     for frame, z, geoms, twin in views:
         emb = segmenter.set_image(frame)
-        T_arm_camera = fk(frame.joint_state.position, "camera")
         for obj, truth, (x, y) in visible_objects(twin, geoms):
             mask = segmenter.predict(emb, click(x, y))[0].mask
             ious.append(iou(mask, truth))
             if obj.color == "black":
                 continue  # dark surfaces leave most depth missing: localization may refuse, tested below
             loc = localize(frame, mask)
-            ys, xs = np.nonzero(truth)
-            zz = z[truth]
-            pts = np.stack([(xs - C.cx_px) / C.fx_px * zz, (ys - C.cy_px) / C.fy_px * zz, zz], axis=1)
-            visible_centroid = (pts @ T_arm_camera[:3, :3].T + T_arm_camera[:3, 3]).mean(axis=0)
-            errors.append(np.linalg.norm(np.array(loc.point_base_m) - visible_centroid))
+            errors.append(np.linalg.norm(np.array(loc.point_base_m) - visible_centroid_arm(frame, z, truth)))
             assert 0 < loc.quality <= 1 and loc.valid_px >= 50
     assert len(ious) >= 15
     assert np.median(ious) >= 0.90, f"median IoU {np.median(ious):.3f}"
