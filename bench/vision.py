@@ -1,0 +1,132 @@
+"""Vision on twin scenes with ground truth: segmentation quality, 3D localization error, and the
+click-to-mask latency over the bus, per backend.
+
+For each seed: the wrist camera's view of the work table; a click at each visible object's most
+interior pixel; IoU against the twin's rendered segmentation; the 3D point against the true
+centroid of the object's visible surface (arm base frame). Latency: this process publishes the
+frames on the camera key, and a ``vision`` process in its segment role answers ``vision/segment``
+queries by frame reference (the first click on a frame includes the per-frame embedding, later
+ones reuse it). The last line is one JSON object. Usage:
+``.venv/bin/python bench/vision.py [--seeds 0-9]``.
+
+Not measured yet (their parts of issue #4 are still to come): tracking (``track_lost_rate``,
+``track_error_m``) and the MobileSAM/SAM backends (``encoder_ms``/``decoder_ms``): reported null.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from common.bus import Bus, BusConfig, keys  # noqa: E402
+from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest  # noqa: E402
+from services.sim.truth import iou, view, visible_centroid_arm, visible_objects  # noqa: E402
+from services.vision.localization import LocalizationError, localize  # noqa: E402
+from services.vision.rgbd_segmenter import RGBDSegmenter  # noqa: E402
+
+
+def seeds(text: str) -> list[int]:
+    a, _, b = text.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+def click(x: float, y: float) -> SegmentationPrompt:
+    return SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))
+
+
+def local_quality(views: list) -> dict:
+    segmenter = RGBDSegmenter()
+    ious, errors, refused, set_ms, predict_ms = [], [], 0, [], []
+    for frame, z, geoms, twin in views:
+        t0 = time.perf_counter()
+        emb = segmenter.set_image(frame)
+        set_ms.append((time.perf_counter() - t0) * 1e3)
+        for _, truth, (x, y) in visible_objects(twin, geoms):
+            t0 = time.perf_counter()
+            try:
+                mask = segmenter.predict(emb, click(x, y))[0].mask
+            except ValueError:
+                ious.append(0.0)
+                continue
+            predict_ms.append((time.perf_counter() - t0) * 1e3)
+            ious.append(iou(mask, truth))
+            try:
+                loc = localize(frame, mask)
+                errors.append(float(np.linalg.norm(np.array(loc.point_base_m) - visible_centroid_arm(frame, z, truth))))
+            except LocalizationError:
+                refused += 1
+    return {"median_iou": float(np.median(ious)), "iou_p10": float(np.percentile(ious, 10)), "objects": len(ious),
+            "centroid_error_m": float(np.median(errors)), "centroid_error_p90_m": float(np.percentile(errors, 90)),
+            "localization_refused": refused, "set_image_ms": float(np.median(set_ms)), "predict_ms": float(np.median(predict_ms))}
+
+
+async def bus_latency(port: int, views: list) -> dict:
+    config = BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",))
+    first, cached = [], []
+    async with await Bus.open(config, retry_until_s=10) as bus:
+        frames = bus.publisher(keys.CAMERA_RGBD, camera="wrist")
+        for _ in range(200):  # until the vision process is up and serving
+            if await bus.alive(keys.ALIVE.wildcard(bus.robot, service="vision")):
+                break
+            await asyncio.sleep(0.1)
+        for n, (frame, _, geoms, twin) in enumerate(views):
+            frame = frame.model_copy(update={"sequence": 1000 + n})
+            frames.put(frame)
+            await asyncio.sleep(0.1)  # the cache takes it in
+            ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+            for k, (_, _, (x, y)) in enumerate(visible_objects(twin, geoms)):
+                t0 = time.perf_counter()
+                try:
+                    await bus.query(keys.SEGMENT, SegmentationRequest(request_id=f"b{n}-{k}", frame_ref=ref, prompt=click(x, y)), timeout_s=10)
+                except Exception:  # noqa: BLE001 - a refused prompt still took its round trip
+                    pass
+                (first if k == 0 else cached).append((time.perf_counter() - t0) * 1e3)
+    return {"click_to_mask_ms_p50": float(np.median(first)), "click_to_mask_ms_p99": float(np.percentile(first, 99)),
+            "click_to_mask_cached_ms_p50": float(np.median(cached)), "click_to_mask_cached_ms_p99": float(np.percentile(cached, 99))}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", default="0-9")
+    args = parser.parse_args()
+    views = [view(seed) for seed in seeds(args.seeds)]
+    quality = local_quality(views)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "MOBIGRASP_ROBOT": "bench", "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": ROOT, "env": env}
+    router = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", f"tcp/127.0.0.1:{port}"], **quiet)
+    vision = subprocess.Popen([sys.executable, "-m", "services.vision", "--set", "role=segment"], **quiet)
+    try:
+        latency = asyncio.run(bus_latency(port, views))
+    finally:
+        for proc in (vision, router):
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency}.items()}
+    report.update(backend="rgbd", seeds=args.seeds, track_lost_rate=None, track_error_m=None, encoder_ms=None, decoder_ms=None,
+                  targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01},
+                  iou_ratio=round(quality["median_iou"] / 0.90, 3), centroid_error_ratio=round(quality["centroid_error_m"] / 0.01, 3))
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
