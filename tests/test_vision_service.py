@@ -67,3 +67,32 @@ async def test_mobigrasp_segment_prints_the_result_and_saves_an_overlay(bus, pro
     bad = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "segment", "--click", "9000,1"],
                                   cwd=ROOT, env=child_env, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "outside" in bad.stderr
+
+
+async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
+    from common.bus import now_ns
+    from common.schemas import OperatorPrompt
+
+    frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist")
+    tracks = bus.subscribe(keys.TRACK, policy="fifo", depth=256)
+    procs.start("-m", "services.sim", "--set", "seed=1", name="sim")
+    procs.start("-m", "services.vision", name="vision")
+    await wait_alive(bus, "vision", timeout_s=30)
+    frame = await frames.recv(timeout_s=20)
+    local = RGBDSegmenter()
+    target = max(local.objects(local.set_image(frame)), key=lambda m: m.sum())
+    inside = cv2.distanceTransform(target.astype(np.uint8), cv2.DIST_L2, 5)
+    y, x = np.unravel_index(np.argmax(inside), inside.shape)
+    confirm = OperatorPrompt(stamp_ns=now_ns(), prompt_id="p1", source="click", intent="confirm",
+                             prompt=SegmentationPrompt(points=(PromptPoint(x_px=float(x), y_px=float(y)),)),
+                             frame_ref=FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns))
+    await bus.publish(keys.OPERATOR_PROMPT, confirm)
+    updates = [await tracks.recv(timeout_s=10) for _ in range(10)]
+    assert all(u.track_id == "p1" and not u.lost and u.mask is not None for u in updates)
+    points = np.array([u.point_base_m for u in updates])
+    assert np.ptp(points, axis=0).max() < 0.01  # the arm holds still: the estimate does too
+    assert len({u.frame_ref.sequence for u in updates}) == 10  # one update per new frame
+    await bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=now_ns(), prompt_id="p2", source="voice", intent="cancel"))
+    with pytest.raises(TimeoutError):
+        while True:  # drain what was in flight, then silence
+            await tracks.recv(timeout_s=1.0)

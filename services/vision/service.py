@@ -2,21 +2,30 @@
 
 In its capture role it runs the camera driver and publishes RGB-D frames
 (``vision/camera/wrist/rgbd``, with the joint state at capture); in its segment role it serves
-``vision/segment`` on cached frames (the embedded RGB-D backend for now). Tracking, the torch
-backends and text grounding land with the rest of issue #4, and the heartbeat says so.
+``vision/segment`` on cached frames (the embedded RGB-D backend for now) and, once the operator
+confirms a prompt (``operator/prompt``, intent ``confirm``), tracks that object on every new frame
+(``vision/track``). The torch backends and the D415 driver land with the rest of issue #4.
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
+
 from common.bus import keys
+from common.bus.channel import RawSample
+from common.errors import MobigraspError
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
+from common.schemas import RGBDFrame, SegmentationRequest
+from common.schemas.codec import decode
 from services.vision.config import VisionSettings
-from common.bus.channel import RawSample
-from common.schemas import RGBDFrame
 from services.vision.drivers import BACKENDS
 from services.vision.segmentation import BACKENDS as SEGMENTERS
 from services.vision.server import FrameCache, SegmentationServer
+from services.vision.tracker import Tracker
+
+log = logging.getLogger("mobigrasp.vision")
 
 
 class VisionService(Service[VisionSettings]):
@@ -25,6 +34,41 @@ class VisionService(Service[VisionSettings]):
     name = "vision"
     settings_type = VisionSettings
     capability_issue = 4
+
+    async def _operator(self, prompts) -> None:
+        """``confirm`` starts tracking the prompt's object on the prompt's frame; ``cancel`` stops."""
+        async for prompt in prompts:
+            if prompt.intent == "cancel":
+                async with self._tracker_lock:
+                    self.tracker.stop()
+                log.info("tracking stopped", extra={"prompt_id": prompt.prompt_id})
+            elif prompt.intent == "confirm" and prompt.prompt is not None and prompt.frame_ref is not None:
+                try:
+                    frame = self.frames.get(prompt.frame_ref)
+                    request = SegmentationRequest(request_id=prompt.prompt_id, frame_ref=prompt.frame_ref, prompt=prompt.prompt)
+                    mask = (await self.server.handle(request)).masks[0].mask
+                    async with self._tracker_lock:
+                        await asyncio.to_thread(self.tracker.start, prompt.prompt_id, frame, mask)
+                    log.info("tracking started", extra={"prompt_id": prompt.prompt_id})
+                except MobigraspError as exc:  # a confirm that cannot be tracked moves nothing: say why
+                    log.warning("cannot track the confirmed prompt", extra={"prompt_id": prompt.prompt_id, "reason": str(exc)})
+
+    async def _track(self, frames_in) -> None:
+        """Each newest frame while a target is tracked: one ``vision/track`` update."""
+        updates = self.bus.publisher(keys.TRACK)
+        async for sample in frames_in:
+            if self.tracker.track is None:
+                continue
+            try:
+                frame = decode(sample.payload, RGBDFrame, key=sample.key)
+                async with self._tracker_lock:
+                    if self.tracker.track is None:
+                        continue
+                    update = await asyncio.to_thread(self.tracker.update, frame)
+            except MobigraspError as exc:
+                log.warning("tracking skipped a frame", extra={"reason": str(exc)})
+                continue
+            updates.put(update)
 
     async def _cache_frames(self) -> None:
         async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8):
@@ -57,5 +101,11 @@ class VisionService(Service[VisionSettings]):
             self.bus.serve(keys.SEGMENT, self.server.handle)
             if s.role == "segment":  # frames come over the bus from the capture side
                 self.tasks.create_task(self._cache_frames(), name="frame-cache")
+            self.tracker = Tracker(load_driver(SEGMENTERS, s.segmenter))
+            self._tracker_lock = asyncio.Lock()
+            prompts = self.bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
+            frames_in = self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="latest")
+            self.tasks.create_task(self._operator(prompts), name="operator")
+            self.tasks.create_task(self._track(frames_in), name="tracking")
         await super().run()
         self.set_health(self._state, f"{self._detail} (role {self.settings.role})")

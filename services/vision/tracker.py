@@ -1,0 +1,141 @@
+"""Eye-in-hand tracking of one confirmed target, frame after frame, while the arm (and the camera
+on it) moves.
+
+Each frame: the last 3D estimate (arm base frame, which does not move with the arm) is projected
+into the new frame with FK at that frame's capture joint state; the segmenter is re-prompted
+there (a click, then a small ring of clicks if that misses); the new mask is localized, and
+accepted only if its 3D point is near the prediction and its colour matches the target's. A miss
+lowers the confidence; after ``lost_after`` misses in a row the track is reported lost, and the
+tracker keeps searching a wider ring until the target is seen again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.robot.kinematics import fk
+from common.schemas import FrameRef, PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
+from services.vision.localization import LocalizationError, localize
+from services.vision.segmentation import Segmenter, SegmentationError
+
+
+def colour_signature(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """A normalized hue-saturation histogram of the masked pixels."""
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), [18, 8], [0, 180, 0, 256])
+    return cv2.normalize(hist, hist).flatten()
+
+
+@dataclass
+class Track:
+    track_id: str
+    point_arm: np.ndarray
+    signature: np.ndarray
+    last_seen_ns: int
+    confidence: float = 1.0
+    misses: int = 0
+    lost: bool = False
+    mask: np.ndarray | None = None
+    box: PixelBox | None = None
+    extent: tuple[float, float, float] | None = None
+    axis: tuple[float, float, float] | None = None
+    history: list[float] = field(default_factory=list)
+
+
+class Tracker:
+    """Follows one target with any :class:`Segmenter` backend."""
+
+    def __init__(self, segmenter: Segmenter, max_jump_m: float = 0.05, min_similarity: float = 0.5, lost_after: int = 5) -> None:
+        self.segmenter = segmenter
+        self.max_jump_m = max_jump_m
+        self.min_similarity = min_similarity
+        self.lost_after = lost_after
+        self.track: Track | None = None
+
+    def start(self, track_id: str, frame: RGBDFrame, mask: np.ndarray) -> TrackUpdate:
+        """Begin with the operator-confirmed ``mask`` on ``frame`` (which must carry its joint state)."""
+        if frame.joint_state is None:
+            raise LocalizationError("the frame has no joint state: the target cannot be placed in the arm base frame")
+        loc = localize(frame, mask)
+        self.track = Track(track_id, np.array(loc.point_base_m), colour_signature(frame.color, mask), frame.stamp_ns,
+                           mask=mask, extent=loc.extent_m, axis=loc.major_axis)
+        return self._update_message(frame, loc.point_camera_m, seen=True)
+
+    def stop(self) -> None:
+        self.track = None
+
+    def update(self, frame: RGBDFrame) -> TrackUpdate:
+        """The target in ``frame``: found (mask, point), or missed (the last estimate, lower confidence)."""
+        track = self.track
+        if track is None:
+            raise SegmentationError("no target is being tracked")
+        if frame.joint_state is None:
+            raise LocalizationError("the frame has no joint state: the target's projection is unknown")
+        T_arm_camera = fk(frame.joint_state.position, "camera")
+        T_camera_arm = np.linalg.inv(T_arm_camera)
+        p = T_camera_arm[:3, :3] @ track.point_arm + T_camera_arm[:3, 3]
+        found = None
+        if p[2] > 0.05:
+            k = frame.intrinsics
+            u, v = k.fx_px * p[0] / p[2] + k.cx_px, k.fy_px * p[1] / p[2] + k.cy_px
+            found = self._search(frame, u, v, wide=track.lost)
+        if found is not None:
+            mask, loc = found
+            track.point_arm = np.array(loc.point_base_m)
+            track.mask, track.extent, track.axis = mask, loc.extent_m, loc.major_axis
+            track.signature = 0.8 * track.signature + 0.2 * colour_signature(frame.color, mask)
+            track.last_seen_ns, track.misses, track.lost = frame.stamp_ns, 0, False
+            track.confidence = min(1.0, 0.5 + 0.5 * loc.quality)
+            return self._update_message(frame, loc.point_camera_m, seen=True)
+        track.misses += 1
+        track.confidence *= 0.7
+        track.lost = track.misses >= self.lost_after
+        track.mask = None
+        return self._update_message(frame, tuple(float(x) for x in p), seen=False)
+
+    def _search(self, frame: RGBDFrame, u: float, v: float, wide: bool):
+        h, w = frame.depth.shape
+        emb = self.segmenter.set_image(frame)
+        radii = (0, 12, 30, 60, 100) if wide else (0, 12, 24)
+        for r in radii:
+            for a in (0.0,) if r == 0 else np.linspace(0, 2 * math.pi, 8, endpoint=False):
+                x, y = u + r * math.cos(a), v + r * math.sin(a)
+                if not (0 <= x < w and 0 <= y < h):
+                    continue
+                try:
+                    mask = self.segmenter.predict(emb, SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)))[0].mask
+                    loc = localize(frame, mask)
+                except (SegmentationError, LocalizationError):
+                    continue
+                if self._consistent(frame, mask, np.array(loc.point_base_m), wide):
+                    return mask, loc
+        return None
+
+    def _consistent(self, frame: RGBDFrame, mask: np.ndarray, point: np.ndarray, wide: bool) -> bool:
+        track = self.track
+        assert track is not None  # only called while tracking
+        jump = float(np.linalg.norm(point - track.point_arm))
+        if jump > (3 * self.max_jump_m if wide else self.max_jump_m):
+            return False
+        similarity = float(cv2.compareHist(track.signature.astype(np.float32), colour_signature(frame.color, mask), cv2.HISTCMP_CORREL))
+        return similarity >= self.min_similarity
+
+    def _update_message(self, frame: RGBDFrame, point_camera: tuple[float, float, float], seen: bool) -> TrackUpdate:
+        track = self.track
+        assert track is not None
+        box = None
+        if seen and track.mask is not None:
+            ys, xs = np.nonzero(track.mask)
+            box = PixelBox(x0_px=float(xs.min()), y0_px=float(ys.min()), x1_px=float(xs.max() + 1), y1_px=float(ys.max() + 1))
+        return TrackUpdate(
+            stamp_ns=frame.stamp_ns, track_id=track.track_id,
+            frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns),
+            mask=track.mask if seen else None, box=box, point_camera_m=point_camera,
+            point_base_m=tuple(float(x) for x in track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
+            confidence=float(np.clip(track.confidence, 0.0, 1.0)), age_ms=max(0.0, (frame.stamp_ns - track.last_seen_ns) / 1e6),
+            lost=track.lost,
+        )

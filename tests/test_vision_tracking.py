@@ -1,0 +1,71 @@
+"""Eye-in-hand tracking in the twin: the arm moves, the camera with it; the tracker follows the
+target from FK and the last 3D estimate, reports it lost when it leaves the view, and finds it
+again when it comes back. Errors are against the twin's ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.robot import ROBOT
+from common.schemas import JointState, PromptPoint, RGBDFrame, SegmentationPrompt
+from services.sim.sensors import WristCamera
+from services.sim.truth import INTRINSICS, view, visible_centroid_arm, visible_objects
+from services.vision.rgbd_segmenter import RGBDSegmenter
+from services.vision.tracker import Tracker
+
+LOOK = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
+
+
+def _frame(twin, camera, sequence: int):
+    color, depth = camera.render(twin.data)
+    z, geoms = camera.render_truth(twin.data)
+    q, _, _ = twin.joint_state()
+    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=sequence, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
+                      intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
+    return frame, z, geoms
+
+
+@pytest.mark.slow
+def test_tracks_through_arm_motion_loses_out_of_view_and_reacquires():
+    frame, _, geoms, twin = view(1)
+    obj, _, (x, y) = next(visible_objects(twin, geoms))
+    segmenter = RGBDSegmenter()
+    tracker = Tracker(segmenter)
+    mask = segmenter.predict(segmenter.set_image(frame), SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)))[0].mask
+    start = tracker.start("target-1", frame, mask)
+    assert not start.lost and start.confidence > 0.5
+    camera = WristCamera(twin.model)
+    errors, lost, seq = [], 0, 2
+    for i in range(40):  # the arm sways (all five joints) at ~30 frames per second
+        wobble = np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7), 0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
+        twin.set_arm_target(LOOK + wobble)
+        twin.step(17)
+        frame, z, geoms = _frame(twin, camera, seq)
+        seq += 1
+        update = tracker.update(frame)
+        truth = geoms == twin.model.geom(obj.name).id
+        assert truth.sum() > 500, "the test's motion keeps the target in view"
+        errors.append(np.linalg.norm(np.array(update.point_base_m) - visible_centroid_arm(frame, z, truth)))
+        lost += update.lost
+        assert update.mask is not None and update.mask[truth].mean() > 0.8
+    assert lost == 0 and np.median(errors) < 0.01 and max(errors) < 0.02
+
+    twin.set_arm_target(LOOK + np.array([1.5, 0.0, 0.0, 0.0, 0.0]))  # turn away: the target leaves the view
+    for _ in range(45):
+        twin.step(17)
+        frame, _, _ = _frame(twin, camera, seq)
+        seq += 1
+        update = tracker.update(frame)
+    assert update.lost and update.mask is None and update.confidence < 0.2 and update.age_ms > 100
+
+    twin.set_arm_target(LOOK)  # back: the tracker finds it again
+    for _ in range(60):
+        twin.step(17)
+        frame, _, _ = _frame(twin, camera, seq)
+        seq += 1
+        update = tracker.update(frame)
+        if not update.lost:
+            break
+    assert not update.lost and update.mask is not None and update.age_ms == 0
+    camera.close()
