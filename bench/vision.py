@@ -9,8 +9,11 @@ queries by frame reference (the first click on a frame includes the per-frame em
 ones reuse it). The last line is one JSON object. Usage:
 ``.venv/bin/python bench/vision.py [--seeds 0-9]``.
 
-Not measured yet (their parts of issue #4 are still to come): tracking (``track_lost_rate``,
-``track_error_m``) and the MobileSAM/SAM backends (``encoder_ms``/``decoder_ms``): reported null.
+Tracking: on the first five seeds, the arm sways (all joints) for 40 frames while the tracker
+follows the first visible object: ``track_lost_rate`` over the frames where it is in view,
+``track_error_m`` against its visible centroid, ``track_hz`` from the update time on this CPU.
+Not measured yet (still to come in issue #4): the MobileSAM/SAM backends (``encoder_ms``,
+``decoder_ms``), reported null.
 """
 
 from __future__ import annotations
@@ -98,6 +101,52 @@ async def bus_latency(port: int, views: list) -> dict:
             "click_to_mask_cached_ms_p50": float(np.median(cached)), "click_to_mask_cached_ms_p99": float(np.percentile(cached, 99))}
 
 
+def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
+    """The arm sways while the tracker follows the first visible object of each scene."""
+    from common.robot import ROBOT
+    from common.schemas import JointState, RGBDFrame
+    from services.sim.sensors import WristCamera
+    from services.sim.truth import INTRINSICS
+    from services.vision.tracker import Tracker
+
+    look = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
+    errors, lost, total, update_ms = [], 0, 0, []
+    for seed in seed_list:
+        frame, _, geoms, twin = view(seed)
+        visible = list(visible_objects(twin, geoms, 1000))
+        if not visible:
+            continue
+        obj, _, (x, y) = visible[0]
+        segmenter = RGBDSegmenter()
+        tracker = Tracker(segmenter)
+        try:
+            tracker.start(f"t{seed}", frame, segmenter.predict(segmenter.set_image(frame), click(x, y))[0].mask)
+        except (ValueError, LocalizationError):
+            continue
+        camera = WristCamera(twin.model)
+        for i in range(frames_per_seed):
+            wobble = np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7), 0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
+            twin.set_arm_target(look + wobble)
+            twin.step(17)
+            color, depth = camera.render(twin.data)
+            z, g = camera.render_truth(twin.data)
+            q, _, _ = twin.joint_state()
+            f = RGBDFrame(stamp_ns=twin.time_ns, sequence=i + 2, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
+                          intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
+            t0 = time.perf_counter()
+            update = tracker.update(f)
+            update_ms.append((time.perf_counter() - t0) * 1e3)
+            truth = g == twin.model.geom(obj.name).id
+            if truth.sum() < 200:
+                continue  # out of view: not counted
+            total += 1
+            lost += update.lost
+            errors.append(float(np.linalg.norm(np.array(update.point_base_m) - visible_centroid_arm(f, z, truth))))
+        camera.close()
+    return {"track_lost_rate": lost / max(total, 1), "track_error_m": float(np.median(errors)) if errors else None,
+            "track_frames": total, "track_update_ms": float(np.median(update_ms)), "track_hz": 1000.0 / float(np.median(update_ms))}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0-9")
@@ -120,8 +169,9 @@ def main() -> int:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency}.items()}
-    report.update(backend="rgbd", seeds=args.seeds, track_lost_rate=None, track_error_m=None, encoder_ms=None, decoder_ms=None,
+    tracked = tracking(seeds(args.seeds)[:5])
+    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency, **tracked}.items()}
+    report.update(backend="rgbd", seeds=args.seeds, encoder_ms=None, decoder_ms=None,
                   targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01},
                   iou_ratio=round(quality["median_iou"] / 0.90, 3), centroid_error_ratio=round(quality["centroid_error_m"] / 0.01, 3))
     print(json.dumps(report))
