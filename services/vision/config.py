@@ -17,7 +17,7 @@ class VisionSettings(ServiceSettings):
         description="capture runs on the robot computer, segment on the GPU box; all does both",
     )
 
-    camera_driver: str = Field(default="sim", description="camera driver: sim (the twin); the D415 joins with issue #4")
+    camera_driver: str = Field(default="sim", description="camera driver: sim (the twin) or d415 (RealSense through pyrealsense2)")
     frame_timeout_s: float = Field(default=1.0, gt=0.0, description="no frame for this long: the camera is reported quiet, s")
     segmenter: str = Field(default="rgbd", description="segmentation backend: rgbd (embedded, no weights); mobile_sam/sam join with issue #4")
     frame_cache: int = Field(default=30, ge=1, le=300, description="recent frames kept for requests by reference (encoded), frames")

@@ -4,20 +4,21 @@ In its capture role it runs the camera driver and publishes RGB-D frames
 (``vision/camera/wrist/rgbd``, with the joint state at capture); in its segment role it serves
 ``vision/segment`` on cached frames (the embedded RGB-D backend for now) and, once the operator
 confirms a prompt (``operator/prompt``, intent ``confirm``), tracks that object on every new frame
-(``vision/track``). The torch backends and the D415 driver land with the rest of issue #4.
+(``vision/track``). The torch backends and hand-eye calibration land with the rest of issue #4.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+from collections import deque
 
 from common.bus import keys
 from common.bus.channel import RawSample
 from common.errors import MobigraspError
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
-from common.schemas import RGBDFrame, SegmentationRequest
+from common.schemas import JointState, RGBDFrame, SegmentationRequest
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
@@ -26,6 +27,25 @@ from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
 
 log = logging.getLogger("mobigrasp.vision")
+
+
+class JointStateHistory:
+    """The last second of ``arm/joint_state``, to attach the state at capture to a real camera's
+    frames: the sample nearest the frame's stamp, if within ``max_gap_ns``."""
+
+    def __init__(self, size: int = 200, max_gap_ns: int = 30_000_000) -> None:
+        self._states: deque[JointState] = deque(maxlen=size)
+        self._max_gap_ns = max_gap_ns
+
+    async def follow(self, sub) -> None:
+        async for state in sub:
+            self._states.append(state)
+
+    def at(self, stamp_ns: int) -> JointState | None:
+        if not self._states:
+            return None
+        best = min(self._states, key=lambda s: abs(s.stamp_ns - stamp_ns))
+        return best if abs(best.stamp_ns - stamp_ns) <= self._max_gap_ns else None
 
 
 class VisionService(Service[VisionSettings]):
@@ -78,7 +98,12 @@ class VisionService(Service[VisionSettings]):
         s = self.settings
         self.frames = FrameCache(s.frame_cache)
         if s.role in ("all", "capture"):
-            self.camera = load_driver(BACKENDS, s.camera_driver, self.bus)
+            extra = {}
+            if s.camera_driver != "sim":  # a real camera: the joint state at capture comes from the arm's stream
+                history = JointStateHistory()
+                self.tasks.create_task(history.follow(self.bus.subscribe(keys.JOINT_STATE, policy="fifo", depth=256)))
+                extra["joint_state_at"] = history.at
+            self.camera = load_driver(BACKENDS, s.camera_driver, self.bus, **extra)
             await self.camera.connect()
             self.resources.push_async_callback(self.camera.close)
             frames = self.bus.publisher(keys.CAMERA_RGBD, camera="wrist")

@@ -1,12 +1,12 @@
-"""Camera drivers: one interface, a sim and (with issue #4) a real D415 implementation."""
+"""Camera drivers: one interface, the twin's camera (``sim``) and the RealSense D415 (``d415``)."""
 
 from __future__ import annotations
 
 from common.runtime.driver import Driver
 from common.schemas import RGBDFrame
 
-BACKENDS = {"sim": "services.vision.drivers.sim:SimCamera"}
-"""Driver name -> ``module:Class``; the real D415 (pyrealsense2) joins with issue #4."""
+BACKENDS = {"sim": "services.vision.drivers.sim:SimCamera", "d415": "services.vision.drivers.d415:D415Camera"}
+"""Driver name -> ``module:Class``."""
 
 
 class CameraDriver(Driver):
