@@ -10,6 +10,7 @@
   mobigrasp hz KEY [--duration S] [--json]      rates per key
   mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
   mobigrasp segment --click X,Y | --box X0,Y0,X1,Y1 | --text "..."   segment the live frame
+  mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
   mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
@@ -51,6 +52,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.vision.cli import main as segment_main  # a vision tool: vision's own module
 
         return segment_main(argv[1:])
+    if argv[:1] == ["calibrate"]:
+        from services.vision.handeye import main as calibrate_main
+
+        return calibrate_main(argv[1:])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
@@ -61,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("router", help="run the zenoh router")
     sub.add_parser("sim", help="run the MuJoCo twin headless (mobigrasp sim --help)")
     sub.add_parser("segment", help="segment an object in the live camera (mobigrasp segment --help)")
+    sub.add_parser("calibrate", help="hand-eye calibration (mobigrasp calibrate hand-eye --twin)")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
     _bus_options(up)

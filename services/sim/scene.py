@@ -170,8 +170,10 @@ def _geom(obj: ObjectSpec) -> str:
             f'{contact.format(obj.friction)} contype="1" conaffinity="3" solref="0.004 1"/>')
 
 
-def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0) -> str:
-    """One MJCF document: world, robot, objects. Robot geoms are moved to group 1."""
+def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0, board_png: str | None = None) -> str:
+    """One MJCF document: world, robot, objects. Robot geoms are moved to group 1. With
+    ``board_png`` (the image of ``common.robot.calibration.TARGET``), the calibration board lies
+    on the work table, in front of the objects."""
     robot = robot_body(ROBOT).replace("<geom ", f'<geom group="{ROBOT_GROUP}" ')
     boxes = "\n".join(
         f'    <geom name="{b.name}" type="box" pos="{_v(b.center_m)}" size="{_v(b.half_size_m)}" quat="{_quat_yaw(b.yaw_rad)}" '
@@ -185,7 +187,19 @@ def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0) -> str:
         for o in spec.objects
     )
     d = spec.light_diffuse
-    return f"""<mujoco model="mobigrasp_twin_seed{spec.seed}">
+    board, board_asset = "", ""
+    if board_png is not None:
+        from common.robot.calibration import TARGET
+
+        top = next(b for b in spec.boxes if b.name == "work_table_top")
+        w, h = TARGET.size_m
+        pos = (top.center_m[0] - top.half_size_m[0] + h / 2 + 0.03, top.center_m[1], top.center_m[2] + top.half_size_m[2] + 0.0005)
+        board_asset = (f'<asset><texture name="charuco" type="2d" file="{board_png}"/>'
+                       '<material name="charuco" texture="charuco" texuniform="false" texrepeat="1 1"/></asset>')
+        # the plane's x runs along the board's long side; turned so it lies across the robot's view
+        board = (f'    <geom name="calibration_board" type="plane" size="{w / 2:.6g} {h / 2:.6g} 0.01" pos="{_v(pos)}" '
+                 f'quat="{_quat_yaw(1.5707963)}" material="charuco" group="{ENV}" contype="0" conaffinity="0"/>\n')
+    return f"""<mujoco model="mobigrasp_twin_seed{spec.seed}">{board_asset}
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{1.0 / physics_hz:.6g}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="2"><flag multiccd="enable"/></option>
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="0"/><headlight ambient="0.35 0.35 0.35" diffuse="0.3 0.3 0.3"/></visual>
@@ -193,7 +207,7 @@ def build_mjcf(spec: SceneSpec, physics_hz: float = 500.0) -> str:
     <light name="sun" directional="true" pos="0 0 4" dir="{_v(spec.light_direction)}" diffuse="{d:.3g} {d:.3g} {d:.3g}" castshadow="false"/>
     <geom name="floor" type="plane" size="30 30 0.1" rgba="{_v((*spec.floor_rgb, 1.0))}" group="{ENV}" contype="2" conaffinity="2"/>
     <camera name="overview" pos="-1.2 -1.6 1.6" xyaxes="0.8 -0.6 0 0.3 0.4 0.87" fovy="60"/>
-{boxes}
+{board}{boxes}
 {objects}
 {_indent(robot, 4)}
   </worldbody>

@@ -39,9 +39,9 @@ class GripperCommand:
 class Twin:
     """One simulated world. Not thread-safe: the sim service drives it from one task."""
 
-    def __init__(self, spec: SceneSpec, physics_hz: float = 500.0, noise_seed: int | None = None) -> None:
+    def __init__(self, spec: SceneSpec, physics_hz: float = 500.0, noise_seed: int | None = None, board_png: str | None = None) -> None:
         self.spec = spec
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(spec, physics_hz))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(spec, physics_hz, board_png))
         self.model.vis.quality.offsamples = 0
         self.data = mujoco.MjData(self.model)
         self.dt = float(self.model.opt.timestep)
