@@ -76,8 +76,10 @@ async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
     frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist")
     tracks = bus.subscribe(keys.TRACK, policy="fifo", depth=256)
     procs.start("-m", "services.sim", "--set", "seed=1", name="sim")
+    procs.start("-m", "services.base", name="base")
     procs.start("-m", "services.vision", name="vision")
     await wait_alive(bus, "vision", timeout_s=30)
+    await wait_alive(bus, "base", timeout_s=30)
     frame = await frames.recv(timeout_s=20)
     local = RGBDSegmenter()
     target = max(local.objects(local.set_image(frame)), key=lambda m: m.sum())
@@ -89,6 +91,9 @@ async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
     await bus.publish(keys.OPERATOR_PROMPT, confirm)
     updates = [await tracks.recv(timeout_s=10) for _ in range(10)]
     assert all(u.track_id == "p1" and not u.lost and u.mask is not None for u in updates)
+    with_odom = [u for u in updates if u.point_odom_m is not None]  # base/odom comes from the base service
+    assert with_odom and abs(with_odom[-1].point_odom_m[0] - (with_odom[-1].point_base_m[0] + 0.02)) < 0.01  # base at rest at the origin
+
     points = np.array([u.point_base_m for u in updates])
     assert np.ptp(points, axis=0).max() < 0.01  # the arm holds still: the estimate does too
     assert len({u.frame_ref.sequence for u in updates}) == 10  # one update per new frame

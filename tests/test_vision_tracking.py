@@ -69,3 +69,13 @@ def test_tracks_through_arm_motion_loses_out_of_view_and_reacquires():
             break
     assert not update.lost and update.mask is not None and update.age_ms == 0
     camera.close()
+
+
+def test_odom_point_applies_the_base_pose():
+    from common.schemas import Odometry, Pose2D
+    from services.vision.service import odom_point
+
+    odom = Odometry(stamp_ns=1, pose=Pose2D(x_m=1.0, y_m=2.0, yaw_rad=np.pi / 2), linear_m_s=0.0, angular_rad_s=0.0)
+    x, y, z = odom_point(odom, (0.5, 0.0, 0.1))
+    mount = ROBOT.base.arm_mount_xyz_m
+    assert (x, y, z) == pytest.approx((1.0, 2.0 + 0.5 + mount[0], 0.1 + mount[2]))

@@ -93,7 +93,8 @@ class TrackUpdate(Message):
     """The tracked target in one frame.
 
     ``point_camera_m`` is the target's 3D point in the camera optical frame, ``point_base_m`` the
-    same point in the arm base frame (``T_base_camera`` applied with the joint state at capture).
+    same point in the arm base frame (``T_base_camera`` applied with the joint state at capture),
+    ``point_odom_m`` in the odometry frame when the base's odometry is known.
     ``extent_m`` is the object's size along its principal axes (major, minor, height) and
     ``major_axis_base`` the unit direction of the major axis in the base frame, for the wrist roll.
     ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
@@ -109,6 +110,9 @@ class TrackUpdate(Message):
     box: PixelBox | None = None
     point_camera_m: Vec3 | None = None
     point_base_m: Vec3 | None = None
+    point_odom_m: Vec3 | None = None
+    """The same point in the odometry frame (``odom``), with the base pose at the frame's time:
+    what the base navigates by while the arm moves."""
     camera_frame: str = "camera_color_optical"
     base_frame: str = "arm_base"
     extent_m: Vec3 | None = None

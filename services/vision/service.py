@@ -11,14 +11,17 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections import deque
+
+import numpy as np
 
 from common.bus import keys
 from common.bus.channel import RawSample
 from common.errors import MobigraspError
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
-from common.schemas import JointState, RGBDFrame, SegmentationRequest
+from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
@@ -27,6 +30,15 @@ from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
 
 log = logging.getLogger("mobigrasp.vision")
+
+
+def odom_point(odom: Odometry, point_arm_m: tuple[float, float, float]) -> tuple[float, float, float]:
+    """A point of the arm base frame in the odometry frame: ``T_odom_base @ T_base_arm @ p``."""
+    from common.robot.kinematics import T_base_arm
+
+    p = T_base_arm() @ np.array([*point_arm_m, 1.0])
+    c, s = math.cos(odom.pose.yaw_rad), math.sin(odom.pose.yaw_rad)
+    return (odom.pose.x_m + c * p[0] - s * p[1], odom.pose.y_m + s * p[0] + c * p[1], float(p[2]))
 
 
 class JointStateHistory:
@@ -76,6 +88,14 @@ class VisionService(Service[VisionSettings]):
     async def _track(self, frames_in) -> None:
         """Each newest frame while a target is tracked: one ``vision/track`` update."""
         updates = self.bus.publisher(keys.TRACK)
+        odometry = self.bus.subscribe(keys.ODOMETRY, policy="latest")
+        last_odom: list[Odometry] = []
+
+        async def follow_odometry() -> None:
+            async for odom in odometry:
+                last_odom[:] = [odom]
+
+        self.tasks.create_task(follow_odometry(), name="odometry")
         async for sample in frames_in:
             if self.tracker.track is None:
                 continue
@@ -88,6 +108,8 @@ class VisionService(Service[VisionSettings]):
             except MobigraspError as exc:
                 log.warning("tracking skipped a frame", extra={"reason": str(exc)})
                 continue
+            if last_odom and update.point_base_m is not None:
+                update = update.model_copy(update={"point_odom_m": odom_point(last_odom[0], update.point_base_m)})
             updates.put(update)
 
     async def _cache_frames(self) -> None:
