@@ -46,8 +46,10 @@ class Joint:
 
 @dataclass(frozen=True)
 class Gripper:
-    """A parallel gripper driven by one motor through a lead screw: ``joint5`` is the opening
-    between the finger pads (m). The current model: ``current = force / force_per_amp + friction``."""
+    """A parallel gripper driven by one motor through a lead screw. In the URDF and MJCF ``joint5``
+    is the left finger's travel (0 to ``max_width_m / 2``), the right finger mirrors it, so the
+    opening between the pads is ``2 * joint5``; messages (GripperState, GripperMotorState) carry the
+    opening itself. The current model: ``current = force / force_per_amp + friction``."""
 
     name: str = "joint5"
     min_width_m: float = 0.0

@@ -17,8 +17,9 @@ def _same_length(names: tuple[str, ...], **columns: tuple[float, ...]) -> None:
 
 
 class JointState(Message):
-    """Measured joint state. Revolute joints in rad, rad/s, N*m; the gripper joint (``joint5``) in
-    metres of finger opening, m/s and N. Empty ``velocity``/``effort`` mean not measured."""
+    """Measured joint state. Revolute joints in rad, rad/s, N*m; a gripper finger joint
+    (``joint5``, the URDF's left finger: half the opening) in m, m/s and N. Empty
+    ``velocity``/``effort`` mean not measured."""
 
     SCHEMA = "JointState"
     VERSION = 1
