@@ -40,7 +40,7 @@ def overlay(color: np.ndarray, mask: np.ndarray, prompt: SegmentationPrompt) -> 
     """The frame with the mask tinted and outlined, and the prompt drawn on it (BGR, for PNG)."""
     out = cv2.cvtColor(color, cv2.COLOR_RGB2BGR)
     tint = out.copy()
-    tint[mask] = (0.5 * tint[mask] + 0.5 * np.array([0, 255, 0])).astype(np.uint8)
+    tint[mask] = (0.7 * tint[mask] + 0.3 * np.array([0, 255, 0])).astype(np.uint8)
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(tint, contours, -1, (0, 255, 0), 2)
     for p in prompt.points:

@@ -188,21 +188,25 @@ class RGBDSegmenter:
         return {i for i in chosen if emb.areas[i] >= MIN_AREA_PX}
 
     @staticmethod
-    def _grow_by_colour(emb: RGBDEmbedding, x: int, y: int, tolerance: float = 14.0) -> np.ndarray:
+    def _grow_by_colour(emb: RGBDEmbedding, x: int, y: int) -> np.ndarray:
         """A colour-similar region from the click over pixels not known to be the support plane,
-        with the depth pieces it touches (for objects whose depth is mostly missing)."""
+        with the depth pieces it touches (for objects whose depth is mostly missing). Two floods,
+        united: within a fixed range of the clicked colour (flat faces of a box), and from
+        neighbour to neighbour (the smooth shading of a ball)."""
         h, w = emb.shape
         on_plane = emb.valid & (np.nan_to_num(emb.height, nan=1.0) < MIN_HEIGHT_M / 2)
         if on_plane[y, x]:
             return np.zeros((h, w), bool)
-        flood = np.zeros((h + 2, w + 2), np.uint8)
-        flood[1:-1, 1:-1] = on_plane | emb.edges & emb.valid & (np.nan_to_num(emb.height) < MIN_HEIGHT_M)
+        blocked = on_plane | emb.edges & emb.valid & (np.nan_to_num(emb.height) < MIN_HEIGHT_M)
         lab = np.ascontiguousarray(emb.lab)
-        cv2.floodFill(lab, flood, (x, y), 0, (tolerance,) * 3, (tolerance,) * 3,
-                      flags=4 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | (255 << 8))
-        region = flood[1:-1, 1:-1] == 255
-        if region.sum() > 0.25 * h * w:  # leaked into the background: no object there
-            return np.zeros((h, w), bool)
+        region = np.zeros((h, w), bool)
+        for tolerance, flags in ((14.0, cv2.FLOODFILL_FIXED_RANGE), (5.0, 0)):
+            flood = np.zeros((h + 2, w + 2), np.uint8)
+            flood[1:-1, 1:-1] = blocked
+            cv2.floodFill(lab, flood, (x, y), 0, (tolerance,) * 3, (tolerance,) * 3, flags=4 | cv2.FLOODFILL_MASK_ONLY | flags | (255 << 8))
+            grown = flood[1:-1, 1:-1] == 255
+            if grown.sum() <= 0.25 * h * w:  # a flood into the background is no object: drop it
+                region |= grown
         touched = {int(i) for i in np.unique(emb.labels[region]) if i}
         return region | np.isin(emb.labels, list(touched))
 
