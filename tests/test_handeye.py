@@ -5,19 +5,12 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
-from common.robot import ROBOT
-from common.robot.calibration import TARGET, solve_ax_xb
+from common.robot.calibration import solve_ax_xb
 from common.robot.kinematics import T_flange_camera, fk
-from common.schemas import JointState, RGBDFrame
-from services.sim.scene import make_scene
-from services.sim.sensors import WristCamera
-from services.sim.truth import INTRINSICS
-from services.sim.twin import Twin
-from services.vision.handeye import CalibrationError, calibrate
+from services.vision.handeye import CalibrationError, calibrate, twin_views
 
 LOOK = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
 
@@ -40,21 +33,8 @@ def test_solver_is_exact_on_consistent_poses_and_refuses_degenerate_ones():
         solve_ax_xb([flanges[0]] * 4, [boards[0]] * 4)
 
 
-def test_twin_calibration_recovers_the_mount(tmp_path):
-    png = tmp_path / "board.png"
-    cv2.imwrite(str(png), cv2.cvtColor(TARGET.image(), cv2.COLOR_GRAY2BGR))
-    twin = Twin(make_scene(1, n_objects=0), board_png=str(png))
-    camera = WristCamera(twin.model)
-    rng = np.random.default_rng(7)
-    frames = []
-    for n in range(14):
-        twin.place_arm(LOOK + rng.uniform(-1, 1, 5) * (0.12, 0.1, 0.1, 0.12, 0.6))
-        twin.step(1)
-        color, depth = camera.render(twin.data)
-        q, _, _ = twin.joint_state()
-        frames.append(RGBDFrame(stamp_ns=twin.time_ns, sequence=n, color=color, depth=depth, depth_scale_m=0.001, intrinsics=INTRINSICS,
-                                joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist()))))
-    camera.close()
+def test_twin_calibration_recovers_the_mount():
+    frames = twin_views(14)
     X, used = calibrate(frames)
     truth = T_flange_camera()
     assert used >= 8
