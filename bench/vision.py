@@ -103,13 +103,10 @@ async def bus_latency(port: int, views: list) -> dict:
 
 def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
     """The arm sways while the tracker follows the first visible object of each scene."""
-    from common.robot import ROBOT
-    from common.schemas import JointState, RGBDFrame
     from services.sim.sensors import WristCamera
-    from services.sim.truth import INTRINSICS
+    from services.sim.truth import capture, sway
     from services.vision.tracker import Tracker
 
-    look = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
     errors, lost, total, update_ms = [], 0, 0, []
     for seed in seed_list:
         frame, _, geoms, twin = view(seed)
@@ -125,14 +122,9 @@ def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
             continue
         camera = WristCamera(twin.model)
         for i in range(frames_per_seed):
-            wobble = np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7), 0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
-            twin.set_arm_target(look + wobble)
+            twin.set_arm_target(sway(i))
             twin.step(17)
-            color, depth = camera.render(twin.data)
-            z, g = camera.render_truth(twin.data)
-            q, _, _ = twin.joint_state()
-            f = RGBDFrame(stamp_ns=twin.time_ns, sequence=i + 2, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
-                          intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
+            f, z, g = capture(twin, camera, i + 2)
             t0 = time.perf_counter()
             update = tracker.update(f)
             update_ms.append((time.perf_counter() - t0) * 1e3)

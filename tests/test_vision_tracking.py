@@ -8,22 +8,13 @@ import numpy as np
 import pytest
 
 from common.robot import ROBOT
-from common.schemas import JointState, PromptPoint, RGBDFrame, SegmentationPrompt
+from common.schemas import PromptPoint, SegmentationPrompt
 from services.sim.sensors import WristCamera
-from services.sim.truth import INTRINSICS, view, visible_centroid_arm, visible_objects
+from services.sim.truth import capture, sway, view, visible_centroid_arm, visible_objects
 from services.vision.rgbd_segmenter import RGBDSegmenter
 from services.vision.tracker import Tracker
 
 LOOK = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
-
-
-def _frame(twin, camera, sequence: int):
-    color, depth = camera.render(twin.data)
-    z, geoms = camera.render_truth(twin.data)
-    q, _, _ = twin.joint_state()
-    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=sequence, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
-                      intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
-    return frame, z, geoms
 
 
 @pytest.mark.slow
@@ -38,10 +29,9 @@ def test_tracks_through_arm_motion_loses_out_of_view_and_reacquires():
     camera = WristCamera(twin.model)
     errors, lost, seq = [], 0, 2
     for i in range(40):  # the arm sways (all five joints) at ~30 frames per second
-        wobble = np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7), 0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
-        twin.set_arm_target(LOOK + wobble)
+        twin.set_arm_target(sway(i))
         twin.step(17)
-        frame, z, geoms = _frame(twin, camera, seq)
+        frame, z, geoms = capture(twin, camera, seq)
         seq += 1
         update = tracker.update(frame)
         truth = geoms == twin.model.geom(obj.name).id
@@ -54,7 +44,7 @@ def test_tracks_through_arm_motion_loses_out_of_view_and_reacquires():
     twin.set_arm_target(LOOK + np.array([1.5, 0.0, 0.0, 0.0, 0.0]))  # turn away: the target leaves the view
     for _ in range(45):
         twin.step(17)
-        frame, _, _ = _frame(twin, camera, seq)
+        frame, _, _ = capture(twin, camera, seq)
         seq += 1
         update = tracker.update(frame)
     assert update.lost and update.mask is None and update.confidence < 0.2 and update.age_ms > 100
@@ -62,7 +52,7 @@ def test_tracks_through_arm_motion_loses_out_of_view_and_reacquires():
     twin.set_arm_target(LOOK)  # back: the tracker finds it again
     for _ in range(60):
         twin.step(17)
-        frame, _, _ = _frame(twin, camera, seq)
+        frame, _, _ = capture(twin, camera, seq)
         seq += 1
         update = tracker.update(frame)
         if not update.lost:

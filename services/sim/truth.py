@@ -25,12 +25,8 @@ def view(seed: int, pose=LOOK_POSE_RAD, settle_steps: int = 200) -> tuple[RGBDFr
     twin.place_arm(pose)
     twin.step(settle_steps)
     camera = WristCamera(twin.model)
-    color, depth = camera.render(twin.data)
-    z, geoms = camera.render_truth(twin.data)
+    frame, z, geoms = capture(twin, camera, seed + 1)
     camera.close()
-    q, _, _ = twin.joint_state()
-    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=seed + 1, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
-                      intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
     return frame, z, geoms, twin
 
 
@@ -58,3 +54,20 @@ def visible_centroid_arm(frame: RGBDFrame, z: np.ndarray, truth: np.ndarray) -> 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def capture(twin: Twin, camera: WristCamera, sequence: int) -> tuple[RGBDFrame, np.ndarray, np.ndarray]:
+    """The wrist frame now (as vision gets it) with its ground truth: (frame, ideal depth, geom ids)."""
+    color, depth = camera.render(twin.data)
+    z, geoms = camera.render_truth(twin.data)
+    q, _, _ = twin.joint_state()
+    frame = RGBDFrame(stamp_ns=twin.time_ns, sequence=sequence, color=color, depth=depth, depth_scale_m=ROBOT.camera.depth_scale_m,
+                      intrinsics=INTRINSICS, joint_state=JointState(stamp_ns=twin.time_ns, names=ROBOT.arm_joint_names, position=tuple(q.tolist())))
+    return frame, z, geoms
+
+
+def sway(i: int) -> np.ndarray:
+    """Arm joint targets for frame ``i`` of a slow sway of all five joints around the look pose,
+    small enough to keep the work table's objects in view."""
+    return np.array(LOOK_POSE_RAD) + np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7),
+                                                0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
