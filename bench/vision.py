@@ -12,8 +12,9 @@ ones reuse it). The last line is one JSON object. Usage:
 Tracking: on the first five seeds, the arm sways (all joints) for 40 frames while the tracker
 follows the first visible object: ``track_lost_rate`` over the frames where it is in view,
 ``track_error_m`` against its visible centroid, ``track_hz`` from the update time on this CPU.
-Not measured yet (still to come in issue #4): the MobileSAM/SAM backends (``encoder_ms``,
-``decoder_ms``), reported null.
+SAM: ``encoder_ms`` (per frame) and ``decoder_ms`` (per click) of the ViT-B backend with random
+weights (the same compute as the official checkpoint) on this machine, ``sam_device`` names it.
+MobileSAM (TinyViT) is still to come in issue #4.
 """
 
 from __future__ import annotations
@@ -139,6 +140,34 @@ def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
             "track_frames": total, "track_update_ms": float(np.median(update_ms)), "track_hz": 1000.0 / float(np.median(update_ms))}
 
 
+def sam_timing(frame, repeats: int = 2) -> dict:
+    """SAM ViT-B with random weights (same compute as the real checkpoint): encoder per frame,
+    decoder per click, on this machine's device (CPU here; cuda + fp16 where there is a GPU)."""
+    try:
+        import torch
+    except ImportError:
+        return {"encoder_ms": None, "decoder_ms": None, "sam_device": None}
+    from services.vision.sam.backend import SamSegmenter
+    from services.vision.segmentation import SegmentationError
+
+    sam = SamSegmenter(random_weights=True)
+    sam.set_image(frame)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        emb = sam.set_image(frame)
+    encoder_ms = (time.perf_counter() - t0) / repeats * 1e3
+    times = []
+    for k in range(10):
+        t0 = time.perf_counter()
+        try:
+            sam.predict(emb, click(200 + 20 * k, 240))
+        except SegmentationError:
+            pass  # random weights may give an empty mask: the decoder ran all the same
+        times.append((time.perf_counter() - t0) * 1e3)
+    device = torch.cuda.get_device_name(0) if sam.device.type == "cuda" else f"cpu ({os.cpu_count()} cores)"
+    return {"encoder_ms": encoder_ms, "decoder_ms": float(np.median(times)), "sam_variant": "vit_b", "sam_device": device}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0-9")
@@ -162,8 +191,9 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
     tracked = tracking(seeds(args.seeds)[:5])
-    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency, **tracked}.items()}
-    report.update(backend="rgbd", seeds=args.seeds, encoder_ms=None, decoder_ms=None,
+    sam = sam_timing(views[0][0])
+    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency, **tracked, **sam}.items()}
+    report.update(backend="rgbd", seeds=args.seeds,
                   targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01},
                   iou_ratio=round(quality["median_iou"] / 0.90, 3), centroid_error_ratio=round(quality["centroid_error_m"] / 0.01, 3))
     print(json.dumps(report))

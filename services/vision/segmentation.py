@@ -17,9 +17,10 @@ import numpy as np
 from common.errors import MobigraspError
 from common.schemas import PixelBox, RGBDFrame, SegmentationPrompt
 
-BACKENDS = {"rgbd": "services.vision.rgbd_segmenter:RGBDSegmenter"}
-"""Backend name -> ``module:Class``. MobileSAM and SAM (torch, checkpoints by path) join later in
-issue #4; ``rgbd`` is the embedded default that needs no weights."""
+BACKENDS = {"rgbd": "services.vision.rgbd_segmenter:RGBDSegmenter", "sam": "services.vision.sam.backend:SamSegmenter"}
+"""Backend name -> ``module:Class``: ``rgbd`` is the embedded default that needs no weights;
+``sam`` is SAM ViT-B/L/H in torch with an official checkpoint by path (MobileSAM's TinyViT
+encoder is still to come)."""
 
 
 class SegmentationError(MobigraspError, ValueError):

@@ -67,6 +67,12 @@ class VisionService(Service[VisionSettings]):
     settings_type = VisionSettings
     capability_issue = 4
 
+    def _segmenter(self):
+        s = self.settings
+        if s.segmenter == "sam":
+            return load_driver(SEGMENTERS, "sam", checkpoint=s.segmenter_checkpoint, variant=s.segmenter_variant, device=s.segmenter_device)
+        return load_driver(SEGMENTERS, s.segmenter)
+
     async def _operator(self, prompts) -> None:
         """``confirm`` starts tracking the prompt's object on the prompt's frame; ``cancel`` stops."""
         async for prompt in prompts:
@@ -144,11 +150,11 @@ class VisionService(Service[VisionSettings]):
                 read, out = self.camera.next_frame, publish
             self.tasks.create_task(relay_stream(self, "camera", read, out, s.frame_timeout_s))
         if s.role in ("all", "segment"):
-            self.server = SegmentationServer(load_driver(SEGMENTERS, s.segmenter), self.frames)
+            self.server = SegmentationServer(self._segmenter(), self.frames)
             self.bus.serve(keys.SEGMENT, self.server.handle)
             if s.role == "segment":  # frames come over the bus from the capture side
                 self.tasks.create_task(self._cache_frames(), name="frame-cache")
-            self.tracker = Tracker(load_driver(SEGMENTERS, s.segmenter))
+            self.tracker = Tracker(self.server.segmenter if s.segmenter == "sam" else self._segmenter())  # one SAM in memory
             self._tracker_lock = asyncio.Lock()
             prompts = self.bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
             frames_in = self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="latest")
