@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from bench.stack import free_port  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
 from common.bus.session import qos  # noqa: E402
 from common.schemas import Probe, RGBDFrame  # noqa: E402
@@ -60,12 +61,6 @@ def small_probe(seq: int, pad: int | None = None) -> Probe:
     if pad is None:
         pad = 64 - len(encode(small_probe(seq, 0)))
     return Probe(stamp_ns=1 << 62, sequence=0x100 + seq % 0xFE00, origin="", payload=b"\0" * pad)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bus_config(port: int, mode: str) -> BusConfig:

@@ -13,8 +13,6 @@ import argparse
 import asyncio
 import json
 import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,15 +20,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.stack import router_and  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
 
 TARGETS = {"camera_hz": 30.0, "lidar_hz": 40.0, "joint_state_hz": 100.0, "realtime_factor": 1.0}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -76,22 +69,9 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    port = free_port()
-    env = {**os.environ, "MOBIGRASP_ROBOT": "bench", "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}",
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": ROOT}
-    router = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", f"tcp/127.0.0.1:{port}"], env=env, **quiet)
-    twin = subprocess.Popen([sys.executable, "-m", "services.sim", "--set", f"seed={args.seed}"], env=env, **quiet)
-    try:
+    with router_and(["services.sim", "--set", f"seed={args.seed}"]) as (port, (twin,)):
         config = BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",))
         res = asyncio.run(measure(config, args.seconds, twin.pid))
-    finally:
-        for proc in (twin, router):
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
     report = {k: round(v, 3) if isinstance(v, float) else v for k, v in res.items()}
     for key, target in TARGETS.items():
         report[f"{key}_ratio"] = round(res[key] / target, 3)

@@ -23,8 +23,6 @@ import argparse
 import asyncio
 import json
 import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,6 +33,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from bench.stack import router_and  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
 from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest  # noqa: E402
 from services.sim.truth import iou, view, visible_centroid_arm, visible_objects  # noqa: E402
@@ -174,22 +173,8 @@ def main() -> int:
     args = parser.parse_args()
     views = [view(seed) for seed in seeds(args.seeds)]
     quality = local_quality(views)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "MOBIGRASP_ROBOT": "bench", "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": ROOT, "env": env}
-    router = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", f"tcp/127.0.0.1:{port}"], **quiet)
-    vision = subprocess.Popen([sys.executable, "-m", "services.vision", "--set", "role=segment"], **quiet)
-    try:
+    with router_and(["services.vision", "--set", "role=segment"]) as (port, _):
         latency = asyncio.run(bus_latency(port, views))
-    finally:
-        for proc in (vision, router):
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
     tracked = tracking(seeds(args.seeds)[:5])
     sam = sam_timing(views[0][0])
     report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency, **tracked, **sam}.items()}
