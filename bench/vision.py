@@ -12,9 +12,16 @@ ones reuse it). The last line is one JSON object. Usage:
 Tracking: on the first five seeds, the arm sways (all joints) for 40 frames while the tracker
 follows the first visible object: ``track_lost_rate`` over the frames where it is in view,
 ``track_error_m`` against its visible centroid, ``track_hz`` from the update time on this CPU.
-SAM: ``encoder_ms`` (per frame) and ``decoder_ms`` (per click) of the ViT-B backend with random
-weights (the same compute as the official checkpoint) on this machine, ``sam_device`` names it.
-MobileSAM (TinyViT) is still to come in issue #4.
+Networks: ``encoder_ms`` (per frame) and ``decoder_ms`` (per click) of MobileSAM (``vit_t``) and
+``sam_vit_b_*`` of SAM ViT-B, with random weights (the same compute as the official checkpoints)
+on this machine (cuda + fp16 where there is a GPU); ``sam_device`` names it. ``encoder_vs_reference``:
+our TinyViT's time over that of MobileSAM's own code, same input, same process (when the test-only
+reference packaging is installed).
+
+Per backend (``backends``): the click-to-mask latency over the bus for ``rgbd`` and ``mobilesam``
+(the vision process loads a random-weight checkpoint file in the official layout; ``--sam-frames``
+frames), and the tracker's update time and rate on this CPU (``track_update_ms``, ``track_hz``).
+The top-level ``click_to_mask_*`` and ``track_*`` are the embedded default's (``rgbd``).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import asyncio
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -76,7 +84,7 @@ def local_quality(views: list) -> dict:
             "localization_refused": refused, "set_image_ms": float(np.median(set_ms)), "predict_ms": float(np.median(predict_ms))}
 
 
-async def bus_latency(port: int, views: list) -> dict:
+async def bus_latency(port: int, views: list, timeout_s: float = 10.0) -> dict:
     config = BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",))
     first, cached = [], []
     async with await Bus.open(config, retry_until_s=10) as bus:
@@ -93,7 +101,7 @@ async def bus_latency(port: int, views: list) -> dict:
             for k, (_, _, (x, y)) in enumerate(visible_objects(twin, geoms)):
                 t0 = time.perf_counter()
                 try:
-                    await bus.query(keys.SEGMENT, SegmentationRequest(request_id=f"b{n}-{k}", frame_ref=ref, prompt=click(x, y)), timeout_s=10)
+                    await bus.query(keys.SEGMENT, SegmentationRequest(request_id=f"b{n}-{k}", frame_ref=ref, prompt=click(x, y)), timeout_s=timeout_s)
                 except Exception:  # noqa: BLE001 - a refused prompt still took its round trip
                     pass
                 (first if k == 0 else cached).append((time.perf_counter() - t0) * 1e3)
@@ -101,7 +109,7 @@ async def bus_latency(port: int, views: list) -> dict:
             "click_to_mask_cached_ms_p50": float(np.median(cached)), "click_to_mask_cached_ms_p99": float(np.percentile(cached, 99))}
 
 
-def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
+def tracking(seed_list: list[int], frames_per_seed: int = 40, make_segmenter=RGBDSegmenter) -> dict:
     """The arm sways while the tracker follows the first visible object of each scene."""
     from services.sim.sensors import WristCamera
     from services.sim.truth import capture, sway
@@ -114,10 +122,10 @@ def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
         if not visible:
             continue
         obj, _, (x, y) = visible[0]
-        segmenter = RGBDSegmenter()
-        tracker = Tracker(segmenter)
+        confirm = RGBDSegmenter()  # the operator's confirmed mask; the tracker then runs on the backend
+        tracker = Tracker(make_segmenter())
         try:
-            tracker.start(f"t{seed}", frame, segmenter.predict(segmenter.set_image(frame), click(x, y))[0].mask)
+            tracker.start(f"t{seed}", frame, confirm.predict(confirm.set_image(frame), click(x, y))[0].mask)
         except (ValueError, LocalizationError):
             continue
         camera = WristCamera(twin.model)
@@ -139,17 +147,15 @@ def tracking(seed_list: list[int], frames_per_seed: int = 40) -> dict:
             "track_frames": total, "track_update_ms": float(np.median(update_ms)), "track_hz": 1000.0 / float(np.median(update_ms))}
 
 
-def sam_timing(frame, repeats: int = 2) -> dict:
-    """SAM ViT-B with random weights (same compute as the real checkpoint): encoder per frame,
+def sam_timing(frame, variant: str, repeats: int = 2) -> dict:
+    """A SAM variant with random weights (same compute as the real checkpoint): encoder per frame,
     decoder per click, on this machine's device (CPU here; cuda + fp16 where there is a GPU)."""
-    try:
-        import torch
-    except ImportError:
-        return {"encoder_ms": None, "decoder_ms": None, "sam_device": None}
+    import torch
+
     from services.vision.sam.backend import SamSegmenter
     from services.vision.segmentation import SegmentationError
 
-    sam = SamSegmenter(random_weights=True)
+    sam = SamSegmenter(variant=variant, random_weights=True)
     sam.set_image(frame)  # warm-up
     t0 = time.perf_counter()
     for _ in range(repeats):
@@ -164,20 +170,82 @@ def sam_timing(frame, repeats: int = 2) -> dict:
             pass  # random weights may give an empty mask: the decoder ran all the same
         times.append((time.perf_counter() - t0) * 1e3)
     device = torch.cuda.get_device_name(0) if sam.device.type == "cuda" else f"cpu ({os.cpu_count()} cores)"
-    return {"encoder_ms": encoder_ms, "decoder_ms": float(np.median(times)), "sam_variant": "vit_b", "sam_device": device}
+    return {"encoder_ms": encoder_ms, "decoder_ms": float(np.median(times)), "sam_device": device}
+
+
+def mobilesam_over_the_bus(views: list, seed_list: list[int], frames: int, mobile: dict) -> dict:
+    """The ``mobilesam`` backend, as deployed: a vision process with a checkpoint file (random
+    weights, official layout); and its tracker's update rate in this process."""
+    from services.vision.sam.backend import MobileSamSegmenter, load_sam
+    import torch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / "mobile_sam_random.pt"
+        torch.save(load_sam(None, "vit_t", random_weights=True).state_dict(), ckpt)
+        argv = ["services.vision", "--set", "role=segment", "--set", "segmenter=mobilesam", "--set", f"segmenter_checkpoint={ckpt}"]
+        with router_and(argv) as (port, _):
+            latency = asyncio.run(bus_latency(port, views[:frames], timeout_s=60))
+    sam = MobileSamSegmenter(random_weights=True)
+    tracked = tracking(seed_list[:1], frames_per_seed=4, make_segmenter=lambda: sam)
+    # random weights never find the target, so each update is the tracker's full search (its
+    # slowest case); the bound is one encoder and one decoder pass per frame (found at once)
+    return {**latency, "track_update_ms": tracked["track_update_ms"], "track_hz": tracked["track_hz"],
+            "track_hz_bound": 1000.0 / (mobile["encoder_ms"] + mobile["decoder_ms"])}
+
+
+def reference_encoder_ratio(repeats: int = 3) -> dict:
+    """Our MobileSAM encoder against MobileSAM's own TinyViT code (test-only packaging, when it is
+    installed) on the same 1024x1024 input in this process: the speed ratio, ours / reference."""
+    try:
+        from tests.sam_reference import ReferenceTinyViT
+    except ImportError:
+        return {"encoder_vs_reference": None}
+    import torch
+
+    from services.vision.sam.tiny_vit import TinyViT
+
+    ref = ReferenceTinyViT(img_size=1024, embed_dims=[64, 128, 160, 320], depths=[2, 2, 6, 2], num_heads=[2, 4, 5, 10],
+                           window_sizes=[7, 7, 14, 7], drop_path_rate=0.0, layer_lr_decay=0.8).eval()
+    ours = TinyViT()
+    ours.load_state_dict({k: v for k, v in ref.state_dict().items() if not k.startswith(("head.", "norm_head."))})
+    ours.prepare_for_inference_()
+    x = torch.randn(1, 3, 1024, 1024)
+
+    def best(f) -> float:
+        with torch.inference_mode():
+            f(x)
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                f(x)
+                times.append(time.perf_counter() - t0)
+        return min(times) * 1e3
+
+    ref_ms, ours_ms = best(ref), best(ours)
+    return {"reference_encoder_ms": ref_ms, "encoder_vs_reference": ours_ms / ref_ms}
+
+
+def rounded(d: dict) -> dict:
+    return {k: rounded(v) if isinstance(v, dict) else (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0-9")
+    parser.add_argument("--sam-frames", type=int, default=3, help="frames for the mobilesam bus latency")
     args = parser.parse_args()
-    views = [view(seed) for seed in seeds(args.seeds)]
+    seed_list = seeds(args.seeds)
+    views = [view(seed) for seed in seed_list]
     quality = local_quality(views)
     with router_and(["services.vision", "--set", "role=segment"]) as (port, _):
         latency = asyncio.run(bus_latency(port, views))
-    tracked = tracking(seeds(args.seeds)[:5])
-    sam = sam_timing(views[0][0])
-    report = {k: round(v, 4) if isinstance(v, float) else v for k, v in {**quality, **latency, **tracked, **sam}.items()}
+    tracked = tracking(seed_list[:5])
+    mobile = {**sam_timing(views[0][0], "vit_t", repeats=3), **reference_encoder_ratio()}
+    vit_b = sam_timing(views[0][0], "vit_b", repeats=1)
+    backends = {"rgbd": {**latency, "track_update_ms": tracked["track_update_ms"], "track_hz": tracked["track_hz"]},
+                "mobilesam": mobilesam_over_the_bus(views, seed_list, args.sam_frames, mobile)}
+    report = rounded({**quality, **latency, **tracked, **mobile, "sam_vit_b_encoder_ms": vit_b["encoder_ms"],
+                      "sam_vit_b_decoder_ms": vit_b["decoder_ms"], "backends": backends})
     report.update(backend="rgbd", seeds=args.seeds,
                   targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01},
                   iou_ratio=round(quality["median_iou"] / 0.90, 3), centroid_error_ratio=round(quality["centroid_error_m"] / 0.01, 3))

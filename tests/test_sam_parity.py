@@ -1,6 +1,8 @@
-"""Our SAM networks against Meta's reference implementation: same state_dict, same outputs
-(within 1e-4), on small random-weight configurations; and the full ViT-B/L/H parameter names and
-shapes match, so the official checkpoint files load."""
+"""Our SAM networks against the reference implementations: same state_dict, same outputs (within
+1e-4). SAM (Meta's ``segment_anything``) on small random-weight configurations, with the full
+ViT-B parameter names and shapes; MobileSAM (its TinyViT file, as packaged in
+``segment_anything_hq``) at its released configuration and 1024 px, through a checkpoint file in
+the official layout, so the official checkpoint files load and behave."""
 
 from __future__ import annotations
 
@@ -11,14 +13,18 @@ import pytest
 import torch  # noqa: E402
 
 from services.vision.sam import modules as ours  # noqa: E402
-from tests.sam_reference import reference  # noqa: E402  (installs the torchvision stand-in first)
+from tests.sam_reference import ReferenceTinyViT, reference  # noqa: E402  (installs the stand-ins first)
 
 
 def _randomize(module, seed: int = 0) -> None:
+    """Random parameters and buffers; batch-norm variances positive, as trained ones are."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for p in list(module.parameters()) + list(module.buffers()):
-            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+        for name, p in list(module.named_parameters()) + list(module.named_buffers()):
+            if name.endswith("running_var"):
+                p.copy_(torch.rand(p.shape, generator=g) + 0.5)
+            elif p.dtype.is_floating_point:
+                p.copy_(torch.randn(p.shape, generator=g) * 0.2)
 
 
 def _load(ref, mine) -> None:
@@ -76,24 +82,89 @@ def test_official_encoder_parameter_names_and_shapes(variant, dim, depth, heads,
     assert mine_shapes == ref_shapes
 
 
+def _reference_mobile_sam():
+    """MobileSAM as its authors build it (``build_sam_vit_t``): TinyViT-5M with its ImageNet head,
+    SAM's prompt encoder and mask decoder."""
+    encoder = ReferenceTinyViT(img_size=1024, in_chans=3, num_classes=1000, embed_dims=[64, 128, 160, 320], depths=[2, 2, 6, 2],
+                               num_heads=[2, 4, 5, 10], window_sizes=[7, 7, 14, 7], mlp_ratio=4.0, drop_rate=0.0, drop_path_rate=0.0,
+                               use_checkpoint=False, mbconv_expand_ratio=4.0, local_conv_size=3, layer_lr_decay=0.8)
+    return reference.Sam(image_encoder=encoder,
+                         prompt_encoder=reference.PromptEncoder(embed_dim=256, image_embedding_size=(64, 64), input_image_size=(1024, 1024), mask_in_chans=16),
+                         mask_decoder=reference.MaskDecoder(num_multimask_outputs=3, transformer=reference.TwoWayTransformer(depth=2, embedding_dim=256, mlp_dim=2048, num_heads=8),
+                                                            transformer_dim=256, iou_head_depth=3, iou_head_hidden_dim=256),
+                         pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
+
+
+def test_mobile_sam_checkpoint_loads_and_matches_the_reference(tmp_path):
+    from services.vision.sam.backend import load_sam
+
+    ref = _reference_mobile_sam()
+    _randomize(ref, 5)
+    ref.eval()
+    ckpt = tmp_path / "mobile_sam_random.pt"  # the official layout: the full state_dict, head included
+    torch.save(ref.state_dict(), ckpt)
+    mine = load_sam(ckpt, "vit_t")
+    assert any(k.startswith("image_encoder.head.") for k in ref.state_dict())  # the file does carry the classifier
+    x = torch.randn(1, 3, 1024, 1024, generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        want = ref.image_encoder(x)[0]  # this packaging also returns intermediate embeddings
+        got = mine.image_encoder(x)
+        assert got.shape == (1, 256, 64, 64) and torch.allclose(want, got, atol=1e-4)
+        mine.image_encoder.prepare_for_inference_()  # folded batch norms, channels-last: same function
+        assert torch.allclose(want, mine.image_encoder(x), atol=1e-4)
+        points = (torch.tensor([[[300.0, 400.0], [700.0, 500.0]]]), torch.tensor([[1.0, 0.0]]))
+        sparse_r, dense_r = ref.prompt_encoder(points, None, None)
+        sparse_m, dense_m = mine.prompt_encoder(points, None, None)
+        masks_r, iou_r = ref.mask_decoder(want, ref.prompt_encoder.get_dense_pe(), sparse_r, dense_r, True)
+        masks_m, iou_m = mine.mask_decoder(got, mine.prompt_encoder.get_dense_pe(), sparse_m, dense_m, True)
+    assert torch.allclose(masks_r, masks_m, atol=1e-4) and torch.allclose(iou_r, iou_m, atol=1e-4)
+
+
+def test_checkpoint_files_that_are_not_the_variant_are_refused(tmp_path):
+    from common.errors import ConfigError
+    from services.vision.sam.backend import load_sam
+
+    tiny = load_sam(None, "vit_t", random_weights=True)
+    wrong = tmp_path / "mobile_sam.pt"
+    torch.save(tiny.state_dict(), wrong)
+    with pytest.raises(ConfigError, match="not a SAM vit_b checkpoint"):
+        load_sam(wrong, "vit_b")
+    partial_state = {k: v for k, v in tiny.state_dict().items() if not k.startswith("mask_decoder.")}
+    torch.save(partial_state, tmp_path / "partial.pt")
+    with pytest.raises(ConfigError, match="lacks"):
+        load_sam(tmp_path / "partial.pt", "vit_t")
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not a torch state_dict"):
+        load_sam(tmp_path / "garbage.pt", "vit_t")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    with pytest.raises(ConfigError, match="not a state_dict"):
+        load_sam(tmp_path / "list.pt", "vit_t")
+    with pytest.raises(ConfigError, match="unknown SAM variant"):
+        load_sam(None, "vit_x", random_weights=True)
+
+
 @pytest.mark.slow
-def test_sam_backend_runs_end_to_end_and_refuses_what_it_cannot_do(tmp_path):
+@pytest.mark.parametrize("backend", ["sam", "mobilesam"])
+def test_sam_backend_runs_end_to_end_and_refuses_what_it_cannot_do(tmp_path, backend):
     import numpy as np
 
     from common.errors import ConfigError
     from common.schemas import PixelBox, PromptPoint, SegmentationPrompt
     from services.sim.truth import view
-    from services.vision.sam.backend import SamSegmenter, load_sam
-    from services.vision.segmentation import SegmentationError
+    from common.runtime.driver import load_driver
+    from services.vision.sam.backend import load_sam
+    from services.vision.segmentation import BACKENDS, SegmentationError
 
+    variant = "vit_t" if backend == "mobilesam" else "vit_b"
     with pytest.raises(ConfigError, match="segmenter_checkpoint"):
-        load_sam(None)
+        load_sam(None, variant)
     with pytest.raises(ConfigError, match="no such file"):
-        load_sam(tmp_path / "missing.pth")
-    sam = SamSegmenter(random_weights=True)
-    ckpt = tmp_path / "sam_vit_b_random.pth"  # an official-format checkpoint: the state_dict, saved
-    torch.save(sam.model.state_dict(), ckpt)
-    assert torch.equal(load_sam(ckpt).mask_decoder.iou_token.weight, sam.model.mask_decoder.iou_token.weight)
+        load_sam(tmp_path / "missing.pth", variant)
+    ckpt = tmp_path / f"{variant}_random.pth"  # an official-format checkpoint: the state_dict, saved
+    torch.save(load_sam(None, variant, random_weights=True).state_dict(), ckpt)
+    sam = load_driver(BACKENDS, backend, checkpoint=ckpt, device="cpu")
+    assert sam.name == backend and sam.variant == variant
+    assert torch.equal(load_sam(ckpt, variant).mask_decoder.iou_token.weight, sam.model.mask_decoder.iou_token.weight)
     frame = view(1)[0]
     emb = sam.set_image(frame)
     assert tuple(emb.features.shape) == (1, 256, 64, 64)

@@ -2,4 +2,6 @@
 services: [vision]
 service_args:
   vision: ["--set", "role=segment"]
+  # with weights (cuda + fp16 when the box has a GPU):
+  # vision: ["--set", "role=segment", "--set", "segmenter=mobilesam", "--set", "segmenter_checkpoint=/opt/weights/mobile_sam.pt"]
 log_dir: run/logs

@@ -20,8 +20,8 @@ class VisionSettings(ServiceSettings):
 
     camera_driver: str = Field(default="sim", description="camera driver: sim (the twin) or d415 (RealSense through pyrealsense2)")
     frame_timeout_s: float = Field(default=1.0, gt=0.0, description="no frame for this long: the camera is reported quiet, s")
-    segmenter: str = Field(default="rgbd", description="segmentation backend: rgbd (embedded, no weights) or sam (needs segmenter_checkpoint)")
-    segmenter_checkpoint: Path | None = Field(default=None, description="SAM checkpoint file (sam_vit_b/l/h .pth) for segmenter=sam")
-    segmenter_variant: Literal["vit_b", "vit_l", "vit_h"] = Field(default="vit_b", description="which SAM the checkpoint is")
+    segmenter: str = Field(default="rgbd", description="segmentation backend: rgbd (embedded, no weights), sam or mobilesam (need segmenter_checkpoint)")
+    segmenter_checkpoint: Path | None = Field(default=None, description="checkpoint file: sam_vit_b/l/h .pth for sam, mobile_sam.pt for mobilesam")
+    segmenter_variant: Literal["vit_b", "vit_l", "vit_h", "vit_t"] = Field(default="vit_b", description="which SAM the checkpoint is (segmenter=sam; vit_t is MobileSAM)")
     segmenter_device: str = Field(default="auto", description="auto (cuda with fp16 when present, else cpu), cpu, cuda, cuda:N")
     frame_cache: int = Field(default=30, ge=1, le=300, description="recent frames kept for requests by reference (encoded), frames")

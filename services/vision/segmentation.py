@@ -17,10 +17,16 @@ import numpy as np
 from common.errors import MobigraspError
 from common.schemas import PixelBox, RGBDFrame, SegmentationPrompt
 
-BACKENDS = {"rgbd": "services.vision.rgbd_segmenter:RGBDSegmenter", "sam": "services.vision.sam.backend:SamSegmenter"}
+BACKENDS = {
+    "rgbd": "services.vision.rgbd_segmenter:RGBDSegmenter",
+    "sam": "services.vision.sam.backend:SamSegmenter",
+    "mobilesam": "services.vision.sam.backend:MobileSamSegmenter",
+}
 """Backend name -> ``module:Class``: ``rgbd`` is the embedded default that needs no weights;
-``sam`` is SAM ViT-B/L/H in torch with an official checkpoint by path (MobileSAM's TinyViT
-encoder is still to come)."""
+``sam`` is SAM ViT-B/L/H (or ``vit_t``) in torch with an official checkpoint by path;
+``mobilesam`` is MobileSAM (TinyViT encoder, ``mobile_sam.pt``)."""
+TORCH_BACKENDS = ("sam", "mobilesam")
+"""The backends that load a checkpoint and hold a network in (GPU) memory."""
 
 
 class SegmentationError(MobigraspError, ValueError):

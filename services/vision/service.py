@@ -25,7 +25,7 @@ from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
-from services.vision.segmentation import BACKENDS as SEGMENTERS
+from services.vision.segmentation import BACKENDS as SEGMENTERS, TORCH_BACKENDS
 from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
 
@@ -71,6 +71,8 @@ class VisionService(Service[VisionSettings]):
         s = self.settings
         if s.segmenter == "sam":
             return load_driver(SEGMENTERS, "sam", checkpoint=s.segmenter_checkpoint, variant=s.segmenter_variant, device=s.segmenter_device)
+        if s.segmenter == "mobilesam":
+            return load_driver(SEGMENTERS, "mobilesam", checkpoint=s.segmenter_checkpoint, device=s.segmenter_device)
         return load_driver(SEGMENTERS, s.segmenter)
 
     async def _operator(self, prompts) -> None:
@@ -154,7 +156,7 @@ class VisionService(Service[VisionSettings]):
             self.bus.serve(keys.SEGMENT, self.server.handle)
             if s.role == "segment":  # frames come over the bus from the capture side
                 self.tasks.create_task(self._cache_frames(), name="frame-cache")
-            self.tracker = Tracker(self.server.segmenter if s.segmenter == "sam" else self._segmenter())  # one SAM in memory
+            self.tracker = Tracker(self.server.segmenter if s.segmenter in TORCH_BACKENDS else self._segmenter())  # one SAM in memory
             self._tracker_lock = asyncio.Lock()
             prompts = self.bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
             frames_in = self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="latest")

@@ -1,5 +1,6 @@
-"""SAM as a mobigrasp segmentation backend: the official ``sam_vit_{b,l,h}`` checkpoints loaded by
-path, on the GPU in fp16 when there is one, on the CPU otherwise.
+"""SAM and MobileSAM as a mobigrasp segmentation backend: the official ``sam_vit_{b,l,h}.pth`` and
+``mobile_sam.pt`` (variant ``vit_t``: a TinyViT image encoder, SAM's prompt encoder and mask
+decoder) loaded by path, on the GPU in fp16 when there is one, on the CPU otherwise.
 
 ``set_image`` resizes the longest side to 1024 px (OpenCV, not torchvision), normalizes with
 SAM's pixel statistics, pads to 1024x1024 and runs the image encoder once; ``predict`` encodes the
@@ -21,12 +22,14 @@ import torch.nn.functional as F
 from common.errors import ConfigError
 from common.schemas import RGBDFrame, SegmentationPrompt
 from services.vision.sam.modules import ImageEncoderViT, MaskDecoder, PromptEncoder, TwoWayTransformer
+from services.vision.sam.tiny_vit import CLASSIFIER_KEYS, TinyViT
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt
 
 VARIANTS = {  # embed_dim, depth, heads, global attention blocks: as Meta's build_sam
     "vit_b": (768, 12, 12, (2, 5, 8, 11)),
     "vit_l": (1024, 24, 16, (5, 11, 17, 23)),
     "vit_h": (1280, 32, 16, (7, 15, 23, 31)),
+    "vit_t": None,  # MobileSAM: TinyViT-5M (services/vision/sam/tiny_vit.py)
 }
 IMAGE_SIZE = 1024
 PIXEL_MEAN = (123.675, 116.28, 103.53)
@@ -41,8 +44,11 @@ class SamModel(torch.nn.Module):
         super().__init__()
         if variant not in VARIANTS:
             raise ConfigError(f"unknown SAM variant {variant!r}; one of {', '.join(VARIANTS)}")
-        dim, depth, heads, global_idx = VARIANTS[variant]
-        self.image_encoder = ImageEncoderViT(embed_dim=dim, depth=depth, num_heads=heads, global_attn_indexes=global_idx)
+        if variant == "vit_t":
+            self.image_encoder: torch.nn.Module = TinyViT()
+        else:
+            dim, depth, heads, global_idx = VARIANTS[variant]
+            self.image_encoder = ImageEncoderViT(embed_dim=dim, depth=depth, num_heads=heads, global_attn_indexes=global_idx)
         self.prompt_encoder = PromptEncoder()
         self.mask_decoder = MaskDecoder(transformer=TwoWayTransformer())
         self.register_buffer("pixel_mean", torch.tensor(PIXEL_MEAN).view(-1, 1, 1), False)
@@ -50,16 +56,27 @@ class SamModel(torch.nn.Module):
 
 
 def load_sam(checkpoint: Path | None, variant: str = "vit_b", *, random_weights: bool = False) -> SamModel:
-    """A SAM model with the weights of ``checkpoint`` (an official ``.pth``). ``random_weights``
+    """A SAM model with the weights of ``checkpoint`` (an official ``.pth``/``.pt``). ``random_weights``
     is for tests and benchmarks only; a deployment without a checkpoint is a configuration error."""
     model = SamModel(variant)
     if checkpoint is None:
         if not random_weights:
-            raise ConfigError("the sam backend needs segmenter_checkpoint: the path of sam_vit_b/l/h .pth")
+            raise ConfigError("the sam backend needs segmenter_checkpoint: the path of sam_vit_b/l/h .pth or mobile_sam.pt")
         return model.eval()
     if not Path(checkpoint).is_file():
         raise ConfigError(f"segmenter_checkpoint: no such file {checkpoint}")
-    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - pickle, zip and torch errors alike: not a usable file
+        raise ConfigError(f"{checkpoint} is not a torch state_dict file: {exc}") from exc
+    if not isinstance(state, dict):
+        raise ConfigError(f"{checkpoint} holds a {type(state).__name__}, not a state_dict")
+    # what the official files carry besides the segmenter: MobileSAM's ImageNet head, index buffers
+    ignored = tuple(f"image_encoder.{k}" for k in CLASSIFIER_KEYS)
+    state = {k: v for k, v in state.items() if not k.startswith(ignored) and not k.endswith("attention_bias_idxs")}
+    unexpected = [k for k in state if k not in model.state_dict()]
+    if unexpected:
+        raise ConfigError(f"{checkpoint} is not a SAM {variant} checkpoint: {len(unexpected)} unexpected parameters (first: {unexpected[0]})")
     try:
         model.load_state_dict(state, strict=False)
     except RuntimeError as exc:
@@ -85,7 +102,11 @@ class SamSegmenter:
     def __init__(self, checkpoint: Path | None = None, variant: str = "vit_b", device: str = "auto", random_weights: bool = False) -> None:
         self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
         self.dtype = torch.float16 if self.device.type == "cuda" else torch.float32
-        self.model = load_sam(checkpoint, variant, random_weights=random_weights).to(self.device, self.dtype)
+        model = load_sam(checkpoint, variant, random_weights=random_weights)
+        if isinstance(model.image_encoder, TinyViT):  # fold its batch norms (in fp32), channels-last
+            model.image_encoder.prepare_for_inference_()
+        self.variant = variant
+        self.model = model.to(self.device, self.dtype)
 
     @torch.inference_mode()
     def set_image(self, frame: RGBDFrame) -> SamEmbedding:
@@ -130,3 +151,12 @@ class SamSegmenter:
         if not out:
             raise SegmentationError("SAM found no mask for this prompt")
         return out if multimask else out[:1]
+
+
+class MobileSamSegmenter(SamSegmenter):
+    """The ``mobilesam`` backend: ``sam`` with the ``vit_t`` variant (``mobile_sam.pt``)."""
+
+    name = "mobilesam"
+
+    def __init__(self, checkpoint: Path | None = None, device: str = "auto", random_weights: bool = False) -> None:
+        super().__init__(checkpoint, "vit_t", device, random_weights)
