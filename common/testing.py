@@ -19,6 +19,7 @@ from pydantic import Field
 
 from common.bus import keys, now_ns
 from common.bus.action import ActionServer, GoalContext
+from common.errors import ConfigError
 from common.runtime.main import run_service
 from common.runtime.service import Service
 from common.runtime.settings import ServiceSettings
@@ -330,6 +331,7 @@ class NavigateDouble(Service[NavigateDoubleSettings]):
 
 class CrashySettings(ServiceSettings):
     crash_after_s: float = Field(default=0.5, ge=0.0, description="raise this long after start, s")
+    bad_settings: bool = Field(default=False, description="raise a ConfigError instead (as a missing checkpoint does)")
 
 
 class Crashy(Service[CrashySettings]):
@@ -344,6 +346,8 @@ class Crashy(Service[CrashySettings]):
 
     async def _crash(self) -> None:
         await asyncio.sleep(self.settings.crash_after_s)
+        if self.settings.bad_settings:
+            raise ConfigError("crashy: its driver's settings are bad, on purpose")
         raise RuntimeError("crashy crashed on purpose")
 
 

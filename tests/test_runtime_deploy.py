@@ -38,13 +38,8 @@ def test_print_settings_lists_units(child_env):
     assert out.returncode == 0 and "heartbeat_period_s: float = 1.0" in out.stdout and "role:" in out.stdout
 
 
-async def test_supervisor_restarts_a_crashed_service_with_backoff_and_reports_it(bus, procs, tmp_path):
-    settings = {
-        "services": ["crashy"], "modules": {"crashy": "common.testing"},
-        "service_args": {"crashy": ["crashy", "--set", "crash_after_s=0.2"]},
-        "backoff_initial_s": 0.2, "backoff_max_s": 0.4, "stable_after_s": 30, "max_quick_restarts": 3,
-        "log_dir": str(tmp_path / "logs"),
-    }
+async def _supervise_until_it_gives_up(bus, procs, tmp_path, settings: dict) -> list:
+    """``mobigrasp up`` with these supervisor settings; its events until it gives up on the child."""
     config = tmp_path / "supervisor.yaml"
     config.write_text(yaml.safe_dump(settings))
     events = bus.subscribe(keys.SUPERVISOR_EVENTS, policy="fifo", depth=256)
@@ -52,12 +47,34 @@ async def test_supervisor_restarts_a_crashed_service_with_backoff_and_reports_it
     seen = []
     while not seen or seen[-1].event != "gave_up":
         seen.append(await events.recv(timeout_s=20))
+    return seen
+
+
+async def test_supervisor_restarts_a_crashed_service_with_backoff_and_reports_it(bus, procs, tmp_path):
+    settings = {
+        "services": ["crashy"], "modules": {"crashy": "common.testing"},
+        "service_args": {"crashy": ["crashy", "--set", "crash_after_s=0.2"]},
+        "backoff_initial_s": 0.2, "backoff_max_s": 0.4, "stable_after_s": 30, "max_quick_restarts": 3,
+        "log_dir": str(tmp_path / "logs"),
+    }
+    seen = await _supervise_until_it_gives_up(bus, procs, tmp_path, settings)
     kinds = [e.event for e in seen]
     assert kinds[:3] == ["started", "exited", "restarting"]
     assert kinds.count("started") == 4 and kinds[-1] == "gave_up"  # 1 start + 3 restarts
     assert all(e.exit_code == 1 for e in seen if e.event == "exited")
     assert [e.backoff_s for e in seen if e.event == "restarting"] == [0.2, 0.4, 0.4]
     assert "crashy crashed on purpose" in (tmp_path / "logs" / "crashy.log").read_text()
+
+
+async def test_supervisor_does_not_restart_a_service_with_bad_settings(bus, procs, tmp_path):
+    """A ConfigError while the service starts (a missing checkpoint, say) exits 2, and the
+    supervisor gives up at once: a restart would fail the same way."""
+    settings = {"services": ["crashy"], "modules": {"crashy": "common.testing"}, "log_dir": str(tmp_path / "logs"),
+                "service_args": {"crashy": ["crashy", "--set", "crash_after_s=0.1", "--set", "bad_settings=true"]}}
+    seen = await _supervise_until_it_gives_up(bus, procs, tmp_path, settings)
+    assert [e.event for e in seen] == ["started", "exited", "gave_up"]
+    assert seen[1].exit_code == 2 and "bad settings" in seen[2].detail
+    assert "settings are bad, on purpose" in (tmp_path / "logs" / "crashy.log").read_text()
 
 
 def _status_until(env: dict[str, str], done, attempts: int = 30) -> list[dict]:

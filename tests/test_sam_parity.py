@@ -173,5 +173,11 @@ def test_sam_backend_runs_end_to_end_and_refuses_what_it_cannot_do(tmp_path, bac
         assert all(c.mask.shape == frame.depth.shape and c.mask.dtype == np.bool_ for c in candidates)
     except SegmentationError as exc:
         assert "no mask" in str(exc)
-    with pytest.raises(SegmentationError, match="grounding"):
-        sam.predict(emb, SegmentationPrompt(text="the red cup"))
+    # text: the RGB-D proposals and the grounder pick, SAM refines from the pick's box (with random
+    # weights the refinement is arbitrary; the pick is checked through the box it was given)
+    picks = sam.proposals.predict(sam.proposals.set_image(frame), SegmentationPrompt(text="the biggest object"), multimask=True)
+    grounded = sam.predict(emb, SegmentationPrompt(text="the biggest object"), multimask=True)
+    assert len(grounded) == len(picks) >= 1
+    assert all(g.mask.shape == frame.depth.shape and 0 <= g.score <= p.score for g, p in zip(grounded, picks))
+    with pytest.raises(SegmentationError, match="nothing purple"):  # scene 1: orange, yellow and black objects
+        sam.predict(emb, SegmentationPrompt(text="the purple ball"))

@@ -101,3 +101,36 @@ async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
     with pytest.raises(TimeoutError):
         while True:  # drain what was in flight, then silence
             await tracks.recv(timeout_s=1.0)
+
+
+async def test_text_prompts_through_the_clip_grounder(bus, procs, tmp_path):
+    """vision with ``grounder=clip`` (random weights, official layout, merges file beside them):
+    text prompts go through CLIP on the live frame; a missing checkpoint is a settings error."""
+    import shutil
+
+    import torch
+
+    from common.schemas import SegmentationResult
+    from services.vision.clip.grounder import MERGES_FILE
+    from tests.clip_reference import MERGES_FILE as REFERENCE_MERGES
+    from tests.test_clip import tiny_reference
+
+    torch.save(tiny_reference().state_dict(), tmp_path / "clip.pt")
+    shutil.copy(REFERENCE_MERGES, tmp_path / MERGES_FILE)
+    broken = procs.start("-m", "services.vision", "--set", "grounder=clip", name="vision_broken")
+    assert broken.wait(60) == 2  # bad settings: no checkpoint for the clip grounder
+    assert "grounder_checkpoint" in broken.log_path.read_text()
+
+    frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist")
+    procs.start("-m", "services.sim", "--set", "seed=1", name="sim")
+    procs.start("-m", "services.vision", "--set", "grounder=clip", "--set", f"grounder_checkpoint={tmp_path / 'clip.pt'}", name="vision")
+    await wait_alive(bus, "vision", timeout_s=30)
+    frame = await frames.recv(timeout_s=20)
+    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    local = RGBDSegmenter()
+    objects = local.objects(local.set_image(frame))
+    for k, text in enumerate(("the stapler", "the biggest object")):
+        result = await bus.query(keys.SEGMENT, SegmentationRequest(request_id=f"t{k}", frame_ref=ref, prompt=SegmentationPrompt(text=text)))
+        assert isinstance(result, SegmentationResult) and result.masks
+        assert any((result.masks[0].mask == m).all() for m in objects)  # one of the proposals, as CLIP ranked it
+    assert (result.masks[0].mask == max(objects, key=lambda m: m.sum())).all()  # no noun phrase: the ordering word decides

@@ -11,7 +11,7 @@ from pathlib import Path
 from common.bus import BusConfig, BusConnectError
 from common.errors import ConfigError
 from common.logs import configure_logging
-from common.runtime.service import Service, serve
+from common.runtime.service import EXIT_BAD_SETTINGS, EXIT_NO_ROUTER, Service, serve
 from common.runtime.settings import describe_settings, load_settings
 
 
@@ -40,13 +40,13 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
         bus_config = BusConfig.from_env(robot=args.robot, connect=tuple(args.connect) if args.connect else None)
     except ConfigError as exc:
         print(f"{service_cls.name}: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_SETTINGS
     configure_logging(service_cls.name, settings.log_level, settings.log_format)
     try:
         return run_async(serve(service_cls, settings, bus_config))
     except BusConnectError as exc:
         logging.getLogger("mobigrasp.runtime").error(str(exc))
-        return 3
+        return EXIT_NO_ROUTER
 
 
 def run_async(coro) -> int:

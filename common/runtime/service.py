@@ -20,12 +20,18 @@ import time
 from typing import Any, ClassVar, Generic, TypeVar
 
 from common.bus import Bus, BusConfig, keys, now_ns
+from common.errors import ConfigError
 from common.runtime.clock import SimTimeClock, WallClock
 from common.runtime.settings import ServiceSettings
 from common.schemas import Heartbeat, Probe
 from common.schemas.health import ServiceState
 
 log = logging.getLogger("mobigrasp.runtime")
+
+EXIT_OK, EXIT_CRASH, EXIT_BAD_SETTINGS, EXIT_NO_ROUTER = 0, 1, 2, 3
+"""A service process's exit codes. Bad settings include those found only when the service builds
+its drivers and models (an unknown driver, a missing checkpoint): the supervisor does not restart
+a service that exits with it, since a restart cannot fix it."""
 
 S = TypeVar("S", bound=ServiceSettings)
 VERSION = "0.1.0"
@@ -141,7 +147,8 @@ def _answer_probes(bus: Bus, name: str) -> Any:
 
 
 async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfig) -> int:
-    """Run one service until SIGINT/SIGTERM (exit 0) or a crash (exit 1)."""
+    """Run one service until SIGINT/SIGTERM (exit 0), a crash (exit 1) or a configuration error
+    raised while it starts its drivers (exit 2)."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -154,6 +161,7 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
         service: Service[S] | None = None
         heartbeat: _Heartbeat | None = None
         crashed = False
+        bad_settings = False
 
         async def wait_stop() -> None:
             await stop.wait()
@@ -175,6 +183,10 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
                     service.set_health("ready")
         except* _Stop:
             log.info("service stopping (signal)")
+        except* ConfigError as group:
+            for exc in group.exceptions:
+                log.error("bad settings: %s", exc)
+            bad_settings = True
         except* Exception as group:
             for exc in group.exceptions:
                 log.error("service crashed", exc_info=exc)
@@ -184,5 +196,5 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
                 service.set_health("stopping")
                 with contextlib.suppress(Exception):
                     heartbeat.send()
-    log.info("service stopped", extra={"crashed": crashed})
-    return 1 if crashed else 0
+    log.info("service stopped", extra={"crashed": crashed, "bad_settings": bad_settings})
+    return EXIT_CRASH if crashed else (EXIT_BAD_SETTINGS if bad_settings else EXIT_OK)

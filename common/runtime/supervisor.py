@@ -22,7 +22,7 @@ from pydantic import Field
 
 from common.bus import keys, now_ns
 from common.errors import ConfigError
-from common.runtime.service import Service
+from common.runtime.service import EXIT_BAD_SETTINGS, Service
 from common.runtime.settings import ServiceSettings
 from common.schemas import ServiceEvent
 
@@ -120,6 +120,10 @@ class SupervisorService(Service[SupervisorSettings]):
             ran_s = time.monotonic() - started
             self._event(spec.name, "exited", restarts, pid=proc.pid, exit_code=code, detail=f"ran {ran_s:.1f} s")
             quick = 0 if ran_s >= s.stable_after_s else quick + 1
+            if code == EXIT_BAD_SETTINGS:  # a restart would fail the same way
+                self._event(spec.name, "gave_up", restarts, exit_code=code, detail="bad settings (see its log); not restarted")
+                self.set_health("degraded", f"{spec.name} has bad settings")
+                return
             if quick > s.max_quick_restarts:
                 self._event(spec.name, "gave_up", restarts, exit_code=code, detail=f"{quick} crashes in a row")
                 self.set_health("degraded", f"gave up on {spec.name}")

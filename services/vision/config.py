@@ -23,5 +23,8 @@ class VisionSettings(ServiceSettings):
     segmenter: str = Field(default="rgbd", description="segmentation backend: rgbd (embedded, no weights), sam or mobilesam (need segmenter_checkpoint)")
     segmenter_checkpoint: Path | None = Field(default=None, description="checkpoint file: sam_vit_b/l/h .pth for sam, mobile_sam.pt for mobilesam")
     segmenter_variant: Literal["vit_b", "vit_l", "vit_h", "vit_t"] = Field(default="vit_b", description="which SAM the checkpoint is (segmenter=sam; vit_t is MobileSAM)")
+    grounder: Literal["words", "clip"] = Field(default="words", description="text prompts: words (embedded: colour, size, position words) or clip (needs grounder_checkpoint)")
+    grounder_checkpoint: Path | None = Field(default=None, description="CLIP ViT checkpoint (OpenAI's ViT-B-32.pt or a state_dict file) for grounder=clip")
+    grounder_vocab: Path | None = Field(default=None, description="CLIP's bpe_simple_vocab_16e6.txt.gz; default: beside grounder_checkpoint")
     segmenter_device: str = Field(default="auto", description="auto (cuda with fp16 when present, else cpu), cpu, cuda, cuda:N")
     frame_cache: int = Field(default=30, ge=1, le=300, description="recent frames kept for requests by reference (encoded), frames")

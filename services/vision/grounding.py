@@ -2,8 +2,10 @@
 
 ``WordGrounder`` is the embedded default: it understands colour words ("the red cup"), size words
 ("the biggest box"), position words ("on the left", "the nearest object") and tall/flat shape
-words, over the candidates' mean colour, pixel area, image position and depth. An open-vocabulary
-model (weights by path) plugs in behind the same ``Grounder`` interface later in issue #4.
+words, over the candidates' mean colour, pixel area, image position and depth. Open-vocabulary
+models (weights by path) plug in behind the same ``Grounder`` interface: ``clip``
+(``services/vision/clip/grounder.py``) ranks the candidates by CLIP's image-text similarity and
+keeps this module's ordering words (biggest, leftmost, nearest...), which CLIP does not resolve.
 """
 
 from __future__ import annotations
@@ -43,8 +45,39 @@ class Region:
 
 
 class Grounder(Protocol):
-    def ground(self, text: str, regions: list[Region]) -> list[int]:
-        """Indices of ``regions`` that match ``text``, best first."""
+    def ground(self, text: str, regions: list[Region], rgb: np.ndarray) -> list[int]:
+        """Indices of ``regions`` that match ``text``, best first (``rgb``: the frame's colour
+        image, for the models that look at the pixels); raises ``SegmentationError`` if none does."""
+
+
+GROUNDERS = {"words": "services.vision.grounding:WordGrounder", "clip": "services.vision.clip.grounder:ClipGrounder"}
+"""Grounder name -> ``module:Class``: ``words`` is the embedded default, ``clip`` needs weights."""
+ORDERING = BIG | SMALL | LEFT | RIGHT | NEAR | FAR | MIDDLE
+
+
+def words_of(text: str) -> list[str]:
+    return re.findall(r"[a-z]+", text.lower())
+
+
+def order(words: set[str], regions: list[Region], keep: list[int]) -> list[int] | None:
+    """``keep`` sorted by the text's ordering word (size, left/right, near/far, middle); None when
+    the text has none."""
+    if words & BIG:
+        return sorted(keep, key=lambda i: -regions[i].area_px)
+    if words & SMALL:
+        return sorted(keep, key=lambda i: regions[i].area_px)
+    if words & LEFT:
+        return sorted(keep, key=lambda i: regions[i].centre_x_px)
+    if words & RIGHT:
+        return sorted(keep, key=lambda i: -regions[i].centre_x_px)
+    if words & NEAR:
+        return sorted(keep, key=lambda i: regions[i].depth_m)
+    if words & FAR:
+        return sorted(keep, key=lambda i: -regions[i].depth_m)
+    if words & MIDDLE:
+        centre = np.mean([regions[i].centre_x_px for i in keep])
+        return sorted(keep, key=lambda i: abs(regions[i].centre_x_px - centre))
+    return None
 
 
 def colour_name(rgb: np.ndarray, mask: np.ndarray) -> str:
@@ -74,8 +107,10 @@ def describe(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray) -> Region:
 class WordGrounder:
     """Colour, size, position and shape words, with superlatives picking one."""
 
-    def ground(self, text: str, regions: list[Region]) -> list[int]:
-        words = set(re.findall(r"[a-z]+", text.lower()))
+    name = "words"
+
+    def ground(self, text: str, regions: list[Region], rgb: np.ndarray | None = None) -> list[int]:
+        words = set(words_of(text))
         keep = list(range(len(regions)))
         colours = {COLOUR_WORDS[w] for w in words if w in COLOUR_WORDS}
         if colours:
@@ -88,22 +123,5 @@ class WordGrounder:
             keep = [i for i in keep if regions[i].aspect <= 1.3] or keep
         if not keep:
             raise SegmentationError(f"no object matches {text!r}")
-        key = None
-        if words & BIG:
-            key = lambda i: -regions[i].area_px  # noqa: E731
-        elif words & SMALL:
-            key = lambda i: regions[i].area_px  # noqa: E731
-        elif words & LEFT:
-            key = lambda i: regions[i].centre_x_px  # noqa: E731
-        elif words & RIGHT:
-            key = lambda i: -regions[i].centre_x_px  # noqa: E731
-        elif words & NEAR:
-            key = lambda i: regions[i].depth_m  # noqa: E731
-        elif words & FAR:
-            key = lambda i: -regions[i].depth_m  # noqa: E731
-        elif words & MIDDLE:
-            centre = np.mean([regions[i].centre_x_px for i in keep])
-            key = lambda i: abs(regions[i].centre_x_px - centre)  # noqa: E731
-        else:  # no ordering word: the biggest match first
-            key = lambda i: -regions[i].area_px  # noqa: E731
-        return sorted(keep, key=key)
+        ordered = order(words, regions, keep)
+        return ordered if ordered is not None else sorted(keep, key=lambda i: -regions[i].area_px)  # the biggest match first

@@ -142,7 +142,7 @@ class RGBDSegmenter:
         if not masks:
             raise SegmentationError("no object stands on the support plane in view")
         regions = [describe(emb.rgb, emb.z, m) for m in masks]
-        order = self.grounder.ground(text, regions)
+        order = self.grounder.ground(text, regions, emb.rgb)
         scores = np.linspace(0.9, 0.5, num=len(order)) if len(order) > 1 else [0.9]
         chosen = [Candidate(masks[i], float(score)) for i, score in zip(order, scores)]
         return chosen if multimask else chosen[:1]

@@ -2,9 +2,9 @@
 
 In its capture role it runs the camera driver and publishes RGB-D frames
 (``vision/camera/wrist/rgbd``, with the joint state at capture); in its segment role it serves
-``vision/segment`` on cached frames (the embedded RGB-D backend for now) and, once the operator
-confirms a prompt (``operator/prompt``, intent ``confirm``), tracks that object on every new frame
-(``vision/track``). The torch backends and hand-eye calibration land with the rest of issue #4.
+``vision/segment`` on cached frames with the configured backend (``rgbd``, ``sam``, ``mobilesam``)
+and grounder (``words``, ``clip``) and, once the operator confirms a prompt (``operator/prompt``,
+intent ``confirm``), tracks that object on every new frame (``vision/track``).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
+from services.vision.grounding import GROUNDERS
 from services.vision.segmentation import BACKENDS as SEGMENTERS, TORCH_BACKENDS
 from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
@@ -65,15 +66,22 @@ class VisionService(Service[VisionSettings]):
 
     name = "vision"
     settings_type = VisionSettings
-    capability_issue = 4
 
-    def _segmenter(self):
+    def _grounder(self):
+        s = self.settings
+        if s.grounder == "clip":
+            return load_driver(GROUNDERS, "clip", checkpoint=s.grounder_checkpoint, vocab=s.grounder_vocab, device=s.segmenter_device)
+        return load_driver(GROUNDERS, s.grounder)
+
+    def _segmenter(self, grounder=None):
+        """The configured backend; ``grounder`` for text prompts (None: the ``words`` default)."""
         s = self.settings
         if s.segmenter == "sam":
-            return load_driver(SEGMENTERS, "sam", checkpoint=s.segmenter_checkpoint, variant=s.segmenter_variant, device=s.segmenter_device)
+            return load_driver(SEGMENTERS, "sam", checkpoint=s.segmenter_checkpoint, variant=s.segmenter_variant, device=s.segmenter_device,
+                               grounder=grounder)
         if s.segmenter == "mobilesam":
-            return load_driver(SEGMENTERS, "mobilesam", checkpoint=s.segmenter_checkpoint, device=s.segmenter_device)
-        return load_driver(SEGMENTERS, s.segmenter)
+            return load_driver(SEGMENTERS, "mobilesam", checkpoint=s.segmenter_checkpoint, device=s.segmenter_device, grounder=grounder)
+        return load_driver(SEGMENTERS, s.segmenter, grounder=grounder)
 
     async def _operator(self, prompts) -> None:
         """``confirm`` starts tracking the prompt's object on the prompt's frame; ``cancel`` stops."""
@@ -152,7 +160,7 @@ class VisionService(Service[VisionSettings]):
                 read, out = self.camera.next_frame, publish
             self.tasks.create_task(relay_stream(self, "camera", read, out, s.frame_timeout_s))
         if s.role in ("all", "segment"):
-            self.server = SegmentationServer(self._segmenter(), self.frames)
+            self.server = SegmentationServer(self._segmenter(self._grounder()), self.frames)
             self.bus.serve(keys.SEGMENT, self.server.handle)
             if s.role == "segment":  # frames come over the bus from the capture side
                 self.tasks.create_task(self._cache_frames(), name="frame-cache")
@@ -162,5 +170,5 @@ class VisionService(Service[VisionSettings]):
             frames_in = self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="latest")
             self.tasks.create_task(self._operator(prompts), name="operator")
             self.tasks.create_task(self._track(frames_in), name="tracking")
-        await super().run()
-        self.set_health(self._state, f"{self._detail} (role {self.settings.role})")
+        self.set_health("ready", f"{s.segmenter} segmenter, {s.grounder} grounder (role {s.role})" if s.role != "capture"
+                        else f"camera {s.camera_driver} (role {s.role})")

@@ -5,8 +5,9 @@ decoder) loaded by path, on the GPU in fp16 when there is one, on the CPU otherw
 ``set_image`` resizes the longest side to 1024 px (OpenCV, not torchvision), normalizes with
 SAM's pixel statistics, pads to 1024x1024 and runs the image encoder once; ``predict`` encodes the
 prompt (clicks, box) in the resized frame, runs the mask decoder, and upsamples the low-resolution
-masks back to the frame's size. Free-hand strokes become clicks along the stroke; text prompts
-are for a grounding model, not SAM, and are refused here.
+masks back to the frame's size. Free-hand strokes become clicks along the stroke. A text prompt
+takes the embedded RGB-D object proposals, lets the grounder (``words`` or ``clip``) pick among
+them, and refines each pick with SAM from its box.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from common.errors import ConfigError
 from common.schemas import RGBDFrame, SegmentationPrompt
 from services.vision.sam.modules import ImageEncoderViT, MaskDecoder, PromptEncoder, TwoWayTransformer
 from services.vision.sam.tiny_vit import CLASSIFIER_KEYS, TinyViT
+from services.vision.grounding import Grounder
+from services.vision.rgbd_segmenter import RGBDSegmenter
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt
 
 VARIANTS = {  # embed_dim, depth, heads, global attention blocks: as Meta's build_sam
@@ -92,6 +95,7 @@ class SamEmbedding:
     features: torch.Tensor
     original_hw: tuple[int, int]
     resized_hw: tuple[int, int]
+    frame: RGBDFrame  # for text prompts: the RGB-D proposals are computed from it when asked
 
 
 class SamSegmenter:
@@ -99,7 +103,9 @@ class SamSegmenter:
 
     name = "sam"
 
-    def __init__(self, checkpoint: Path | None = None, variant: str = "vit_b", device: str = "auto", random_weights: bool = False) -> None:
+    def __init__(self, checkpoint: Path | None = None, variant: str = "vit_b", device: str = "auto", random_weights: bool = False,
+                 grounder: Grounder | None = None) -> None:
+        self.proposals = RGBDSegmenter(grounder=grounder)
         self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
         self.dtype = torch.float16 if self.device.type == "cuda" else torch.float32
         model = load_sam(checkpoint, variant, random_weights=random_weights)
@@ -117,14 +123,14 @@ class SamSegmenter:
         x = torch.as_tensor(resized, device=self.device).permute(2, 0, 1).to(self.dtype)
         x = (x - self.model.pixel_mean.to(self.dtype)) / self.model.pixel_std.to(self.dtype)
         x = F.pad(x, (0, IMAGE_SIZE - nw, 0, IMAGE_SIZE - nh)).unsqueeze(0)
-        return SamEmbedding(self.model.image_encoder(x), (h, w), (nh, nw))
+        return SamEmbedding(self.model.image_encoder(x), (h, w), (nh, nw), frame)
 
     @torch.inference_mode()
     def predict(self, emb: SamEmbedding, prompt: SegmentationPrompt, multimask: bool = False) -> list[Candidate]:
         h, w = emb.original_hw
         check_prompt(prompt, w, h)
         if prompt.text and not (prompt.points or prompt.box or prompt.strokes):
-            raise SegmentationError("the sam backend takes clicks, boxes and strokes; text needs a grounding model")
+            return self._ground(emb, prompt, multimask)
         sx, sy = emb.resized_hw[1] / w, emb.resized_hw[0] / h
         points = [(p.x_px, p.y_px, 1.0 if p.positive else 0.0) for p in prompt.points]
         for stroke in prompt.strokes:  # a stroke: a few clicks along it
@@ -153,10 +159,23 @@ class SamSegmenter:
         return out if multimask else out[:1]
 
 
+    def _ground(self, emb: SamEmbedding, prompt: SegmentationPrompt, multimask: bool) -> list[Candidate]:
+        picks = self.proposals.predict(self.proposals.set_image(emb.frame), prompt, multimask)
+        out = []
+        for pick in picks:
+            try:
+                refined = self.predict(emb, SegmentationPrompt(box=pick.box))[0]
+                out.append(Candidate(refined.mask, min(pick.score, refined.score)))
+            except SegmentationError:  # SAM found nothing in the box: the proposal stands
+                out.append(pick)
+        return out
+
+
 class MobileSamSegmenter(SamSegmenter):
     """The ``mobilesam`` backend: ``sam`` with the ``vit_t`` variant (``mobile_sam.pt``)."""
 
     name = "mobilesam"
 
-    def __init__(self, checkpoint: Path | None = None, device: str = "auto", random_weights: bool = False) -> None:
-        super().__init__(checkpoint, "vit_t", device, random_weights)
+    def __init__(self, checkpoint: Path | None = None, device: str = "auto", random_weights: bool = False,
+                 grounder: Grounder | None = None) -> None:
+        super().__init__(checkpoint, "vit_t", device, random_weights, grounder)
