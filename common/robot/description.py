@@ -49,7 +49,9 @@ class Gripper:
     """A parallel gripper driven by one motor through a lead screw. In the URDF and MJCF ``joint5``
     is the left finger's travel (0 to ``max_width_m / 2``), the right finger mirrors it, so the
     opening between the pads is ``2 * joint5``; messages (GripperState, GripperMotorState) carry the
-    opening itself. The current model: ``current = force / force_per_amp + friction``."""
+    opening itself. The current model: ``current = force / force_per_amp + friction``. The motor
+    turns a self-locking lead screw: ``opening_per_rev_m`` of opening per motor turn, motor
+    position 0 at fully open, positive turns closing; positive torque squeezes."""
 
     name: str = "joint5"
     min_width_m: float = 0.0
@@ -64,6 +66,12 @@ class Gripper:
     pad_friction: float = 1.2
     palm_length_m: float = 0.045
     mass_kg: float = 0.35
+    opening_per_rev_m: float = 0.01
+
+    @property
+    def torque_constant_nm_a(self) -> float:
+        """Motor torque per amp, so that ``force = current * force_per_amp`` through the screw."""
+        return self.force_per_amp_n_a * self.opening_per_rev_m / (2 * math.pi)
 
     @property
     def tcp_from_flange_m(self) -> float:

@@ -1,13 +1,24 @@
-"""The gripper service process: wiring between the bus and the gripper logic.
+"""The gripper service process: commands in (``gripper/command``), state out (``gripper/state``
+at ``state_hz``), the grip logic (``control.py``, ``loop.py``) at ``control_hz`` on the motor
+controller's feedback (``drivers/``).
 
-Only the runtime (liveliness, heartbeat, probes, settings, graceful stop) is here so far; the
-capability lands with issue #5, and until then the heartbeat says so (``degraded``).
+In sim deployments (``emulate``) an emulated ODrive runs here on a python-can virtual bus, with
+the twin's gripper motor behind it; on the robot the same ``odrive`` driver talks to the real
+drive on ``can_interface``/``can_channel``. Safety: commands older than ``command_max_age_s`` or
+arriving during a fault are refused (logged, counted in the heartbeat); any controller fault puts
+the grip in ``fault`` (hold where it is, no squeeze) and the service's health in ``fault`` with
+the faults named; the axis is re-armed only by a new command, never by itself.
 """
 
 from __future__ import annotations
 
+from common.bus import keys
+from common.runtime.driver import load_driver
 from common.runtime.service import Service
+from common.schemas import GripperState
 from services.gripper.config import GripperSettings
+from services.gripper.drivers import CONTROLLER_BACKENDS, MOTOR_BACKENDS
+from services.gripper.loop import GripperLoop
 
 
 class GripperService(Service[GripperSettings]):
@@ -15,4 +26,40 @@ class GripperService(Service[GripperSettings]):
 
     name = "gripper"
     settings_type = GripperSettings
-    capability_issue = 5
+
+    async def run(self) -> None:
+        s = self.settings
+        if s.emulate:
+            from services.gripper.emulator import OdriveEmulator
+
+            motor = load_driver(MOTOR_BACKENDS, "sim", self.bus)
+            await motor.connect()
+            self.resources.push_async_callback(motor.close)
+            self.emulator = OdriveEmulator(motor, s.can_channel, s.node_id, s.can_interface, now_ns=self.clock.now_ns)
+            await self.emulator.start()
+            self.resources.push_async_callback(self.emulator.stop)
+        controller = load_driver(CONTROLLER_BACKENDS, s.controller, interface=s.can_interface, channel=s.can_channel,
+                                 bitrate=s.can_bitrate, node_id=s.node_id, heartbeat_timeout_s=s.heartbeat_timeout_s,
+                                 feedback_timeout_s=s.feedback_timeout_s)
+        await controller.connect()
+        self.resources.push_async_callback(controller.close)
+        self.loop = GripperLoop(controller, s, self.clock.now_ns)
+        self._state_pub = self.bus.publisher(keys.GRIPPER_STATE)
+        commands = self.bus.subscribe(keys.GRIPPER_COMMAND, policy="fifo")
+        self.tasks.create_task(self._commands(commands), name="gripper-commands")
+        self.tasks.create_task(self.loop.run(self._on_state, max(1, round(s.control_hz / s.state_hz))), name="gripper-control")
+
+    async def _commands(self, commands) -> None:
+        async for command in commands:
+            self.loop.command(command)
+
+    def _on_state(self, state: GripperState) -> None:
+        self._state_pub.put(state)
+        loop = self.loop
+        refused = f"; {loop.refused} commands refused (last: {loop.last_refusal})" if loop.refused else ""
+        if loop.feedback.faults:
+            self.set_health("fault", f"faults: {', '.join(loop.feedback.faults)}; phase {state.phase}{refused}")
+        elif state.phase == "fault":
+            self.set_health("degraded", f"fault cleared ({', '.join(state.faults)}); holding until the next command{refused}")
+        else:
+            self.set_health("ready", f"phase {state.phase}, {state.width_m * 1000:.1f} mm, {state.current_a:.2f} A{refused}")

@@ -71,3 +71,66 @@ def sway(i: int) -> np.ndarray:
     small enough to keep the work table's objects in view."""
     return np.array(LOOK_POSE_RAD) + np.array([0.1 * np.sin(i / 8), 0.06 * np.sin(i / 6), -0.06 * np.sin(i / 7),
                                                 0.06 * np.sin(i / 5), 0.25 * np.sin(i / 4)])
+
+
+def top_down_pose(point_arm, closing_axis_yaw_rad: float, q0=LOOK_POSE_RAD, iterations: int = 100) -> np.ndarray:
+    """Joint positions (rad) that put the TCP at ``point_arm`` (arm base frame) with the tool
+    pointing straight down and the fingers closing along the horizontal direction
+    ``closing_axis_yaw_rad``: damped Gauss-Newton on our FK (for tests and benchmarks, until the
+    motion service plans grasps). Raises ``ValueError`` if the pose is out of reach."""
+    from common.robot.kinematics import fk
+
+    target = np.asarray(point_arm, dtype=float)
+    across = np.array([-np.sin(closing_axis_yaw_rad), np.cos(closing_axis_yaw_rad), 0.0])  # the fingers' axis is normal to it
+    lower = np.array([j.lower_rad for j in ROBOT.joints])
+    upper = np.array([j.upper_rad for j in ROBOT.joints])
+
+    def residual(q: np.ndarray) -> np.ndarray:
+        T = fk(q, "tcp")
+        return np.concatenate([T[:3, 3] - target, 0.2 * (T[:3, 2] - (0.0, 0.0, -1.0)), [0.2 * float(T[:3, 0] @ across)]])
+
+    starts = [(q0, None)] + [(arm, roll) for arm in (q0, (0.0, 0.5, 1.0, 1.6, 0.0), (0.0, 0.2, 1.5, 1.4, 0.0))
+                             for roll in (0.0, 1.0, -1.0, 2.0, -2.0)]
+    for start, roll in starts:  # the roll residual has flat spots: several starting rolls
+        q = np.clip(np.asarray(start, dtype=float), lower, upper)
+        q[0] = np.arctan2(target[1], target[0])
+        if roll is not None:
+            q[4] = roll
+        for _ in range(iterations):
+            r = residual(q)
+            if np.linalg.norm(r) < 1e-6:
+                break
+            J = np.stack([(residual(q + dq) - r) / 1e-6 for dq in np.eye(len(q)) * 1e-6], axis=1)
+            q = np.clip(q - np.linalg.solve(J.T @ J + 1e-4 * np.eye(len(q)), J.T @ r), lower, upper)
+        if np.linalg.norm(residual(q)[:3]) <= 0.002 and np.linalg.norm(residual(q)[3:]) <= 0.01:
+            return q
+    raise ValueError(f"no top-down pose reaches {np.round(target, 3).tolist()} (arm frame)")
+
+
+def world_to_arm(twin: Twin, point_world) -> np.ndarray:
+    """A world point in the arm base frame, for the base where the twin has it now."""
+    from common.robot.kinematics import T_base_arm
+
+    x, y, yaw = twin.base_pose()
+    c, s = np.cos(yaw), np.sin(yaw)
+    T_world_base = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    return (np.linalg.inv(T_world_base @ T_base_arm()) @ np.append(np.asarray(point_world, float), 1.0))[:3]
+
+
+def grasp_plan(twin: Twin, obj: ObjectSpec, steps: int = 6) -> tuple[list[np.ndarray], np.ndarray]:
+    """(descent, lift): joint positions from 10 cm above the grasp down to it in ``steps`` (a
+    straight vertical line, near enough), and 10 cm up again, for a top-down grasp of ``obj`` where it lies,
+    the fingers across its narrow side, as deep as the palm allows (5 mm above the object's top)
+    with the finger tips 5 mm above the table."""
+    position, quat = twin.object_pose(obj.name)
+    w, x, y, z = quat
+    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    hx, hy = obj.half_size_m[0], obj.half_size_m[1]
+    axis = yaw if hx <= hy else yaw + np.pi / 2
+    half_finger = ROBOT.gripper.finger_length_m / 2  # the TCP is mid-finger: tips below, palm above
+    top = twin.spec.table_height_m + 2 * obj.half_size_m[2]
+    grasp_z = max(twin.spec.table_height_m + half_finger + 0.005, top + 0.005 - half_finger)
+    at = world_to_arm(twin, (position[0], position[1], grasp_z))
+    grasp = top_down_pose(at, axis)
+    descent = [top_down_pose(at + (0, 0, h), axis, grasp) for h in np.linspace(0.10, 0.0, steps)[:-1]] + [grasp]
+    return descent, descent[0]

@@ -1,15 +1,73 @@
-"""Gripper drivers. The real gripper is a motor controller on CAN (issue #5: the driver speaks
-ODrive's CAN Simple protocol). In sim deployments an emulator of that controller runs inside the
-gripper process and takes its physics from the twin's gripper motor, through ``SimGripperMotor``:
-so the CAN driver under test is the one that runs on the robot."""
+"""Gripper drivers, two hardware kinds:
+
+* ``MotorController``: the gripper's motor controller on CAN, as the service sees it (in the
+  gripper's units: opening in m, current in A). ``odrive`` speaks ODrive's CAN Simple protocol
+  through python-can (``odrive.py``, protocol in ``odrive_can.py``); a CANopen CiA 402 drive
+  would be a second entry in ``CONTROLLER_BACKENDS``.
+* ``GripperMotor``: the physical motor behind the controller. Only the twin has one to drive
+  (``SimGripperMotor``): in sim deployments an emulator of the ODrive (``emulator.py``) runs in the
+  gripper process on a python-can virtual bus and takes its physics from it, so the CAN driver
+  under test is the one that runs on the robot.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 from common.robot import ROBOT
 from common.runtime.driver import Driver
 from common.schemas import GripperMotorCommand, GripperMotorState
 
 MOTOR_BACKENDS = {"sim": "services.gripper.drivers.sim:SimGripperMotor"}
+CONTROLLER_BACKENDS = {"odrive": "services.gripper.drivers.odrive:OdriveCan"}
+
+
+@dataclass
+class ControllerFeedback:
+    """The controller's latest measurements and link health. Ages are in seconds since the last
+    frame of that kind (``inf``: never). ``faults`` names what is wrong now."""
+
+    width_m: float = float("nan")
+    velocity_m_s: float = 0.0  # rate of the opening: negative while closing
+    current_a: float = 0.0  # measured motor current, closing positive
+    current_setpoint_a: float = 0.0
+    enabled: bool = False  # the axis is in closed-loop control
+    feedback_age_s: float = float("inf")
+    heartbeat_age_s: float = float("inf")
+    faults: tuple[str, ...] = ()
+    bad_frames: int = 0
+    stamp_s: float = 0.0  # monotonic time of the last feedback frame
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class MotorController(Driver):
+    """A motor controller on the gripper's lead screw. Every command returns at once (frames are
+    queued); ``feedback()`` is the latest state and never blocks. A controller keeps no motion of
+    its own going after a fault: after ``enable()`` it holds until told otherwise."""
+
+    kind = "gripper motor controller"
+
+    def enable(self) -> None:
+        """Clear latched errors and enter closed-loop control (the motor holds)."""
+        raise NotImplementedError
+
+    def disable(self) -> None:
+        raise NotImplementedError
+
+    def velocity(self, opening_m_s: float, current_limit_a: float) -> None:
+        """Drive the opening at ``opening_m_s`` (negative closes), the current clamped."""
+        raise NotImplementedError
+
+    def current(self, current_a: float, current_limit_a: float) -> None:
+        """Squeeze with ``current_a`` (positive closes), clamped to ``current_limit_a``."""
+        raise NotImplementedError
+
+    def position(self, width_m: float, current_limit_a: float) -> None:
+        """Drive the opening to ``width_m`` and hold it there, the current clamped."""
+        raise NotImplementedError
+
+    def feedback(self) -> ControllerFeedback:
+        raise NotImplementedError
 
 
 class GripperMotor(Driver):
