@@ -9,24 +9,30 @@ what to command next (``Output``). Phases (``GripperState.phase``):
   ``closing`` or ``opening`` by direction), the current clamped to ``move_current_a``, then idle
   there; blocked on the way (no motion for 0.1 s), idle where it stopped;
 * ``closing`` (grip): velocity control at the approach speed with the current clamped to 1.2x the
-  target, so that even a stall cannot crush; contact is the current above
+  target (at least ``MIN_APPROACH_CURRENT_A``, to overcome the screw's friction), so that even a
+  stall cannot crush; contact is the current above
   ``contact_current_ratio`` of the target while the closing speed is below
   ``contact_speed_ratio`` of the approach speed (3 ticks running); closing down to the minimum
   opening means there was nothing to grip (idle);
 * ``contact``: the PID squeezes to the target current: ``u = target + kp e + ki integral(e) + kd de/dt``,
   clamped to [0, 1.5x target]; the integral stops while the output is saturated in the error's
-  direction (anti-windup) and is clamped; within 5 % of the target for 50 ms is ``holding``;
+  direction (anti-windup) and is clamped; the current (filtered, 20 ms) within 5 % of the target
+  for 50 ms is ``holding``;
 * ``holding``: the PID keeps the target; a slip is the fingers closing ``slip_width_m`` further or
   the current below ``slip_current_ratio`` of the target for 50 ms; it raises the target by
   ``regrip_factor`` (at most ``regrip_max_factor`` of the profile's) and squeezes again
-  (``regrip``, then ``contact``);
+  (``regrip``, then ``contact``); the fingers closing fully means the object is gone (``idle``,
+  not holding);
 * ``fault``: entered on any controller fault; the output is a position hold where the fingers
   were, clamped to ``hold_current_a`` (no new squeeze). It is latched: once the faults are gone it
-  stays until the next command, which is refused while a fault is still present.
+  stays until the next command, which is refused while a fault is still present. (At start, before
+  any command, the link coming up just leaves ``fault`` for ``idle``.) ``GripperState.faults``
+  names the faults present now.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -36,7 +42,10 @@ from common.schemas.gripper import GripperPhase
 from services.gripper.config import GripperSettings
 from services.gripper.drivers import ControllerFeedback
 
+log = logging.getLogger("mobigrasp.gripper")
 MAX_CURRENT_A = ROBOT.gripper.max_force_n / ROBOT.gripper.force_per_amp_n_a
+MIN_APPROACH_CURRENT_A = 0.15  # above the screw's friction (0.08 A), below what crushes an egg (6 N = 0.3 A)
+CURRENT_FILTER_S = 0.02  # time constant of the current filter for the hold and slip checks
 
 
 @dataclass(frozen=True)
@@ -94,7 +103,9 @@ class GripController:
         self._ticks = 0  # consecutive ticks a phase's condition has held
         self._t_phase = 0.0
         self._grip_width = math.nan
-        self._faults: tuple[str, ...] = ()
+        self._filtered_a: float | None = None
+        self._faults: tuple[str, ...] = ()  # those that put the grip in fault, for the health report
+        self._commanded = False
 
     # ------------------------------------------------------------------------------- commands
     def profile_current(self, command: GripperCommand) -> float:
@@ -108,6 +119,7 @@ class GripController:
             raise CommandRefused(f"gripper fault ({', '.join(fb.faults)}): {command.mode} refused")
         g = ROBOT.gripper
         self._faults = ()
+        self._commanded = True
         self.contact = self.holding = False
         self.pid.reset()
         if command.mode in ("open", "release"):
@@ -143,9 +155,12 @@ class GripController:
         s, g = self.s, ROBOT.gripper
         if fb.faults:
             if self.phase != "fault":
+                log.error("gripper fault: %s (was %s); holding where it is", ", ".join(fb.faults), self.phase)
                 self.phase, self._hold_width = "fault", fb.width_m if math.isfinite(fb.width_m) else self._hold_width
                 self.contact = self.holding = False
             self._faults = fb.faults
+        elif self.phase == "fault" and not self._commanded:
+            self.phase, self._hold_width = "idle", None  # the link came up at start: nothing to resume, nothing latched
         if self.phase == "fault" or not math.isfinite(fb.width_m):
             self.setpoint_a = 0.0
             return Output("position", self._hold_width if self._hold_width is not None else fb.width_m, s.hold_current_a)
@@ -177,7 +192,7 @@ class GripController:
     def _approach(self, fb: ControllerFeedback, now_s: float) -> Output:
         s, g = self.s, ROBOT.gripper
         self.setpoint_a = 0.0
-        limit = min(self.target_a * 1.2, MAX_CURRENT_A)
+        limit = min(max(self.target_a * 1.2, MIN_APPROACH_CURRENT_A), MAX_CURRENT_A)  # the floor: friction must not stall it
         if fb.width_m <= g.min_width_m + 0.001:  # closed on nothing
             self._hold_width, self._hold_limit, self.phase = fb.width_m, s.hold_current_a, "idle"
             return Output("position", fb.width_m, s.hold_current_a)
@@ -186,17 +201,26 @@ class GripController:
         if self._ticks >= 3:
             self.contact = True
             self._grip_width = fb.width_m
+            self._filtered_a = None
             self.pid.reset()
             self._enter("contact", now_s)
             return Output("current", self.target_a, limit)
         return Output("velocity", -self._speed, limit)
 
     def _squeeze(self, fb: ControllerFeedback, now_s: float, dt: float) -> Output:
-        s = self.s
+        s, g = self.s, ROBOT.gripper
+        if fb.width_m <= g.min_width_m + 0.001:  # the fingers met: the object is gone
+            log.warning("gripper: the object slipped out (fingers closed)")
+            self._hold_width, self._hold_limit, self.phase = fb.width_m, s.hold_current_a, "idle"
+            self.contact = self.holding = False
+            self.setpoint_a = 0.0
+            return Output("position", fb.width_m, s.hold_current_a)
         hi = min(self.target_a * 1.5, MAX_CURRENT_A)
         self.setpoint_a = self.target_a
         u = self.pid(self.target_a, fb.current_a, dt, 0.0, hi)
-        error = abs(self.target_a - fb.current_a)
+        alpha = min(1.0, dt / CURRENT_FILTER_S)  # the hold and slip checks look at the filtered current
+        self._filtered_a = fb.current_a if self._filtered_a is None else self._filtered_a + alpha * (fb.current_a - self._filtered_a)
+        error = abs(self.target_a - self._filtered_a)
         if self.phase in ("contact", "regrip"):
             self.phase = "contact"
             self._ticks = self._ticks + 1 if error < 0.05 * self.target_a else 0
@@ -206,7 +230,7 @@ class GripController:
                 self._enter("holding", now_s)
         elif self.phase == "holding":
             closed_further = fb.width_m < self._grip_width - s.slip_width_m
-            weak = fb.current_a < s.slip_current_ratio * self.target_a
+            weak = self._filtered_a < s.slip_current_ratio * self.target_a
             self._ticks = self._ticks + 1 if weak else 0
             if closed_further or self._ticks * dt >= 0.05:
                 self.regrips += 1
@@ -216,9 +240,14 @@ class GripController:
         return Output("current", u, hi)
 
     # --------------------------------------------------------------------------------- state
+    @property
+    def fault_causes(self) -> tuple[str, ...]:
+        """The faults that put the grip in ``fault`` (it stays there until a command)."""
+        return self._faults
+
     def state(self, fb: ControllerFeedback, stamp_ns: int) -> GripperState:
         def finite(x: float) -> float:
             return float(x) if math.isfinite(x) else 0.0
         return GripperState(stamp_ns=stamp_ns, width_m=finite(fb.width_m), velocity_m_s=finite(fb.velocity_m_s),
                             current_a=finite(fb.current_a), current_setpoint_a=self.setpoint_a, phase=self.phase,
-                            contact=self.contact, holding=self.holding, faults=fb.faults or (self._faults if self.phase == "fault" else ()))
+                            contact=self.contact, holding=self.holding, faults=fb.faults)

@@ -13,11 +13,13 @@ robot. What it models of the firmware:
 * the axis watchdog (``axis.config.enable_watchdog``): no frame for ``watchdog_s`` sets
   WATCHDOG_TIMER_EXPIRED and drops to IDLE. Idle, the self-locking screw keeps the opening and the
   squeeze relaxes (the motor holds position with a token force);
-* Estop: ESTOP_REQUESTED and IDLE.
+* Estop: ESTOP_REQUESTED and IDLE; no motor state for ``ENCODER_TIMEOUT_S``: ENCODER_FAILED
+  and IDLE (the encoder is lost);
 
 Fault injection for tests: ``silent`` (stops transmitting, as a drive that hung or lost power),
 ``axis_error`` (latch an error), ``error_frame`` (what a SocketCAN interface reports on bus-off,
-error-passive or a restart), ``send_raw`` (any bytes).
+error-passive or a restart; from bus-off to the restart nothing else gets through), ``send_raw``
+(any bytes).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from services.gripper.drivers import odrive_can as p
 from services.gripper.drivers.odrive import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_RESTARTED
 
 log = logging.getLogger("mobigrasp.gripper.emulator")
+ENCODER_TIMEOUT_S = 0.2  # no motor state for this long: ENCODER_FAILED (in the twin: the sim stopped)
 IDLE_HOLD_FORCE_N = 2.0  # what the self-locking screw holds against when the motor is off
 ERROR_FRAMES = {
     "bus_off": (CAN_ERR_BUSOFF, b"\x00" * 8),
@@ -65,6 +68,7 @@ class OdriveEmulator:
         self._last_rx = time.monotonic()
         self._bus: can.BusABC | None = None
         self._tasks: list[asyncio.Task] = []
+        self._running = True
 
     async def start(self) -> None:
         self._bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False)
@@ -76,6 +80,7 @@ class OdriveEmulator:
                        asyncio.create_task(self._cyclic(), name="odrive-emulator-tx")]
 
     async def stop(self) -> None:
+        self._running = False
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -87,11 +92,14 @@ class OdriveEmulator:
 
     # ------------------------------------------------------------------------------- physics
     async def _motor_state(self) -> None:
-        while True:
+        while self._running:  # a flag as well as cancel(): 3.11's wait_for can swallow a cancellation
             try:
-                self._state = await self.motor.read_state(timeout_s=1.0)
-            except TimeoutError:
-                continue
+                self._state = await self.motor.read_state(timeout_s=ENCODER_TIMEOUT_S)
+            except TimeoutError:  # the motor's encoder went quiet: the firmware faults the axis
+                if not self.axis_error & p.AxisError.ENCODER_FAILED:
+                    log.warning("emulated ODrive: no encoder data for %.1f s, axis idle", ENCODER_TIMEOUT_S)
+                self.axis_error |= p.AxisError.ENCODER_FAILED
+                self.axis_state = p.AxisState.IDLE
 
     def _apply(self) -> None:
         """The firmware's control output, as a motor command (refreshed every feedback period,
@@ -221,7 +229,11 @@ class OdriveEmulator:
         """Put on the bus the error frame a SocketCAN interface delivers for ``kind``."""
         arbitration, data = ERROR_FRAMES[kind]
         assert self._bus is not None
+        if kind == "restarted":
+            self.silent = False
         self._bus.send(can.Message(arbitration_id=arbitration, data=data, is_error_frame=True, is_extended_id=False))
+        if kind == "bus_off":  # an interface that is bus-off receives nothing until it restarts
+            self.silent = True
 
     def send_raw(self, arbitration_id: int, data: bytes, **flags: bool) -> None:
         assert self._bus is not None

@@ -60,6 +60,6 @@ class GripperService(Service[GripperSettings]):
         if loop.feedback.faults:
             self.set_health("fault", f"faults: {', '.join(loop.feedback.faults)}; phase {state.phase}{refused}")
         elif state.phase == "fault":
-            self.set_health("degraded", f"fault cleared ({', '.join(state.faults)}); holding until the next command{refused}")
+            self.set_health("degraded", f"fault cleared ({', '.join(loop.grip.fault_causes)}); holding until the next command{refused}")
         else:
             self.set_health("ready", f"phase {state.phase}, {state.width_m * 1000:.1f} mm, {state.current_a:.2f} A{refused}")

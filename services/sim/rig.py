@@ -50,7 +50,8 @@ class TwinGripperMotor(GripperMotor):
 
     async def read_state(self, timeout_s: float) -> GripperMotorState:
         self._require()
-        return await asyncio.wait_for(self.rig.next_gripper_state(), timeout_s)
+        async with asyncio.timeout(timeout_s):  # not wait_for: that can swallow a cancellation on 3.11
+            return await self.rig.next_gripper_state()
 
 
 class GraspRig:
@@ -84,7 +85,7 @@ class GraspRig:
 
     async def _physics(self) -> None:
         twin = self.twin
-        start, next_state = time.monotonic(), 0.0
+        start, next_state = time.monotonic() - twin.time_s, twin.time_s  # sim time runs on from the settled scene
         while True:
             behind = (time.monotonic() - start) - twin.time_s
             if behind > 0:
@@ -124,3 +125,55 @@ class GraspRig:
     @property
     def peak_squeeze_n(self) -> float:
         return float(self.twin.peak_squeeze_n[0])
+
+
+class GripperStack:
+    """The gripper's own code on a rig: the emulated ODrive on a virtual CAN channel with the rig's
+    motor, the ``odrive`` driver on the same channel, the control loop running (``states``: every
+    ``GripperState`` it produced)."""
+
+    def __init__(self, rig: GraspRig, channel: str, settings=None) -> None:
+        from services.gripper.config import GripperSettings
+        from services.gripper.drivers.odrive import OdriveCan
+        from services.gripper.emulator import OdriveEmulator
+        from services.gripper.loop import GripperLoop
+
+        self.rig = rig
+        self.settings = settings or GripperSettings()
+        self.emulator = OdriveEmulator(rig.motor, channel)
+        self.driver = OdriveCan("virtual", channel, heartbeat_timeout_s=self.settings.heartbeat_timeout_s,
+                                feedback_timeout_s=self.settings.feedback_timeout_s)
+        self.loop = GripperLoop(self.driver, self.settings)
+        self.states: list = []
+        self._n = 0
+
+    async def __aenter__(self) -> GripperStack:
+        await self.emulator.start()
+        await self.driver.connect()
+        self._task = asyncio.create_task(self.loop.run(self.states.append), name="gripper-loop")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        await self.driver.close()
+        await self.emulator.stop()
+
+    def command(self, mode: str, **fields) -> None:
+        from common.schemas import GripperCommand
+
+        self._n += 1
+        self.loop.command(GripperCommand(stamp_ns=time.monotonic_ns(), command_id=f"rig-{self._n}", mode=mode, **fields))
+
+    async def until(self, predicate, timeout_s: float = 5.0):
+        """The first new state for which ``predicate(state)`` holds; TimeoutError with the last phase."""
+        start = len(self.states)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for state in self.states[start:]:
+                if predicate(state):
+                    return state
+            await asyncio.sleep(0.01)
+        last = self.states[-1] if self.states else None
+        raise TimeoutError(f"no such gripper state in {timeout_s} s; last: {last}")

@@ -42,7 +42,7 @@ ENABLE_GRACE_S = 0.25  # the axis reports closed loop in its next heartbeat (100
 
 class OdriveCan(MotorController):
     def __init__(self, interface: str = "socketcan", channel: str = "can0", bitrate: int = 1_000_000, node_id: int = 0,
-                 heartbeat_timeout_s: float = 0.3, feedback_timeout_s: float = 0.05, clock=time.monotonic) -> None:
+                 heartbeat_timeout_s: float = 0.35, feedback_timeout_s: float = 0.1, clock=time.monotonic) -> None:
         super().__init__()
         p.arbitration_id(node_id, 0)  # a node id out of range is refused now, not at the first frame
         self.interface, self.channel, self.bitrate, self.node_id = interface, channel, bitrate, node_id
