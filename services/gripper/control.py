@@ -10,9 +10,9 @@ what to command next (``Output``). Phases (``GripperState.phase``):
   there; blocked on the way (no motion for 0.1 s), idle where it stopped;
 * ``closing`` (grip): velocity control at the approach speed with the current clamped to 1.2x the
   target (at least ``MIN_APPROACH_CURRENT_A``, to overcome the screw's friction), so that even a
-  stall cannot crush; contact is the current above
-  ``contact_current_ratio`` of the target while the closing speed is below
-  ``contact_speed_ratio`` of the approach speed (3 ticks running); closing down to the minimum
+  stall cannot crush; contact is the current rising ``contact_rise_a`` above what it took to
+  close through the air (or above ``contact_current_ratio`` of the target, if lower) while the
+  closing speed falls below ``contact_speed_ratio`` of the approach speed (3 ticks running); closing down to the minimum
   opening means there was nothing to grip (idle);
 * ``contact``: the PID squeezes to the target current: ``u = target + kp e + ki integral(e) + kd de/dt``,
   clamped to [0, 1.5x target]; the integral stops while the output is saturated in the error's
@@ -104,6 +104,7 @@ class GripController:
         self._t_phase = 0.0
         self._grip_width = math.nan
         self._filtered_a: float | None = None
+        self._free_a: float | None = None  # the current while closing through the air
         self._faults: tuple[str, ...] = ()  # those that put the grip in fault, for the health report
         self._commanded = False
 
@@ -134,6 +135,7 @@ class GripController:
             return
         elif command.mode == "grip":
             self.profile_a = self.target_a = self.profile_current(command)
+            self._free_a = None
             self._speed = min(command.speed_m_s, self.s.approach_speed_m_s)
             self.regrips = 0
             self._enter("closing", now_s)
@@ -196,7 +198,12 @@ class GripController:
         if fb.width_m <= g.min_width_m + 0.001:  # closed on nothing
             self._hold_width, self._hold_limit, self.phase = fb.width_m, s.hold_current_a, "idle"
             return Output("position", fb.width_m, s.hold_current_a)
-        touching = fb.current_a > s.contact_current_ratio * self.target_a and -fb.velocity_m_s < s.contact_speed_ratio * self._speed
+        moving_freely = -fb.velocity_m_s > 0.7 * self._speed
+        if moving_freely:  # the current it takes to move the fingers through the air (screw friction)
+            self._free_a = fb.current_a if self._free_a is None else self._free_a + 0.05 * (fb.current_a - self._free_a)
+        rise = (self._free_a if self._free_a is not None else 0.0) + s.contact_rise_a
+        threshold = min(rise, s.contact_current_ratio * self.target_a) if self._free_a is not None else s.contact_current_ratio * self.target_a
+        touching = fb.current_a > threshold and -fb.velocity_m_s < s.contact_speed_ratio * self._speed
         self._ticks = self._ticks + 1 if touching and now_s - self._t_phase > 0.05 else 0
         if self._ticks >= 3:
             self.contact = True

@@ -35,6 +35,9 @@ def one_object_scene(kind: str, seed: int = 3, mass_kg: float | None = None, fri
     return dataclasses.replace(spec, objects=(obj,))
 
 
+TOUCH_N = 0.3  # a squeeze above this (per side) is the pads touching the object
+
+
 class TwinGripperMotor(GripperMotor):
     """The rig twin's gripper motor, in process (what ``SimGripperMotor`` is over the bus)."""
 
@@ -67,6 +70,8 @@ class GraspRig:
         self._states: asyncio.Queue[GripperMotorState] = asyncio.Queue(maxsize=1)
         self._task: asyncio.Task | None = None
         self._seq = 0
+        self.touched_at: float | None = None  # monotonic time the pads touched the object, once watching
+        self.watch_touch = False
 
     async def __aenter__(self) -> GraspRig:
         await self.motor.connect()
@@ -90,6 +95,8 @@ class GraspRig:
             behind = (time.monotonic() - start) - twin.time_s
             if behind > 0:
                 twin.step(max(1, min(int(behind / twin.dt), 25)))
+                if self.watch_touch and self.touched_at is None and twin.squeeze_n[0] > TOUCH_N:
+                    self.touched_at = time.monotonic()
             if twin.time_s >= next_state:
                 next_state += self._period
                 width, velocity, current, force = twin.gripper_state()

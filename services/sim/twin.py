@@ -63,6 +63,7 @@ class Twin:
         self._object_geom = {m.geom(o.name).id: i for i, o in enumerate(spec.objects)}
         self.crushed = [False] * len(spec.objects)
         self.peak_squeeze_n = [0.0] * len(spec.objects)
+        self.squeeze_n = [0.0] * len(spec.objects)
         self.arm_target = np.zeros(len(self.arm_names))
         self.gripper = GripperCommand()
         self.applied_force_n = 0.0
@@ -182,6 +183,7 @@ class Twin:
                 continue
             mujoco.mj_contactForce(self.model, d, i, self._contact_force)
             squeeze[obj] += abs(self._contact_force[0])
+        self.squeeze_n = [force / 2 for force in squeeze]  # per side, now
         for obj, force in enumerate(squeeze):
             if force <= 0.0:
                 continue
