@@ -131,3 +131,36 @@ async def test_driver_reads_feedback_and_drops_what_is_not_for_it():
     finally:
         await driver.close()
         axis.shutdown()
+
+
+async def test_emulator_survives_a_motor_state_just_below_zero():
+    """The twin's closed fingers can read -1e-15 m: the emulated drive keeps running (it once died
+    on it, silently)."""
+    from common.schemas import GripperMotorState
+    from services.gripper.drivers import GripperMotor
+    from services.gripper.emulator import OdriveEmulator
+
+    class ClosedMotor(GripperMotor):
+        sent: list = []
+
+        def send(self, command):
+            self.sent.append(command)
+            return command
+
+        async def read_state(self, timeout_s):
+            await asyncio.sleep(0.005)
+            return GripperMotorState(stamp_ns=1, sequence=1, width_m=-1.6e-15, velocity_m_s=0.0, current_a=0.0, applied_force_n=0.0)
+
+    motor = ClosedMotor()
+    emulator = OdriveEmulator(motor, "test-gripper-closed")
+    driver = OdriveCan("virtual", "test-gripper-closed")
+    await emulator.start()
+    await driver.connect()
+    try:
+        await asyncio.sleep(0.3)
+        fb = driver.feedback()
+        assert not fb.faults and fb.width_m == pytest.approx(0.0, abs=1e-9)
+        assert motor.sent and all(c.width_m >= 0.0 for c in motor.sent)
+    finally:
+        await driver.close()
+        await emulator.stop()

@@ -35,7 +35,7 @@ class GripperSettings(ServiceSettings):
     contact_rise_a: float = Field(default=0.06, gt=0.0, le=1.0, description="contact: the current this far above its level while closing freely...")
     contact_current_ratio: float = Field(default=0.6, gt=0.0, lt=1.0, description="...or above this share of the target, if lower...")
     contact_speed_ratio: float = Field(default=0.3, gt=0.0, lt=1.0, description="...while the closing speed falls below this share of the approach speed")
-    slip_width_m: float = Field(default=0.0015, gt=0.0, description="holding: the fingers closing this much further is a slip, m")
+    slip_width_m: float = Field(default=0.003, gt=0.0, description="holding: the fingers closing this much further is a slip (pads give ~1.5 mm under a firm squeeze), m")
     slip_current_ratio: float = Field(default=0.5, gt=0.0, lt=1.0, description="holding: the current falling below this share of the target is a slip")
     regrip_factor: float = Field(default=1.25, ge=1.0, le=2.0, description="a slip raises the target by this factor...")
     regrip_max_factor: float = Field(default=1.6, ge=1.0, le=3.0, description="...up to this factor of the profile's current")

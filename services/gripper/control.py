@@ -240,6 +240,8 @@ class GripController:
             weak = self._filtered_a < s.slip_current_ratio * self.target_a
             self._ticks = self._ticks + 1 if weak else 0
             if closed_further or self._ticks * dt >= 0.05:
+                log.warning("gripper: slip (%s); regrip", f"fingers {1000 * (self._grip_width - fb.width_m):.1f} mm further closed"
+                            if closed_further else f"current {self._filtered_a:.3f} A of {self.target_a:.3f} A")
                 self.regrips += 1
                 self.target_a = min(self.target_a * s.regrip_factor, self.profile_a * s.regrip_max_factor, MAX_CURRENT_A)
                 self.holding = False

@@ -106,7 +106,7 @@ class OdriveEmulator:
         which also feeds the twin's own watchdog)."""
         g = ROBOT.gripper
         stamp = self._now_ns()
-        width = self._state.width_m if self._state is not None else g.max_width_m
+        width = min(max(self._state.width_m, 0.0), g.max_width_m) if self._state is not None else g.max_width_m  # no -1e-15
         limit_n = min(self.current_limit_a * g.force_per_amp_n_a, g.max_force_n)
         if self.axis_state != p.AxisState.CLOSED_LOOP_CONTROL:
             if self._idle_width is None:  # the screw stops where the motor went idle
@@ -138,11 +138,12 @@ class OdriveEmulator:
                 continue
             try:
                 _, message = p.decode(frame.arbitration_id, bytes(frame.data))
+                self._on_message(message)
             except p.ProtocolError as exc:
                 log.warning("emulated ODrive ignores a frame: %s", exc)
                 self.ignored += 1
-                continue
-            self._on_message(message)
+            except Exception:  # noqa: BLE001 - as the firmware, never stop listening
+                log.exception("emulated ODrive: handling a frame failed")
 
     def _on_message(self, m: p.Message) -> None:
         if isinstance(m, p.SetAxisState):
@@ -210,19 +211,25 @@ class OdriveEmulator:
         tick = 0
         next_t = time.monotonic()
         while True:
-            if self.watchdog_s and self.axis_state == p.AxisState.CLOSED_LOOP_CONTROL and time.monotonic() - self._last_rx > self.watchdog_s:
-                self.axis_error |= p.AxisError.WATCHDOG_TIMER_EXPIRED
-                self.axis_state = p.AxisState.IDLE
-                log.warning("emulated ODrive: watchdog expired, axis idle")
-            self._apply()
-            messages = self._messages()
-            self._transmit(messages[p.Cmd.GET_ENCODER_ESTIMATES])
-            self._transmit(messages[p.Cmd.GET_IQ])
-            if tick % beats == 0:
-                self._transmit(messages[p.Cmd.HEARTBEAT])
+            try:
+                self._cycle(tick, beats)
+            except Exception:  # noqa: BLE001 - the emulated drive keeps running, and says what went wrong
+                log.exception("emulated ODrive: cycle failed")
             tick += 1
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _cycle(self, tick: int, beats: int) -> None:
+        if self.watchdog_s and self.axis_state == p.AxisState.CLOSED_LOOP_CONTROL and time.monotonic() - self._last_rx > self.watchdog_s:
+            self.axis_error |= p.AxisError.WATCHDOG_TIMER_EXPIRED
+            self.axis_state = p.AxisState.IDLE
+            log.warning("emulated ODrive: watchdog expired, axis idle")
+        self._apply()
+        messages = self._messages()
+        self._transmit(messages[p.Cmd.GET_ENCODER_ESTIMATES])
+        self._transmit(messages[p.Cmd.GET_IQ])
+        if tick % beats == 0:
+            self._transmit(messages[p.Cmd.HEARTBEAT])
 
     # ------------------------------------------------------------------------- fault injection
     def error_frame(self, kind: str) -> None:

@@ -134,3 +134,22 @@ def grasp_plan(twin: Twin, obj: ObjectSpec, steps: int = 6) -> tuple[list[np.nda
     grasp = top_down_pose(at, axis)
     descent = [top_down_pose(at + (0, 0, h), axis, grasp) for h in np.linspace(0.10, 0.0, steps)[:-1]] + [grasp]
     return descent, descent[0]
+
+
+def reachable_grasp_targets(n: int, seed: int = 0) -> list[np.ndarray]:
+    """``n`` targets in the grasping workspace (``base_link`` frame: 0.25 to 0.65 m ahead, 0.3 m
+    to either side, 0.1 to 0.5 m up) that ``top_down_pose`` reaches: reachable top-down by
+    construction, for testing and benchmarking other solvers."""
+    from common.robot.kinematics import T_base_arm
+
+    rng = np.random.default_rng(seed)
+    T_arm_base = np.linalg.inv(T_base_arm())
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        p_base = np.array([rng.uniform(0.25, 0.65), rng.uniform(-0.3, 0.3), rng.uniform(0.1, 0.5)])
+        try:
+            top_down_pose((T_arm_base @ np.append(p_base, 1.0))[:3], 0.0)
+        except ValueError:
+            continue
+        out.append(p_base)
+    return out

@@ -1,0 +1,120 @@
+"""placo IK on the generated URDF and ruckig streaming: random reachable targets solved within
+1 mm (checked with our own DH FK, an independent model), the approach and the closing axis as
+asked, unreachable targets refused with a standoff that makes them reachable; trajectories within
+every limit, a target moved mid-motion followed without a stop, a halt that stops."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.robot import ROBOT
+from common.robot.kinematics import T_base_arm, fk
+from services.motion.ik import ArmIK, IKError
+from services.motion.trajectory import JointStreamer, TrajectoryError
+from services.sim.truth import reachable_grasp_targets
+
+
+@pytest.fixture(scope="module")
+def ik() -> ArmIK:
+    return ArmIK()
+
+
+def test_random_reachable_targets_are_solved_within_a_millimetre(ik):
+    for target in reachable_grasp_targets(12):
+        result = ik.solve(target, "top", closing_yaw_rad=0.4)
+        assert result.ok and result.approach == "top"
+        tcp = T_base_arm() @ fk(result.q, "tcp")  # our DH model, not the URDF placo read
+        assert np.linalg.norm(tcp[:3, 3] - target) < 0.001
+        assert math.degrees(math.acos(np.clip(-tcp[2, 2], -1, 1))) < 5.0  # pointing down
+        assert result.closing_error_rad is not None and result.closing_error_rad < math.radians(3)
+        lower = np.array([j.lower_rad for j in ROBOT.joints])
+        upper = np.array([j.upper_rad for j in ROBOT.joints])
+        assert np.all(result.q >= lower - 1e-6) and np.all(result.q <= upper + 1e-6)
+
+
+def test_front_approach_when_top_down_cannot(ik):
+    target = np.array([0.62, 0.0, 0.55])  # high and far: the tool cannot point down there
+    with pytest.raises(IKError, match="top approach"):
+        ik.solve(target, "top")
+    result = ik.solve(target, "auto")
+    assert result.approach == "front" and result.position_error_m < 0.001
+
+
+def test_unreachable_targets_get_a_standoff_that_reaches_them(ik):
+    target = np.array([1.4, 0.5, 0.35])
+    with pytest.raises(IKError, match="not reachable"):
+        ik.solve(target, "auto")
+    stand = ik.standoff(target, "top")
+    c, s = math.cos(stand.yaw_rad), math.sin(stand.yaw_rad)
+    T_now_then = np.array([[c, -s, 0, stand.x_m], [s, c, 0, stand.y_m], [0, 0, 1, 0], [0, 0, 0, 1]])
+    seen_from_there = (np.linalg.inv(T_now_then) @ np.append(target, 1.0))[:3]
+    assert abs(seen_from_there[1]) < 1e-9  # the base faces it
+    assert ik.solve(seen_from_there, "top").ok
+    assert stand.distance_m == pytest.approx(math.hypot(stand.x_m, stand.y_m))
+
+
+@pytest.mark.parametrize("bad", [[0.4, math.nan, 0.3], [0.4, 0.3], [[0.4, 0.0, 0.3]]])
+def test_bad_targets_are_refused(ik, bad):
+    with pytest.raises(IKError, match="three finite"):
+        ik.solve(bad)
+
+
+def _run(streamer: JointStreamer, change=None, steps: int = 2000) -> np.ndarray:
+    rows = []
+    for i in range(steps):
+        if change is not None and i == change[0]:
+            streamer.set_target(change[1])
+        sp = streamer.step()
+        rows.append(np.concatenate([sp.position, sp.velocity, sp.acceleration]))
+        if sp.finished:
+            break
+    return np.array(rows)
+
+
+def test_trajectories_stay_within_every_limit():
+    rng = np.random.default_rng(1)
+    lower = np.array([j.lower_rad for j in ROBOT.joints])
+    upper = np.array([j.upper_rad for j in ROBOT.joints])
+    vmax = np.array([j.velocity_rad_s for j in ROBOT.joints])
+    amax = np.array([j.acceleration_rad_s2 for j in ROBOT.joints])
+    jmax = np.array([j.jerk_rad_s3 for j in ROBOT.joints])
+    for _ in range(10):
+        s = JointStreamer(0.01)
+        s.reset(rng.uniform(lower, upper))
+        s.set_target(rng.uniform(lower, upper))
+        rows = _run(s, change=(30, rng.uniform(lower, upper)))
+        p, v, a = rows[:, :5], rows[:, 5:10], rows[:, 10:]
+        assert np.all(p >= lower - 1e-9) and np.all(p <= upper + 1e-9)
+        assert np.all(np.abs(v) <= vmax + 1e-6) and np.all(np.abs(a) <= amax + 1e-6)
+        assert np.all(np.abs(np.diff(a, axis=0)) / 0.01 <= jmax + 1e-3)
+        assert np.allclose(np.diff(p, axis=0), (v[1:] + v[:-1]) / 2 * 0.01, atol=1e-3)  # consistent, no jumps
+
+
+def test_a_target_moved_mid_motion_is_followed_without_stopping():
+    s = JointStreamer(0.01)
+    s.reset([0.0, 0.3, 0.8, 1.2, 0.0])
+    s.set_target([0.8, 0.6, 0.6, 1.4, 0.5])
+    moved = np.array([0.9, 0.7, 0.5, 1.5, 0.6])  # a tracking update: the object is 5 cm further
+    rows = _run(s, change=(40, moved))
+    speed = np.abs(rows[:, 5:10]).max(axis=1)
+    assert np.allclose(rows[-1, :5], moved, atol=1e-6)
+    assert speed[5:-5].min() > 0.05  # it never came to rest between start and arrival
+
+
+def test_halt_decelerates_to_rest_within_limits():
+    s = JointStreamer(0.01)
+    s.reset([0.0, 0.0, 0.0, 0.0, 0.0])
+    s.set_target([1.5, 1.0, 1.0, 1.0, 1.0])
+    for _ in range(60):
+        s.step()
+    s.halt()
+    rows = _run(s, steps=300)
+    assert np.abs(rows[-1, 5:10]).max() < 1e-6 and len(rows) < 150  # at rest, in at most 1.5 s
+    assert np.all(np.abs(rows[:, 10:]) <= np.array([j.acceleration_rad_s2 for j in ROBOT.joints]) + 1e-6)
+    with pytest.raises(TrajectoryError, match="finite"):
+        s.set_target([0.0, math.inf, 0.0, 0.0, 0.0])
+    with pytest.raises(TrajectoryError, match="speed_scale"):
+        JointStreamer(0.01, speed_scale=1.5)
