@@ -148,3 +148,24 @@ async def wait_alive(bus: Bus, service: str, timeout_s: float = 15.0) -> str:
                 return sample.key
 
 
+
+
+async def recv_until(sub, predicate, timeout_s: float = 8.0):
+    """The first sample from ``sub`` for which ``predicate`` holds; TimeoutError with the last one."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        last = await sub.recv(timeout_s=timeout_s)
+        if predicate(last):
+            return last
+    raise TimeoutError(f"no such sample in {timeout_s} s; last {last}")
+
+
+async def drain(sub, quiet_s: float = 0.3) -> list:
+    """Every sample ``sub`` delivers until it has been quiet for ``quiet_s``."""
+    out = []
+    while True:
+        try:
+            out.append(await sub.recv(timeout_s=quiet_s))
+        except TimeoutError:
+            return out

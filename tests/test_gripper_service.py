@@ -13,19 +13,9 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.schemas import GripperCommand
-from tests.conftest import wait_alive
+from tests.conftest import recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
-
-
-async def _state(states, predicate, timeout_s: float = 5.0):
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline:
-        last = await states.recv(timeout_s=timeout_s)
-        if predicate(last):
-            return last
-    raise TimeoutError(f"no such gripper state; last {last}")
 
 
 async def _health(bus, predicate, timeout_s: float = 5.0):
@@ -49,9 +39,9 @@ async def test_gripper_service_in_the_twin(bus, procs):
     def send(mode: str, n: int, **fields) -> None:
         commands.put(GripperCommand(stamp_ns=now_ns(), command_id=f"c{n}", mode=mode, **fields))
 
-    await _state(states, lambda s: not s.faults, timeout_s=10)
+    await recv_until(states, lambda s: not s.faults, timeout_s=10)
     send("position", 1, width_m=0.05)
-    await _state(states, lambda s: s.phase == "idle" and abs(s.width_m - 0.05) < 0.002)
+    await recv_until(states, lambda s: s.phase == "idle" and abs(s.width_m - 0.05) < 0.002)
     t0, n = time.monotonic(), 0
     while time.monotonic() - t0 < 1.0:  # a steady stream (its rate is measured in bench/gripper.py)
         await states.recv(timeout_s=1)
@@ -64,7 +54,7 @@ async def test_gripper_service_in_the_twin(bus, procs):
     os.kill(sim.pid, signal.SIGKILL)  # the twin (the motor's encoder) goes away
     beat = await _health(bus, lambda b: b.state == "fault")
     assert "axis_encoder_failed" in beat.detail
-    fault = await _state(states, lambda s: s.phase == "fault")
+    fault = await recv_until(states, lambda s: s.phase == "fault")
     assert "axis_encoder_failed" in fault.faults
 
     procs.start("-m", "services.sim", "--set", "seed=3", "--set", "camera_hz=0", name="sim2")
@@ -73,6 +63,6 @@ async def test_gripper_service_in_the_twin(bus, procs):
     still = await states.recv(timeout_s=2)
     assert still.phase == "fault"  # the encoder is back; the latched error waits for a command
     send("open", 2)
-    opened = await _state(states, lambda s: s.phase == "idle" and s.width_m > 0.08 and not s.faults, timeout_s=6)
+    opened = await recv_until(states, lambda s: s.phase == "idle" and s.width_m > 0.08 and not s.faults, timeout_s=6)
     assert opened.current_setpoint_a == 0.0
     await _health(bus, lambda b: b.state == "ready")

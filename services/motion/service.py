@@ -1,16 +1,34 @@
-"""The motion service process: wiring between the bus and the motion logic.
+"""The motion service process: the arm driver, its state on the bus, and jerk-limited streamed
+motion to what ``motion/command`` asks (joints, a point through IK, hold, halt).
 
-Today it runs the arm driver and publishes the measured joint state (``arm/joint_state``); IK,
-planning, streaming and the grasp action land with issue #6, and the heartbeat says so.
+At ``control_hz`` the streamer (ruckig) advances one cycle towards the present target and the
+setpoint goes to the arm driver; what the driver applied (after clamping) is published on
+``arm/applied``. Safety: a command older than ``command_max_age_s`` is refused; the e-stop
+(``safety/estop``) halts at once and refuses every command until it is released; joint state older
+than ``stale_state_s`` while moving gives a controlled stop (ruckig's velocity interface), and the
+arm does not move again until a new command arrives. A point out of reach is refused with the
+standoff pose the base would need. The grasp action lands with the rest of issue #6.
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
+import time
+
+import numpy as np
+
 from common.bus import keys
-from common.runtime.driver import load_driver, relay_stream
+from common.robot import ROBOT
+from common.runtime.driver import DriverError, load_driver
 from common.runtime.service import Service
+from common.schemas import ArmCommand, EStop, JointSetpoint, JointState
 from services.motion.config import MotionSettings
 from services.motion.drivers import BACKENDS
+from services.motion.ik import ArmIK, IKError
+from services.motion.trajectory import JointStreamer, TrajectoryError
+
+log = logging.getLogger("mobigrasp.motion")
 
 
 class MotionService(Service[MotionSettings]):
@@ -21,9 +39,126 @@ class MotionService(Service[MotionSettings]):
     capability_issue = 6
 
     async def run(self) -> None:
-        self.arm = load_driver(BACKENDS, self.settings.arm_driver, self.bus)
+        s = self.settings
+        self.arm = load_driver(BACKENDS, s.arm_driver, self.bus)
         await self.arm.connect()
         self.resources.push_async_callback(self.arm.close)
-        joint_state = self.bus.publisher(keys.JOINT_STATE)
-        self.tasks.create_task(relay_stream(self, "arm", self.arm.read_state, joint_state.put, self.settings.state_timeout_s))
-        await super().run()
+        self.ik = ArmIK()
+        self.streamer = JointStreamer(1.0 / s.control_hz, s.collaborative_speed_scale if s.collaborative else 1.0)
+        self.state: JointState | None = None
+        self._state_at = 0.0
+        self.moving = False
+        self.estop = False
+        self.refused = 0
+        self.last = ""
+        self._seq = 0
+        self._joint_state = self.bus.publisher(keys.JOINT_STATE)
+        self._applied = self.bus.publisher(keys.ARM_APPLIED)
+        self.tasks.create_task(self._states(), name="arm-state")
+        self.tasks.create_task(self._commands(self.bus.subscribe(keys.ARM_COMMAND, policy="fifo")), name="arm-commands")
+        self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
+        self.tasks.create_task(self._control(), name="arm-control")
+
+    async def _states(self) -> None:
+        healthy: bool | None = None
+        while True:
+            try:
+                state = await self.arm.read_state(self.settings.state_timeout_s)
+            except TimeoutError:
+                if healthy is not False:
+                    self.device_health("arm", False, f"no data from the arm for {self.settings.state_timeout_s:g} s")
+                    healthy = False
+                continue
+            self.state, self._state_at = state, time.monotonic()
+            self._joint_state.put(state)
+            if healthy is not True:
+                self.device_health("arm", True)
+                healthy = True
+
+    def _refuse(self, command: ArmCommand, why: str) -> None:
+        self.refused += 1
+        self.last = f"{command.mode} refused: {why}"
+        log.warning(self.last, extra={"command_id": command.command_id})
+
+    async def _estops(self, estops) -> None:
+        async for message in estops:
+            message: EStop
+            if message.engaged and not self.estop:
+                log.error("e-stop engaged (%s: %s): halting", message.source, message.reason)
+                self.streamer.halt()
+            self.estop = message.engaged
+            self.last = f"e-stop {'engaged' if message.engaged else 'released'} by {message.source}"
+
+    async def _commands(self, commands) -> None:
+        async for command in commands:
+            self.command(command)
+
+    def command(self, command: ArmCommand) -> None:
+        age_s = (self.clock.now_ns() - command.stamp_ns) / 1e9
+        if age_s > self.settings.command_max_age_s:
+            return self._refuse(command, f"stale ({age_s:.2f} s old)")
+        if self.estop:
+            return self._refuse(command, "the e-stop is engaged")
+        if command.mode == "halt":
+            self.streamer.halt()
+            self.last = "halt"
+            return
+        if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
+            return self._refuse(command, "no fresh joint state")
+        measured = np.array(self.state.position[: len(ROBOT.joints)])
+        if not self.moving:  # start from where the arm is
+            self.streamer.reset(measured)
+        try:
+            scale = min(command.speed_scale, self.settings.collaborative_speed_scale if self.settings.collaborative else 1.0)
+            self.streamer.set_speed_scale(scale)
+            if command.mode == "hold":
+                self.streamer.set_target(measured if not self.moving else self.streamer.inp.current_position)
+            elif command.mode == "joints":
+                if len(command.joint_target) != len(ROBOT.joints):
+                    return self._refuse(command, f"joint_target needs {len(ROBOT.joints)} positions, got {len(command.joint_target)}")
+                self.streamer.set_target(command.joint_target)
+            else:
+                assert command.point_base_m is not None  # validated by the message
+                try:
+                    solution = self.ik.solve(command.point_base_m, command.approach)
+                except IKError as exc:
+                    try:
+                        stand = self.ik.standoff(command.point_base_m)
+                        where = f"; the base could stand at x={stand.x_m:.2f} y={stand.y_m:.2f} yaw={stand.yaw_rad:.2f}"
+                    except IKError:
+                        where = ""
+                    return self._refuse(command, f"{exc}{where}")
+                self.streamer.set_target(solution.q)
+        except TrajectoryError as exc:
+            return self._refuse(command, str(exc))
+        self.moving = True
+        self.last = f"{command.mode} {command.command_id}"
+        log.info("arm command", extra={"command_id": command.command_id, "mode": command.mode})
+
+    async def _control(self) -> None:
+        s = self.settings
+        period = 1.0 / s.control_hz
+        next_t = time.monotonic()
+        while True:
+            if self.moving:
+                if time.monotonic() - self._state_at > s.stale_state_s and not self.streamer.halted:
+                    log.error("joint state stale while moving: controlled stop")
+                    self.streamer.halt()
+                    self.last = "controlled stop: joint state stale"
+                try:
+                    sp = self.streamer.step()
+                    self._seq += 1
+                    applied = self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
+                                                          position=tuple(sp.position.tolist()), velocity=tuple(sp.velocity.tolist()),
+                                                          acceleration=tuple(sp.acceleration.tolist())))
+                    self._applied.put(applied)
+                    if sp.finished:
+                        self.moving = False
+                except (DriverError, TrajectoryError) as exc:
+                    log.error("arm streaming stopped: %s", exc)
+                    self.moving = False
+            detail = f"{'moving' if self.moving else 'idle'}; {self.last}" + (f"; {self.refused} commands refused" if self.refused else "")
+            # streamed motion works; the grasp action is still to come: degraded, and it says so
+            self.set_health("degraded", ("E-STOP; " if self.estop else "") + detail + f"; the grasp action lands with issue #{self.capability_issue}")
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))

@@ -53,6 +53,13 @@ class JointStreamer:
         self.inp.min_position, self.inp.max_position = self.lower.tolist(), self.upper.tolist()
         self.halted = True
 
+    def set_speed_scale(self, speed_scale: float) -> None:
+        """Scale the velocity limits (collaborative mode, a goal's speed); takes effect at once."""
+        if not 0.0 < speed_scale <= 1.0:
+            raise TrajectoryError(f"speed_scale {speed_scale} outside (0, 1]")
+        self.max_velocity = np.array([j.velocity_rad_s for j in ROBOT.joints]) * speed_scale
+        self.inp.max_velocity = self.max_velocity.tolist()
+
     def reset(self, position, velocity=None) -> None:
         """Start from the measured state (at rest unless ``velocity``)."""
         p = np.asarray(position, dtype=float)

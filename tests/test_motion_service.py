@@ -1,0 +1,75 @@
+"""The motion service in the twin: streamed moves to joints and to points (IK), refusals with
+their reasons (out of reach, stale, e-stop), a controlled stop when the joint state goes stale,
+and no motion afterwards until a new command."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from common.bus import keys, now_ns
+from common.robot.kinematics import T_base_arm, fk
+from common.schemas import ArmCommand, EStop
+from tests.conftest import drain, recv_until, wait_alive
+
+pytestmark = pytest.mark.slow
+
+
+async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
+    states = bus.subscribe(keys.JOINT_STATE, policy="latest")
+    applied = bus.subscribe(keys.ARM_APPLIED, policy="fifo", depth=4096)
+    beats = bus.subscribe(keys.HEARTBEAT, service="motion", instance="*", policy="fifo")
+    commands = bus.publisher(keys.ARM_COMMAND)
+    estop = bus.publisher(keys.ESTOP)
+    sim = procs.start("-m", "services.sim", "--set", "seed=3", "--set", "camera_hz=0", "--set", "lidar_hz=0", name="sim")
+    procs.start("-m", "services.motion", "--set", "heartbeat_period_s=0.2", name="motion")
+    await wait_alive(bus, "sim", timeout_s=30)
+    await wait_alive(bus, "motion", timeout_s=30)
+    await states.recv(timeout_s=10)
+
+    target = (0.3, 0.5, 0.9, 1.3, -0.4)
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j1", mode="joints", joint_target=target))
+    reached = await recv_until(states, lambda s: np.abs(np.array(s.position[:5]) - target).max() < 0.01, timeout_s=10)
+    assert reached
+    setpoints = await drain(applied)
+    velocities = np.array([sp.velocity for sp in setpoints])
+    assert len(setpoints) > 20 and np.abs(velocities[-1]).max() < 1e-6  # streamed, and at rest at the end
+
+    point = np.array([0.45, 0.05, 0.40])  # base frame, in reach top-down
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="p1", mode="point", point_base_m=tuple(point), approach="top"))
+    await asyncio.sleep(0.5)
+    done = await recv_until(states, lambda s: np.linalg.norm((T_base_arm() @ fk(s.position[:5], "tcp"))[:3, 3] - point) < 0.003, timeout_s=10)
+    tcp = T_base_arm() @ fk(done.position[:5], "tcp")
+    assert tcp[2, 2] < -0.99  # pointing down
+
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="far", mode="point", point_base_m=(1.6, 0.4, 0.4)))
+    beat = await recv_until(beats, lambda b: "far" not in b.detail and "refused" in b.detail)
+    assert "not reachable" in beat.detail and "the base could stand at" in beat.detail
+    commands.put(ArmCommand(stamp_ns=now_ns() - 3_000_000_000, command_id="old", mode="joints", joint_target=target))
+    await recv_until(beats, lambda b: "stale" in b.detail)
+
+    estop.put(EStop(stamp_ns=now_ns(), engaged=True, source="test", reason="drill"))
+    await asyncio.sleep(0.2)
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j2", mode="joints", joint_target=(0.0, 0.3, 0.8, 1.2, 0.0)))
+    await recv_until(beats, lambda b: "e-stop is engaged" in b.detail)
+    estop.put(EStop(stamp_ns=now_ns(), engaged=False, source="test"))
+    await asyncio.sleep(0.2)
+
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j3", mode="joints", joint_target=(-0.6, 0.2, 1.2, 1.4, 0.8)))
+    await recv_until(applied, lambda sp: np.abs(np.array(sp.velocity)).max() > 0.3)  # under way
+    os.kill(sim.pid, signal.SIGSTOP)  # the arm's state freezes mid-motion
+    try:
+        stop = await recv_until(beats, lambda b: "controlled stop" in b.detail, timeout_s=5)
+        assert stop
+        tail = await drain(applied, 0.5)
+        assert tail and np.abs(np.array(tail[-1].velocity)).max() < 1e-6  # ramped down to rest
+        assert len(tail) < 150  # and then nothing more: no motion of its own
+    finally:
+        os.kill(sim.pid, signal.SIGCONT)
+    await asyncio.sleep(1.0)
+    with pytest.raises(TimeoutError):
+        await applied.recv(timeout_s=1.0)  # the twin is back: still no motion without a new command
