@@ -153,13 +153,13 @@ async def test_deployed_stack_status_echo_hz_ping(robot, tmp_path):
                 break
         services = {r["service"]: r for r in rows}
         assert {"router", "supervisor", "gripper", "motion"} <= set(services)
-        # no twin in this stack: the gripper's (emulated) drive has no encoder, and status says so
+        # no twin in this stack: the gripper's (emulated) drive never boots (no encoder), and status says so
         for _ in range(10):
             if services["gripper"]["state"] == "fault":
                 break
             rows = json.loads((await _run_cli(env, "status", "--json", "--wait", "1.2")).stdout)
             services = {r["service"]: r for r in rows}
-        assert services["gripper"]["state"] == "fault" and "axis_encoder_failed" in services["gripper"]["detail"]
+        assert services["gripper"]["state"] == "fault" and "no_heartbeat" in services["gripper"]["detail"]
 
         ping = json.loads((await _run_cli(env, "ping", "motion", "--count", "10")).stdout)
         assert ping["lost"] == 0 and ping["rtt_p50_ms"] > 0

@@ -14,7 +14,7 @@ robot. What it models of the firmware:
   WATCHDOG_TIMER_EXPIRED and drops to IDLE. Idle, the self-locking screw keeps the opening and the
   squeeze relaxes (the motor holds position with a token force);
 * Estop: ESTOP_REQUESTED and IDLE; no motor state for ``ENCODER_TIMEOUT_S``: ENCODER_FAILED
-  and IDLE (the encoder is lost);
+  and IDLE (the encoder is lost). Until the first motor state it sends nothing (still booting);
 
 Fault injection for tests: ``silent`` (stops transmitting, as a drive that hung or lost power),
 ``axis_error`` (latch an error), ``error_frame`` (what a SocketCAN interface reports on bus-off,
@@ -96,6 +96,8 @@ class OdriveEmulator:
             try:
                 self._state = await self.motor.read_state(timeout_s=ENCODER_TIMEOUT_S)
             except TimeoutError:  # the motor's encoder went quiet: the firmware faults the axis
+                if self._state is None:
+                    continue  # still booting: nothing is sent before the first encoder reading
                 if not self.axis_error & p.AxisError.ENCODER_FAILED:
                     log.warning("emulated ODrive: no encoder data for %.1f s, axis idle", ENCODER_TIMEOUT_S)
                 self.axis_error |= p.AxisError.ENCODER_FAILED
@@ -194,7 +196,7 @@ class OdriveEmulator:
         }
 
     def _transmit(self, message: p.Message) -> None:
-        if self.silent or self._bus is None:
+        if self.silent or self._bus is None or self._state is None:  # silent, or booting (no encoder reading yet)
             return
         arbitration, data = p.encode(self.node_id, message)
         with contextlib.suppress(can.CanError):

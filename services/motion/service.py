@@ -157,7 +157,8 @@ class MotionService(Service[MotionSettings]):
                 except (DriverError, TrajectoryError) as exc:
                     log.error("arm streaming stopped: %s", exc)
                     self.moving = False
-            detail = f"{'moving' if self.moving else 'idle'}; {self.last}" + (f"; {self.refused} commands refused" if self.refused else "")
+            detail = "; ".join(x for x in ("moving" if self.moving else "idle", self.last,
+                                           f"{self.refused} commands refused" if self.refused else "") if x)
             # streamed motion works; the grasp action is still to come: degraded, and it says so
             self.set_health("degraded", ("E-STOP; " if self.estop else "") + detail + f"; the grasp action lands with issue #{self.capability_issue}")
             next_t += period
