@@ -118,3 +118,26 @@ def test_halt_decelerates_to_rest_within_limits():
         s.set_target([0.0, math.inf, 0.0, 0.0, 0.0])
     with pytest.raises(TrajectoryError, match="speed_scale"):
         JointStreamer(0.01, speed_scale=1.5)
+
+
+def test_pre_execution_check_accepts_a_clear_motion_and_says_why_it_rejects():
+    from services.motion.check import Box, PlanRejected, _segment_distance, check_motion, check_pose
+    from services.sim.config import LOOK_POSE_RAD
+
+    ik = ArmIK()
+    above = ik.solve([0.45, 0.05, 0.42], "top").q
+    assert 0.3 < check_motion(LOOK_POSE_RAD, above) < 10.0
+    with pytest.raises(PlanRejected, match="link2 comes within .* of the base"):
+        check_pose([0.0, -1.6, -2.3, 0.0, 0.0])  # folded back into the chassis
+    table = Box("table", (0.4, -0.4, 0.0), (0.9, 0.4, 0.35))
+    into = ik.solve([0.45, 0.05, 0.30], "top").q  # the fingers would end in the table top
+    with pytest.raises(PlanRejected, match=r"at t=\d+\.\d\d s fingers comes within .* of the table"):
+        check_motion(LOOK_POSE_RAD, into, (table,))
+    with pytest.raises(PlanRejected, match="joint1=.* leaves its range"):
+        check_pose([0.0, 2.0, 0.0, 0.0, 0.0])
+    rng = np.random.default_rng(0)  # the capsule distance against brute force
+    for _ in range(50):
+        p0, p1, q0, q1 = rng.normal(size=(4, 3))
+        s = np.linspace(0, 1, 201)
+        brute = np.min(np.linalg.norm((p0 + s[:, None] * (p1 - p0))[:, None] - (q0 + s[:, None] * (q1 - q0))[None], axis=2))
+        assert _segment_distance(p0, p1, q0, q1) == pytest.approx(brute, abs=2e-3)

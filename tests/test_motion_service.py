@@ -51,6 +51,9 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     assert "not reachable" in beat.detail and "the base could stand at" in beat.detail
     commands.put(ArmCommand(stamp_ns=now_ns() - 3_000_000_000, command_id="old", mode="joints", joint_target=target))
     await recv_until(beats, lambda b: "stale" in b.detail)
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="fold", mode="joints", joint_target=(0.0, -1.6, -2.3, 0.0, 0.0)))
+    beat = await recv_until(beats, lambda b: "of the base" in b.detail)  # the pre-execution check
+    assert "joints refused" in beat.detail
 
     estop.put(EStop(stamp_ns=now_ns(), engaged=True, source="test", reason="drill"))
     await asyncio.sleep(0.2)

@@ -7,7 +7,8 @@ setpoint goes to the arm driver; what the driver applied (after clamping) is pub
 (``safety/estop``) halts at once and refuses every command until it is released; joint state older
 than ``stale_state_s`` while moving gives a controlled stop (ruckig's velocity interface), and the
 arm does not move again until a new command arrives. A point out of reach is refused with the
-standoff pose the base would need. The grasp action lands with the rest of issue #6.
+standoff pose the base would need; a motion that fails the pre-execution check (``check.py``:
+joint range, floor, the base's body, self-collision) is refused with the reason. The grasp action lands with the rest of issue #6.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from common.robot import ROBOT
 from common.runtime.driver import DriverError, load_driver
 from common.runtime.service import Service
 from common.schemas import ArmCommand, EStop, JointSetpoint, JointState
+from services.motion.check import PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.drivers import BACKENDS
 from services.motion.ik import ArmIK, IKError
@@ -116,6 +118,7 @@ class MotionService(Service[MotionSettings]):
             elif command.mode == "joints":
                 if len(command.joint_target) != len(ROBOT.joints):
                     return self._refuse(command, f"joint_target needs {len(ROBOT.joints)} positions, got {len(command.joint_target)}")
+                self._checked(command.joint_target, scale)
                 self.streamer.set_target(command.joint_target)
             else:
                 assert command.point_base_m is not None  # validated by the message
@@ -128,12 +131,18 @@ class MotionService(Service[MotionSettings]):
                     except IKError:
                         where = ""
                     return self._refuse(command, f"{exc}{where}")
+                self._checked(solution.q, scale)
                 self.streamer.set_target(solution.q)
-        except TrajectoryError as exc:
+        except (TrajectoryError, PlanRejected) as exc:
             return self._refuse(command, str(exc))
         self.moving = True
         self.last = f"{command.mode} {command.command_id}"
         log.info("arm command", extra={"command_id": command.command_id, "mode": command.mode})
+
+    def _checked(self, target, scale: float) -> None:
+        """The pre-execution check of the motion from where the arm is (or is heading) to ``target``."""
+        start = np.array(self.streamer.inp.current_position) if self.moving else np.array(self.state.position[: len(ROBOT.joints)])
+        check_motion(start, target, dt_s=1.0 / self.settings.control_hz, speed_scale=scale)
 
     async def _control(self) -> None:
         s = self.settings

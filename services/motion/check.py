@@ -1,0 +1,134 @@
+"""The pre-execution check: a planned joint motion, sampled along the very ruckig trajectory that
+will be streamed, run through the kinematic model before the arm moves.
+
+At every sample (every ``stride`` control cycles, and the final pose):
+
+* the joint positions are within the description's limits;
+* every arm link, modelled as a capsule between consecutive DH frame origins with the link's
+  radius, and the fingers (TCP to finger tips) stay ``clearance_m`` above the floor;
+* they stay out of the base's body (chassis and tracks, links 2 onwards: links 0 and 1 sit on
+  it) and out of every obstacle box given (a table, from the scene or from perception);
+* non-adjacent links keep ``clearance_m`` between their capsules (self-collision).
+
+A rejected plan raises ``PlanRejected`` saying which check failed, where along the motion
+(seconds from the start) and by how much.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import MobigraspError
+from common.robot import ROBOT
+from common.robot.kinematics import T_base_arm, T_flange_tcp, link_frames
+from services.motion.trajectory import JointStreamer
+
+
+class PlanRejected(MobigraspError, ValueError):
+    """A planned motion that would hit something or leave the joint range; the message says how."""
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box in the ``base_link`` frame."""
+
+    name: str
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+
+def base_body() -> Box:
+    b = ROBOT.base
+    return Box("base", (-b.length_m / 2, -b.width_m / 2 - 0.02, 0.0), (b.length_m / 2, b.width_m / 2 + 0.02, b.height_m))
+
+
+def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+    """Shortest distance between segments p0-p1 and q0-q1 (clamped closest points)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = d1 @ d1, d2 @ d2, d2 @ r
+    if a < 1e-12 and e < 1e-12:
+        return float(np.linalg.norm(r))
+    if a < 1e-12:
+        s, t = 0.0, np.clip(f / e, 0.0, 1.0)
+    else:
+        c = d1 @ r
+        if e < 1e-12:
+            s, t = np.clip(-c / a, 0.0, 1.0), 0.0
+        else:
+            b = d1 @ d2
+            denom = a * e - b * b
+            s = np.clip((b * f - c * e) / denom, 0.0, 1.0) if denom > 1e-12 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                s, t = np.clip(-c / a, 0.0, 1.0), 0.0
+            elif t > 1.0:
+                s, t = np.clip((b - c) / a, 0.0, 1.0), 1.0
+    return float(np.linalg.norm((p0 + d1 * s) - (q0 + d2 * t)))
+
+
+def _segment_box_distance(p0: np.ndarray, p1: np.ndarray, box: Box, samples: int = 12) -> float:
+    """Distance from a segment to a box (sampled along the segment; 0 inside)."""
+    lo, hi = np.array(box.lo), np.array(box.hi)
+    pts = p0 + np.linspace(0.0, 1.0, samples)[:, None] * (p1 - p0)
+    outside = np.maximum(np.maximum(lo - pts, pts - hi), 0.0)
+    return float(np.linalg.norm(outside, axis=1).min())
+
+
+def capsules(q) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
+    """(name, start, end, radius) of each arm link and of the fingers, ``base_link`` frame."""
+    T0 = T_base_arm()
+    frames = [T0] + [T0 @ T for T in link_frames(q)]
+    out = []
+    for i, joint in enumerate(ROBOT.joints):
+        a, b = frames[i][:3, 3], frames[i + 1][:3, 3]
+        if np.linalg.norm(b - a) > 1e-6:  # a joint with no offset to the next (the wrist) adds no link
+            out.append((f"link{i}", a, b, joint.link_radius_m))
+    tcp = frames[-1] @ T_flange_tcp()
+    tips = tcp[:3, 3] + tcp[:3, 2] * ROBOT.gripper.finger_length_m / 2
+    g = ROBOT.gripper
+    out.append(("fingers", frames[-1][:3, 3], tips, max(g.finger_depth_m, g.finger_thickness_m) / 2))
+    return out
+
+
+def check_pose(q, obstacles: tuple[Box, ...] = (), clearance_m: float = 0.01, t_s: float = 0.0) -> None:
+    """Raise ``PlanRejected`` if the arm at ``q`` breaks a limit or touches something."""
+    q = np.asarray(q, dtype=float)
+    for j, value in zip(ROBOT.joints, q):
+        if not j.lower_rad - 1e-9 <= value <= j.upper_rad + 1e-9:
+            raise PlanRejected(f"at t={t_s:.2f} s {j.name}={value:.3f} rad leaves its range [{j.lower_rad:.3f}, {j.upper_rad:.3f}]")
+    caps = capsules(q)
+    body = base_body()
+    for name, a, b, r in caps:
+        low = min(a[2], b[2]) - r
+        if low < clearance_m:
+            raise PlanRejected(f"at t={t_s:.2f} s {name} is {low * 1000:.0f} mm above the floor (needs {clearance_m * 1000:.0f} mm)")
+        for box in ((body,) if name not in ("link0", "link1") else ()) + tuple(obstacles):
+            gap = _segment_box_distance(a, b, box) - r
+            if gap < clearance_m:
+                raise PlanRejected(f"at t={t_s:.2f} s {name} comes within {gap * 1000:.0f} mm of the {box.name}")
+    for i in range(len(caps)):
+        for k in range(i + 2, len(caps)):
+            (n1, a1, b1, r1), (n2, a2, b2, r2) = caps[i], caps[k]
+            gap = _segment_distance(a1, b1, a2, b2) - r1 - r2
+            if gap < clearance_m:
+                raise PlanRejected(f"at t={t_s:.2f} s {n1} and {n2} come within {gap * 1000:.0f} mm of each other")
+
+
+def check_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.01, speed_scale: float = 1.0,
+                 stride: int = 5, clearance_m: float = 0.01, max_s: float = 30.0) -> float:
+    """Simulate the streamed motion from ``start`` to ``target`` and check it; returns its
+    duration (s), or raises ``PlanRejected``."""
+    streamer = JointStreamer(dt_s, speed_scale)
+    streamer.reset(start)
+    streamer.set_target(target)
+    check_pose(start, obstacles, clearance_m, 0.0)
+    steps = int(max_s / dt_s)
+    for i in range(1, steps + 1):
+        sp = streamer.step()
+        if sp.finished or i % stride == 0:
+            check_pose(sp.position, obstacles, clearance_m, i * dt_s)
+        if sp.finished:
+            return i * dt_s
+    raise PlanRejected(f"the motion does not finish within {max_s} s")
