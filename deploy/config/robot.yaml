@@ -6,3 +6,6 @@ service_args:
 log_dir: run/logs
 backoff_initial_s: 0.5
 backoff_max_s: 10.0
+# On the robot, with the ODrive on SocketCAN (bring the interface up first:
+#   ip link set can0 up type can bitrate 1000000):
+#   gripper: ["--set", "emulate=false", "--set", "can_interface=socketcan", "--set", "can_channel=can0"]
