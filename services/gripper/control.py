@@ -154,7 +154,7 @@ class GripController:
 
     # ---------------------------------------------------------------------------------- step
     def step(self, fb: ControllerFeedback, now_s: float, dt: float) -> Output:
-        s, g = self.s, ROBOT.gripper
+        s = self.s
         if fb.faults:
             if self.phase != "fault":
                 log.error("gripper fault: %s (was %s); holding where it is", ", ".join(fb.faults), self.phase)

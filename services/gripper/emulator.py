@@ -61,10 +61,10 @@ class OdriveEmulator:
         self.vel_limit_rev_s, self.current_limit_a = 10.0, 10.0
         self.input_pos_rev = self.input_vel_rev_s = self.input_torque_nm = 0.0
         self.silent = False
-        self.received: list[can.Message] = []  # every frame addressed to this node, for tests
         self.ignored = 0
         self._state: GripperMotorState | None = None
         self._idle_width: float | None = None
+        self._applied_at = -math.inf
         self._last_rx = time.monotonic()
         self._bus: can.BusABC | None = None
         self._tasks: list[asyncio.Task] = []
@@ -104,8 +104,9 @@ class OdriveEmulator:
                 self.axis_state = p.AxisState.IDLE
 
     def _apply(self) -> None:
-        """The firmware's control output, as a motor command (refreshed every feedback period,
-        which also feeds the twin's own watchdog)."""
+        """The firmware's control output, as a motor command: on every input, and every feedback
+        period without one (which also feeds the twin's own watchdog)."""
+        self._applied_at = time.monotonic()
         g = ROBOT.gripper
         stamp = self._now_ns()
         width = min(max(self._state.width_m, 0.0), g.max_width_m) if self._state is not None else g.max_width_m  # no -1e-15
@@ -132,7 +133,6 @@ class OdriveEmulator:
             if frame.is_error_frame or frame.is_extended_id or (frame.arbitration_id >> 5) != self.node_id:
                 self.ignored += 1
                 continue
-            self.received.append(frame)
             self._last_rx = time.monotonic()  # the firmware feeds the watchdog on any frame for the axis
             cmd = frame.arbitration_id & 0x1F
             if frame.is_remote_frame:
@@ -226,7 +226,8 @@ class OdriveEmulator:
             self.axis_error |= p.AxisError.WATCHDOG_TIMER_EXPIRED
             self.axis_state = p.AxisState.IDLE
             log.warning("emulated ODrive: watchdog expired, axis idle")
-        self._apply()
+        if time.monotonic() - self._applied_at >= self.feedback_ms / 1000.0:
+            self._apply()
         messages = self._messages()
         self._transmit(messages[p.Cmd.GET_ENCODER_ESTIMATES])
         self._transmit(messages[p.Cmd.GET_IQ])

@@ -12,7 +12,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from common.robot import ROBOT
 from common.runtime.driver import Driver
@@ -36,8 +36,6 @@ class ControllerFeedback:
     heartbeat_age_s: float = float("inf")
     faults: tuple[str, ...] = ()
     bad_frames: int = 0
-    stamp_s: float = 0.0  # monotonic time of the last feedback frame
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 class MotorController(Driver):

@@ -64,7 +64,6 @@ class OdriveCan(MotorController):
         self._t_enable = -math.inf
         self._send_failures = 0
         self.bad_frames = 0
-        self.frames_seen: dict[str, int] = {}
 
     # ------------------------------------------------------------------------------- lifecycle
     async def connect(self) -> None:
@@ -186,8 +185,6 @@ class OdriveCan(MotorController):
         if node != self.node_id or message.CMD not in p.FROM_AXIS:
             return
         now = self._clock()
-        name = type(message).__name__
-        self.frames_seen[name] = self.frames_seen.get(name, 0) + 1
         if isinstance(message, p.Heartbeat):
             self._axis_error, self._axis_state, self._t_heartbeat = message.axis_error, message.axis_state, now
         elif isinstance(message, p.EncoderEstimates):
@@ -252,4 +249,4 @@ class OdriveCan(MotorController):
         return ControllerFeedback(
             width_m=g.max_width_m - self._pos_rev * g.opening_per_rev_m, velocity_m_s=-self._vel_rev_s * g.opening_per_rev_m,
             current_a=self._iq, current_setpoint_a=self._iq_set, enabled=enabled, feedback_age_s=fb_age, heartbeat_age_s=hb_age,
-            faults=tuple(faults), bad_frames=self.bad_frames, stamp_s=self._t_feedback)
+            faults=tuple(faults), bad_frames=self.bad_frames)
