@@ -33,16 +33,72 @@ def test_pid_clamps_and_does_not_wind_up():
     assert pid(0.5, 5.0, 0.005, 0.0, 1.5) == 0.0  # never negative: the PID squeezes or lets go
 
 
+async def test_the_loop_sends_nothing_on_stale_feedback():
+    """After a stall of its process the driver gives the link its grace (no fault), and the loop
+    computes no output from the stale feedback meanwhile: not one frame goes out until fresh
+    frames are read."""
+    import can
+    import struct
+
+    from services.gripper.drivers import odrive_can as p
+    from services.gripper.drivers.odrive import OdriveCan
+    from services.gripper.loop import GripperLoop
+
+    name = channel()
+    axis, sniffer = can.Bus(interface="virtual", channel=name), can.Bus(interface="virtual", channel=name)
+    now = [50.0]
+    driver = OdriveCan("virtual", name, clock=lambda: now[0])
+    loop = GripperLoop(driver, GripperSettings())
+
+    async def drive_says() -> None:
+        axis.send(can.Message(arbitration_id=0x01, data=p.Heartbeat.of(0, 8).pack(), is_extended_id=False))
+        axis.send(can.Message(arbitration_id=0x09, data=struct.pack("<ff", 1.0, 0.0), is_extended_id=False))
+        axis.send(can.Message(arbitration_id=0x14, data=struct.pack("<ff", 0.0, 0.0), is_extended_id=False))
+        await asyncio.sleep(0.05)
+
+    def sent() -> list:
+        frames = []
+        while (frame := sniffer.recv(0.01)) is not None:
+            if frame.arbitration_id in (0x01, 0x09, 0x14):
+                continue  # the drive's own
+            frames.append(frame)
+        return frames
+
+    await driver.connect()
+    try:
+        await drive_says()
+        for _ in range(5):
+            now[0] += 0.005
+            state = loop.tick(0.005)
+        assert not state.faults and sent()  # armed, holding: frames go out every tick
+        now[0] += 0.6  # the process stalled
+        state = loop.tick(0.005)
+        assert not state.faults and sent() == []
+        await drive_says()
+        now[0] += 0.005
+        assert not loop.tick(0.005).faults and sent()
+    finally:
+        await driver.close()
+        axis.shutdown()
+        sniffer.shutdown()
+
+
+async def _open_descend_and_grip(rig: GraspRig, g: GripperStack, profile: str) -> float:
+    """Open, bring the fingers down around the object, grip until held; the object's height before."""
+    await g.until(lambda s: not s.faults and g.loop.feedback.enabled)
+    g.command("open")
+    await g.until(lambda s: s.phase == "idle" and s.width_m > 0.08)
+    await rig.descend()
+    z0 = rig.object_height_m()
+    g.command("grip", profile=profile)
+    await g.until(lambda s: s.holding, timeout_s=5)
+    return z0
+
+
 async def _grip_and_lift(kind: str, profile: str, **obj) -> tuple[GraspRig, GripperStack, float]:
     rig = GraspRig(kind, **obj)
     async with rig, GripperStack(rig, channel()) as g:
-        await g.until(lambda s: not s.faults and g.loop.feedback.enabled)
-        g.command("open")
-        await g.until(lambda s: s.phase == "idle" and s.width_m > 0.08)
-        await rig.descend()
-        z0 = rig.object_height_m()
-        g.command("grip", profile=profile)
-        await g.until(lambda s: s.holding, timeout_s=5)
+        z0 = await _open_descend_and_grip(rig, g, profile)
         await rig.move_arm(rig.lift)
         await asyncio.sleep(1.0)
         lifted = rig.object_height_m() - z0
@@ -121,6 +177,31 @@ async def test_lost_link_gives_a_latched_fault_and_a_safe_hold():
         g.command("open")  # a new command re-arms the axis (watchdog error cleared) and runs
         opened = await g.until(lambda s: s.phase == "idle" and s.width_m > 0.08, timeout_s=4)
         assert not opened.faults
+
+
+@pytest.mark.slow
+async def test_a_link_fault_while_carrying_keeps_the_grip():
+    """Error frames (error-passive) while an egg is held: a latched fault, and the squeeze stays
+    what it was (no PID, no more): the egg comes up with the arm, uncrushed, and is let go only
+    when told."""
+    rig = GraspRig("egg")
+    async with rig, GripperStack(rig, channel()) as g:
+        z0 = await _open_descend_and_grip(rig, g, "fragile")
+        g.emulator.error_frame("error_passive")
+        fault = await g.until(lambda s: s.phase == "fault", timeout_s=1)
+        assert "error_passive" in fault.faults and not fault.holding
+        assert 0.2 < fault.current_setpoint_a <= 0.25  # the squeeze it was holding with, capped at the target
+        await rig.move_arm(rig.lift)
+        await asyncio.sleep(0.5)
+        assert rig.object_height_m() - z0 > 0.08 and not rig.crushed
+        assert all(s.phase == "fault" for s in g.states[-50:])
+        assert abs(np.mean([s.current_a for s in g.states[-50:]]) - 0.25) < 0.03
+        g.emulator.error_frame("error_active")
+        await g.until(lambda s: not s.faults, timeout_s=1)
+        await asyncio.sleep(0.2)
+        assert g.states[-1].phase == "fault" and rig.object_height_m() - z0 > 0.08  # latched: still gripping
+        g.command("release")
+        await g.until(lambda s: s.phase == "idle" and s.width_m > 0.08, timeout_s=4)
 
 
 @pytest.mark.parametrize("error, clear, fault", [("bus_off", "restarted", "bus_off"), ("error_passive", "error_active", "error_passive")])

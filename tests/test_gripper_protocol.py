@@ -99,6 +99,57 @@ async def test_driver_frames_on_the_bus_byte_for_byte():
         sniffer.shutdown()
 
 
+async def _poll(driver: OdriveCan, seconds: float):
+    """``feedback()`` at 200 Hz for ``seconds``, as the control loop polls it; the last."""
+    for _ in range(round(seconds / 0.005)):
+        fb = driver.feedback()
+        await asyncio.sleep(0.005)
+    return driver.feedback()
+
+
+async def test_a_stall_of_this_process_is_not_taken_for_a_lost_link():
+    """The link timeouts count from the last frame, or from when the driver's process came back
+    after a gap in polling longer than the feedback timeout (a stall: the frames queued meanwhile
+    were not read yet). Then the feedback is stale, not faulted; silence after that is a fault."""
+    channel = "test-gripper-stall"
+    axis = can.Bus(interface="virtual", channel=channel)
+    now = [100.0]
+    driver = OdriveCan("virtual", channel, heartbeat_timeout_s=0.3, feedback_timeout_s=0.1, clock=lambda: now[0])
+    await driver.connect()
+
+    async def frames() -> None:
+        axis.send(can.Message(arbitration_id=0x01, data=p.Heartbeat.of(0, 8).pack(), is_extended_id=False))
+        axis.send(can.Message(arbitration_id=0x09, data=struct.pack("<ff", 1.0, 0.0), is_extended_id=False))
+        await asyncio.sleep(0.05)  # the frames are read (at the fake time ``now``)
+
+    def poll_until(t: float):
+        while now[0] < t - 1e-9:
+            now[0] += 0.005
+            fb = driver.feedback()
+        return fb
+
+    try:
+        assert driver.feedback().faults == ()  # just connected: not a fault yet...
+        assert poll_until(100.09).faults == ()
+        assert set(poll_until(100.35).faults) == {"no_feedback", "no_heartbeat"}  # ...but silence is
+        await frames()
+        assert poll_until(100.4).faults == ()
+        now[0] = 101.0  # this process stalled for 0.6 s
+        stale = driver.feedback()
+        assert stale.faults == () and stale.feedback_age_s == pytest.approx(0.65) and stale.heartbeat_age_s > 0.3
+        await frames()  # the drive's frames (queued meanwhile) are read
+        fb = poll_until(101.05)
+        assert fb.faults == () and fb.feedback_age_s < 0.06
+        now[0] = 102.0  # a stall, and nothing comes after it
+        assert driver.feedback().faults == ()
+        assert poll_until(102.09).faults == ()
+        assert poll_until(102.12).faults == ("no_feedback",)
+        assert set(poll_until(102.31).faults) == {"no_feedback", "no_heartbeat"}
+    finally:
+        await driver.close()
+        axis.shutdown()
+
+
 async def test_driver_reads_feedback_and_drops_what_is_not_for_it():
     channel = "test-gripper-feedback"
     axis = can.Bus(interface="virtual", channel=channel)
@@ -124,10 +175,8 @@ async def test_driver_reads_feedback_and_drops_what_is_not_for_it():
         assert fb.width_m == pytest.approx(g.max_width_m - 3.0 * g.opening_per_rev_m)
         assert fb.velocity_m_s == pytest.approx(g.opening_per_rev_m) and fb.current_a == pytest.approx(0.38)
         assert fb.bad_frames == 3
-        await asyncio.sleep(0.1)  # the feedback stops: the link is reported
-        assert {"no_feedback"} <= set(driver.feedback().faults)
-        await asyncio.sleep(0.2)
-        assert {"no_feedback", "no_heartbeat"} <= set(driver.feedback().faults)
+        assert {"no_feedback"} <= set((await _poll(driver, 0.1)).faults)  # the feedback stops: the link is reported
+        assert {"no_feedback", "no_heartbeat"} <= set((await _poll(driver, 0.25)).faults)
     finally:
         await driver.close()
         axis.shutdown()

@@ -23,8 +23,11 @@ what to command next (``Output``). Phases (``GripperState.phase``):
   ``regrip_factor`` (at most ``regrip_max_factor`` of the profile's) and squeezes again
   (``regrip``, then ``contact``); the fingers closing fully means the object is gone (``idle``,
   not holding);
-* ``fault``: entered on any controller fault; the output is a position hold where the fingers
-  were, clamped to ``hold_current_a`` (no new squeeze). It is latched: once the faults are gone it
+* ``fault``: entered on any controller fault. Squeezing an object (``contact``, ``holding``,
+  ``regrip``), the output stays the current it was squeezing with, at most the target, and no
+  PID (the object stays held: a link fault while carrying must not drop it; the drive's own
+  watchdog stays fed); otherwise a position hold where the fingers were, clamped to
+  ``hold_current_a`` (no new squeeze). It is latched: once the faults are gone it
   stays until the next command, which is refused while a fault is still present. (At start, before
   any command, the link coming up just leaves ``fault`` for ``idle``.) ``GripperState.faults``
   names the faults present now.
@@ -107,6 +110,8 @@ class GripController:
         self._free_a: float | None = None  # the current while closing through the air
         self._faults: tuple[str, ...] = ()  # those that put the grip in fault, for the health report
         self._commanded = False
+        self._last_current_a = 0.0  # the squeeze last sent
+        self._fault_grip_a: float | None = None  # the squeeze a fault keeps (None: a position hold)
 
     # ------------------------------------------------------------------------------- commands
     def profile_current(self, command: GripperCommand) -> float:
@@ -120,6 +125,7 @@ class GripController:
             raise CommandRefused(f"gripper fault ({', '.join(fb.faults)}): {command.mode} refused")
         g = ROBOT.gripper
         self._faults = ()
+        self._fault_grip_a = None
         self._commanded = True
         self.contact = self.holding = False
         self.pid.reset()
@@ -154,15 +160,26 @@ class GripController:
 
     # ---------------------------------------------------------------------------------- step
     def step(self, fb: ControllerFeedback, now_s: float, dt: float) -> Output:
+        out = self._step(fb, now_s, dt)
+        self._last_current_a = out.value if out.mode == "current" else 0.0
+        return out
+
+    def _step(self, fb: ControllerFeedback, now_s: float, dt: float) -> Output:
         s = self.s
         if fb.faults:
             if self.phase != "fault":
-                log.error("gripper fault: %s (was %s); holding where it is", ", ".join(fb.faults), self.phase)
+                squeezing = self.phase in ("contact", "holding", "regrip")
+                self._fault_grip_a = min(self._last_current_a or self.target_a, self.target_a) if squeezing else None
+                log.error("gripper fault: %s (was %s); %s", ", ".join(fb.faults), self.phase,
+                          f"keeping the grip at {self._fault_grip_a:.2f} A" if squeezing else "holding where it is")
                 self.phase, self._hold_width = "fault", fb.width_m if math.isfinite(fb.width_m) else self._hold_width
                 self.contact = self.holding = False
             self._faults = fb.faults
         elif self.phase == "fault" and not self._commanded:
             self.phase, self._hold_width = "idle", None  # the link came up at start: nothing to resume, nothing latched
+        if self.phase == "fault" and self._fault_grip_a is not None:
+            self.setpoint_a = self._fault_grip_a
+            return Output("current", self._fault_grip_a, self._fault_grip_a)
         if self.phase == "fault" or not math.isfinite(fb.width_m):
             self.setpoint_a = 0.0
             return Output("position", self._hold_width if self._hold_width is not None else fb.width_m, s.hold_current_a)

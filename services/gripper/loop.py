@@ -69,6 +69,8 @@ class GripperLoop:
             elif now > deadline:
                 self._deferred = None
                 self._refuse(command, f"the axis did not enter closed loop within {ENABLE_TIMEOUT_S} s: {command.mode} refused")
+        if fb.feedback_age_s > self.settings.feedback_timeout_s and not fb.faults:
+            return self.grip.state(fb, self.now_ns())  # stale, in the link's grace after a stall: no new output on it
         out = self.grip.step(fb, now, dt)
         if fb.enabled:
             self._send(out)

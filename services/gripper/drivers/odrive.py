@@ -62,6 +62,7 @@ class OdriveCan(MotorController):
         self._bus_off = self._passive = False
         self._t_error = -math.inf
         self._t_enable = -math.inf
+        self._t_polled = self._t_resumed = -math.inf  # the last feedback() call; the end of the last gap in them
         self._send_failures = 0
         self.bad_frames = 0
 
@@ -222,16 +223,23 @@ class OdriveCan(MotorController):
             self._passive = True
 
     def feedback(self) -> ControllerFeedback:
+        """The latest state. The link timeouts count from the last frame, or from when this process
+        last came back to polling after a gap longer than the feedback timeout (this process
+        stalled, or had just connected: the frames queued meanwhile had no chance to be read, so
+        silence then says nothing of the link). Meanwhile the ages tell the feedback is stale."""
         g = ROBOT.gripper
         now = self._clock()
+        if now - self._t_polled > self.feedback_timeout_s:
+            self._t_resumed = now
+        self._t_polled = now
         self._bus_state()
         fb_age, hb_age = now - self._t_feedback, now - self._t_heartbeat
         faults = []
         if not self._connected:
             faults.append("not_connected")
-        if hb_age > self.heartbeat_timeout_s:
+        if min(hb_age, now - self._t_resumed) > self.heartbeat_timeout_s:
             faults.append("no_heartbeat")
-        if fb_age > self.feedback_timeout_s:
+        if min(fb_age, now - self._t_resumed) > self.feedback_timeout_s:
             faults.append("no_feedback")
         if self._bus_off:
             faults.append("bus_off")
