@@ -10,10 +10,24 @@ from common.runtime.settings import ServiceSettings
 class MotionSettings(ServiceSettings):
     """Motion control: IK, reachability, streamed jerk-limited motion, the grasp action."""
 
-    arm_driver: str = Field(default="sim", description="arm driver: sim (the twin); the real servo bus joins with issue #6")
+    arm_driver: str = Field(default="sim", description="arm driver: sim (the twin)")
     state_timeout_s: float = Field(default=0.5, gt=0.0, description="no joint state for this long: the arm is reported quiet, s")
     control_hz: float = Field(default=100.0, ge=50.0, le=1000.0, description="ruckig streaming rate, Hz")
     stale_state_s: float = Field(default=0.2, gt=0.0, description="joint state older than this while moving: controlled stop, s")
     command_max_age_s: float = Field(default=0.5, gt=0.0, description="older commands are refused (stale), s")
     collaborative: bool = Field(default=False, description="cap the joint speeds at the collaborative speed scale")
     collaborative_speed_scale: float = Field(default=0.35, gt=0.0, le=1.0, description="speed scale in collaborative mode")
+    # the grasp action
+    locate_timeout_s: float = Field(default=8.0, gt=0.0, description="a grasp goal waits this long for the target's first 3D point, s")
+    track_stale_s: float = Field(default=1.0, gt=0.0, description="no fresh track update for this long while tracking: controlled stop, s")
+    move_timeout_s: float = Field(default=15.0, gt=0.0, description="one streamed move of a grasp must end within this, s")
+    pregrasp_distance_m: float = Field(default=0.12, gt=0.0, le=0.3, description="the pre-grasp pose, back from the grasp along the approach, m")
+    min_track_confidence: float = Field(default=0.8, ge=0.0, le=1.0, description="track updates below this confidence are not used (partial views), 0-1")
+    handoff_m: float = Field(default=0.05, ge=0.0, description="this close to the pre-grasp pose the wrist camera is too near the object (D415: 0.16 m): the estimate is final, s")
+    approach_steps: int = Field(default=4, ge=1, le=20, description="waypoints of the straight approach from the pre-grasp pose")
+    approach_speed_scale: float = Field(default=0.3, gt=0.0, le=1.0, description="the approach and the lift at this share of the goal's speed")
+    settle_s: float = Field(default=0.3, ge=0.0, description="at the pre-grasp pose (and after the lift) wait this long, s")
+    settle_updates: int = Field(default=5, ge=1, le=30, description="fresh track updates at the pre-grasp pose for the final estimate")
+    open_margin_m: float = Field(default=0.03, ge=0.0, description="the gripper opens to the object's width plus this, m")
+    grip_timeout_s: float = Field(default=6.0, gt=0.0, description="the gripper must open, or hold, within this, s")
+    min_held_width_m: float = Field(default=0.004, ge=0.0, description="fingers closer than this mean nothing is held, m")

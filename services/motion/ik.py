@@ -97,16 +97,18 @@ class ArmIK:
         return np.array(self.robot.get_T_world_frame("tcp"))
 
     # --------------------------------------------------------------------------------- solve
-    def _approach_axis(self, target: np.ndarray, approach: str) -> np.ndarray:
+    def approach_axis(self, target: np.ndarray, approach: str) -> np.ndarray:
+        """The direction the tool moves in along the approach (``top``: down; ``front``: away from the shoulder)."""
         if approach == "top":
             return np.array([0.0, 0.0, -1.0])
         horizontal = target[:2] - self._shoulder[:2]
         n = np.linalg.norm(horizontal)
         return np.array([*(horizontal / n), 0.0]) if n > 1e-6 else np.array([1.0, 0.0, 0.0])
 
-    def _solve_from(self, target: np.ndarray, axis: np.ndarray, closing: np.ndarray | None, seed) -> IKResult:
+    def _solve_from(self, target: np.ndarray, axis: np.ndarray, closing: np.ndarray | None, seed, aim: bool = True) -> IKResult:
         q0 = np.array(seed, dtype=float)
-        q0[0] = math.atan2(target[1] - self._shoulder[1], target[0] - self._shoulder[0])
+        if aim:  # the base yaw facing the target
+            q0[0] = math.atan2(target[1] - self._shoulder[1], target[0] - self._shoulder[0])
         lower = np.array([j.lower_rad for j in ROBOT.joints])
         upper = np.array([j.upper_rad for j in ROBOT.joints])
         self.set_q(np.clip(q0, lower, upper))
@@ -132,23 +134,27 @@ class ArmIK:
             closing_err = math.acos(float(np.clip(abs(T[:3, 0] @ closing), 0.0, 1.0)))
         return IKResult(self.q(), "", float(np.linalg.norm(T[:3, 3] - target)), approach_err, closing_err, n)
 
-    def solve(self, target_base_m, approach: Approach = "auto", closing_yaw_rad: float | None = None) -> IKResult:
+    def solve(self, target_base_m, approach: Approach = "auto", closing_yaw_rad: float | None = None, seed=None) -> IKResult:
         """Joint positions putting the TCP at ``target_base_m`` (``base_link`` frame) with the given
-        approach; raises ``IKError`` when no seed reaches it."""
+        approach; raises ``IKError`` when no seed reaches it. ``seed`` (joint positions, such as
+        the previous waypoint's) is tried first, so that a path's solutions stay on one branch."""
         target = np.asarray(target_base_m, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise IKError(f"IK target must be three finite coordinates, got {target_base_m!r}")
         best: IKResult | None = None
         for mode in (("top", "front") if approach == "auto" else (approach,)):
-            axis = self._approach_axis(target, mode)
+            axis = self.approach_axis(target, mode)
             closing = None
             if closing_yaw_rad is not None:
                 closing = np.array([math.cos(closing_yaw_rad), math.sin(closing_yaw_rad), 0.0])
                 if mode == "front":  # tool horizontal: the fingers close across, horizontally or vertically
                     side = np.cross(axis, [0.0, 0.0, 1.0])
                     closing = side if abs(side @ closing) >= math.sqrt(0.5) else np.array([0.0, 0.0, 1.0])
-            for seed in SEEDS:
-                result = self._solve_from(target, axis, closing, seed)
+            if closing is not None and seed is not None and self.tcp(np.asarray(seed, dtype=float))[:3, 0] @ closing < 0:
+                closing = -closing  # the fingers are symmetric: turn the wrist the short way from the seed
+            starts = [(np.asarray(seed, dtype=float), False)] if seed is not None else []
+            for start, aim in starts + [(np.asarray(s), True) for s in SEEDS]:
+                result = self._solve_from(target, axis, closing, start, aim)
                 result = IKResult(result.q, mode, result.position_error_m, result.approach_error_rad, result.closing_error_rad,
                                   result.iterations)
                 if best is None or (result.ok, -result.position_error_m) > (best.ok, -best.position_error_m):

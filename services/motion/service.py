@@ -8,7 +8,11 @@ setpoint goes to the arm driver; what the driver applied (after clamping) is pub
 than ``stale_state_s`` while moving gives a controlled stop (ruckig's velocity interface), and the
 arm does not move again until a new command arrives. A point out of reach is refused with the
 standoff pose the base would need; a motion that fails the pre-execution check (``check.py``:
-joint range, floor, the base's body, self-collision) is refused with the reason. The grasp action lands with the rest of issue #6.
+joint range, floor, the base's body, self-collision) is refused with the reason.
+
+The grasp action (``motion/grasp``, ``grasp.py``) runs one goal at a time on the same streamer;
+while it runs, ``joints`` and ``point`` commands are refused and ``halt``/``hold`` stop it. The
+service watches the vision and gripper processes' liveliness tokens for it.
 """
 
 from __future__ import annotations
@@ -20,13 +24,16 @@ import time
 import numpy as np
 
 from common.bus import keys
+from common.bus.action import ActionServer
 from common.robot import ROBOT
+from common.robot.kinematics import T_base_arm, fk
 from common.runtime.driver import DriverError, load_driver
 from common.runtime.service import Service
 from common.schemas import ArmCommand, EStop, JointSetpoint, JointState
 from services.motion.check import PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.drivers import BACKENDS
+from services.motion.grasp import GraspRun
 from services.motion.ik import ArmIK, IKError
 from services.motion.trajectory import JointStreamer, TrajectoryError
 
@@ -38,7 +45,6 @@ class MotionService(Service[MotionSettings]):
 
     name = "motion"
     settings_type = MotionSettings
-    capability_issue = 6
 
     async def run(self) -> None:
         s = self.settings
@@ -59,7 +65,84 @@ class MotionService(Service[MotionSettings]):
         self.tasks.create_task(self._states(), name="arm-state")
         self.tasks.create_task(self._commands(self.bus.subscribe(keys.ARM_COMMAND, policy="fifo")), name="arm-commands")
         self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
+        self.controlled_stop = ""  # why the arm last stopped on its own (cleared by the next command)
+        self.grasp: GraspRun | None = None
+        self.alive: dict[str, set[str]] = {"vision": set(), "gripper": set()}
+        for service in self.alive:
+            self.tasks.create_task(self._liveliness(service), name=f"alive-{service}")
+        self.gripper_command = self.bus.publisher(keys.GRIPPER_COMMAND)
+        self.grasps = ActionServer(self.bus, keys.GRASP, self._grasp, check=self._grasp_check)
+        self.resources.push_async_callback(self.grasps.close)
         self.tasks.create_task(self._control(), name="arm-control")
+
+    async def _liveliness(self, service: str) -> None:
+        with self.bus.watch_liveliness(keys.ALIVE.wildcard(self.bus.robot, service=service)) as watch:
+            async for sample in watch:
+                (self.alive[service].discard if sample.deleted else self.alive[service].add)(sample.key)
+                if sample.deleted:
+                    log.warning("%s is gone: %s", service, sample.key)
+
+    def _grasp_check(self, goal) -> str | None:
+        if self.estop:
+            return "the e-stop is engaged"
+        if goal.speed_scale <= 0.0:
+            return "speed_scale must be above 0"
+        if self.state is None:
+            return "no joint state from the arm yet"
+        return None
+
+    async def _grasp(self, ctx):
+        self.controlled_stop = ""
+        self.grasp = GraspRun(self, ctx)
+        try:
+            return await self.grasp.run()
+        finally:
+            self.grasp = None
+
+    # --------------------------------------------------------- what the grasp action drives
+    def current_q(self) -> np.ndarray:
+        """Where the arm is heading now (the streamer's position while moving, else measured)."""
+        if self.moving:
+            return np.array(self.streamer.inp.current_position)
+        if self.state is None:
+            raise DriverError("no joint state from the arm yet")
+        return np.array(self.state.position[: len(ROBOT.joints)])
+
+    def tcp_m(self) -> np.ndarray:
+        """The TCP position now (``base_link``), from the measured joints."""
+        q = self.state.position[: len(ROBOT.joints)] if self.state is not None else self.current_q()
+        return (T_base_arm() @ fk(q, "tcp"))[:3, 3]
+
+    def speed_scale(self, wanted: float) -> float:
+        return min(wanted, self.settings.collaborative_speed_scale if self.settings.collaborative else 1.0)
+
+    def start_move(self, q, scale: float, support=None) -> None:
+        """Stream to ``q`` after the pre-execution check (``PlanRejected`` says why not)."""
+        if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
+            raise PlanRejected("no fresh joint state")
+        if not self.moving:
+            self.streamer.reset(np.array(self.state.position[: len(ROBOT.joints)]))
+        self.streamer.set_speed_scale(scale)
+        check_motion(self.current_q(), q, (support,) if support is not None else (), dt_s=1.0 / self.settings.control_hz, speed_scale=scale)
+        self.streamer.set_target(q)
+        self.moving = True
+
+    def retarget(self, q) -> None:
+        """Move the target of the motion under way (no stop); refused by the check, it keeps the old one."""
+        try:
+            check_motion(self.current_q(), q, dt_s=1.0 / self.settings.control_hz, speed_scale=self.streamer.speed_scale)
+        except PlanRejected as exc:
+            log.warning("retarget refused: %s", exc)
+            return
+        self.streamer.set_target(q)
+        self.moving = True
+
+    def at(self, q, tolerance_rad: float = 2e-3) -> bool:
+        return bool(np.abs(np.array(self.streamer.inp.current_position) - np.asarray(q)).max() < tolerance_rad)
+
+    def halt(self, why: str) -> None:
+        self.streamer.halt()
+        self.last = f"halt: {why}"
 
     async def _states(self) -> None:
         healthy: bool | None = None
@@ -101,10 +184,14 @@ class MotionService(Service[MotionSettings]):
             return self._refuse(command, f"stale ({age_s:.2f} s old)")
         if self.estop:
             return self._refuse(command, "the e-stop is engaged")
-        if command.mode == "halt":
-            self.streamer.halt()
-            self.last = "halt"
+        if command.mode == "halt" or (command.mode == "hold" and self.grasp is not None):
+            self.halt(f"{command.mode} command")
+            if self.grasp is not None:
+                self.controlled_stop = f"{command.mode} command {command.command_id}"
             return
+        if self.grasp is not None:
+            return self._refuse(command, f"grasp goal {self.grasp.ctx.goal_id} is running (halt or cancel it first)")
+        self.controlled_stop = ""
         if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
             return self._refuse(command, "no fresh joint state")
         measured = np.array(self.state.position[: len(ROBOT.joints)])
@@ -153,7 +240,7 @@ class MotionService(Service[MotionSettings]):
                 if time.monotonic() - self._state_at > s.stale_state_s and not self.streamer.halted:
                     log.error("joint state stale while moving: controlled stop")
                     self.streamer.halt()
-                    self.last = "controlled stop: joint state stale"
+                    self.last = self.controlled_stop = "controlled stop: joint state stale"
                 try:
                     sp = self.streamer.step()
                     self._seq += 1
@@ -166,9 +253,10 @@ class MotionService(Service[MotionSettings]):
                 except (DriverError, TrajectoryError) as exc:
                     log.error("arm streaming stopped: %s", exc)
                     self.moving = False
-            detail = "; ".join(x for x in ("moving" if self.moving else "idle", self.last,
+                    self.controlled_stop = f"arm streaming stopped: {exc}"
+            grasp = f"grasp {self.grasp.ctx.goal_id}: {self.grasp.phase}" if self.grasp is not None else ""
+            detail = "; ".join(x for x in ("moving" if self.moving else "idle", grasp, self.last,
                                            f"{self.refused} commands refused" if self.refused else "") if x)
-            # streamed motion works; the grasp action is still to come: degraded, and it says so
-            self.set_health("degraded", ("E-STOP; " if self.estop else "") + detail + f"; the grasp action lands with issue #{self.capability_issue}")
+            self.set_health("ready", ("E-STOP; " if self.estop else "") + detail)
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))

@@ -46,6 +46,7 @@ class JointStreamer:
         self.out = ruckig.OutputParameter(n)
         self.lower = np.array([j.lower_rad for j in ROBOT.joints])
         self.upper = np.array([j.upper_rad for j in ROBOT.joints])
+        self.speed_scale = speed_scale
         self.max_velocity = np.array([j.velocity_rad_s for j in ROBOT.joints]) * speed_scale
         self.inp.max_velocity = self.max_velocity.tolist()
         self.inp.max_acceleration = [j.acceleration_rad_s2 for j in ROBOT.joints]
@@ -57,6 +58,7 @@ class JointStreamer:
         """Scale the velocity limits (collaborative mode, a goal's speed); takes effect at once."""
         if not 0.0 < speed_scale <= 1.0:
             raise TrajectoryError(f"speed_scale {speed_scale} outside (0, 1]")
+        self.speed_scale = speed_scale
         self.max_velocity = np.array([j.velocity_rad_s for j in ROBOT.joints]) * speed_scale
         self.inp.max_velocity = self.max_velocity.tolist()
 

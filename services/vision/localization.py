@@ -7,6 +7,7 @@ never guesses a point.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -81,17 +82,16 @@ def localize(frame: RGBDFrame, mask: np.ndarray, erode_px: int = 3) -> Localizat
 
 
 def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
-    """Principal axes: in the base frame, PCA in the horizontal plane (z up) plus the height;
-    in the camera frame, plain PCA."""
+    """The axes: in the base frame, the smallest rectangle around the points seen from above (z
+    up: the sides of a box, whichever way it turns; a square's too, where principal axes are
+    arbitrary) plus the height; in the camera frame, plain PCA."""
     if vertical_known:
         xy = points[:, :2] - points[:, :2].mean(axis=0)
-        cov = np.cov(xy.T) if len(xy) > 2 else np.eye(2)
-        vals, vecs = np.linalg.eigh(cov)
-        major2 = vecs[:, 1]
-        minor2 = vecs[:, 0]
-        a = xy @ major2
-        b = xy @ minor2
-        extent = (float(np.ptp(a)), float(np.ptp(b)), float(np.ptp(points[:, 2])))
+        (_, _), (w, h), angle = cv2.minAreaRect((xy * 1000.0).astype(np.float32))  # mm: minAreaRect works on pixels
+        a = math.radians(angle)
+        side_w = np.array([math.cos(a), math.sin(a)])
+        major2 = side_w if w >= h else np.array([-side_w[1], side_w[0]])
+        extent = (float(max(w, h)) / 1000.0, float(min(w, h)) / 1000.0, float(np.ptp(points[:, 2])))
         return extent, (float(major2[0]), float(major2[1]), 0.0), extent[1]
     centred = points - points.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
