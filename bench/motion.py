@@ -8,13 +8,21 @@
 * ``moving_target_error_mm`` (p99; target <= 10): the arm streams to a target, which moves 5 cm in a
   random direction when 40 % of the way there; IK is solved again and ruckig follows. The final
   TCP against the moved target.
-* ``grasp_success_rate``: null until the grasp action lands (issue #6).
-Last line: one JSON object. Usage: ``.venv/bin/python bench/motion.py [--targets 200]``.
+* ``grasp_success_rate`` (target >= 0.9): the whole stack as deployed in the twin (router, sim,
+  vision, gripper, motion processes), one grasp goal per in-reach object of the scenes of
+  ``--seeds`` (in reach: the motion service's planner finds a top-down grasp and approach line for
+  the object's true pose from where the robot stands; the others need the base, issue #7),
+  pointed out by a click at its most interior pixel in the wrist view, the force profile by kind.
+  A success is the goal's ``succeeded`` with ``held``, checked against the twin's ground truth: the
+  object 5 cm up or more after the lift, not crushed. The world is rebuilt before each goal.
+  ``grasp_trials`` lists each outcome, phase, reason and duration.
+Last line: one JSON object. Usage: ``.venv/bin/python bench/motion.py [--targets 200] [--seeds 0-9] [--no-grasp]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import sys
 import time
@@ -31,9 +39,53 @@ from services.motion.trajectory import JointStreamer  # noqa: E402
 from services.sim.truth import reachable_grasp_targets, top_down_pose  # noqa: E402
 
 
+async def grasp_trials(seeds) -> list[dict]:
+    from bench.gripper import PROFILE  # the same profile by kind as the gripper's own benchmark
+    from bench.stack import router_and
+    from common.bus import Bus, BusConfig, keys
+    from common.bus.action import ActionClient
+    from common.schemas import GraspGoal, PromptPoint, SegmentationPrompt, SimReset
+    from services.sim.truth import graspable, view, visible_objects
+
+    seeds = list(seeds)
+    trials: list[dict] = []
+    services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", "lidar_hz=0"], ["services.vision"], ["services.gripper"], ["services.motion"]]
+    with router_and(*services) as (port, _):
+        async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
+            for name in ("sim", "vision", "gripper", "motion"):
+                with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service=name)) as watch:
+                    await watch.next_raw(60)
+            client, ik = ActionClient(bus, keys.GRASP), ArmIK()
+            truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
+            for seed in seeds:
+                _, _, geoms, twin = view(seed)
+                clicks = {obj.name: click for obj, _, click in visible_objects(twin, geoms)}
+                for obj in twin.spec.objects:
+                    if obj.name not in clicks or not graspable(twin, obj, ik):
+                        continue
+                    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
+                    await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
+                    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name).position_m[2]
+                    x, y = clicks[obj.name]
+                    t0 = time.monotonic()
+                    goal = GraspGoal(prompt=SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), profile=PROFILE[obj.kind])
+                    result = await (await client.send_goal(goal)).result(timeout_s=120)
+                    seconds = time.monotonic() - t0
+                    await asyncio.sleep(0.5)
+                    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name)
+                    success = result.outcome == "succeeded" and result.held and after.position_m[2] - z0 > 0.05 and not after.crushed
+                    trials.append({"seed": seed, "object": f"{obj.color} {obj.kind}", "success": bool(success), "outcome": result.outcome,
+                                   "phase": result.phase, "reason": result.reason[:160], "lifted_m": round(after.position_m[2] - z0, 3),
+                                   "crushed": after.crushed, "seconds": round(seconds, 1)})
+                    print(json.dumps(trials[-1]), file=sys.stderr, flush=True)
+    return trials
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--targets", type=int, default=200)
+    parser.add_argument("--seeds", default="0-9", help="scenes for the grasp trials, A-B")
+    parser.add_argument("--no-grasp", action="store_true", help="skip the grasp trials (the stack in the twin)")
     args = parser.parse_args()
     ik = ArmIK()
     T = T_base_arm()
@@ -58,8 +110,9 @@ def main() -> int:
     update_us = []
     rng = np.random.default_rng(3)
     moving_errors = []
-    for target in targets[:50]:
-        start = ik.solve(targets[int(rng.integers(len(targets)))], "top").q
+    for i, target in enumerate(targets[:50]):
+        other = (i + 1 + int(rng.integers(len(targets) - 1))) % len(targets)  # any target but this one: a motion to follow
+        start = ik.solve(targets[other], "top").q
         goal = ik.solve(target, "top").q
         streamer.reset(start)
         streamer.set_target(goal)
@@ -92,7 +145,15 @@ def main() -> int:
         "moving_target_error_mm": round(float(np.percentile(np.array(moving_errors) * 1e3, 99)), 3),
         "grasp_success_rate": None,
     }
+    if not args.no_grasp:
+        a, _, b = args.seeds.partition("-")
+        trials = asyncio.run(grasp_trials(range(int(a), int(b or a) + 1)))
+        report["grasp_trials"] = trials
+        report["grasp_success_rate"] = round(sum(t["success"] for t in trials) / len(trials), 3) if trials else None
+        report["targets_met"] = {}
     report["targets_met"] = {"ik_error_mm<=1": report["ik_error_mm"] <= 1.0, "moving_target_error_mm<=10": report["moving_target_error_mm"] <= 10.0}
+    if report["grasp_success_rate"] is not None:
+        report["targets_met"]["grasp_success_rate>=0.9"] = report["grasp_success_rate"] >= 0.9
     print(json.dumps(report))
     return 0
 

@@ -10,6 +10,7 @@
   mobigrasp hz KEY [--duration S] [--json]      rates per key
   mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
   mobigrasp segment --click X,Y | --box X0,Y0,X1,Y1 | --text "..."   segment the live frame
+  mobigrasp grasp --text "..." | --click X,Y | --box ... [--seed N]    pick it up (exit 0: held)
   mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
@@ -31,12 +32,12 @@ from common.errors import ConfigError
 SERVICE_NAMES = ("sim", "vision", "motion", "base", "gripper", "voice")
 
 
-def _bus_options(parser: argparse.ArgumentParser) -> None:
+def bus_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", help="robot name (env MOBIGRASP_ROBOT, default mg1)")
     parser.add_argument("--connect", action="append", help="router endpoint (env MOBIGRASP_ZENOH_CONNECT)")
 
 
-def _bus_config(args: argparse.Namespace) -> BusConfig:
+def bus_config(args: argparse.Namespace) -> BusConfig:
     return BusConfig.from_env(robot=args.robot, connect=tuple(args.connect) if args.connect else None)
 
 
@@ -52,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.vision.cli import main as segment_main  # a vision tool: vision's own module
 
         return segment_main(argv[1:])
+    if argv[:1] == ["grasp"]:
+        from services.motion.cli import main as grasp_main  # the main job: motion's own module
+
+        return grasp_main(argv[1:])
     if argv[:1] == ["calibrate"]:
         from services.vision.handeye import main as calibrate_main
 
@@ -66,10 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("router", help="run the zenoh router")
     sub.add_parser("sim", help="run the MuJoCo twin headless (mobigrasp sim --help)")
     sub.add_parser("segment", help="segment an object in the live camera (mobigrasp segment --help)")
+    sub.add_parser("grasp", help="pick up a pointed-out object (mobigrasp grasp --help)")
     sub.add_parser("calibrate", help="hand-eye calibration (mobigrasp calibrate hand-eye --twin)")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
-    _bus_options(up)
+    bus_options(up)
     up.add_argument("--services", help=f"comma-separated subset of {','.join(SERVICE_NAMES)}")
     up.add_argument("--no-router", action="store_true", help="connect to an existing router instead")
     up.add_argument("--listen", action="append", help="router listen endpoint (default: the connect endpoint)")
@@ -77,25 +83,25 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
 
     status = sub.add_parser("status", help="live services and their health")
-    _bus_options(status)
+    bus_options(status)
     status.add_argument("--json", action="store_true")
     status.add_argument("--wait", type=float, default=1.5, help="listen for heartbeats this long, s")
 
     echo = sub.add_parser("echo", help="print decoded samples of a key")
-    _bus_options(echo)
+    bus_options(echo)
     echo.add_argument("key", help="key expression; 'arm/joint_state' means mg/<robot>/arm/joint_state")
     echo.add_argument("--count", type=int)
     echo.add_argument("--json", action="store_true", help="one JSON object per line instead of YAML")
     echo.add_argument("--timeout", type=float, help="give up when nothing arrives for this long, s")
 
     hz = sub.add_parser("hz", help="measure the rate of a key")
-    _bus_options(hz)
+    bus_options(hz)
     hz.add_argument("key")
     hz.add_argument("--duration", type=float, help="stop after this long, s")
     hz.add_argument("--json", action="store_true", help="print one JSON object at the end")
 
     ping = sub.add_parser("ping", help="round-trip time to a service")
-    _bus_options(ping)
+    bus_options(ping)
     ping.add_argument("service")
     ping.add_argument("--count", type=int, default=20)
     ping.add_argument("--size", type=int, default=64, help="probe payload, bytes")
@@ -142,19 +148,19 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(line)
         return 1 if problems else 0
     if args.command == "status":
-        rows = introspect.run(introspect.collect_status(_bus_config(args), args.wait))
+        rows = introspect.run(introspect.collect_status(bus_config(args), args.wait))
         if args.json:
             print(json.dumps(rows))
         else:
             introspect.print_status(rows)
         return 0 if rows else 1
     if args.command == "echo":
-        return introspect.run(introspect.echo(_bus_config(args), args.key, count=args.count,
+        return introspect.run(introspect.echo(bus_config(args), args.key, count=args.count,
                                               fmt="json" if args.json else "yaml", timeout_s=args.timeout))
     if args.command == "hz":
-        return introspect.run(introspect.hz(_bus_config(args), args.key, duration_s=args.duration, as_json=args.json))
+        return introspect.run(introspect.hz(bus_config(args), args.key, duration_s=args.duration, as_json=args.json))
     if args.command == "ping":
-        report = introspect.run(introspect.ping(_bus_config(args), args.service, count=args.count, size_b=args.size, timeout_s=args.timeout))
+        report = introspect.run(introspect.ping(bus_config(args), args.service, count=args.count, size_b=args.size, timeout_s=args.timeout))
         print(json.dumps(report))
         return 0 if report["lost"] < args.count else 1
     if args.command == "up":
@@ -174,8 +180,8 @@ def _up(args: argparse.Namespace) -> int:
         overrides.append(f"services={json.dumps(names)}")
     settings = load_settings(SupervisorSettings, "supervisor", config_file=args.config, overrides=overrides)
     configure_logging("supervisor", settings.log_level, settings.log_format)
-    bus_config = _bus_config(args)
-    return run_async(run_up(settings, bus_config, with_router=not args.no_router, listen=tuple(args.listen or ())))
+    config = bus_config(args)
+    return run_async(run_up(settings, config, with_router=not args.no_router, listen=tuple(args.listen or ())))
 
 
 def _export_scene(argv: list[str]) -> int:

@@ -141,3 +141,57 @@ def test_pre_execution_check_accepts_a_clear_motion_and_says_why_it_rejects():
         s = np.linspace(0, 1, 201)
         brute = np.min(np.linalg.norm((p0 + s[:, None] * (p1 - p0))[:, None] - (q0 + s[:, None] * (q1 - q0))[None], axis=2))
         assert _segment_distance(p0, p1, q0, q1) == pytest.approx(brute, abs=2e-3)
+
+
+def _update(point_arm, extent, major=(1.0, 0.0, 0.0)):
+    from common.schemas import FrameRef, TrackUpdate
+
+    return TrackUpdate(stamp_ns=1, track_id="t", frame_ref=FrameRef(sequence=1, stamp_ns=1), point_base_m=tuple(point_arm),
+                       extent_m=extent, major_axis_base=major, confidence=1.0, age_ms=0.0)
+
+
+def test_the_grasp_comes_from_what_the_track_says():
+    """Top from the visible points, the finger tips 8 mm above the bottom of an object as tall
+    as its views showed (or as deep as the fingers go), the fingers across the narrow side, the
+    gripper opened to the width plus the margin (within its range)."""
+    from services.motion.grasp import GraspStop, grasp_geometry
+
+    g = ROBOT.gripper
+    arm_point = np.array([0.45, 0.05, 0.10])
+    base_point = (T_base_arm() @ np.append(arm_point, 1.0))[:3]
+    short = grasp_geometry(_update(arm_point, (0.06, 0.04, 0.01), (math.cos(0.3), math.sin(0.3), 0.0)), 0.03, 0.03)
+    top = base_point[2] + 0.005
+    assert short.top_z_m == pytest.approx(top) and short.bottom_z_m == pytest.approx(top - 0.03)
+    tips = short.grasp_m[2] - g.finger_length_m / 2
+    assert tips == pytest.approx(short.bottom_z_m + 0.008)
+    assert short.closing_yaw_rad == pytest.approx(0.3 + math.pi / 2)  # across the 4 cm side
+    assert short.open_width_m == pytest.approx(0.07) and np.allclose(short.grasp_m[:2], base_point[:2])
+    tall = grasp_geometry(_update(arm_point, (0.2, 0.09, 0.2)), 0.2, 0.03)
+    assert tall.grasp_m[2] - g.finger_length_m / 2 == pytest.approx(tall.top_z_m - (g.finger_length_m - 0.005))  # fingers' depth
+    assert tall.open_width_m == g.max_width_m  # wider than the gripper opens: fully open
+    assert tall.support.hi[2] < tall.bottom_z_m  # the support surface box lies under the object
+    with pytest.raises(GraspStop, match="no 3D point"):
+        grasp_geometry(_update(arm_point, (0.06, 0.04, 0.01)).model_copy(update={"point_base_m": None}), 0.03, 0.03)
+
+
+def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
+    """In reach: a top-down line from the pre-grasp pose down to the grasp, the wrist roll
+    continuous along it; out of reach: ``out_of_reach`` with where the base should stand."""
+    from services.motion.check import check_motion
+    from services.motion.grasp import GraspStop, grasp_geometry, plan_grasp
+
+    geometry = grasp_geometry(_update((0.40, -0.05, 0.05), (0.05, 0.03, 0.05), (0.0, 1.0, 0.0)), 0.05, 0.03)
+    plan = plan_grasp(ik, geometry, "auto", 0.12, 4)
+    assert plan.mode == "top" and np.allclose(plan.axis, (0, 0, -1)) and len(plan.line) == 4
+    points = [(T_base_arm() @ fk(q, "tcp"))[:3, 3] for q in [plan.pregrasp, *plan.line]]
+    assert np.linalg.norm(points[-1] - geometry.grasp_m) < 0.001
+    assert np.allclose([p[:2] for p in points], geometry.grasp_m[:2], atol=0.005)  # vertical, within the waypoints' 5 mm
+    assert points[0][2] - geometry.grasp_m[2] == pytest.approx(plan.distance_m, abs=0.005)
+    assert np.abs(np.diff([q[4] for q in [plan.pregrasp, *plan.line]])).max() < 0.2  # no wrist flip on the way down
+    for a, b in zip([plan.pregrasp, *plan.line[:-1]], plan.line):
+        check_motion(a, b, (geometry.support,))
+    far = grasp_geometry(_update((1.2, 0.4, 0.05), (0.05, 0.03, 0.05)), 0.05, 0.03)
+    with pytest.raises(GraspStop) as stop:
+        plan_grasp(ik, far)
+    assert stop.value.outcome == "out_of_reach" and stop.value.standoff is not None
+    assert stop.value.standoff.distance_m > 0.5

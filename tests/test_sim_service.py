@@ -58,6 +58,7 @@ async def test_twin_streams_commands_clock_truth_and_reset(bus, procs, tmp_path)
         t = await truth.recv(timeout_s=5)
     assert t.seed == 3 and t.base_position_m[0] < -0.01 and len(t.objects) >= 3
 
+    before = (await clock.recv(timeout_s=5)).sim_time_ns
     done = await bus.query(keys.SIM_RESET, SimReset(seed=5))
     assert done.seed == 5 and done.objects
     for _ in range(50):
@@ -65,9 +66,10 @@ async def test_twin_streams_commands_clock_truth_and_reset(bus, procs, tmp_path)
         if t.seed == 5:
             break
     assert t.seed == 5 and [o.name for o in t.objects] == list(done.objects)
-    for _ in range(30):  # the twin lives on after a reset: its clock restarted near 0
+    for _ in range(30):  # the twin lives on after a reset, and its clock runs on (no time going back)
         tick = await clock.recv(timeout_s=5)
-    assert tick.sim_time_ns < 5e9 and tick.realtime_factor >= 0
+        assert tick.sim_time_ns >= before
+    assert tick.realtime_factor >= 0
     assert (await bus.query(keys.PROBE_QUERY, Probe(stamp_ns=now_ns(), sequence=1), service="sim")).sequence == 1
     import cv2
 

@@ -51,8 +51,9 @@ class GraspFeedback(Message):
 
 
 class GraspResult(Message):
-    """How a grasp ended. ``out_of_reach`` comes with the ``standoff`` pose (in the map frame)
-    where the base should stand; ``held`` is verified from gripper current and finger width."""
+    """How a grasp ended. ``out_of_reach`` comes with the ``standoff`` pose where the base should
+    stand (in ``base_link`` as it stood when the goal ran); ``held`` is verified from the
+    gripper's state (holding at the target current, the fingers apart)."""
 
     SCHEMA = "GraspResult"
     VERSION = 1

@@ -7,9 +7,12 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   (``operator/prompt``, intent ``confirm``, the goal id as the prompt id): vision tracks it as
   track ``<goal id>``. A goal with a ``track_id`` uses that track. Either way the first fresh
   ``vision/track`` update with a 3D point locates the target.
-* ``ik``: the grasp pose from what the track says (``grasp_geometry``), solved with placo; out of
-  reach, the result is ``out_of_reach`` with the standoff pose the base would need (the base
-  does not navigate yet: issue #7).
+* ``ik``: the grasp pose from what the track says (``grasp_geometry``), solved with placo, and
+  a straight approach line to it (``plan_grasp``). The goal's ``auto`` approach means top-down:
+  from the side, a table-top object is lost by the wrist camera on the way, and the fingers
+  sweep the table (``front`` stays available when a goal asks for it). Out of reach, the result
+  is ``out_of_reach`` with the standoff pose the base would need (the base does not navigate
+  yet: issue #7).
 * ``plan`` / ``precheck``: the pre-grasp pose (``pregrasp_distance_m`` back along the approach)
   and the straight approach from it, each checked through the kinematic model (joint range,
   floor, the base's body, self-collision, and the estimated support surface under the object).
@@ -64,6 +67,7 @@ MIN_HEIGHT_M = 0.02  # an object is assumed at least this tall
 SUPPORT_BELOW_M = 0.02  # the support surface box's top, below the estimated bottom
 SUPPORT_HALF_M = 0.25  # and its half size around the object
 MIN_PREGRASP_M = 0.06  # the shortest approach line
+WAYPOINT_TOL_M = 0.005  # the approach line's waypoints before the grasp pose: near enough
 
 
 class GraspStop(MobigraspError):
@@ -112,6 +116,49 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -
     return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height)
 
 
+@dataclass(frozen=True)
+class GraspPlan:
+    pregrasp: np.ndarray  # joints at the start of the approach line
+    line: list  # joints along it, the grasp pose last
+    axis: np.ndarray  # the approach direction (base_link)
+    distance_m: float  # the approach line's length
+    mode: str  # top or front
+
+
+def plan_grasp(ik, geometry: GraspGeometry, approach: str = "auto", distance_m: float = 0.12, steps: int = 4, seed=None) -> GraspPlan:
+    """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
+    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
+    (``out_of_reach``, with the standoff pose where the base should stand) if there is none."""
+    why = ""
+    for mode in ("top",) if approach == "auto" else (approach,):  # auto: top-down (see the module's ik)
+        try:
+            grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
+        except IKError as exc:
+            why = str(exc)
+            continue
+        axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
+        for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
+            line: list[np.ndarray] = []
+            try:
+                for f in np.linspace(0.0, 1.0, steps + 1)[1:]:  # from the grasp back along the approach
+                    point = geometry.grasp_m - axis * distance * f
+                    line.append(ik.solve(point, mode, geometry.closing_yaw_rad, seed=line[-1] if line else grasp.q,
+                                         tolerance_m=WAYPOINT_TOL_M).q)
+            except IKError as exc:
+                why = f"no {mode} approach line to the grasp: {exc}"
+                continue
+            line.reverse()
+            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode)
+    try:
+        raise IKError(why)
+    except IKError as exc:
+        try:
+            stand = ik.standoff(geometry.grasp_m, "top" if approach == "auto" else approach)
+        except IKError:
+            stand = None
+        raise GraspStop("out_of_reach", str(exc), stand) from None
+
+
 class GraspRun:
     """One grasp goal on the motion service (``svc``): its phases, its watchdogs, its result."""
 
@@ -123,6 +170,7 @@ class GraspRun:
         self.updates: deque[TrackUpdate] = deque(maxlen=60)
         self._fresh_at = -math.inf  # monotonic time of the last fresh track update
         self._lost = ""
+        self._jumps = 0
         self.tracking_required = True
         self.target: GraspGeometry | None = None
         self.gripper: GripperState | None = None
@@ -180,6 +228,8 @@ class GraspRun:
     async def move(self, q, scale: float, what: str, on_tick=None) -> None:
         """Stream to ``q`` (checked first) and wait until there; ``on_tick`` each period."""
         try:
+            if not self.svc.moving:
+                await self.svc.fresh_state()
             self.svc.start_move(q, scale, self.target.support if self.target is not None else None)
         except PlanRejected as exc:
             raise GraspStop("failed", f"{what}: {exc}") from None
@@ -203,6 +253,11 @@ class GraspRun:
             if (update.point_base_m is None or update.extent_m is None or update.age_ms > 0.0
                     or update.confidence < self.s.min_track_confidence):
                 continue  # a miss (the last estimate, aged) or a doubtful view: not fresh
+            if self.updates and np.linalg.norm(np.subtract(update.point_base_m, self.updates[-1].point_base_m)) > self.s.max_track_jump_m:
+                self._jumps += 1
+                if self._jumps < 3:
+                    continue  # a jump, once or twice: a partial view or a wrong match; three running: the object moved
+            self._jumps = 0
             self._lost = ""
             self.updates.append(update)
             self._fresh_at = time.monotonic()
@@ -243,31 +298,10 @@ class GraspRun:
         await self.wait(lambda: self.updates, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
 
     def solve(self, geometry: GraspGeometry, seed=None):
-        """(pre-grasp q, approach waypoints q..., grasp q) for ``geometry``; GraspStop if out of reach."""
-        ik, approach = self.svc.ik, self.goal.approach
-        try:
-            grasp = ik.solve(geometry.grasp_m, approach, geometry.closing_yaw_rad, seed=seed)
-        except IKError as exc:
-            try:
-                stand = ik.standoff(geometry.grasp_m, "top" if approach == "auto" else approach)
-            except IKError:
-                stand = None
-            raise GraspStop("out_of_reach", str(exc), stand) from None
-        axis = self.axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
-        why = ""
-        for distance in np.arange(self.s.pregrasp_distance_m, MIN_PREGRASP_M - 1e-9, -0.02):  # as far back as the arm reaches
-            line: list[np.ndarray] = []
-            try:
-                for f in np.linspace(0.0, 1.0, self.s.approach_steps + 1)[1:]:  # from the grasp back along the approach
-                    point = geometry.grasp_m - axis * distance * f
-                    line.append(ik.solve(point, grasp.approach, geometry.closing_yaw_rad, seed=line[-1] if line else grasp.q).q)
-            except IKError as exc:
-                why = str(exc)
-                continue
-            self.pregrasp_distance_m = float(distance)
-            line.reverse()
-            return line[0], [*line[1:], grasp.q]
-        raise GraspStop("out_of_reach", f"no approach line to the grasp is reachable: {why}")
+        """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry``; GraspStop if out of reach."""
+        plan = plan_grasp(self.svc.ik, geometry, self.goal.approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
+        self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
+        return plan.pregrasp, plan.line
 
     def precheck(self, pregrasp, line) -> None:
         support = (self.target.support,) if self.target is not None else ()
@@ -296,11 +330,12 @@ class GraspRun:
             if len(self.updates) == seen or not self.updates:
                 return
             seen = len(self.updates)
-            try:
+            try:  # the pre-grasp pose only (one IK from the present target): the line is planned again at the pose
                 self.target = self.estimate()
-                q, _ = self.solve(self.target, seed=target[0])
-            except GraspStop as exc:
-                log.info("retarget skipped: %s", exc.reason)
+                pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
+                q = self.svc.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M).q
+            except (GraspStop, IKError) as exc:
+                log.info("retarget skipped: %s", exc)
                 return
             if np.abs(q - target[0]).max() > 1e-3:
                 target[0] = q

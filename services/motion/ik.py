@@ -134,14 +134,17 @@ class ArmIK:
             closing_err = math.acos(float(np.clip(abs(T[:3, 0] @ closing), 0.0, 1.0)))
         return IKResult(self.q(), "", float(np.linalg.norm(T[:3, 3] - target)), approach_err, closing_err, n)
 
-    def solve(self, target_base_m, approach: Approach = "auto", closing_yaw_rad: float | None = None, seed=None) -> IKResult:
+    def solve(self, target_base_m, approach: Approach = "auto", closing_yaw_rad: float | None = None, seed=None,
+              tolerance_m: float = POSITION_TOL_M) -> IKResult:
         """Joint positions putting the TCP at ``target_base_m`` (``base_link`` frame) with the given
         approach; raises ``IKError`` when no seed reaches it. ``seed`` (joint positions, such as
-        the previous waypoint's) is tried first, so that a path's solutions stay on one branch."""
+        the previous waypoint's) is tried first, so that a path's solutions stay on one branch.
+        ``tolerance_m`` loosens the position for poses on the way (a pre-grasp pose)."""
         target = np.asarray(target_base_m, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise IKError(f"IK target must be three finite coordinates, got {target_base_m!r}")
         best: IKResult | None = None
+        best_ok = False
         for mode in (("top", "front") if approach == "auto" else (approach,)):
             axis = self.approach_axis(target, mode)
             closing = None
@@ -150,17 +153,28 @@ class ArmIK:
                 if mode == "front":  # tool horizontal: the fingers close across, horizontally or vertically
                     side = np.cross(axis, [0.0, 0.0, 1.0])
                     closing = side if abs(side @ closing) >= math.sqrt(0.5) else np.array([0.0, 0.0, 1.0])
+            # the fingers are symmetric: from a seed, turn the wrist the short way; without one,
+            # take the closing direction that leaves the wrist roll nearest the middle of its range
             if closing is not None and seed is not None and self.tcp(np.asarray(seed, dtype=float))[:3, 0] @ closing < 0:
-                closing = -closing  # the fingers are symmetric: turn the wrist the short way from the seed
-            starts = [(np.asarray(seed, dtype=float), False)] if seed is not None else []
-            for start, aim in starts + [(np.asarray(s), True) for s in SEEDS]:
-                result = self._solve_from(target, axis, closing, start, aim)
-                result = IKResult(result.q, mode, result.position_error_m, result.approach_error_rad, result.closing_error_rad,
-                                  result.iterations)
-                if best is None or (result.ok, -result.position_error_m) > (best.ok, -best.position_error_m):
-                    best = result
-                if result.ok:
-                    return result
+                closing = -closing
+            closings = [closing] if closing is None or seed is not None else [closing, -closing]
+            found: list[IKResult] = []
+            for direction in closings:
+                starts = [(np.asarray(seed, dtype=float), False)] if seed is not None else []
+                for start, aim in starts + [(np.asarray(s), True) for s in SEEDS]:
+                    result = self._solve_from(target, axis, direction, start, aim)
+                    result = IKResult(result.q, mode, result.position_error_m, result.approach_error_rad, result.closing_error_rad,
+                                      result.iterations)
+                    ok = result.position_error_m <= tolerance_m and result.approach_error_rad <= APPROACH_TOL_RAD
+                    if best is None or (ok, -result.position_error_m) > (best_ok, -best.position_error_m):
+                        best, best_ok = result, ok
+                    if ok:
+                        found.append(result)
+                        break
+                if found and abs(found[-1].q[4]) <= math.pi / 2:
+                    break
+            if found:
+                return min(found, key=lambda r: abs(r.q[4]))
         assert best is not None
         raise IKError(f"target {np.round(target, 3).tolist()} not reachable with a {approach} approach: best position error "
                       f"{best.position_error_m * 1000:.1f} mm, approach error {math.degrees(best.approach_error_rad):.1f} deg")

@@ -106,7 +106,8 @@ class MotionService(Service[MotionSettings]):
             return np.array(self.streamer.inp.current_position)
         if self.state is None:
             raise DriverError("no joint state from the arm yet")
-        return np.array(self.state.position[: len(ROBOT.joints)])
+        measured = np.array(self.state.position[: len(ROBOT.joints)])  # a servo at its limit may read a hair past it
+        return np.clip(measured, [j.lower_rad for j in ROBOT.joints], [j.upper_rad for j in ROBOT.joints])
 
     def tcp_m(self) -> np.ndarray:
         """The TCP position now (``base_link``), from the measured joints."""
@@ -116,12 +117,21 @@ class MotionService(Service[MotionSettings]):
     def speed_scale(self, wanted: float) -> float:
         return min(wanted, self.settings.collaborative_speed_scale if self.settings.collaborative else 1.0)
 
+    async def fresh_state(self) -> None:
+        """Wait for a joint state received from now on (the motion starts where the arm is now,
+        not where it was before a long computation); ``PlanRejected`` if none comes in time."""
+        since = time.monotonic()
+        while self._state_at < since:
+            if time.monotonic() - since > self.settings.stale_state_s:
+                raise PlanRejected(f"no fresh joint state within {self.settings.stale_state_s:g} s")
+            await asyncio.sleep(0.002)
+
     def start_move(self, q, scale: float, support=None) -> None:
         """Stream to ``q`` after the pre-execution check (``PlanRejected`` says why not)."""
         if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
             raise PlanRejected("no fresh joint state")
         if not self.moving:
-            self.streamer.reset(np.array(self.state.position[: len(ROBOT.joints)]))
+            self.streamer.reset(self.current_q())
         self.streamer.set_speed_scale(scale)
         check_motion(self.current_q(), q, (support,) if support is not None else (), dt_s=1.0 / self.settings.control_hz, speed_scale=scale)
         self.streamer.set_target(q)
@@ -234,10 +244,14 @@ class MotionService(Service[MotionSettings]):
     async def _control(self) -> None:
         s = self.settings
         period = 1.0 / s.control_hz
-        next_t = time.monotonic()
+        next_t = last_t = resumed_t = time.monotonic()
         while True:
+            now = time.monotonic()
+            if now - last_t > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
+                resumed_t = now
+            last_t = now
             if self.moving:
-                if time.monotonic() - self._state_at > s.stale_state_s and not self.streamer.halted:
+                if min(now - self._state_at, now - resumed_t) > s.stale_state_s and not self.streamer.halted:
                     log.error("joint state stale while moving: controlled stop")
                     self.streamer.halt()
                     self.last = self.controlled_stop = "controlled stop: joint state stale"

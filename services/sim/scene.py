@@ -85,8 +85,9 @@ def _table(name: str, x: float, y: float, yaw: float, length: float, width: floa
 
 def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_objects: int | None = None) -> SceneSpec:
     """The scene for ``seed``: the robot at the origin facing +x, a work table in front of it with
-    the objects where a top-down grasp reaches them, a second table out of reach, walls or
-    outdoor obstacles."""
+    the objects on it (some within the arm's top-down reach from where the robot stands, the
+    farther ones a short drive away: in seeds 0-19, 31 of 71), a second table out of reach, walls
+    or outdoor obstacles."""
     rng = np.random.default_rng(seed)
     boxes: list[BoxSpec] = []
     table_h = float(rng.uniform(0.28, 0.42))

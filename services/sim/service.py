@@ -1,7 +1,7 @@
 """The twin process: steps the MuJoCo world paced to real time and plays every device on the sim
 keys (``mg/<robot>/sim/...``): the wrist D415, the lidar, the arm servos, the tracks and their
 odometry, the gripper motor; it publishes its clock and the ground truth, and rebuilds the world
-from a seed on ``sim/reset``.
+from a seed on ``sim/reset`` (sim time and sequence numbers run on across a reset).
 
 Sensor messages are stamped with sim time. When this machine cannot keep up, sim time runs
 slower than wall time (the clock says by how much) rather than dropping sensor samples.
@@ -125,9 +125,14 @@ class SimService(Service[SimSettings]):
         for renderer in (self.camera, self.overview):
             if renderer is not None:
                 renderer.close()
+        t, seq = self.twin.time_s, self._seq
         self._build(request.seed, request.variant)
-        self._wall0 = time.monotonic()
-        self._rtf_window = []  # sim time starts again at 0
+        self.twin.data.time = t  # sim time and sequence numbers run on: consumers never see time go back
+        self._seq = seq
+        for schedule in self._schedules.values():
+            schedule.next = t
+        self._wall0 = time.monotonic() - t / self.settings.realtime_factor if self.settings.realtime_factor > 0 else time.monotonic()
+        self._rtf_window = []
         log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant})
         self.set_health("ready", f"seed {request.seed} ({request.variant}), {len(self.twin.object_names)} objects")
         return SimResetDone(stamp_ns=now_ns(), seed=request.seed, variant=request.variant, objects=tuple(self.twin.object_names))

@@ -153,3 +153,36 @@ def reachable_grasp_targets(n: int, seed: int = 0) -> list[np.ndarray]:
             continue
         out.append(p_base)
     return out
+
+
+def true_grasp(twin: Twin, obj: ObjectSpec, open_margin_m: float = 0.03):
+    """The grasp the motion service would plan for ``obj`` if vision saw it perfectly (its true
+    centre, top, height and narrow side, ``base_link`` frame): a ``GraspGeometry``."""
+    from common.robot.kinematics import T_base_arm
+    from services.motion.grasp import GraspGeometry, grasp_geometry
+    from common.schemas import FrameRef, TrackUpdate
+
+    position, quat = twin.object_pose(obj.name)
+    w, x, y, z = quat
+    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    hx, hy, hz = obj.half_size_m
+    major = yaw if hx >= hy else yaw + np.pi / 2
+    top_arm = world_to_arm(twin, (position[0], position[1], position[2] + hz))
+    update = TrackUpdate(stamp_ns=0, track_id="truth", frame_ref=FrameRef(sequence=0, stamp_ns=0), point_base_m=tuple(top_arm.tolist()),
+                         extent_m=(2 * max(hx, hy), 2 * min(hx, hy), 0.0), major_axis_base=(float(np.cos(major)), float(np.sin(major)), 0.0),
+                         confidence=1.0, age_ms=0.0)
+    geometry: GraspGeometry = grasp_geometry(update, 2 * hz, open_margin_m)
+    assert abs(geometry.top_z_m - (T_base_arm() @ np.append(top_arm, 1.0))[2]) < 1e-9
+    return geometry
+
+
+def graspable(twin: Twin, obj: ObjectSpec, ik=None) -> bool:
+    """Whether the motion service can plan a grasp of ``obj`` from where the base stands."""
+    from services.motion.grasp import GraspStop, plan_grasp
+    from services.motion.ik import ArmIK
+
+    try:
+        plan_grasp(ik or ArmIK(), true_grasp(twin, obj))
+        return True
+    except GraspStop:
+        return False

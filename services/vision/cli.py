@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from common.bus import Bus, BusConfig, RemoteError, keys
+from common.cli import bus_config, bus_options
 from common.bus.errors import BusError
 from common.schemas import FrameRef, PixelBox, PromptPoint, SegmentationPrompt, SegmentationRequest
 from services.vision.localization import LocalizationError, localize
@@ -26,7 +27,16 @@ def _pair(text: str) -> tuple[float, float]:
     return x, y
 
 
-def _prompt(args: argparse.Namespace) -> SegmentationPrompt:
+def add_prompt_options(parser: argparse.ArgumentParser) -> None:
+    """The ways to point out an object, for every tool that takes a prompt."""
+    parser.add_argument("--click", action="append", metavar="X,Y", help="a positive click (repeatable)")
+    parser.add_argument("--negative", action="append", metavar="X,Y", help="a negative click (repeatable)")
+    parser.add_argument("--box", metavar="X0,Y0,X1,Y1")
+    parser.add_argument("--text", help='a description: "the red cup", "the biggest box on the left"')
+
+
+def prompt_from(args: argparse.Namespace) -> SegmentationPrompt:
+    """The prompt of ``add_prompt_options``' arguments; ValueError names what is wrong."""
     points = [PromptPoint(x_px=x, y_px=y) for x, y in map(_pair, args.click or [])]
     points += [PromptPoint(x_px=x, y_px=y, positive=False) for x, y in map(_pair, args.negative or [])]
     box = None
@@ -78,21 +88,17 @@ async def segment(config: BusConfig, prompt: SegmentationPrompt, out: Path, time
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="mobigrasp segment", description=__doc__)
-    parser.add_argument("--click", action="append", metavar="X,Y", help="a positive click (repeatable)")
-    parser.add_argument("--negative", action="append", metavar="X,Y", help="a negative click (repeatable)")
-    parser.add_argument("--box", metavar="X0,Y0,X1,Y1")
-    parser.add_argument("--text", help='a description: "the red cup", "the biggest box on the left"')
+    add_prompt_options(parser)
     parser.add_argument("--out", type=Path, default=Path("segment.png"), help="overlay PNG")
     parser.add_argument("--timeout", type=float, default=10.0, help="for the frame and for the answer, s")
-    parser.add_argument("--robot")
-    parser.add_argument("--connect", action="append")
+    bus_options(parser)
     args = parser.parse_args(argv)
     try:
-        prompt = _prompt(args)
+        prompt = prompt_from(args)
     except ValueError as exc:
         print(f"mobigrasp segment: {exc}", file=sys.stderr)
         return 2
-    config = BusConfig.from_env(robot=args.robot, connect=tuple(args.connect) if args.connect else None)
+    config = bus_config(args)
     try:
         report = asyncio.run(segment(config, prompt, args.out, args.timeout))
     except (RemoteError, BusError, TimeoutError) as exc:

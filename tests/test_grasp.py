@@ -1,0 +1,118 @@
+"""The grasp action end to end in the twin, through the bus: sim, vision, gripper and motion as
+separate processes. A prompted object is picked up (held, lifted, not crushed); a prompt that
+matches nothing and a target out of reach end cleanly with the reason (and the standoff pose);
+a cancel and a killed vision service stop the arm in a controlled way, and it stays stopped."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import keys
+from common.bus.action import ActionClient
+from common.robot import ROBOT
+from common.schemas import GraspGoal, SegmentationPrompt
+from tests.conftest import recv_until, wait_alive
+
+pytestmark = pytest.mark.slow
+PHASES = ["locate", "ik", "plan", "precheck", "execute", "pregrasp", "approach", "grasp", "verify", "lift", "done"]
+
+
+async def _stack(bus, procs, seed: int) -> dict:
+    running = {
+        "sim": procs.start("-m", "services.sim", "--set", f"seed={seed}", "--set", "lidar_hz=0", name="sim"),
+        "vision": procs.start("-m", "services.vision", name="vision"),
+        "gripper": procs.start("-m", "services.gripper", name="gripper"),
+        "motion": procs.start("-m", "services.motion", name="motion"),
+    }
+    for name in running:
+        await wait_alive(bus, name, timeout_s=40)
+    await recv_until(bus.subscribe(keys.GRIPPER_STATE), lambda s: not s.faults, timeout_s=15)
+    await bus.subscribe(keys.CAMERA_RGBD, camera="wrist").recv(timeout_s=15)
+    return running
+
+
+async def _truth(bus, name: str):
+    truth = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
+    return next(o for o in truth.objects if o.name == name)
+
+
+async def _feedback_until(handle, phase: str, timeout_s: float = 30.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        async for f in handle.feedback():
+            if f.phase == phase:
+                return
+    raise AssertionError(f"the goal ended before {phase}")
+
+
+async def test_a_prompted_object_is_picked_up(bus, procs):
+    await _stack(bus, procs, seed=3)
+    before = await _truth(bus, "obj1_block")  # the purple block, in reach
+    handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(text="the purple block"), profile="normal"))
+    phases = []
+
+    async def follow() -> None:
+        async for f in handle.feedback():
+            phases.append(f.phase)
+    follower = asyncio.create_task(follow())
+    result = await handle.result(timeout_s=90)
+    await asyncio.sleep(0.3)
+    follower.cancel()
+    assert result.outcome == "succeeded" and result.held, result.reason
+    assert phases == PHASES
+    await asyncio.sleep(1.0)
+    after = await _truth(bus, "obj1_block")
+    assert after.position_m[2] - before.position_m[2] > 0.07  # lifted 10 cm with the arm
+    assert not after.crushed
+    state = await bus.subscribe(keys.GRIPPER_STATE).recv(timeout_s=2)
+    assert state.holding and state.width_m > 0.02
+
+
+async def test_what_cannot_be_grasped_ends_with_the_reason_and_a_cancel_stops_the_arm(bus, procs):
+    await _stack(bus, procs, seed=2)
+    client = ActionClient(bus, keys.GRASP)
+    nothing = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the green ball")))).result(timeout_s=30)
+    assert nothing.outcome == "lost_target" and nothing.phase == "locate" and "vision could not segment" in nothing.reason
+    far = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the white block")))).result(timeout_s=30)
+    assert far.outcome == "out_of_reach" and far.standoff is not None and not far.held, far.reason
+    assert far.standoff.x_m > 0.0  # the base should come closer
+
+    states = bus.subscribe(keys.JOINT_STATE, policy="latest")
+    handle = await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the blue cube")))
+    await _feedback_until(handle, "execute")
+    await asyncio.sleep(0.3)  # under way
+    assert (await handle.cancel("test")).accepted
+    result = await handle.result(timeout_s=10)
+    assert result.outcome == "canceled" and result.phase == "execute"
+    await _assert_stopped_and_stays(states)
+
+
+async def test_a_killed_vision_service_stops_the_arm_and_it_does_not_resume(bus, procs):
+    running = await _stack(bus, procs, seed=3)
+    states = bus.subscribe(keys.JOINT_STATE, policy="latest")
+    handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(text="the purple block")))
+    await _feedback_until(handle, "execute")
+    await asyncio.sleep(0.3)
+    os.kill(running["vision"].pid, signal.SIGKILL)
+    result = await handle.result(timeout_s=10)
+    assert result.outcome == "failed" and "vision service is gone" in result.reason
+    await _assert_stopped_and_stays(states)
+
+
+async def _assert_stopped_and_stays(states) -> None:
+    """Within a second of the stop the arm is at rest, and it does not move again by itself."""
+    deadline = time.monotonic() + 1.5
+    while True:
+        state = await states.recv(timeout_s=2)
+        if np.abs(state.velocity[: len(ROBOT.joints)]).max() < 0.01:  # at rest (the servos settle within 0.6 deg/s)
+            break
+        assert time.monotonic() < deadline, f"still moving: {state.velocity}"
+    rest = np.array(state.position[: len(ROBOT.joints)])
+    await asyncio.sleep(1.5)
+    later = await states.recv(timeout_s=2)
+    assert np.abs(np.array(later.position[: len(ROBOT.joints)]) - rest).max() < 2e-3
