@@ -4,13 +4,14 @@
   mobigrasp router [--listen EP]          the zenoh router
   mobigrasp sim [--set seed=N] [--record DIR]   the MuJoCo twin, headless (PNG snapshots to DIR)
   mobigrasp sim --export-scene FILE [--seed N]  the scene of a seed as one MJCF file
+  mobigrasp sim --reset SEED              rebuild the running twin's world from a seed
   mobigrasp up [--services a,b] [--no-router]   router + services under the supervisor
   mobigrasp status [--json]               live services, their health and publish rates
   mobigrasp echo KEY [--count N] [--json] decoded samples (YAML by default)
   mobigrasp hz KEY [--duration S] [--json]      rates per key
   mobigrasp ping SERVICE [--count N]      round-trip time to a service (JSON)
   mobigrasp segment --click X,Y | --box X0,Y0,X1,Y1 | --text "..."   segment the live frame
-  mobigrasp grasp --text "..." | --click X,Y | --box ... [--seed N]    pick it up (exit 0: held)
+  mobigrasp grasp --text "..." | --click X,Y | --box ...   pick it up (exit 0: held)
   mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["sim"]:
         if "--export-scene" in argv:
             return _export_scene(argv[1:])
+        if "--reset" in argv:
+            return _reset_twin(argv[1:])
         return _run(["sim", *_record_option(argv[1:])])
     if argv[:1] == ["segment"]:
         from services.vision.cli import main as segment_main  # a vision tool: vision's own module
@@ -182,6 +185,16 @@ def _up(args: argparse.Namespace) -> int:
     configure_logging("supervisor", settings.log_level, settings.log_format)
     config = bus_config(args)
     return run_async(run_up(settings, config, with_router=not args.no_router, listen=tuple(args.listen or ())))
+
+
+def _reset_twin(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mobigrasp sim --reset")
+    parser.add_argument("--reset", type=int, required=True, metavar="SEED", help="rebuild the running twin's world from this seed")
+    bus_options(parser)
+    args = parser.parse_args(argv)
+    from services.sim.reset import main as reset_main
+
+    return reset_main(bus_config(args), args.reset)
 
 
 def _export_scene(argv: list[str]) -> int:

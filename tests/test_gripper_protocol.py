@@ -129,9 +129,8 @@ async def test_a_stall_of_this_process_is_not_taken_for_a_lost_link():
         return fb
 
     try:
-        assert driver.feedback().faults == ()  # just connected: not a fault yet...
-        assert poll_until(100.09).faults == ()
-        assert set(poll_until(100.35).faults) == {"no_feedback", "no_heartbeat"}  # ...but silence is
+        assert set(driver.feedback().faults) == {"no_feedback", "no_heartbeat"}  # never heard from: not up
+        assert set(poll_until(100.35).faults) == {"no_feedback", "no_heartbeat"}
         await frames()
         assert poll_until(100.4).faults == ()
         now[0] = 101.0  # this process stalled for 0.6 s

@@ -1,8 +1,8 @@
 """``mobigrasp grasp``: the main job. Point out an object (``--text``, ``--click``, ``--box``), see
 vision's outline of it (saved as ``00_selected.png``), then the grasp goal runs on the motion
 service: each phase is printed with how long the one before took, and a wrist snapshot is saved
-at each. ``--seed N`` first rebuilds the twin's world from seed N (sim deployments). Exit status
-0 only when the object is held; the result is the last line (JSON)."""
+at each. Exit status 0 only when the object is held; the result is the last line (JSON). The
+same on the robot as in the twin (``mobigrasp sim --reset SEED`` picks the twin's world)."""
 
 from __future__ import annotations
 
@@ -20,17 +20,13 @@ from common.bus import Bus, BusConfig, RemoteError, keys
 from common.cli import bus_config, bus_options
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
-from common.schemas import FrameRef, GraspGoal, SegmentationRequest, SimReset
+from common.schemas import FrameRef, GraspGoal, SegmentationRequest
 from services.vision.cli import add_prompt_options, overlay, prompt_from
 
 
-async def grasp(config: BusConfig, goal: GraspGoal, out: Path, seed: int | None, timeout_s: float) -> dict:
+async def grasp(config: BusConfig, goal: GraspGoal, out: Path, timeout_s: float) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     async with await Bus.open(config, retry_until_s=10.0) as bus:
-        if seed is not None:
-            done = await bus.query(keys.SIM_RESET, SimReset(seed=seed))
-            print(f"twin: seed {done.seed}, objects {', '.join(done.objects)}", flush=True)
-            await asyncio.sleep(1.5)  # the world settles and the wrist camera sees it
         frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
         frame = await frames.recv(timeout_s=10.0)
         assert goal.prompt is not None
@@ -75,7 +71,6 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--profile", choices=("fragile", "normal", "firm"), default="normal", help="the gripper's force profile")
     parser.add_argument("--approach", choices=("auto", "top", "front"), default="auto")
     parser.add_argument("--speed", type=float, default=1.0, help="speed scale, (0, 1]")
-    parser.add_argument("--seed", type=int, help="rebuild the twin's world from this seed first (sim deployments)")
     parser.add_argument("--snapshots", type=Path, default=Path("run/grasp"), help="folder for the outline and wrist snapshots")
     parser.add_argument("--timeout", type=float, default=120.0, help="for the whole grasp, s")
     bus_options(parser)
@@ -87,7 +82,7 @@ def main(argv: list[str]) -> int:
         return 2
     config = bus_config(args)
     try:
-        report = asyncio.run(grasp(config, goal, args.snapshots, args.seed, args.timeout))
+        report = asyncio.run(grasp(config, goal, args.snapshots, args.timeout))
     except (RemoteError, BusError, GoalRejected, GoalFailed, TimeoutError) as exc:
         print(f"mobigrasp grasp: {type(exc).__name__}: {exc or 'no frame or no answer in time'}", file=sys.stderr)
         return 1

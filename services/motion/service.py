@@ -48,7 +48,7 @@ class MotionService(Service[MotionSettings]):
 
     async def run(self) -> None:
         s = self.settings
-        self.arm = load_driver(BACKENDS, s.arm_driver, self.bus)
+        self.arm = load_driver(BACKENDS, s.arm_driver, self.bus, s)
         await self.arm.connect()
         self.resources.push_async_callback(self.arm.close)
         self.ik = ArmIK()
@@ -93,6 +93,7 @@ class MotionService(Service[MotionSettings]):
 
     async def _grasp(self, ctx):
         self.controlled_stop = ""
+        self.arm.enable()
         self.grasp = GraspRun(self, ctx)
         try:
             return await self.grasp.run()
@@ -156,6 +157,7 @@ class MotionService(Service[MotionSettings]):
 
     async def _states(self) -> None:
         healthy: bool | None = None
+        reported: tuple[str, ...] = ()
         while True:
             try:
                 state = await self.arm.read_state(self.settings.state_timeout_s)
@@ -166,9 +168,10 @@ class MotionService(Service[MotionSettings]):
                 continue
             self.state, self._state_at = state, time.monotonic()
             self._joint_state.put(state)
-            if healthy is not True:
-                self.device_health("arm", True)
-                healthy = True
+            faults = self.arm.faults
+            if healthy is not True or faults != reported:
+                self.device_health("arm", not faults, f"arm faults: {', '.join(faults)}" if faults else "")
+                healthy, reported = True, faults
 
     def _refuse(self, command: ArmCommand, why: str) -> None:
         self.refused += 1
@@ -202,6 +205,7 @@ class MotionService(Service[MotionSettings]):
         if self.grasp is not None:
             return self._refuse(command, f"grasp goal {self.grasp.ctx.goal_id} is running (halt or cancel it first)")
         self.controlled_stop = ""
+        self.arm.enable()  # a new command re-arms a driver after a fault
         if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
             return self._refuse(command, "no fresh joint state")
         measured = np.array(self.state.position[: len(ROBOT.joints)])

@@ -225,8 +225,9 @@ class OdriveCan(MotorController):
     def feedback(self) -> ControllerFeedback:
         """The latest state. The link timeouts count from the last frame, or from when this process
         last came back to polling after a gap longer than the feedback timeout (this process
-        stalled, or had just connected: the frames queued meanwhile had no chance to be read, so
-        silence then says nothing of the link). Meanwhile the ages tell the feedback is stale."""
+        stalled: the frames queued meanwhile had no chance to be read, so silence then says
+        nothing of the link). Meanwhile the ages tell the feedback is stale. A drive never heard
+        from is not up: a fault from the start."""
         g = ROBOT.gripper
         now = self._clock()
         if now - self._t_polled > self.feedback_timeout_s:
@@ -237,9 +238,10 @@ class OdriveCan(MotorController):
         faults = []
         if not self._connected:
             faults.append("not_connected")
-        if min(hb_age, now - self._t_resumed) > self.heartbeat_timeout_s:
-            faults.append("no_heartbeat")
-        if min(fb_age, now - self._t_resumed) > self.feedback_timeout_s:
+        since_resumed = now - self._t_resumed
+        if (hb_age if math.isinf(hb_age) else min(hb_age, since_resumed)) > self.heartbeat_timeout_s:
+            faults.append("no_heartbeat")  # never heard: not up yet, a fault from the start
+        if (fb_age if math.isinf(fb_age) else min(fb_age, since_resumed)) > self.feedback_timeout_s:
             faults.append("no_feedback")
         if self._bus_off:
             faults.append("bus_off")

@@ -1,4 +1,5 @@
-"""Arm drivers: one interface, a sim and (with issue #6) a real servo-bus implementation."""
+"""Arm drivers: one interface, the twin's servos (``sim``) and the real Dynamixel X-series bus
+(``dynamixel``, tested against a byte-level emulator on a pseudo-terminal)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ from common.robot import ROBOT
 from common.runtime.driver import Driver
 from common.schemas import JointSetpoint, JointState
 
-BACKENDS = {"sim": "services.motion.drivers.sim:SimArm"}
-"""Driver name -> ``module:Class``; the real serial-bus servos join with issue #6."""
+BACKENDS = {"sim": "services.motion.drivers.sim:SimArm", "dynamixel": "services.motion.drivers.dynamixel:DynamixelArm"}
+"""Driver name -> ``module:Class`` (constructed with the bus and the motion settings)."""
 
 
 class ArmDriver(Driver):
@@ -24,6 +25,12 @@ class ArmDriver(Driver):
     def send(self, setpoint: JointSetpoint) -> JointSetpoint:
         """Apply ``setpoint`` clamped to the joint limits; returns what was applied."""
         raise NotImplementedError
+
+    faults: tuple[str, ...] = ()
+    """What is wrong now (a servo's hardware error, its watchdog tripped); ``send`` refuses meanwhile."""
+
+    def enable(self) -> None:
+        """Re-arm after a fault, for a new command (nothing to do for a driver without faults)."""
 
 
 def clamp_setpoint(setpoint: JointSetpoint) -> JointSetpoint:

@@ -9,7 +9,7 @@ from services.motion.drivers import ArmDriver, clamp_setpoint
 
 
 class SimArm(ArmDriver):
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: Bus, settings=None) -> None:
         super().__init__()
         self._state = SubscribedStream(bus, keys.SIM_ARM_STATE)
         self._streams.append(self._state)
