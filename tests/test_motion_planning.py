@@ -195,3 +195,23 @@ def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
         plan_grasp(ik, far)
     assert stop.value.outcome == "out_of_reach" and stop.value.standoff is not None
     assert stop.value.standoff.distance_m > 0.5
+
+
+def test_collaborative_mode_keeps_the_tool_under_its_speed_cap():
+    """A fast sweep: at full speed the TCP goes well over 250 mm/s; with the cap, the scale that
+    ``plan_motion`` picks streams it (the very ruckig trajectory, through our FK) under 250 mm/s."""
+    from services.motion.check import plan_motion
+
+    start, target = (-1.2, 0.3, 0.8, 1.2, 0.0), (1.2, 0.5, 0.6, 1.0, 0.5)
+    free = plan_motion(start, target)
+    assert free.speed_scale == 1.0 and free.peak_tool_speed_m_s > 0.4
+    capped = plan_motion(start, target, tool_speed_cap_m_s=0.25)
+    assert capped.speed_scale < 1.0 and capped.peak_tool_speed_m_s <= 0.25 and capped.duration_s > free.duration_s
+    streamer = JointStreamer(0.01, capped.speed_scale)
+    streamer.reset(start)
+    streamer.set_target(target)
+    tcp = [(T_base_arm() @ fk(start, "tcp"))[:3, 3]]
+    while not (sp := streamer.step()).finished:
+        tcp.append((T_base_arm() @ fk(sp.position, "tcp"))[:3, 3])
+    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1) / 0.01) <= 0.25 + 1e-6
+    assert len(capped.samples) > 10 and capped.samples[-1][0] == pytest.approx(capped.duration_s)

@@ -31,8 +31,11 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     await wait_alive(bus, "motion", timeout_s=30)
     await states.recv(timeout_s=10)
 
+    plans = bus.subscribe(keys.ARM_TRAJECTORY, policy="fifo")
     target = (0.3, 0.5, 0.9, 1.3, -0.4)
     commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j1", mode="joints", joint_target=target))
+    plan = await plans.recv(timeout_s=5)  # the checked plan, for a preview
+    assert np.allclose(plan.points[-1].position, target, atol=1e-6) and plan.points[-1].time_from_start_s > 0.3
     reached = await recv_until(states, lambda s: np.abs(np.array(s.position[:5]) - target).max() < 0.01, timeout_s=10)
     assert reached
     setpoints = await drain(applied)

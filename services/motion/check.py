@@ -11,7 +11,9 @@ At every sample (every ``stride`` control cycles, and the final pose):
 * non-adjacent links keep ``clearance_m`` between their capsules (self-collision).
 
 A rejected plan raises ``PlanRejected`` saying which check failed, where along the motion
-(seconds from the start) and by how much.
+(seconds from the start) and by how much. ``plan_motion`` also measures the TCP's speed along the
+motion and, in collaborative mode, lowers the speed scale until its peak is under the cap
+(250 mm/s by default).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 from common.errors import MobigraspError
 from common.robot import ROBOT
-from common.robot.kinematics import T_base_arm, T_flange_tcp, link_frames
+from common.robot.kinematics import T_base_arm, T_flange_tcp, fk, link_frames
 from services.motion.trajectory import JointStreamer
 
 
@@ -116,19 +118,52 @@ def check_pose(q, obstacles: tuple[Box, ...] = (), clearance_m: float = 0.01, t_
                 raise PlanRejected(f"at t={t_s:.2f} s {n1} and {n2} come within {gap * 1000:.0f} mm of each other")
 
 
+@dataclass(frozen=True)
+class CheckedMotion:
+    """A motion that passed: its duration, the speed scale to stream it at, the TCP's peak speed
+    at that scale, and the checked samples ``(t, q)`` (for a preview)."""
+
+    duration_s: float
+    speed_scale: float
+    peak_tool_speed_m_s: float
+    samples: tuple[tuple[float, tuple[float, ...]], ...]
+
+
+def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.01, speed_scale: float = 1.0,
+                stride: int = 5, clearance_m: float = 0.01, max_s: float = 30.0, tool_speed_cap_m_s: float | None = None) -> CheckedMotion:
+    """Simulate the streamed motion from ``start`` to ``target`` and check it. With
+    ``tool_speed_cap_m_s`` (collaborative mode) the speed scale comes down until the TCP's peak
+    speed along the motion is under the cap. Raises ``PlanRejected``."""
+    check_pose(start, obstacles, clearance_m, 0.0)
+    T0 = T_base_arm()
+    for _ in range(6):
+        streamer = JointStreamer(dt_s, speed_scale)
+        streamer.reset(start)
+        streamer.set_target(target)
+        samples: list[tuple[float, tuple[float, ...]]] = [(0.0, tuple(float(v) for v in start))]
+        previous, peak = _tcp(T0, start), 0.0
+        for i in range(1, int(max_s / dt_s) + 1):
+            sp = streamer.step()
+            tcp = _tcp(T0, sp.position)
+            peak, previous = max(peak, float(np.linalg.norm(tcp - previous)) / dt_s), tcp
+            if sp.finished or i % stride == 0:
+                check_pose(sp.position, obstacles, clearance_m, i * dt_s)
+                samples.append((i * dt_s, tuple(sp.position.tolist())))
+            if sp.finished:
+                break
+        else:
+            raise PlanRejected(f"the motion does not finish within {max_s} s")
+        if tool_speed_cap_m_s is None or peak <= tool_speed_cap_m_s or speed_scale <= 0.02:
+            return CheckedMotion(i * dt_s, speed_scale, peak, tuple(samples))
+        speed_scale = max(0.02, speed_scale * 0.95 * tool_speed_cap_m_s / peak)  # the tool is about proportional to the joints
+    return CheckedMotion(i * dt_s, speed_scale, peak, tuple(samples))
+
+
+def _tcp(T0: np.ndarray, q) -> np.ndarray:
+    return (T0 @ fk(q, "tcp"))[:3, 3]
+
+
 def check_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.01, speed_scale: float = 1.0,
                  stride: int = 5, clearance_m: float = 0.01, max_s: float = 30.0) -> float:
-    """Simulate the streamed motion from ``start`` to ``target`` and check it; returns its
-    duration (s), or raises ``PlanRejected``."""
-    streamer = JointStreamer(dt_s, speed_scale)
-    streamer.reset(start)
-    streamer.set_target(target)
-    check_pose(start, obstacles, clearance_m, 0.0)
-    steps = int(max_s / dt_s)
-    for i in range(1, steps + 1):
-        sp = streamer.step()
-        if sp.finished or i % stride == 0:
-            check_pose(sp.position, obstacles, clearance_m, i * dt_s)
-        if sp.finished:
-            return i * dt_s
-    raise PlanRejected(f"the motion does not finish within {max_s} s")
+    """``plan_motion`` without a speed cap: the motion's duration (s), or ``PlanRejected``."""
+    return plan_motion(start, target, obstacles, dt_s, speed_scale, stride, clearance_m, max_s).duration_s

@@ -20,8 +20,9 @@ class MotionSettings(ServiceSettings):
     control_hz: float = Field(default=100.0, ge=50.0, le=1000.0, description="ruckig streaming rate, Hz")
     stale_state_s: float = Field(default=0.2, gt=0.0, description="joint state older than this while moving: controlled stop, s")
     command_max_age_s: float = Field(default=0.5, gt=0.0, description="older commands are refused (stale), s")
-    collaborative: bool = Field(default=False, description="cap the joint speeds at the collaborative speed scale")
+    collaborative: bool = Field(default=False, description="collaborative mode: joint speeds capped at the collaborative scale, the tool at collaborative_tool_speed_m_s")
     collaborative_speed_scale: float = Field(default=0.35, gt=0.0, le=1.0, description="speed scale in collaborative mode")
+    collaborative_tool_speed_m_s: float = Field(default=0.25, gt=0.0, description="collaborative mode: the TCP's peak speed along a planned motion, m/s")
     # the grasp action
     locate_timeout_s: float = Field(default=8.0, gt=0.0, description="a grasp goal waits this long for the target's first 3D point, s")
     track_stale_s: float = Field(default=1.0, gt=0.0, description="no fresh track update for this long while tracking: controlled stop, s")

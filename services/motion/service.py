@@ -29,8 +29,8 @@ from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
 from common.runtime.driver import DriverError, load_driver
 from common.runtime.service import Service
-from common.schemas import ArmCommand, EStop, JointSetpoint, JointState
-from services.motion.check import PlanRejected, check_motion
+from common.schemas import ArmCommand, EStop, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
+from services.motion.check import PlanRejected, check_motion, plan_motion
 from services.motion.config import MotionSettings
 from services.motion.drivers import BACKENDS
 from services.motion.grasp import GraspRun
@@ -62,6 +62,8 @@ class MotionService(Service[MotionSettings]):
         self._seq = 0
         self._joint_state = self.bus.publisher(keys.JOINT_STATE)
         self._applied = self.bus.publisher(keys.ARM_APPLIED)
+        self._trajectory = self.bus.publisher(keys.ARM_TRAJECTORY)
+        self._plan_seq = 0
         self.tasks.create_task(self._states(), name="arm-state")
         self.tasks.create_task(self._commands(self.bus.subscribe(keys.ARM_COMMAND, policy="fifo")), name="arm-commands")
         self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
@@ -133,10 +135,21 @@ class MotionService(Service[MotionSettings]):
             raise PlanRejected("no fresh joint state")
         if not self.moving:
             self.streamer.reset(self.current_q())
-        self.streamer.set_speed_scale(scale)
-        check_motion(self.current_q(), q, (support,) if support is not None else (), dt_s=1.0 / self.settings.control_hz, speed_scale=scale)
+        self._planned(q, scale, (support,) if support is not None else ())
         self.streamer.set_target(q)
         self.moving = True
+
+    def _planned(self, target, scale: float, obstacles=()) -> None:
+        """The pre-execution check of the motion from where the arm is (or is heading) to
+        ``target``, the speed scale it streams at (the collaborative tool-speed cap), and the
+        plan on ``motion/trajectory`` for a preview."""
+        s = self.settings
+        plan = plan_motion(self.current_q(), target, tuple(obstacles), dt_s=1.0 / s.control_hz, speed_scale=scale,
+                           tool_speed_cap_m_s=s.collaborative_tool_speed_m_s if s.collaborative else None)
+        self.streamer.set_speed_scale(plan.speed_scale)
+        self._plan_seq += 1
+        self._trajectory.put(JointTrajectory(stamp_ns=self.clock.now_ns(), plan_id=f"plan-{self._plan_seq}", names=ROBOT.arm_joint_names,
+                                             points=tuple(TrajectoryPoint(time_from_start_s=t, position=q) for t, q in plan.samples)))
 
     def retarget(self, q) -> None:
         """Move the target of the motion under way (no stop); refused by the check, it keeps the old one."""
@@ -219,7 +232,7 @@ class MotionService(Service[MotionSettings]):
             elif command.mode == "joints":
                 if len(command.joint_target) != len(ROBOT.joints):
                     return self._refuse(command, f"joint_target needs {len(ROBOT.joints)} positions, got {len(command.joint_target)}")
-                self._checked(command.joint_target, scale)
+                self._planned(command.joint_target, scale)
                 self.streamer.set_target(command.joint_target)
             else:
                 assert command.point_base_m is not None  # validated by the message
@@ -232,7 +245,7 @@ class MotionService(Service[MotionSettings]):
                     except IKError:
                         where = ""
                     return self._refuse(command, f"{exc}{where}")
-                self._checked(solution.q, scale)
+                self._planned(solution.q, scale)
                 self.streamer.set_target(solution.q)
         except (TrajectoryError, PlanRejected) as exc:
             return self._refuse(command, str(exc))
@@ -240,10 +253,6 @@ class MotionService(Service[MotionSettings]):
         self.last = f"{command.mode} {command.command_id}"
         log.info("arm command", extra={"command_id": command.command_id, "mode": command.mode})
 
-    def _checked(self, target, scale: float) -> None:
-        """The pre-execution check of the motion from where the arm is (or is heading) to ``target``."""
-        start = np.array(self.streamer.inp.current_position) if self.moving else np.array(self.state.position[: len(ROBOT.joints)])
-        check_motion(start, target, dt_s=1.0 / self.settings.control_hz, speed_scale=scale)
 
     async def _control(self) -> None:
         s = self.settings
