@@ -170,6 +170,14 @@ def test_the_grasp_comes_from_what_the_track_says():
     assert tall.grasp_m[2] - g.finger_length_m / 2 == pytest.approx(tall.top_z_m - (g.finger_length_m - 0.005))  # fingers' depth
     assert tall.open_width_m == g.max_width_m  # wider than the gripper opens: fully open
     assert tall.support.hi[2] < tall.bottom_z_m  # the support surface box lies under the object
+    # with the track's own top and support heights (arm frame): those, not the centroid's guess
+    seen = _update(arm_point, (0.06, 0.04, 0.01)).model_copy(update={"top_z_m": 0.12, "support_z_m": 0.02})
+    offset = T_base_arm()[2, 3]
+    known = grasp_geometry(seen, 0.03, 0.03)
+    assert known.top_z_m == pytest.approx(0.12 + offset) and known.bottom_z_m == pytest.approx(0.02 + offset)
+    assert known.grasp_m[2] - g.finger_length_m / 2 == pytest.approx(0.12 + offset - (g.finger_length_m - 0.005))  # 10 cm tall: fingers' depth
+    flat = grasp_geometry(seen.model_copy(update={"support_z_m": 0.115}), 0.03, 0.03)  # a "support" at the top: not believed
+    assert flat.bottom_z_m == pytest.approx(0.12 + offset - 0.03)
     with pytest.raises(GraspStop, match="no 3D point"):
         grasp_geometry(_update(arm_point, (0.06, 0.04, 0.01)).model_copy(update={"point_base_m": None}), 0.03, 0.03)
 

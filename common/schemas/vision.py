@@ -97,11 +97,14 @@ class TrackUpdate(Message):
     ``point_odom_m`` in the odometry frame when the base's odometry is known.
     ``extent_m`` is the object's size along its principal axes (major, minor, height) and
     ``major_axis_base`` the unit direction of the major axis in the base frame, for the wrist roll.
+    ``top_z_m`` (its highest points) and ``support_z_m`` (the surface it stands on, from the depth
+    around it) are heights in the arm base frame, for how deep a grasp may go.
     ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
+    Version 2 added ``top_z_m`` and ``support_z_m``.
     """
 
     SCHEMA = "TrackUpdate"
-    VERSION = 1
+    VERSION = 2
 
     stamp_ns: Stamp
     track_id: Identifier
@@ -117,6 +120,8 @@ class TrackUpdate(Message):
     base_frame: str = "arm_base"
     extent_m: Vec3 | None = None
     major_axis_base: Vec3 | None = None
+    top_z_m: float | None = None
+    support_z_m: float | None = None
     confidence: Fraction
     age_ms: float = Field(ge=0.0)
     lost: bool = False

@@ -68,6 +68,7 @@ SUPPORT_BELOW_M = 0.02  # the support surface box's top, below the estimated bot
 SUPPORT_HALF_M = 0.25  # and its half size around the object
 MIN_PREGRASP_M = 0.06  # the shortest approach line
 WAYPOINT_TOL_M = 0.005  # the approach line's waypoints before the grasp pose: near enough
+RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
 
 
 class GraspStop(MobigraspError):
@@ -98,16 +99,27 @@ class GraspGeometry:
 
 
 def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -> GraspGeometry:
-    """The grasp for the object as ``update`` sees it, ``height_m`` tall (the tallest its views
-    have shown it): the finger tips ``TIP_CLEARANCE_M`` above its bottom, or as deep as the
-    fingers go, whichever is higher; the top from the visible points' centroid and spread."""
+    """The grasp for the object as ``update`` sees it: the finger tips ``TIP_CLEARANCE_M`` above
+    its bottom, or as deep as the fingers go, whichever is higher. The top and the bottom are
+    the track's (its highest points, the surface around it) where it has them; else the top
+    from the visible points' centroid and spread, and the object ``height_m`` tall (the
+    tallest its views have shown it)."""
     if update.point_base_m is None or update.extent_m is None:
         raise GraspStop("lost_target", f"track {update.track_id} gives no 3D point in the arm frame")
     g = ROBOT.gripper
-    p = (T_base_arm() @ np.array([*update.point_base_m, 1.0]))[:3]
+    T = T_base_arm()
+    p = (T @ np.array([*update.point_base_m, 1.0]))[:3]
     _, minor, vertical = update.extent_m
-    top = float(p[2] + vertical / 2)
-    height = max(height_m, vertical, MIN_HEIGHT_M)
+
+    def height_in_base(z_arm: float) -> float:
+        return float((T @ np.array([update.point_base_m[0], update.point_base_m[1], z_arm, 1.0]))[2])
+
+    top = height_in_base(update.top_z_m) if update.top_z_m is not None else float(p[2] + vertical / 2)
+    support = height_in_base(update.support_z_m) if update.support_z_m is not None else None
+    if support is not None and support < top - 0.75 * MIN_HEIGHT_M:
+        height = top - support
+    else:  # no surface seen around it (or not below its top): what the views showed
+        height = max(height_m, vertical, MIN_HEIGHT_M)
     depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
     tcp_z = top - depth + g.finger_length_m / 2
     major = update.major_axis_base or (1.0, 0.0, 0.0)
@@ -167,7 +179,8 @@ class GraspRun:
         self.s = svc.settings
         self.phase = "locate"
         self.track_id = self.goal.track_id or ctx.goal_id
-        self.updates: deque[TrackUpdate] = deque(maxlen=60)
+        self.updates: deque[TrackUpdate] = deque(maxlen=300)
+        self.n_updates = 0  # fresh updates so far (the deque keeps the newest)
         self._fresh_at = -math.inf  # monotonic time of the last fresh track update
         self._lost = ""
         self._jumps = 0
@@ -260,17 +273,27 @@ class GraspRun:
             self._jumps = 0
             self._lost = ""
             self.updates.append(update)
+            self.n_updates += 1
             self._fresh_at = time.monotonic()
 
     def estimate(self, last: int = 1) -> GraspGeometry:
-        """The grasp from the newest ``last`` fresh updates (their median point), with the
-        tallest height the views showed."""
-        recent = list(self.updates)[-last:]
+        """The grasp from ``last`` fresh updates (their median): the most confident of the newest
+        ``3 * last``, the newer first among equals (confidence in steps of 0.1). Close up, a dark
+        object's depth thins out and its views lose confidence: the better views before count."""
+        newest = list(self.updates)[-3 * last:]
+        ranked = sorted(range(len(newest)), key=lambda i: (round(newest[i].confidence, 1), i), reverse=True)
+        recent = [newest[i] for i in sorted(ranked[:last])]
         height = float(np.percentile([u.extent_m[2] for u in self.updates], 80))  # type: ignore[index]
         if len(recent) > 1:
+            def median(values):
+                values = [v for v in values if v is not None]
+                return float(np.median(values)) if values else None
             point = tuple(np.median([u.point_base_m for u in recent], axis=0).tolist())
             extent = tuple(np.median([u.extent_m for u in recent], axis=0).tolist())
-            recent = [recent[-1].model_copy(update={"point_base_m": point, "extent_m": extent})]
+            recent = [recent[-1].model_copy(update={"point_base_m": point, "extent_m": extent, "top_z_m": median(u.top_z_m for u in recent)})]
+        supports = [u.support_z_m for u in self.updates if u.support_z_m is not None]
+        if supports:  # the surface does not rise: a close view's ring may lie on the object itself
+            recent = [recent[-1].model_copy(update={"support_z_m": float(np.percentile(supports, 20))})]
         return grasp_geometry(recent[-1], height, self.s.open_margin_m)
 
     # ----------------------------------------------------------------------------- phases
@@ -318,28 +341,32 @@ class GraspRun:
 
     async def execute(self, pregrasp) -> None:
         """To the pre-grasp pose, the ruckig target moved on every fresh track update."""
-        seen = len(self.updates)
+        seen = self.n_updates
         target = [pregrasp]
+        aimed = [self.target.grasp_m - self.axis * self.pregrasp_distance_m]
 
         def retarget() -> None:
             nonlocal seen
-            pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
-            if self.tracking_required and np.linalg.norm(self.svc.tcp_m() - pre) < self.s.handoff_m:
+            if not self.tracking_required:
+                return  # handed off: the pose the arm is heading for stands
+            if np.linalg.norm(self.svc.tcp_m() - aimed[0]) < self.s.handoff_m:
                 self.tracking_required = False  # the camera is too close from here on: the views so far are final
                 log.info("grasp %s: tracking handed off %.0f mm before the pre-grasp pose", self.ctx.goal_id, 1000 * self.s.handoff_m)
-            if len(self.updates) == seen or not self.updates:
                 return
-            seen = len(self.updates)
+            if self.n_updates == seen:
+                return
+            seen = self.n_updates
             try:  # the pre-grasp pose only (one IK from the present target): the line is planned again at the pose
                 self.target = self.estimate()
                 pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
+                if np.linalg.norm(pre - aimed[0]) < RETARGET_DEADBAND_M:
+                    return  # the same target, give or take the views' jitter
                 q = self.svc.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M).q
             except (GraspStop, IKError) as exc:
                 log.info("retarget skipped: %s", exc)
                 return
-            if np.abs(q - target[0]).max() > 1e-3:
-                target[0] = q
-                self.svc.retarget(q)
+            target[0], aimed[0] = q, pre
+            self.svc.retarget(q)
 
         await self.move(pregrasp, self.scale, "reaching the pre-grasp pose", on_tick=retarget)
         if not self.svc.at(target[0]):

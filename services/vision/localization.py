@@ -41,6 +41,11 @@ class Localization:
     width_m: float
     """Across the narrow side: what the gripper must open to (before its margin). The larger of
     the points' horizontal minor extent and the mask's narrow side at the object's depth."""
+    top_z_m: float | None = None
+    """The object's highest trusted points (95th percentile of z), arm base frame."""
+    support_z_m: float | None = None
+    """The surface it stands on: the median height of a ring of depth around the mask that
+    lies below the object's top, arm base frame (None where too little of the ring has depth)."""
 
 
 def localize(frame: RGBDFrame, mask: np.ndarray, erode_px: int = 3) -> Localization:
@@ -66,19 +71,43 @@ def localize(frame: RGBDFrame, mask: np.ndarray, erode_px: int = 3) -> Localizat
     centroid = pts.mean(axis=0)
     spread = float(np.std(z))
     quality = float(np.clip(ok.mean() * (1.0 - min(spread / max(centroid[2] * 0.1, 1e-6), 1.0) * 0.5), 0.0, 1.0))
-    point_base = None
+    point_base = top_z = support_z = None
     frame_pts = pts
     if frame.joint_state is not None:
         T = fk(frame.joint_state.position)  # flange in the arm base at capture
         T_arm_camera = T @ T_flange_camera()
         frame_pts = pts @ T_arm_camera[:3, :3].T + T_arm_camera[:3, 3]
         point_base = tuple(float(v) for v in frame_pts.mean(axis=0))
+        top_z = float(np.percentile(frame_pts[:, 2], 95))
+        support_z = _support_z(frame, mask, T_arm_camera, top_z)
     extent, major, width = _shape(frame_pts, vertical_known=point_base is not None)
     # From one oblique view the trusted points may be a single face (a line seen from above):
     # the mask's own narrow side, at the object's depth, bounds the width from the other side.
     (_, _), (rw, rh), _ = cv2.minAreaRect(np.column_stack(np.nonzero(mask)[::-1]).astype(np.float32))
     width = max(width, min(rw, rh) * float(centroid[2]) / k.fx_px)
-    return Localization(tuple(float(v) for v in centroid), point_base, quality, int(len(z)), extent, major, width)  # type: ignore[arg-type]
+    return Localization(tuple(float(v) for v in centroid), point_base, quality, int(len(z)), extent, major, width,  # type: ignore[arg-type]
+                        top_z, support_z)
+
+
+RING_PX = (4, 16)  # the ring around the mask that the support height is read from, pixels out
+
+
+def _support_z(frame: RGBDFrame, mask: np.ndarray, T_arm_camera: np.ndarray, top_z: float) -> float | None:
+    inner = cv2.dilate(mask.astype(np.uint8), np.ones((2 * RING_PX[0] + 1,) * 2, np.uint8))
+    outer = cv2.dilate(mask.astype(np.uint8), np.ones((2 * RING_PX[1] + 1,) * 2, np.uint8))
+    ring = (outer > 0) & (inner == 0)
+    z = frame.depth[ring].astype(np.float64) * frame.depth_scale_m
+    ys, xs = np.nonzero(ring)
+    ok = z > 0
+    if ok.sum() < MIN_VALID_PX:
+        return None
+    k = frame.intrinsics
+    pts = np.stack([(xs[ok] - k.cx_px) / k.fx_px * z[ok], (ys[ok] - k.cy_px) / k.fy_px * z[ok], z[ok]], axis=1)
+    heights = pts @ T_arm_camera[2, :3] + T_arm_camera[2, 3]
+    below = heights[heights < top_z - 0.01]  # the neighbours' tops and the object's own edge are not the support
+    if len(below) < MIN_VALID_PX:
+        return None
+    return float(np.median(below))
 
 
 def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:

@@ -43,6 +43,8 @@ class Track:
     box: PixelBox | None = None
     extent: tuple[float, float, float] | None = None
     axis: tuple[float, float, float] | None = None
+    top_z: float | None = None
+    support_z: float | None = None
     history: list[float] = field(default_factory=list)
 
 
@@ -62,7 +64,7 @@ class Tracker:
             raise LocalizationError("the frame has no joint state: the target cannot be placed in the arm base frame")
         loc = localize(frame, mask)
         self.track = Track(track_id, np.array(loc.point_base_m), colour_signature(frame.color, mask), frame.stamp_ns,
-                           mask=mask, extent=loc.extent_m, axis=loc.major_axis)
+                           mask=mask, extent=loc.extent_m, axis=loc.major_axis, top_z=loc.top_z_m, support_z=loc.support_z_m)
         return self._update_message(frame, loc.point_camera_m, seen=True)
 
     def stop(self) -> None:
@@ -86,7 +88,8 @@ class Tracker:
         if found is not None:
             mask, loc = found
             track.point_arm = np.array(loc.point_base_m)
-            track.mask, track.extent, track.axis = mask, loc.extent_m, loc.major_axis
+            track.mask, track.extent, track.axis, track.top_z = mask, loc.extent_m, loc.major_axis, loc.top_z_m
+            track.support_z = loc.support_z_m if loc.support_z_m is not None else track.support_z
             track.signature = 0.8 * track.signature + 0.2 * colour_signature(frame.color, mask)
             track.last_seen_ns, track.misses, track.lost = frame.stamp_ns, 0, False
             track.confidence = min(1.0, 0.5 + 0.5 * loc.quality)
@@ -136,6 +139,7 @@ class Tracker:
             frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns),
             mask=track.mask if seen else None, box=box, point_camera_m=point_camera,
             point_base_m=tuple(float(x) for x in track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
+            top_z_m=track.top_z, support_z_m=track.support_z,
             confidence=float(np.clip(track.confidence, 0.0, 1.0)), age_ms=max(0.0, (frame.stamp_ns - track.last_seen_ns) / 1e6),
             lost=track.lost,
         )
