@@ -35,6 +35,6 @@ class MotionSettings(ServiceSettings):
     approach_speed_scale: float = Field(default=0.3, gt=0.0, le=1.0, description="the approach and the lift at this share of the goal's speed")
     settle_s: float = Field(default=0.3, ge=0.0, description="at the pre-grasp pose (and after the lift) wait this long, s")
     settle_updates: int = Field(default=5, ge=1, le=30, description="fresh track updates at the pre-grasp pose for the final estimate")
-    open_margin_m: float = Field(default=0.03, ge=0.0, description="the gripper opens to the object's width plus this, m")
+    open_margin_m: float = Field(default=0.04, ge=0.0, description="the gripper opens to the object's width plus this (the estimate's error on both sides), m")
     grip_timeout_s: float = Field(default=6.0, gt=0.0, description="the gripper must open, or hold, within this, s")
     min_held_width_m: float = Field(default=0.004, ge=0.0, description="fingers closer than this mean nothing is held, m")

@@ -402,7 +402,7 @@ class GraspRun:
             self.grip("position", width_m=self.target.open_width_m)
             await self.wait(lambda: self.gripper is not None and self.gripper.phase == "idle"
                             and self.gripper.width_m >= self.target.open_width_m - 0.004, self.s.grip_timeout_s, "opening the gripper")
-            await self.feedback("approach")
+            await self.feedback("approach", f"open to {self.target.open_width_m * 1000:.0f} mm, down {self.pregrasp_distance_m * 1000:.0f} mm")
             for q in line:
                 await self.move(q, self.scale * self.s.approach_speed_scale, "the approach")
             await self.feedback("grasp", f"{self.goal.profile} profile")
