@@ -178,3 +178,20 @@ async def test_deployed_stack_status_echo_hz_ping(robot, tmp_path):
     assert code == 0
     text = (tmp_path / "up.log").read_text()
     assert "child stopped" in text
+
+
+def test_the_demo_picks_up_the_default_object(child_env, tmp_path):
+    """The README's first command, as a user runs it: setup (already done: idempotent), the whole
+    stack in the twin, the main job on the default prompt, everything stopped after; exit 0 only
+    when held, with the outline and a wrist snapshot per phase."""
+    port = free_port()
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "MOBIGRASP_RUN_DIR": str(tmp_path / "run")}
+    done = subprocess.run(["deploy/demo"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    result = json.loads(next(line for line in reversed(done.stdout.splitlines()) if line.startswith("{")))
+    assert result["outcome"] == "succeeded" and result["held"]
+    phases = [line.split()[3] for line in done.stdout.splitlines() if line.startswith("[") and " s] " in line]
+    assert phases == ["locate", "ik", "plan", "precheck", "execute", "pregrasp", "approach", "grasp", "verify", "lift", "done"]
+    snapshots = tmp_path / "run" / "demo"
+    assert (snapshots / "00_selected.png").stat().st_size > 1000 and (snapshots / "11_done.png").exists()
+    assert "mobigrasp stopped" in done.stdout and not (tmp_path / "run" / "supervisor.pid").exists()
