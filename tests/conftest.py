@@ -148,8 +148,6 @@ async def wait_alive(bus: Bus, service: str, timeout_s: float = 15.0) -> str:
                 return sample.key
 
 
-
-
 async def recv_until(sub, predicate, timeout_s: float = 8.0):
     """The first sample from ``sub`` for which ``predicate`` holds; TimeoutError with the last one."""
     deadline = time.monotonic() + timeout_s

@@ -211,7 +211,7 @@ def test_collaborative_mode_keeps_the_tool_under_its_speed_cap():
     from services.motion.check import plan_motion
 
     start, target = (-1.2, 0.3, 0.8, 1.2, 0.0), (1.2, 0.5, 0.6, 1.0, 0.5)
-    free = plan_motion(start, target)
+    free = plan_motion(start, target, tool_speed_cap_m_s=math.inf)  # measured, not capped
     assert free.speed_scale == 1.0 and free.peak_tool_speed_m_s > 0.4
     capped = plan_motion(start, target, tool_speed_cap_m_s=0.25)
     assert capped.speed_scale < 1.0 and capped.peak_tool_speed_m_s <= 0.25 and capped.duration_s > free.duration_s

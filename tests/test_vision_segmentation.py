@@ -51,6 +51,25 @@ def test_clicks_segment_objects_and_localize_them(views):
     assert np.median(errors) <= 0.01, f"median centroid error {np.median(errors) * 1000:.1f} mm"
 
 
+def test_localization_finds_the_objects_top_and_the_surface_under_it(views):
+    """The heights a grasp goes by: the object's top (its highest trusted points) and the table
+    (the ring of depth around the mask), against the twin's truth, arm base frame."""
+    from common.robot.kinematics import T_base_arm
+
+    offset = T_base_arm()[2, 3]  # base_link z of the arm base frame (a pure translation)
+    tops, supports = [], []
+    for frame, _, geoms, twin in views:
+        table = twin.spec.table_height_m - offset
+        for obj, truth, _ in visible_objects(twin, geoms):
+            loc = localize(frame, truth)
+            if loc.top_z_m is None or loc.support_z_m is None:
+                continue
+            tops.append(abs(loc.top_z_m - (table + 2 * obj.half_size_m[2])))
+            supports.append(abs(loc.support_z_m - table))
+    assert len(tops) >= 15
+    assert np.median(tops) <= 0.003 and np.median(supports) <= 0.002, (np.median(tops), np.median(supports))
+
+
 def test_box_scribble_lasso_and_negative_clicks(views):
     frame, _, geoms, twin = views[1]
     segmenter = RGBDSegmenter()

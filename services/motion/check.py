@@ -18,6 +18,7 @@ motion and, in collaborative mode, lowers the speed scale until its peak is unde
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,9 @@ from common.errors import MobigraspError
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, T_flange_tcp, fk, link_frames
 from services.motion.trajectory import JointStreamer
+
+
+MIN_SPEED_SCALE = 0.02  # the collaborative cap lowers the speed scale no further
 
 
 class PlanRejected(MobigraspError, ValueError):
@@ -121,7 +125,7 @@ def check_pose(q, obstacles: tuple[Box, ...] = (), clearance_m: float = 0.01, t_
 @dataclass(frozen=True)
 class CheckedMotion:
     """A motion that passed: its duration, the speed scale to stream it at, the TCP's peak speed
-    at that scale, and the checked samples ``(t, q)`` (for a preview)."""
+    at that scale (nan where not measured), and the checked samples ``(t, q)`` (for a preview)."""
 
     duration_s: float
     speed_scale: float
@@ -132,20 +136,24 @@ class CheckedMotion:
 def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.01, speed_scale: float = 1.0,
                 stride: int = 5, clearance_m: float = 0.01, max_s: float = 30.0, tool_speed_cap_m_s: float | None = None) -> CheckedMotion:
     """Simulate the streamed motion from ``start`` to ``target`` and check it. With
-    ``tool_speed_cap_m_s`` (collaborative mode) the speed scale comes down until the TCP's peak
-    speed along the motion is under the cap. Raises ``PlanRejected``."""
+    ``tool_speed_cap_m_s`` (collaborative mode; ``inf`` to measure only) the TCP's speed is
+    measured every cycle, and the speed scale comes down until its peak along the motion is under
+    the cap; without it ``peak_tool_speed_m_s`` is nan (no FK on the hot path of a plain check).
+    Raises ``PlanRejected``."""
     check_pose(start, obstacles, clearance_m, 0.0)
+    measure = tool_speed_cap_m_s is not None
     T0 = T_base_arm()
-    for _ in range(6):
+    while True:
         streamer = JointStreamer(dt_s, speed_scale)
         streamer.reset(start)
         streamer.set_target(target)
         samples: list[tuple[float, tuple[float, ...]]] = [(0.0, tuple(float(v) for v in start))]
-        previous, peak = _tcp(T0, start), 0.0
+        previous, peak = (_tcp(T0, start), 0.0) if measure else (None, math.nan)
         for i in range(1, int(max_s / dt_s) + 1):
             sp = streamer.step()
-            tcp = _tcp(T0, sp.position)
-            peak, previous = max(peak, float(np.linalg.norm(tcp - previous)) / dt_s), tcp
+            if measure:
+                tcp = _tcp(T0, sp.position)
+                peak, previous = max(peak, float(np.linalg.norm(tcp - previous)) / dt_s), tcp
             if sp.finished or i % stride == 0:
                 check_pose(sp.position, obstacles, clearance_m, i * dt_s)
                 samples.append((i * dt_s, tuple(sp.position.tolist())))
@@ -153,10 +161,10 @@ def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.
                 break
         else:
             raise PlanRejected(f"the motion does not finish within {max_s} s")
-        if tool_speed_cap_m_s is None or peak <= tool_speed_cap_m_s or speed_scale <= 0.02:
+        if not measure or peak <= tool_speed_cap_m_s or speed_scale <= MIN_SPEED_SCALE:
             return CheckedMotion(i * dt_s, speed_scale, peak, tuple(samples))
-        speed_scale = max(0.02, speed_scale * 0.95 * tool_speed_cap_m_s / peak)  # the tool is about proportional to the joints
-    return CheckedMotion(i * dt_s, speed_scale, peak, tuple(samples))
+        # the tool is about proportional to the joints; each try lowers the scale by 5 % or more
+        speed_scale = max(MIN_SPEED_SCALE, speed_scale * 0.95 * tool_speed_cap_m_s / peak)
 
 
 def _tcp(T0: np.ndarray, q) -> np.ndarray:

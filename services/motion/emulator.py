@@ -28,6 +28,7 @@ from services.motion.drivers import dxl_protocol as p
 from services.motion.drivers.dxl_protocol import XSeries as X
 
 RAD_PER_COUNT = 2 * math.pi / X.COUNTS_PER_REV
+READ_ONLY = tuple(f for f in vars(X).values() if isinstance(f, p.Field) and not f.writable)
 
 
 class EmulatedServo:
@@ -65,9 +66,7 @@ class EmulatedServo:
         end = address + len(data)
         if address < 0 or end > X.TABLE_SIZE:
             return p.ERR_DATA_RANGE
-        read_only = [f for f in vars(X).values() if isinstance(f, p.Field) and not f.writable
-                     and f.address < end and address < f.address + f.size]
-        if read_only:
+        if any(f.address < end and address < f.address + f.size for f in READ_ONLY):
             return p.ERR_ACCESS
         if address < X.EEPROM_END and self.torque and not (address == X.TORQUE_ENABLE.address):
             return p.ERR_ACCESS  # EEPROM with the torque on

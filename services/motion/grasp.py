@@ -20,8 +20,8 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   IK and moves the ruckig target, without a stop (the view sharpens as the camera comes over the
   object). Within ``handoff_m`` of the pre-grasp pose the wrist camera is too close to the object
   for depth (the D415 sees from 0.16 m): tracking is no longer required. ``pregrasp``: the median
-  of the last ``settle_updates`` fresh views is the final estimate, the pose is corrected to it,
-  and the gripper is open to the object's width plus ``open_margin_m``.
+  of the ``settle_updates`` most confident of the newest fresh views is the final estimate, the
+  pose is corrected to it, and the gripper is open to the object's width plus ``open_margin_m``.
 * ``approach``: the straight line down to the grasp pose at ``approach_speed_scale`` (too close
   for the camera: the estimate is final). ``grasp``: ``grip`` with the goal's force profile.
   ``verify``: the gripper reports ``holding`` with the fingers apart (not closed on nothing).
@@ -52,7 +52,6 @@ from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
 from common.schemas import (FrameRef, GraspFeedback, GraspGoal, GraspResult, GripperCommand, GripperState, OperatorPrompt, RGBDFrame,
                             SegmentationRequest, TrackUpdate)
-from common.schemas.codec import decode
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.ik import IKError
 
@@ -141,14 +140,11 @@ def plan_grasp(ik, geometry: GraspGeometry, approach: str = "auto", distance_m: 
     """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
     approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
     (``out_of_reach``, with the standoff pose where the base should stand) if there is none."""
-    why = ""
-    for mode in ("top",) if approach == "auto" else (approach,):  # auto: top-down (see the module's ik)
-        try:
-            grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
-        except IKError as exc:
-            why = str(exc)
-            continue
+    mode = "top" if approach == "auto" else approach  # auto: top-down (see the module's ik)
+    try:
+        grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
         axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
+        why = ""
         for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
             line: list[np.ndarray] = []
             try:
@@ -161,14 +157,13 @@ def plan_grasp(ik, geometry: GraspGeometry, approach: str = "auto", distance_m: 
                 continue
             line.reverse()
             return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode)
-    try:
-        raise IKError(why)
     except IKError as exc:
-        try:
-            stand = ik.standoff(geometry.grasp_m, "top" if approach == "auto" else approach)
-        except IKError:
-            stand = None
-        raise GraspStop("out_of_reach", str(exc), stand) from None
+        why = str(exc)
+    try:
+        stand = ik.standoff(geometry.grasp_m, mode)
+    except IKError:
+        stand = None
+    raise GraspStop("out_of_reach", why, stand)
 
 
 class GraspRun:
@@ -394,7 +389,7 @@ class GraspRun:
             await self.feedback("execute", "tracking the target while reaching the pre-grasp pose")
             await self.execute(pregrasp)
             self.tracking_required = False
-            await self.feedback("pregrasp", f"the final estimate from the last {self.s.settle_updates} views")
+            await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
             self.target = self.estimate(self.s.settle_updates)
             pregrasp, line = self.solve(self.target, seed=svc.current_q())
             self.precheck(pregrasp, line)

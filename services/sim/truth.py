@@ -117,14 +117,18 @@ def world_to_arm(twin: Twin, point_world) -> np.ndarray:
     return (np.linalg.inv(T_world_base @ T_base_arm()) @ np.append(np.asarray(point_world, float), 1.0))[:3]
 
 
+def _pose_yaw(twin: Twin, obj: ObjectSpec) -> tuple[np.ndarray, float]:
+    """Where ``obj`` is (world) and its yaw."""
+    position, (w, x, y, z) = twin.object_pose(obj.name)
+    return position, float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
 def grasp_plan(twin: Twin, obj: ObjectSpec, steps: int = 6) -> tuple[list[np.ndarray], np.ndarray]:
     """(descent, lift): joint positions from 10 cm above the grasp down to it in ``steps`` (a
     straight vertical line, near enough), and 10 cm up again, for a top-down grasp of ``obj`` where it lies,
     the fingers across its narrow side, as deep as the palm allows (5 mm above the object's top)
     with the finger tips 5 mm above the table."""
-    position, quat = twin.object_pose(obj.name)
-    w, x, y, z = quat
-    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    position, yaw = _pose_yaw(twin, obj)
     hx, hy = obj.half_size_m[0], obj.half_size_m[1]
     axis = yaw if hx <= hy else yaw + np.pi / 2
     half_finger = ROBOT.gripper.finger_length_m / 2  # the TCP is mid-finger: tips below, palm above
@@ -155,25 +159,21 @@ def reachable_grasp_targets(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def true_grasp(twin: Twin, obj: ObjectSpec, open_margin_m: float = 0.03):
+def true_grasp(twin: Twin, obj: ObjectSpec):
     """The grasp the motion service would plan for ``obj`` if vision saw it perfectly (its true
-    centre, top, height and narrow side, ``base_link`` frame): a ``GraspGeometry``."""
-    from common.robot.kinematics import T_base_arm
-    from services.motion.grasp import GraspGeometry, grasp_geometry
+    centre, top, support, height and narrow side, ``base_link`` frame): a ``GraspGeometry``."""
     from common.schemas import FrameRef, TrackUpdate
+    from services.motion.config import MotionSettings
+    from services.motion.grasp import grasp_geometry
 
-    position, quat = twin.object_pose(obj.name)
-    w, x, y, z = quat
-    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    position, yaw = _pose_yaw(twin, obj)
     hx, hy, hz = obj.half_size_m
     major = yaw if hx >= hy else yaw + np.pi / 2
     top_arm = world_to_arm(twin, (position[0], position[1], position[2] + hz))
     update = TrackUpdate(stamp_ns=0, track_id="truth", frame_ref=FrameRef(sequence=0, stamp_ns=0), point_base_m=tuple(top_arm.tolist()),
                          extent_m=(2 * max(hx, hy), 2 * min(hx, hy), 0.0), major_axis_base=(float(np.cos(major)), float(np.sin(major)), 0.0),
-                         confidence=1.0, age_ms=0.0)
-    geometry: GraspGeometry = grasp_geometry(update, 2 * hz, open_margin_m)
-    assert abs(geometry.top_z_m - (T_base_arm() @ np.append(top_arm, 1.0))[2]) < 1e-9
-    return geometry
+                         top_z_m=float(top_arm[2]), support_z_m=float(top_arm[2] - 2 * hz), confidence=1.0, age_ms=0.0)
+    return grasp_geometry(update, 2 * hz, MotionSettings.model_fields["open_margin_m"].default)
 
 
 def graspable(twin: Twin, obj: ObjectSpec, ik=None) -> bool:

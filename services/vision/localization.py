@@ -93,11 +93,17 @@ RING_PX = (4, 16)  # the ring around the mask that the support height is read fr
 
 
 def _support_z(frame: RGBDFrame, mask: np.ndarray, T_arm_camera: np.ndarray, top_z: float) -> float | None:
-    inner = cv2.dilate(mask.astype(np.uint8), np.ones((2 * RING_PX[0] + 1,) * 2, np.uint8))
-    outer = cv2.dilate(mask.astype(np.uint8), np.ones((2 * RING_PX[1] + 1,) * 2, np.uint8))
+    ys, xs = np.nonzero(mask)  # the ring is made in the mask's box, grown by the ring's width (not the whole frame)
+    h, w = mask.shape
+    y0, y1 = max(0, ys.min() - RING_PX[1]), min(h, ys.max() + RING_PX[1] + 1)
+    x0, x1 = max(0, xs.min() - RING_PX[1]), min(w, xs.max() + RING_PX[1] + 1)
+    roi = mask[y0:y1, x0:x1].astype(np.uint8)
+    inner = cv2.dilate(roi, np.ones((2 * RING_PX[0] + 1,) * 2, np.uint8))
+    outer = cv2.dilate(roi, np.ones((2 * RING_PX[1] + 1,) * 2, np.uint8))
     ring = (outer > 0) & (inner == 0)
-    z = frame.depth[ring].astype(np.float64) * frame.depth_scale_m
+    z = frame.depth[y0:y1, x0:x1][ring].astype(np.float64) * frame.depth_scale_m
     ys, xs = np.nonzero(ring)
+    ys, xs = ys + y0, xs + x0
     ok = z > 0
     if ok.sum() < MIN_VALID_PX:
         return None

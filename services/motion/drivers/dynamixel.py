@@ -82,7 +82,10 @@ class DynamixelArm(ArmDriver):
 
     # ------------------------------------------------------------------------ conversions
     def to_counts(self, q) -> list[int]:
-        return [int(round(z + d * v / RAD_PER_COUNT)) for v, z, d in zip(q, self.zero_counts, self.directions)]
+        return [self.to_counts_one(i, v) for i, v in enumerate(q)]
+
+    def to_counts_one(self, i: int, q: float) -> int:
+        return int(round(self.zero_counts[i] + self.directions[i] * q / RAD_PER_COUNT))
 
     def to_rad(self, counts) -> list[float]:
         return [d * (c - z) * RAD_PER_COUNT for c, z, d in zip(counts, self.zero_counts, self.directions)]
@@ -157,9 +160,6 @@ class DynamixelArm(ArmDriver):
         self._write(dxl_id, X.MAX_POSITION_LIMIT, hi, f"the maximum position ({joint.upper_rad:.3f} rad)")
         self._arm_servo(dxl_id)
         self._write(dxl_id, X.TORQUE_ENABLE, 1, "torque on")
-
-    def to_counts_one(self, i: int, q: float) -> int:
-        return int(round(self.zero_counts[i] + self.directions[i] * q / RAD_PER_COUNT))
 
     def _arm_servo(self, dxl_id: int) -> None:
         """The watchdog cleared and set, no profile, the goal where the servo is (no jump)."""
