@@ -13,6 +13,8 @@
   mobigrasp segment --click X,Y | --box X0,Y0,X1,Y1 | --text "..."   segment the live frame
   mobigrasp grasp --text "..." | --click X,Y | --box ...   pick it up (exit 0: held)
   mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
+  mobigrasp voice transcribe FILE.wav | say "..."   speech to a command (JSON) / speak to the robot
+  mobigrasp estop [--release]             engage (or release) the e-stop
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
   mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
@@ -72,6 +74,12 @@ def main(argv: list[str] | None = None) -> int:
         from services.vision.handeye import main as calibrate_main
 
         return calibrate_main(argv[1:])
+    if argv[:1] == ["voice"]:
+        from services.voice.cli import main as voice_main
+
+        return voice_main(argv[1:])
+    if argv[:1] == ["estop"]:
+        return _estop(argv[1:])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
@@ -85,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("grasp", help="pick up a pointed-out object (mobigrasp grasp --help)")
     sub.add_parser("calibrate", help="hand-eye calibration (mobigrasp calibrate hand-eye --twin)")
     sub.add_parser("map", help="the base's map: build, save (PGM + YAML), show (mobigrasp map --help)")
+    sub.add_parser("voice", help="speech tools: transcribe a WAV file, say a command (mobigrasp voice --help)")
+    sub.add_parser("estop", help="engage the e-stop, or --release it")
     sub.add_parser("navigate", help="drive the base to a pose in the map (mobigrasp navigate X,Y[,YAW])")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
@@ -260,3 +270,32 @@ def _run(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _estop(argv: list[str]) -> int:
+    """Engage the e-stop (every actuator halts), or release it: the only release there is."""
+    import asyncio
+    import time
+
+    from common.bus import Bus, keys
+    from common.bus.errors import BusError
+    from common.schemas import EStop
+
+    parser = argparse.ArgumentParser(prog="mobigrasp estop", description=_estop.__doc__)
+    parser.add_argument("--release", action="store_true", help="release the e-stop")
+    parser.add_argument("--reason", default="", help="why, for the logs")
+    bus_options(parser)
+    args = parser.parse_args(argv)
+
+    async def send() -> None:
+        async with await Bus.open(bus_config(args), retry_until_s=10.0) as bus:
+            await bus.publish(keys.ESTOP, EStop(stamp_ns=time.time_ns(), engaged=not args.release, source="cli", reason=args.reason))
+            await asyncio.sleep(0.2)
+
+    try:
+        asyncio.run(send())
+    except (BusError, BusConnectError, TimeoutError) as exc:
+        print(f"mobigrasp estop: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({"estop": "released" if args.release else "engaged"}))
+    return 0

@@ -66,6 +66,9 @@ from common.schemas import (
     TrackUpdate,
     VelocityCommand,
     VoiceTranscript,
+    VoiceIntent,
+    ObjectDescription,
+    AudioChunk,
 )
 from common.schemas.arm import TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef
@@ -261,8 +264,12 @@ def sample_messages() -> dict[str, Message]:
         LocalizeResponse(stamp_ns=t, accepted=False, pose=pose, reason="no scan yet"),
         NavigationFeedback(stamp_ns=t, phase="aligning", pose=pose, distance_remaining_m=0.35),
         NavigationResult(stamp_ns=t, outcome="blocked", pose=pose, reason="person in the way"),
-        VoiceTranscript(stamp_ns=t, utterance_id="utt-55", text="pick up the red mug", confidence=0.91,
-                        is_final=True, backend="whisper-small", speech_end_ns=t - 150_000_000),
+        VoiceTranscript(stamp_ns=t, utterance_id="utt-55", text="pick up the red mug gently", confidence=0.91,
+                        is_final=True, backend="whisper-small", speech_end_ns=t - 150_000_000, grammar_match=True,
+                        intent=VoiceIntent(action="grasp", object=ObjectDescription(kind="mug", colour="red"), profile="fragile"),
+                        needs_confirmation=False),
+        AudioChunk(stamp_ns=t, stream_id="console-1", sequence=12, sample_rate_hz=16000,
+                   samples=rng.integers(-3000, 3000, 320).astype(np.int16), push_to_talk=True),
         EStop(stamp_ns=t, engaged=True, source="console", reason="operator e-stop button"),
         Probe(stamp_ns=t, sequence=77, origin="bench@gpu-box",
               payload=rng.integers(0, 256, 300, dtype=np.uint8).tobytes()),

@@ -40,6 +40,7 @@ from common.schemas import (
     OccupancyGridMap,
     Odometry,
     OperatorPrompt,
+    AudioChunk,
     Probe,
     RGBDFrame,
     SegmentationRequest,
@@ -199,6 +200,7 @@ GRIPPER_COMMAND = Topic(f"{ROOT}/{{robot}}/gripper/command", "gripper commands",
 GRIPPER_STATE = Topic(f"{ROOT}/{{robot}}/gripper/state", "gripper state at >= 100 Hz", GripperState, priority="realtime")
 
 # ------------------------------------------------------------------------------------- operator
+VOICE_AUDIO = Topic(f"{ROOT}/{{robot}}/voice/audio/{{stream}}", "audio to the voice service (console push-to-talk, remote microphones)", AudioChunk, policy="fifo", depth=128, priority="interactive")
 VOICE_TRANSCRIPT = Topic(f"{ROOT}/{{robot}}/voice/transcript", "speech recognized by the voice service", VoiceTranscript, policy="fifo")
 OPERATOR_PROMPT = Topic(f"{ROOT}/{{robot}}/operator/prompt", "operator requests (console, voice)", OperatorPrompt, policy="fifo", reliable_block=True, priority="interactive")
 ESTOP = Topic(f"{ROOT}/{{robot}}/safety/estop", "emergency stop (highest priority)", EStop, policy="fifo", reliable_block=True, express=True, priority="realtime")

@@ -22,7 +22,7 @@ from common.schemas.mobile_base import (
     Odometry,
     VelocityCommand,
 )
-from common.schemas.operator import EStop, OperatorPrompt, VoiceTranscript
+from common.schemas.operator import AudioChunk, EStop, ObjectDescription, OperatorPrompt, VoiceIntent, VoiceTranscript
 from common.schemas.sim import (
     GripperMotorCommand,
     GripperMotorState,
@@ -54,7 +54,7 @@ __all__ = [
     "Heartbeat", "Probe", "ServiceEvent",
     "LidarScan", "LocalizeRequest", "LocalizeResponse", "MapRequest", "NavigationFeedback", "NavigationGoal",
     "NavigationResult", "OccupancyGridMap", "Odometry", "VelocityCommand",
-    "EStop", "OperatorPrompt", "VoiceTranscript",
+    "AudioChunk", "EStop", "ObjectDescription", "OperatorPrompt", "VoiceIntent", "VoiceTranscript",
     "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimProp", "SimReset", "SimResetDone",
     "PixelBox", "Pose2D", "Pose3D",
     "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",

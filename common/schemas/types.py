@@ -22,6 +22,9 @@ MaskImage = Annotated[np.ndarray, ArraySpec("bool", 2, wire="mask")]
 Float32Vector = Annotated[np.ndarray, ArraySpec("float32", 1)]
 """A 1-D float32 array, sent as raw little-endian bytes."""
 
+PcmSamples = Annotated[np.ndarray, ArraySpec("int16", 1)]
+"""Mono 16-bit PCM audio samples, sent as raw little-endian bytes."""
+
 OccupancyCells = Annotated[np.ndarray, ArraySpec("int8", 2)]
 """H x W int8 occupancy (ROS ``OccupancyGrid.data``): -1 unknown, 0 free .. 100 occupied; row 0
 is the smallest y."""

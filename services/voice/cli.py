@@ -1,0 +1,110 @@
+"""``mobigrasp voice``: speech tools.
+
+  mobigrasp voice transcribe FILE.wav [--places a,b]   one JSON line: transcript, confidence, intent,
+                                                       object description (offline: no bus)
+  mobigrasp voice say "pick up the red cup" [--voice V] [--snr DB]   espeak-ng speaks it to the
+                                                       voice service over the bus (push-to-talk)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.bus import Bus, BusConfig, keys
+from common.bus.errors import BusError
+from common.cli import bus_config, bus_options
+from common.errors import MobigraspError
+from common.schemas import AudioChunk
+from services.voice.audio import AudioBlock, read_wav, resample
+from services.voice.config import VoiceSettings
+from services.voice.grammar import parse
+from services.voice.service import make_recognizer, vad_settings
+from services.voice.vad import UtteranceSegmenter
+
+
+def speech_span(samples: np.ndarray, rate_hz: int, settings: VoiceSettings) -> np.ndarray:
+    """The file's speech, from the first utterance's start to the last one's end (the whole file
+    when voice activity finds none): a file is one push-to-talk utterance."""
+    segmenter = UtteranceSegmenter(vad_settings(settings))
+    found = segmenter.feed(AudioBlock(samples=samples, sample_rate_hz=rate_hz, stamp_ns=0))
+    if (last := segmenter.flush()) is not None:
+        found.append(last)
+    if not found:
+        return samples
+    start = max(0, round(found[0].start_ns * rate_hz / 1e9))
+    end = min(len(samples), round(found[-1].end_ns * rate_hz / 1e9) + int(0.15 * rate_hz))
+    return samples[start:end]
+
+
+def transcribe(path: Path, settings: VoiceSettings) -> dict:
+    samples, rate = read_wav(path)
+    recognizer = make_recognizer(settings)
+    speech = speech_span(samples, rate, settings)
+    if rate != recognizer.sample_rate_hz:
+        speech = resample(speech, rate, recognizer.sample_rate_hz)
+    recognition = recognizer.recognize(speech)
+    intent = parse(recognition.text, tuple(settings.places))
+    return {"transcript": recognition.text, "confidence": round(recognition.confidence, 3), "grammar_match": recognition.grammar_match,
+            "intent": intent.action if intent else None,
+            "object": intent.object.model_dump(exclude_none=True) if intent and intent.object else None,
+            "object_phrase": intent.object.phrase if intent and intent.object else None,
+            "place": intent.place if intent else None, "profile": intent.profile if intent else None,
+            "backend": recognition.backend, "decode_ms": round(1000 * recognition.decode_s, 1), "speech_s": round(len(speech) / recognizer.sample_rate_hz, 2)}
+
+
+async def say(config: BusConfig, text: str, voice: str, snr_db: float | None, stream: str, chunk_ms: float = 40.0) -> int:
+    """Speak ``text`` into ``voice/audio/<stream>`` as push-to-talk chunks at the audio's pace."""
+    from services.voice.synth import synthesize, with_noise
+
+    rate = 16000
+    samples = with_noise(synthesize(text, voice), snr_db, lead_s=0.2, tail_s=0.2)
+    step = int(rate * chunk_ms / 1000)
+    async with await Bus.open(config, retry_until_s=10.0) as bus:
+        pub = bus.publisher(keys.VOICE_AUDIO, stream=stream)
+        t0 = time.monotonic()
+        chunks = range(0, len(samples), step)
+        for n, i in enumerate(chunks):
+            last = n == len(chunks) - 1
+            pub.put(AudioChunk(stamp_ns=time.time_ns(), stream_id=stream, sequence=n, sample_rate_hz=rate,
+                               samples=samples[i:i + step], push_to_talk=not last))
+            await asyncio.sleep(max(0.0, t0 + (n + 1) * chunk_ms / 1000 - time.monotonic()))
+        await asyncio.sleep(0.2)
+    return len(chunks)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mobigrasp voice", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="action", required=True)
+    tr = sub.add_parser("transcribe", help="transcribe a WAV file and parse its command (one JSON line)")
+    tr.add_argument("file", type=Path)
+    tr.add_argument("--recognizer", default="pocketsphinx", choices=("pocketsphinx", "whisper"))
+    tr.add_argument("--whisper-model", type=Path, help="whisper: a CTranslate2 model folder")
+    tr.add_argument("--places", default="", help="comma-separated place names 'go to' knows")
+    tr.add_argument("--no-fallback", action="store_true", help="grammar only, no free language model fallback")
+    sy = sub.add_parser("say", help="speak a command to the voice service over the bus")
+    sy.add_argument("text")
+    sy.add_argument("--voice", default="en-us", help="espeak-ng voice")
+    sy.add_argument("--snr", type=float, default=None, help="mix pink noise this many dB below the speech")
+    sy.add_argument("--stream", default="cli")
+    bus_options(sy)
+    args = parser.parse_args(argv)
+    try:
+        if args.action == "transcribe":
+            places = {p: (0.0, 0.0, 0.0) for p in args.places.split(",") if p}
+            settings = VoiceSettings(recognizer=args.recognizer, whisper_model_path=args.whisper_model, places=places,
+                                     fallback_lm=not args.no_fallback)
+            print(json.dumps(transcribe(args.file, settings)))
+            return 0
+        chunks = asyncio.run(say(bus_config(args), args.text, args.voice, args.snr, args.stream))
+        print(json.dumps({"said": args.text, "chunks": chunks}))
+        return 0
+    except (MobigraspError, BusError, TimeoutError) as exc:
+        print(f"mobigrasp voice {args.action}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
