@@ -364,7 +364,8 @@ def _chunk(stream_id: str, sequence: int, ptt: bool | None = None) -> AudioChunk
 
 
 async def test_bus_source_converts_chunks_and_counts_sequence_gaps(caplog: pytest.LogCaptureFixture) -> None:
-    chunks = [_chunk("console", 0, True), _chunk("remote", 5), _chunk("console", 1, True), _chunk("console", 3, False), _chunk("remote", 6)]
+    chunks = [_chunk("console", 0, True), _chunk("remote", 5), _chunk("console", 1, True), _chunk("console", 3, False), _chunk("remote", 6),
+              _chunk("console", 0, True)]  # a new push-to-talk session of the console: no gap
     bus = _FakeBus(chunks)
     source = BusAudioSource(bus)
     await source.open()
@@ -373,8 +374,9 @@ async def test_bus_source_converts_chunks_and_counts_sequence_gaps(caplog: pytes
     await source.close()
     assert bus.calls == [(keys.VOICE_AUDIO, {"policy": "fifo"})]
     assert bus.sub.closed
-    assert [(int(b.samples[0]), b.stamp_ns, b.push_to_talk) for b in blocks] == [
-        (0, 0, True), (5, 50_000_000, None), (1, 10_000_000, True), (3, 30_000_000, False), (6, 60_000_000, None),
+    assert [(int(b.samples[0]), b.stamp_ns, b.push_to_talk, b.stream_id) for b in blocks] == [
+        (0, 0, True, "console"), (5, 50_000_000, None, "remote"), (1, 10_000_000, True, "console"), (3, 30_000_000, False, "console"),
+        (6, 60_000_000, None, "remote"), (0, 0, True, "console"),
     ]
     assert source.gaps == 1  # console 1 -> 3; the samples of 3 still came
     [record] = [r for r in caplog.records if r.name == "mobigrasp.voice.audio"]

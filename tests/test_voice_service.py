@@ -4,6 +4,7 @@ noise), through the recognizer, the voice process and, last, the whole stack in 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import subprocess
 import sys
@@ -142,6 +143,18 @@ async def test_the_voice_process_turns_speech_into_prompts_goals_and_the_estop(b
         while server.active_goals:
             await asyncio.sleep(0.05)
 
+    # two consoles talking at once: each stream is cut into utterances on its own
+    a = with_noise(synthesize("grab the blue ball", "en-us"), 25, lead_s=0.2, tail_s=0.2)
+    b = with_noise(synthesize("cancel", "en-us+f2"), 25, lead_s=0.6, tail_s=0.2)
+    pubs = {name: bus.publisher(keys.VOICE_AUDIO, stream=name) for name in ("a", "b")}
+    for left, right in itertools.zip_longest(_chunks(a, "a", True), _chunks(b, "b", True)):
+        for chunk in (left, right):
+            if chunk is not None:
+                pubs[chunk.stream_id].put(chunk)
+        await asyncio.sleep(0.04)
+    both = [await recv_until(transcripts, lambda t: t.intent is not None, timeout_s=20) for _ in range(2)]
+    assert sorted(t.intent.action for t in both) == ["cancel", "grasp"], [t.text for t in both]
+
     # the CLI speaks through the same key
     said = subprocess.run([sys.executable, "-m", "common.cli", "voice", "say", "grab the blue ball"], cwd=ROOT,
                           env=procs.env, capture_output=True, text=True, timeout=60)
@@ -149,3 +162,39 @@ async def test_the_voice_process_turns_speech_into_prompts_goals_and_the_estop(b
     heard = await recv_until(transcripts, lambda t: t.intent is not None, timeout_s=20)
     assert heard.intent.action == "grasp" and heard.intent.object.colour == "blue" and heard.intent.object.kind == "ball"
     await server.close()
+
+
+@pytest.mark.slow
+async def test_a_spoken_command_picks_the_object_up_in_the_twin(bus, procs):
+    """The whole stack in the twin, and voice: "pick up the purple block" spoken (espeak-ng, in
+    noise) by ``mobigrasp voice say`` is picked up; "let go" opens the gripper."""
+    from tests.test_grasp import _stack, _truth
+
+    await _stack(bus, procs, seed=3)
+    procs.start("-m", "services.voice", name="voice")
+    await wait_alive(bus, "voice", timeout_s=30)
+    await recv_until(bus.subscribe(keys.HEARTBEAT, service="voice", instance="*", policy="fifo"), lambda b: b.state == "ready", timeout_s=20)
+    before = await _truth(bus, "obj1_block")
+    said = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "voice", "say", "pick up the purple block",
+                                                   "--snr", "25", "--follow", "120"], cwd=ROOT, env=procs.env, capture_output=True,
+                                   text=True, timeout=150)
+    report = json.loads(said.stdout.strip().splitlines()[-1])
+    assert said.returncode == 0 and report["held"], (report, said.stderr[-2000:])
+    assert report["intent"] == {"action": "grasp", "object": {"kind": "block", "colour": "purple"}, "profile": "normal"}
+    assert "locate" in said.stdout and "lift" in said.stdout  # the grasp's phases, printed as they came
+    await asyncio.sleep(1.0)
+    lifted = await _truth(bus, "obj1_block")
+    assert lifted.position_m[2] - before.position_m[2] > 0.07 and not lifted.crushed
+
+    states = bus.subscribe(keys.GRIPPER_STATE, policy="latest")
+    assert (await states.recv(timeout_s=2)).holding
+    let_go = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "voice", "say", "let go", "--follow", "20"],
+                                     cwd=ROOT, env=procs.env, capture_output=True, text=True, timeout=60)
+    asked = json.loads(let_go.stdout.strip().splitlines()[-1])
+    assert asked["intent"]["action"] == "release", let_go.stdout
+    if asked["needs_confirmation"]:  # release needs more confidence than a grasp: voice asks, the operator says yes
+        yes = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "voice", "say", "yes", "--follow", "20"],
+                                      cwd=ROOT, env=procs.env, capture_output=True, text=True, timeout=60)
+        assert json.loads(yes.stdout.strip().splitlines()[-1])["intent"]["action"] == "confirm", yes.stdout
+    opened = await recv_until(states, lambda s: not s.holding and s.width_m > 0.06, timeout_s=10)
+    assert opened.phase in ("idle", "opening", "open")

@@ -54,12 +54,14 @@ class AudioBlock:
     ``samples``: 1-D int16 PCM; ``sample_rate_hz``: their rate; ``stamp_ns``: capture time of the
     first sample (ns); ``push_to_talk``: None lets voice-activity detection decide, True says the
     talk button is held (all of it is speech), False that it is up (the first False after True
-    ends the utterance at once)."""
+    ends the utterance at once); ``stream_id``: which stream of a source it belongs to (a bus
+    source carries many: each is cut into utterances on its own)."""
 
     samples: np.ndarray
     sample_rate_hz: int
     stamp_ns: int
     push_to_talk: bool | None = None
+    stream_id: str = ""
 
     def __post_init__(self) -> None:
         if self.samples.ndim != 1 or self.samples.dtype != np.int16:
@@ -367,7 +369,8 @@ class MicrophoneSource:
 class BusAudioSource:
     """:class:`~common.schemas.operator.AudioChunk` messages from ``keys.VOICE_AUDIO`` as blocks:
     one ``stream`` or all of them (``"*"``). A sequence gap within a stream is counted in ``gaps``
-    (one per gap, however many chunks it lost) and logged; the samples go on."""
+    (one per gap, however many chunks it lost) and logged; the samples go on. A stream whose
+    sequence starts again at 0 is a new session of that sender (a new push-to-talk), not a gap."""
 
     def __init__(self, bus: Any, stream: str = "*") -> None:
         if stream != "*":
@@ -392,7 +395,7 @@ class BusAudioSource:
             raise AudioError("not open", source=keys.VOICE_AUDIO.wildcard(self.bus.robot, stream=self.stream))
         async for chunk in self._sub:
             last = self._last_sequence.get(chunk.stream_id)
-            if last is not None and chunk.sequence != last + 1:
+            if last is not None and chunk.sequence != last + 1 and chunk.sequence != 0:
                 self.gaps += 1
                 log.warning(
                     "audio chunks missing",
@@ -400,7 +403,7 @@ class BusAudioSource:
                 )
             self._last_sequence[chunk.stream_id] = chunk.sequence
             samples = np.asarray(chunk.samples, dtype=np.int16)
-            yield AudioBlock(samples, chunk.sample_rate_hz, chunk.stamp_ns, chunk.push_to_talk)
+            yield AudioBlock(samples, chunk.sample_rate_hz, chunk.stamp_ns, chunk.push_to_talk, chunk.stream_id)
 
 
 AUDIO_BACKENDS = {

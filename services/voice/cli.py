@@ -2,8 +2,11 @@
 
   mobigrasp voice transcribe FILE.wav [--places a,b]   one JSON line: transcript, confidence, intent,
                                                        object description (offline: no bus)
-  mobigrasp voice say "pick up the red cup" [--voice V] [--snr DB]   espeak-ng speaks it to the
-                                                       voice service over the bus (push-to-talk)
+  mobigrasp voice say "pick up the red cup" [--voice V] [--snr DB] [--follow S]
+                                                       espeak-ng speaks it to the voice service over the
+                                                       bus (push-to-talk); --follow: print what voice
+                                                       heard and the grasp it started, up to S seconds
+                                                       (exit 0: held)
 """
 
 from __future__ import annotations
@@ -59,14 +62,20 @@ def transcribe(path: Path, settings: VoiceSettings) -> dict:
             "backend": recognition.backend, "decode_ms": round(1000 * recognition.decode_s, 1), "speech_s": round(len(speech) / recognizer.sample_rate_hz, 2)}
 
 
-async def say(config: BusConfig, text: str, voice: str, snr_db: float | None, stream: str, chunk_ms: float = 40.0) -> int:
-    """Speak ``text`` into ``voice/audio/<stream>`` as push-to-talk chunks at the audio's pace."""
+async def say(config: BusConfig, text: str, voice: str, snr_db: float | None, stream: str, follow_s: float = 0.0,
+              chunk_ms: float = 40.0) -> dict:
+    """Speak ``text`` into ``voice/audio/<stream>`` as push-to-talk chunks at the audio's pace;
+    with ``follow_s``, wait that long for what voice heard and the grasp goal it started."""
     from services.voice.synth import synthesize, with_noise
 
     rate = 16000
     samples = with_noise(synthesize(text, voice), snr_db, lead_s=0.2, tail_s=0.2)
     step = int(rate * chunk_ms / 1000)
+    report: dict = {"said": text}
     async with await Bus.open(config, retry_until_s=10.0) as bus:
+        transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
+        results = bus.subscribe(keys.GRASP.result_topic, goal_id="*", policy="fifo")
+        feedback = bus.subscribe(keys.GRASP.feedback_topic, goal_id="*", policy="fifo")
         pub = bus.publisher(keys.VOICE_AUDIO, stream=stream)
         t0 = time.monotonic()
         chunks = range(0, len(samples), step)
@@ -75,8 +84,33 @@ async def say(config: BusConfig, text: str, voice: str, snr_db: float | None, st
             pub.put(AudioChunk(stamp_ns=time.time_ns(), stream_id=stream, sequence=n, sample_rate_hz=rate,
                                samples=samples[i:i + step], push_to_talk=not last))
             await asyncio.sleep(max(0.0, t0 + (n + 1) * chunk_ms / 1000 - time.monotonic()))
-        await asyncio.sleep(0.2)
-    return len(chunks)
+        report["chunks"] = len(chunks)
+        if follow_s <= 0:
+            await asyncio.sleep(0.2)
+            return report
+        async with asyncio.timeout(follow_s):
+            heard = await transcripts.recv()
+            report.update(heard=heard.text, confidence=round(heard.confidence, 3), needs_confirmation=heard.needs_confirmation,
+                          intent=heard.intent.model_dump(mode="json", exclude_none=True) if heard.intent else None)
+            print(f"heard: {heard.text!r} ({heard.confidence:.2f}) -> {report['intent']}", flush=True)
+            if heard.intent is None or heard.intent.action not in ("grasp", "bring") or heard.needs_confirmation:
+                return report
+            mine = f"{heard.utterance_id}-"
+
+            async def phases() -> None:
+                async for f in feedback:
+                    if (feedback.last_key or "").rsplit("/", 1)[-1].startswith(mine):
+                        print(f"[{time.monotonic() - t0:6.2f} s] {f.phase:<13} {f.detail}", flush=True)
+
+            printer = asyncio.create_task(phases())
+            try:
+                while True:
+                    result = await results.recv()
+                    if (results.last_key or "").rsplit("/", 1)[-1].startswith(mine):
+                        report.update(outcome=result.outcome, held=result.held, reason=result.reason)
+                        return report
+            finally:
+                printer.cancel()
 
 
 def main(argv: list[str]) -> int:
@@ -93,6 +127,7 @@ def main(argv: list[str]) -> int:
     sy.add_argument("--voice", default="en-us", help="espeak-ng voice")
     sy.add_argument("--snr", type=float, default=None, help="mix pink noise this many dB below the speech")
     sy.add_argument("--stream", default="cli")
+    sy.add_argument("--follow", type=float, default=0.0, metavar="S", help="wait up to S seconds for the transcript and the grasp it starts")
     bus_options(sy)
     args = parser.parse_args(argv)
     try:
@@ -102,9 +137,11 @@ def main(argv: list[str]) -> int:
                                      fallback_lm=not args.no_fallback)
             print(json.dumps(transcribe(args.file, settings)))
             return 0
-        chunks = asyncio.run(say(bus_config(args), args.text, args.voice, args.snr, args.stream))
-        print(json.dumps({"said": args.text, "chunks": chunks}))
-        return 0
+        report = asyncio.run(say(bus_config(args), args.text, args.voice, args.snr, args.stream, args.follow))
+        print(json.dumps(report))
+        if args.follow and "outcome" in report:
+            return 0 if report["held"] else 1
+        return 0 if not args.follow or report.get("heard") is not None else 1
     except (MobigraspError, BusError, TimeoutError) as exc:
         print(f"mobigrasp voice {args.action}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

@@ -25,6 +25,9 @@ from services.voice.vad import Utterance, UtteranceSegmenter, VadSettings
 
 log = logging.getLogger("mobigrasp.voice")
 
+MAX_STREAMS = 16
+"""Audio streams segmented at once per source (consoles, remote microphones)."""
+
 
 def make_recognizer(s: VoiceSettings) -> Recognizer:
     """The configured recognizer over the command grammar (with the configured places)."""
@@ -74,14 +77,23 @@ class VoiceService(Service[VoiceSettings]):
         self.set_health("ready", f"{self.recognizer.name} on {', '.join(s.audio_sources)}")
 
     async def _listen(self, name: str, source: AudioSource) -> None:
-        """Blocks of one source -> utterances on the queue (the oldest dropped when it is full)."""
-        segmenter = UtteranceSegmenter(vad_settings(self.settings))
+        """Blocks of one source -> utterances on the queue (the oldest dropped when it is full);
+        each stream of the source (each console's microphone) has its own segmenter."""
+        segmenters: dict[str, UtteranceSegmenter] = {}
         try:
             async for block in source.blocks():
+                segmenter = segmenters.get(block.stream_id)
+                if segmenter is None:
+                    if len(segmenters) >= MAX_STREAMS:  # forget the longest-quiet stream
+                        del segmenters[next(iter(segmenters))]
+                    segmenter = segmenters[block.stream_id] = UtteranceSegmenter(vad_settings(self.settings))
+                else:  # most recently heard last
+                    segmenters[block.stream_id] = segmenters.pop(block.stream_id)
                 for utterance in segmenter.feed(block):
                     self._enqueue(utterance)
-            if (last := segmenter.flush()) is not None:
-                self._enqueue(last)
+            for segmenter in segmenters.values():
+                if (last := segmenter.flush()) is not None:
+                    self._enqueue(last)
             log.info("audio source ended", extra={"source": name})
         except MobigraspError as exc:
             self.device_health(f"audio-{name}", False, f"audio source {name}: {exc}")
