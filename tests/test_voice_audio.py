@@ -322,6 +322,23 @@ async def test_microphone_full_queue_drops_and_counts_overflows(fake_sounddevice
     assert [int(b.samples[0]) async for b in mic.blocks()] == [0, 1, 2]  # the first ones were kept
 
 
+async def test_a_microphone_gone_quiet_is_an_audio_error_and_it_opens_again(fake_sounddevice: type[_FakeStream]) -> None:
+    mic = MicrophoneSource(stall_s=0.2)
+    await mic.open()
+    _callbacks_from_a_thread(mic, range(2)).join()
+    got = []
+    with pytest.raises(AudioError, match="no audio for 0.2 s"):
+        async for block in mic.blocks():  # two blocks, then nothing: unplugged
+            got.append(int(block.samples[0]))
+    assert got == [0, 1]
+    await mic.close()
+    await mic.open()  # the service opens it again: a fresh stream, and blocks flow
+    assert len(fake_sounddevice.made) == 2 and fake_sounddevice.made[1].started
+    _callbacks_from_a_thread(mic, range(7, 8)).join()
+    assert int((await anext(mic.blocks())).samples[0]) == 7
+    await mic.close()
+
+
 async def test_microphone_that_does_not_exist_is_an_audio_error() -> None:
     mic = MicrophoneSource(device="no such device")
     with pytest.raises(AudioError, match="no such device"):
@@ -440,8 +457,26 @@ def test_noise_that_starts_after_digital_silence_does_not_keep_the_vad_in_speech
     x = np.concatenate([np.zeros(RATE_HZ, np.int16), _pcm(_noise(20 * RATE_HZ, 300.0))])  # a muted microphone comes on
     seg = UtteranceSegmenter()
     out = [u for b in _blocks(x, 320) for u in seg.feed(b)]
-    assert [u.reason for u in out] == ["max_length"]  # once, then the floor has caught up with the noise
+    # once, ended by the floor rising to the noise within its window (not held to the maximum length)
+    assert [u.reason for u in out] == ["vad"]
+    assert out[0].duration_s < seg.settings.floor_window_s + 1.0
     assert not seg.in_speech
+
+
+@needs_espeak
+def test_noise_that_gets_louder_ends_a_false_utterance_and_the_next_command_is_found() -> None:
+    """A motor starts: the noise steps up 20 dB and stays. The detector is out of speech within the
+    floor window, and a command spoken 3 s later is one utterance at its true boundaries."""
+    speech = _speech("pick up the red cup")
+    quiet, loud = _pcm(_noise(2 * RATE_HZ, _rms(speech) / 100)), _noise(6 * RATE_HZ, _rms(speech) / 10)
+    loud[3 * RATE_HZ:3 * RATE_HZ + len(speech)] += speech
+    x = np.concatenate([quiet, _pcm(loud)])
+    seg = UtteranceSegmenter()
+    out = [u for b in _blocks(x, 320) for u in seg.feed(b)]
+    assert all(u.duration_s < seg.settings.floor_window_s + 1.0 for u in out[:-1])
+    command = out[-1]
+    assert abs(command.start_ns / 1e9 + seg.settings.pre_roll_ms / 1000 - 5.0) < 0.2  # the speech starts at 5 s
+    assert abs(command.end_ns / 1e9 - (5.0 + len(speech) / RATE_HZ)) < 0.2
 
 
 def test_push_to_talk_is_one_utterance_ending_at_the_release_block() -> None:

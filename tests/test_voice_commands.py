@@ -257,3 +257,73 @@ async def test_go_to_a_place_sends_a_navigation_goal_and_unknown_words_do_nothin
         assert [t.text for t in await drain(transcripts, 0.3)][-1] == "and the you follow"
     for server in goals.servers:
         await server.close()
+
+
+# ------------------------------------------------------------------------------------ whisper
+class _Segment:
+    def __init__(self, text: str, avg_logprob: float, no_speech_prob: float) -> None:
+        self.text, self.avg_logprob, self.no_speech_prob = text, avg_logprob, no_speech_prob
+
+
+def _fake_faster_whisper(segments: list[_Segment]):
+    """A stand-in for the faster_whisper package (no weights here): records what it is given."""
+    import types
+
+    module = types.ModuleType("faster_whisper")
+    calls: dict = {}
+
+    class WhisperModel:
+        def __init__(self, path, **kwargs):
+            calls["init"] = (path, kwargs)
+
+        def transcribe(self, audio, **kwargs):
+            calls["transcribe"] = (audio, kwargs)
+            return iter(segments), None
+
+    module.WhisperModel = WhisperModel
+    return module, calls
+
+
+def test_whisper_needs_a_converted_model_folder(tmp_path):
+    from services.voice.recognizer import WhisperRecognizer
+
+    with pytest.raises(RecognizerError, match="model.bin missing"):
+        WhisperRecognizer(GRAMMAR, model_path=tmp_path)
+
+
+def test_whisper_without_its_package_names_it(tmp_path, monkeypatch):
+    from services.voice.recognizer import WhisperRecognizer
+
+    (tmp_path / "model.bin").write_bytes(b"\0")
+    monkeypatch.setitem(__import__("sys").modules, "faster_whisper", None)  # import fails
+    with pytest.raises(RecognizerError, match="faster-whisper"):
+        WhisperRecognizer(GRAMMAR, model_path=tmp_path)
+
+
+def test_whisper_transcripts_are_checked_against_the_grammar(tmp_path, monkeypatch):
+    from services.voice.recognizer import WhisperRecognizer
+
+    (tmp_path / "model.bin").write_bytes(b"\0")
+    module, calls = _fake_faster_whisper([_Segment(" Pick up the red cup.", -0.1, 0.02)])
+    monkeypatch.setitem(__import__("sys").modules, "faster_whisper", module)
+    recognizer = WhisperRecognizer(GRAMMAR, model_path=tmp_path)
+    assert calls["init"] == (str(tmp_path), {"device": "cpu", "compute_type": "int8", "local_files_only": True})
+    samples = (np.sin(np.arange(16000) / 5) * 16000).astype(np.int16)
+    rec = recognizer.recognize(samples)
+    audio, kwargs = calls["transcribe"]
+    assert audio.dtype == np.float32 and np.abs(audio).max() <= 1.0 and kwargs["language"] == "en"
+    assert "cup" in kwargs["initial_prompt"] and "purple" in kwargs["initial_prompt"]  # biased towards the commands
+    assert rec.text == "pick up the red cup" and rec.grammar_match and rec.backend == "whisper"
+    assert rec.confidence == pytest.approx(np.exp(-0.1) * 0.98)
+    module2, _ = _fake_faster_whisper([_Segment("pick up the read cap", -0.1, 0.02)])
+    monkeypatch.setitem(__import__("sys").modules, "faster_whisper", module2)
+    off = WhisperRecognizer(GRAMMAR, model_path=tmp_path).recognize(samples)
+    assert not off.grammar_match and off.confidence == pytest.approx(np.exp(-0.1) * 0.98 * 0.5)
+
+
+def test_whisper_without_a_model_path_is_a_config_error():
+    from common.errors import ConfigError
+    from services.voice.service import make_recognizer
+
+    with pytest.raises(ConfigError, match="whisper_model_path"):
+        make_recognizer(VoiceSettings(recognizer="whisper"))

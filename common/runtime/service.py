@@ -83,15 +83,9 @@ class Service(Generic[S]):
             log.info("device", extra={"device": name, "ok": ok, "detail": detail})
         self._devices[name] = (ok, detail)
 
-    capability_issue: ClassVar[int | None] = None
-    """While a service's capability is still to come, the issue that brings it (its heartbeat
-    says so, as ``degraded``)."""
-
     async def run(self) -> None:
-        """Set the service up and start its tasks. Override; the default is the runtime alone."""
-        if self.capability_issue is None:
-            raise NotImplementedError(f"{type(self).__name__}.run")
-        self.set_health("degraded", f"the {self.name} capability lands with issue #{self.capability_issue}")
+        """Set the service up and start its tasks."""
+        raise NotImplementedError(f"{type(self).__name__}.run")
 
 
 class _Heartbeat:

@@ -279,6 +279,7 @@ class MicrophoneSource:
         block_ms: float = 20.0,
         now_ns: Callable[[], int] = time.monotonic_ns,
         queue_blocks: int = 200,
+        stall_s: float = 2.0,
     ) -> None:
         if not MIN_RATE_HZ <= sample_rate_hz <= MAX_RATE_HZ:
             raise AudioError(f"sample_rate_hz {sample_rate_hz} is outside {MIN_RATE_HZ}..{MAX_RATE_HZ}", source=self._name(device))
@@ -288,6 +289,8 @@ class MicrophoneSource:
         self.sample_rate_hz = sample_rate_hz
         self.block_frames = max(1, int(round(sample_rate_hz * block_ms / 1000.0)))
         self.queue_blocks = queue_blocks
+        self.stall_s = stall_s
+        """No block for this long from an open stream (a microphone unplugged): AudioError."""
         self._now_ns = now_ns
         self._loop: asyncio.AbstractEventLoop | None = None
         self._queue: asyncio.Queue[Any] = asyncio.Queue()  # bounded by hand: the close marker always fits
@@ -312,6 +315,7 @@ class MicrophoneSource:
         except (ImportError, OSError) as exc:  # OSError: the module loads but libportaudio does not
             raise AudioError(f"sounddevice/PortAudio is not available: {exc}", source=source) from exc
         self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue()  # a fresh one: an earlier close left its end marker in the old
         self._closed = False
         try:
             self._stream = sd.InputStream(
@@ -351,7 +355,10 @@ class MicrophoneSource:
 
     async def blocks(self) -> AsyncIterator[AudioBlock]:
         while True:
-            item = await self._queue.get()
+            try:
+                item = await asyncio.wait_for(self._queue.get(), self.stall_s)
+            except TimeoutError:
+                raise AudioError(f"no audio for {self.stall_s:g} s (unplugged?)", source=self._name(self.device)) from None
             if item is _CLOSED:
                 return
             yield item

@@ -40,7 +40,7 @@ ACTIONS: dict[str, tuple[str, ...]] = {
     "release": ("put down", "put it down", "let go", "let it go", "drop it", "release", "open the gripper"),
     "goto": ("go to", "drive to"),
     "grasp": ("pick up", "grab", "take", "get", "lift", "fetch", "pick"),
-    "confirm": ("yes", "confirm", "correct", "go ahead", "do it", "okay"),
+    "confirm": ("yes", "yeah", "confirm", "correct", "go ahead", "do it", "okay"),
     "reject": ("no", "wrong", "not that one"),
 }
 """Action -> its phrases. ``parse`` looks for them in this order: a stop anywhere in an utterance
@@ -128,7 +128,7 @@ def command_grammar(places: tuple[str, ...] = ()) -> Grammar:
         "bring": (("<bring_verb>", "<object>"),),
         "bring_verb": _alts("bring me", "give me", "hand me"),
         "release": _alts("put it down", "put down", "let go", "let it go", "drop it", "release", "release it", "open the gripper"),
-        "confirm": _alts("yes", "yes please", "confirm", "correct", "go ahead", "do it", "okay"),
+        "confirm": _alts("yes", "yeah", "yes please", "confirm", "correct", "go ahead", "do it", "okay"),
         "reject": _alts("no", "wrong", "not that one"),
         "manner": _alts(*MANNER),
         "object": (("<det>", ("opt", "<size>"), ("opt", "<colour>"), "<kind>", ("opt", "<after>")),

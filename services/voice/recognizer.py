@@ -53,8 +53,18 @@ class Recognizer(Protocol):
 RECOGNIZERS = {"pocketsphinx": "services.voice.recognizer:PocketSphinxRecognizer", "whisper": "services.voice.recognizer:WhisperRecognizer"}
 """Recognizer name -> ``module:Class``: ``pocketsphinx`` is the embedded default, ``whisper`` needs weights."""
 
-EXTRA_PRONUNCIATIONS = {"leftmost": "L EH F T M OW S T", "rightmost": "R AY T M OW S T"}
-"""Grammar words CMUdict lacks, in its phone set."""
+EXTRA_PRONUNCIATIONS = {
+    "leftmost": "L EH F T M OW S T", "rightmost": "R AY T M OW S T",
+    # British and non-rhotic variants CMUdict (US English) lacks: the LOT vowel, final schwa,
+    # the GOAT diphthong. Measured on the synthesized corpus: 35 -> 40 of 90 commands right in
+    # the British and Caribbean voices, 80 -> 81 of 90 in the US ones.
+    "stop(2)": "S T AO P", "block(2)": "B L AO K", "box(2)": "B AO K S", "bottle(2)": "B AO T AH L",
+    "never(2)": "N EH V AH", "yellow(2)": "Y EH L AH", "orange(3)": "AA R IH N JH", "halt(2)": "HH AA L T",
+    "go(2)": "G AH OW", "no(2)": "N AH OW", "home(2)": "HH AH OW M", "biggest(2)": "B IH G IH S T",
+    "smallest(2)": "S M AO L IH S T", "cancel(2)": "K AE N S EH L", "release(2)": "R IH L IY S", "farthest(2)": "F AA DH IH S T",
+}
+"""Pronunciations added to the dictionary where it lacks them: grammar words CMUdict does not
+have, and accent variants (``word(2)``) of words it has."""
 
 OUT_OF_GRAMMAR_SCALE = 0.5
 """A transcript that is no grammar sentence keeps at most this share of its confidence."""
@@ -102,10 +112,11 @@ class PocketSphinxRecognizer:
             self.decoder = Decoder(**options)
         except (RuntimeError, ValueError, KeyError) as exc:
             raise RecognizerError(f"PocketSphinx could not start (model {options.get('hmm', get_model_path())}): {exc}") from exc
-        for word, phones in EXTRA_PRONUNCIATIONS.items():
-            if word in grammar.words() and self.decoder.lookup_word(word) is None:
+        words = grammar.words()
+        for word, phones in EXTRA_PRONUNCIATIONS.items():  # "stop(2)": a second pronunciation of "stop"
+            if word.split("(")[0] in words and self.decoder.lookup_word(word) is None:
                 self.decoder.add_word(word, phones, True)
-        missing = sorted(w for w in grammar.words() if self.decoder.lookup_word(w) is None)
+        missing = sorted(w for w in words if self.decoder.lookup_word(w) is None)
         if missing:
             raise RecognizerError(f"the pronunciation dictionary lacks the grammar words {missing}: add them or rename the places")
         self.grammar = grammar

@@ -25,6 +25,9 @@ from services.voice.vad import Utterance, UtteranceSegmenter, VadSettings
 
 log = logging.getLogger("mobigrasp.voice")
 
+RETRY_S = 2.0
+"""A failed audio source is opened again after this long."""
+
 MAX_STREAMS = 16
 """Audio streams segmented at once per source (consoles, remote microphones)."""
 
@@ -40,7 +43,8 @@ def make_recognizer(s: VoiceSettings) -> Recognizer:
 
 
 def vad_settings(s: VoiceSettings) -> VadSettings:
-    return VadSettings(threshold_db=s.vad_threshold_db, hangover_ms=s.vad_hangover_ms, max_utterance_s=s.max_utterance_s)
+    return VadSettings(threshold_db=s.vad_threshold_db, hangover_ms=s.vad_hangover_ms, pre_roll_ms=s.vad_pre_roll_ms,
+                       post_roll_ms=s.vad_post_roll_ms, max_utterance_s=s.max_utterance_s)
 
 
 class VoiceService(Service[VoiceSettings]):
@@ -55,7 +59,6 @@ class VoiceService(Service[VoiceSettings]):
         self.commander = Commander(self.bus, s, self.clock.now_ns, self.tasks)
         self.queue: asyncio.Queue[Utterance] = asyncio.Queue(maxsize=s.utterance_queue)
         self.dropped = 0
-        sources: list[AudioSource] = []
         for name in s.audio_sources:
             if name == "bus":
                 source = load_driver(AUDIO_BACKENDS, "bus", self.bus)
@@ -68,36 +71,47 @@ class VoiceService(Service[VoiceSettings]):
                 source = load_driver(AUDIO_BACKENDS, "file", s.audio_file, realtime=True, now_ns=self.clock.now_ns)
             else:
                 raise ConfigError(f"audio_sources: unknown source {name!r}; one of bus, microphone, file")
-            await source.open()
             self.resources.push_async_callback(source.close)
-            sources.append(source)
             self.tasks.create_task(self._listen(name, source), name=f"listen-{name}")
         self.tasks.create_task(self._recognize(), name="recognize")
         self.tasks.create_task(self._console_confirms(), name="confirms")
         self.set_health("ready", f"{self.recognizer.name} on {', '.join(s.audio_sources)}")
 
     async def _listen(self, name: str, source: AudioSource) -> None:
-        """Blocks of one source -> utterances on the queue (the oldest dropped when it is full);
-        each stream of the source (each console's microphone) has its own segmenter."""
+        """One source, opened again ``RETRY_S`` after it fails (a microphone unplugged), until it
+        ends (a file played out)."""
+        while True:
+            try:
+                await source.open()
+                self.device_health(f"audio-{name}", True)
+                await self._segment(source)
+                log.info("audio source ended", extra={"source": name})
+                return
+            except MobigraspError as exc:
+                self.device_health(f"audio-{name}", False, f"audio source {name}: {exc}")
+                log.error("audio source failed", extra={"source": name, "reason": str(exc)})
+            if name == "file":
+                return
+            await source.close()
+            await asyncio.sleep(RETRY_S)
+
+    async def _segment(self, source: AudioSource) -> None:
+        """Blocks -> utterances on the queue (the oldest dropped when it is full); each stream of
+        the source (each console's microphone) has its own segmenter."""
         segmenters: dict[str, UtteranceSegmenter] = {}
-        try:
-            async for block in source.blocks():
-                segmenter = segmenters.get(block.stream_id)
-                if segmenter is None:
-                    if len(segmenters) >= MAX_STREAMS:  # forget the longest-quiet stream
-                        del segmenters[next(iter(segmenters))]
-                    segmenter = segmenters[block.stream_id] = UtteranceSegmenter(vad_settings(self.settings))
-                else:  # most recently heard last
-                    segmenters[block.stream_id] = segmenters.pop(block.stream_id)
-                for utterance in segmenter.feed(block):
-                    self._enqueue(utterance)
-            for segmenter in segmenters.values():
-                if (last := segmenter.flush()) is not None:
-                    self._enqueue(last)
-            log.info("audio source ended", extra={"source": name})
-        except MobigraspError as exc:
-            self.device_health(f"audio-{name}", False, f"audio source {name}: {exc}")
-            log.error("audio source failed", extra={"source": name, "reason": str(exc)})
+        async for block in source.blocks():
+            segmenter = segmenters.get(block.stream_id)
+            if segmenter is None:
+                if len(segmenters) >= MAX_STREAMS:  # forget the longest-quiet stream
+                    del segmenters[next(iter(segmenters))]
+                segmenter = segmenters[block.stream_id] = UtteranceSegmenter(vad_settings(self.settings))
+            else:  # most recently heard last
+                segmenters[block.stream_id] = segmenters.pop(block.stream_id)
+            for utterance in segmenter.feed(block):
+                self._enqueue(utterance)
+        for segmenter in segmenters.values():
+            if (last := segmenter.flush()) is not None:
+                self._enqueue(last)
 
     def _enqueue(self, utterance: Utterance) -> None:
         if self.queue.full():
@@ -118,6 +132,10 @@ class VoiceService(Service[VoiceSettings]):
                 continue
             utterance_id = uuid.uuid4().hex[:12]
             transcript = await self.commander.heard(utterance_id, recognition, utterance.end_ns)
+            c = self.commander.counts
+            self.set_health("ready", f"{self.recognizer.name} on {', '.join(self.settings.audio_sources)}; heard {c['heard']}, "
+                                     f"acted {c['acted']}, asked {c['asked']}, ignored {c['ignored']}, failed {c['failed']}, "
+                                     f"dropped {self.dropped}")
             log.info("heard", extra={"utterance_id": utterance_id, "text": transcript.text, "confidence": round(transcript.confidence, 3),
                                      "action": transcript.intent.action if transcript.intent else None,
                                      "needs_confirmation": transcript.needs_confirmation, "decode_s": round(recognition.decode_s, 3)})

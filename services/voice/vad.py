@@ -64,6 +64,11 @@ class VadSettings:
     """Frames quieter than this are never speech (digital silence, a muted microphone)."""
     noise_adapt: float = 0.05
     """Fraction a non-speech frame moves the noise floor towards its energy (about 20 frames)."""
+    floor_window_s: float = 1.5
+    """The floor rises to the quietest frame of this window when that is above it, speech or not
+    (minimum statistics): speech dips to the noise between its words well within it, so noise that
+    got louder for good (a motor started) ends an utterance within about this, not at its
+    maximum length."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -185,6 +190,7 @@ class UtteranceSegmenter:
         self._post_roll_frames = math.ceil(s.post_roll_ms / frame_ms - 1e-9)
         self._max_samples = int(round(s.max_utterance_s * rate_hz))
         self._history = deque(maxlen=self._window_frames + self._pre_roll_frames)
+        self._recent_db = deque(maxlen=max(2, int(round(s.floor_window_s * 1000.0 / frame_ms))))
         self._hann = np.hanning(self._frame_len)
         freqs_hz = np.fft.rfftfreq(self._frame_len, 1.0 / rate_hz)
         self._band = (freqs_hz >= SPEECH_BAND_HZ[0]) & (freqs_hz <= SPEECH_BAND_HZ[1])
@@ -230,7 +236,10 @@ class UtteranceSegmenter:
         if len(self._first_db) < _FLOOR_INIT_FRAMES:
             self._first_db.append(level_db)
             self._floor_db = float(np.percentile(self._first_db, 20))
+        self._recent_db.append(level_db)
         floor_db = min(self._floor_db, level_db)  # a floor above a quiet frame is wrong: follow it down
+        if len(self._recent_db) == self._recent_db.maxlen:  # louder for a whole window: the noise rose
+            floor_db = max(floor_db, min(self._recent_db))
         loud = energy_db >= s.min_level_dbfs and energy_db - floor_db >= s.threshold_db
         if not loud and self._speech is None:
             floor_db += s.noise_adapt * (level_db - floor_db)
