@@ -221,9 +221,16 @@ async def test_no_or_a_late_yes_drops_the_unsure_command(bus):
         dropped = await recv_until(prompts, lambda p: p.intent == "cancel")
         assert dropped.prompt_id == "u1" and commander.pending is None
         await commander.heard("u3", heard("take the egg", 0.3))
+        assert (await commander.heard("u4", heard("yes", 0.3))).needs_confirmation  # an unsure yes carries nothing out
+        assert commander.pending is not None and commander.pending.prompt_id == "u3"
         now[0] = 6_000_000_000  # past the confirmation timeout
-        assert not await commander.confirm(None)
-        await commander.heard("u4", heard("yes", 0.9))  # nothing pending: nothing happens
+        await commander.expire()
+        expired = await recv_until(prompts, lambda p: p.intent == "cancel")
+        assert expired.prompt_id == "u3" and commander.pending is None
+        await commander.heard("u5", heard("take the egg", 0.3))
+        now[0] = 12_000_000_000
+        assert not await commander.confirm(None)  # too late, even before expire() ran
+        await commander.heard("u6", heard("yes", 0.9))  # nothing pending: nothing happens
         await asyncio.sleep(0.5)
         assert goals.grasps == []
     for server in goals.servers:

@@ -12,8 +12,9 @@
 - ``goto``: a named place: a navigation goal to its pose. An object: vision tracks it (an
   ``OperatorPrompt`` ``confirm`` on the newest wrist frame) and the base approaches the track.
 - Below its confidence threshold a command is not carried out: it is published with
-  ``needs_confirmation`` and waits ``confirm_timeout_s`` for "yes" (or a console's ``confirm``
-  of its prompt id); "no" or a new command drops it.
+  ``needs_confirmation`` and waits ``confirm_timeout_s`` for "yes" (as sure as a command must
+  be), or a console's ``confirm`` of its prompt id; "no", a new command or the timeout drops it
+  (an ``OperatorPrompt`` ``cancel`` of its id).
 
 Stop and cancel never wait behind anything: the e-stop is published before any other message,
 and the goals voice started are sent and cancelled from their own tasks.
@@ -68,8 +69,10 @@ class Commander:
     def needs_confirmation(self, intent: VoiceIntent, confidence: float) -> bool:
         if intent.action in IMMEDIATE:
             return confidence < self.s.stop_confidence
-        if intent.action in ("confirm", "reject"):
+        if intent.action == "reject":  # a no is always safe to act on
             return False
+        if intent.action == "confirm":  # a yes carries out a command: it must be as sure as one
+            return confidence < self.s.act_confidence
         threshold = self.s.release_confidence if intent.action == "release" else self.s.act_confidence
         return confidence < threshold
 
@@ -89,7 +92,8 @@ class Commander:
                 self.counts["ignored"] += 1
             return transcript
         if intent.action == "confirm":
-            await self.confirm(None)
+            if not unsure:
+                await self.confirm(None)
         elif intent.action == "reject":
             await self._drop_pending("the operator said no")
         elif unsure:
@@ -111,6 +115,11 @@ class Commander:
             return False
         await self._act(pending.prompt_id, pending.intent)
         return True
+
+    async def expire(self) -> None:
+        """Drop the pending command once its confirmation time is up (the console clears it)."""
+        if self.pending is not None and self.now_ns() > self.pending.until_ns:
+            await self._drop_pending("no confirmation in time")
 
     async def _drop_pending(self, why: str) -> None:
         if self.pending is not None:

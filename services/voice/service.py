@@ -75,6 +75,7 @@ class VoiceService(Service[VoiceSettings]):
             self.tasks.create_task(self._listen(name, source), name=f"listen-{name}")
         self.tasks.create_task(self._recognize(), name="recognize")
         self.tasks.create_task(self._console_confirms(), name="confirms")
+        self.tasks.create_task(self._expire(), name="expire")
         self.set_health("ready", f"{self.recognizer.name} on {', '.join(s.audio_sources)}")
 
     async def _listen(self, name: str, source: AudioSource) -> None:
@@ -139,6 +140,11 @@ class VoiceService(Service[VoiceSettings]):
             log.info("heard", extra={"utterance_id": utterance_id, "text": transcript.text, "confidence": round(transcript.confidence, 3),
                                      "action": transcript.intent.action if transcript.intent else None,
                                      "needs_confirmation": transcript.needs_confirmation, "decode_s": round(recognition.decode_s, 3)})
+
+    async def _expire(self) -> None:
+        while True:
+            await asyncio.sleep(0.5)
+            await self.commander.expire()
 
     async def _console_confirms(self) -> None:
         """A console's ``confirm`` of the prompt voice asked about (same prompt id) carries it out."""
