@@ -119,7 +119,8 @@ def accuracy(items: list[dict], recognize, settings: VoiceSettings) -> dict:
         "wer": round(sum(r["errors"] for r in rows) / sum(r["words"] for r in rows), 3),
         "decode_ms": round(float(np.median([r["decode_ms"] for r in rows])), 1),
         "decode_ms_p95": round(float(np.percentile([r["decode_ms"] for r in rows], 95)), 1),
-        "by": by, "wrong": [(r["text"], r["heard"], r["voice"], r["snr_db"]) for r in rows if not r["right"]],
+        "by": by, "wrong": [(r["text"], r["heard"], r["voice"], r["snr_db"], "acted" if r["acted"] else "asked or ignored")
+                            for r in rows if not r["right"]],
     }
 
 
@@ -149,7 +150,7 @@ class LanguageModelOnly:
         return Recognition(text=" ".join(words_of(hyp.hypstr)) if hyp else "", confidence=1.0, backend="lm", grammar_match=False)
 
 
-async def latency(items: list[dict], push_to_talk: bool, missed: list[str]) -> list[float]:
+async def latency(items: list[dict], push_to_talk: bool, missed: list[str], extra: tuple[str, ...] = ()) -> list[float]:
     """End of speech to the first prompt, e-stop or transcript voice publishes, through the
     voice process, audio sent in 20 ms chunks at its own pace; what voice published nothing for
     within 10 s goes to ``missed``."""
@@ -159,7 +160,7 @@ async def latency(items: list[dict], push_to_talk: bool, missed: list[str]) -> l
 
     out: list[float] = []
     places = json.dumps({p: [0.0, 0.0, 0.0] for p in PLACES})
-    with router_and(["services.voice", "--set", f"places={places}"]) as (port, _):
+    with router_and(["services.voice", "--set", f"places={places}", *extra]) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service="voice")) as watch:
                 await watch.next_raw(60)
@@ -211,10 +212,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--per-command", type=int, default=6, help="conditions per command (voices drawn without repeats)")
     parser.add_argument("--latency", type=int, default=24, help="utterances sent through the voice process (each way)")
+    parser.add_argument("--fallback-lm", choices=("true", "false"), default=None, help="override the service's fallback_lm default")
     args = parser.parse_args()
-    settings = VoiceSettings(places={p: (0.0, 0.0, 0.0) for p in PLACES})
+    extra = {} if args.fallback_lm is None else {"fallback_lm": args.fallback_lm == "true"}
+    settings = VoiceSettings(places={p: (0.0, 0.0, 0.0) for p in PLACES}, **extra)
     items = corpus(args.per_command)
-    ours = accuracy(items, PocketSphinxRecognizer(command_grammar(PLACES)).recognize, settings)
+    ours = accuracy(items, PocketSphinxRecognizer(command_grammar(PLACES), language_model=settings.fallback_lm).recognize, settings)
     print(json.dumps({"ours": {k: v for k, v in ours.items() if k != "wrong"}}), flush=True)
     for wrong in ours["wrong"]:
         print(json.dumps({"wrong": wrong}), flush=True)
@@ -224,8 +227,9 @@ def main() -> None:
     sample = rng.sample(items, min(args.latency, len(items)))
     vad_missed: list[str] = []
     ptt_missed: list[str] = []
-    vad_ms = asyncio.run(latency(sample, False, vad_missed)) if args.latency else []
-    ptt_ms = asyncio.run(latency(sample, True, ptt_missed)) if args.latency else []
+    service_set = tuple(f"--set=fallback_lm={'true' if settings.fallback_lm else 'false'}" for _ in (0,))
+    vad_ms = asyncio.run(latency(sample, False, vad_missed, service_set)) if args.latency else []
+    ptt_ms = asyncio.run(latency(sample, True, ptt_missed, service_set)) if args.latency else []
 
     def pct(xs: list[float], q: float) -> float | None:
         return round(float(np.percentile(xs, q)), 1) if xs else None
@@ -240,7 +244,7 @@ def main() -> None:
         "baseline_intent_accuracy": base["intent_accuracy"], "baseline_wer": base["wer"],
         "intent_accuracy_ratio": round(ours["intent_accuracy"] / max(base["intent_accuracy"], 1e-3), 2),
         "wer_ratio": round(ours["wer"] / max(base["wer"], 1e-3), 3),
-        "intent_accuracy_target": 0.9,
+        "intent_accuracy_target": 0.9, "fallback_lm": settings.fallback_lm,
     }
     print(json.dumps(report))
 

@@ -124,7 +124,8 @@ def command_grammar(places: tuple[str, ...] = ()) -> Grammar:
         "stop": _alts(*ACTIONS["stop"]),
         "cancel": _alts("never mind", "cancel", "cancel that", "abort"),
         "grasp": (("<grasp_verb>", ("opt", "<manner>"), "<object>", ("opt", "<manner>")), ("pick", "<object>", "up")),
-        "grasp_verb": _alts(*ACTIONS["grasp"]),
+        # not "lift": heard for "let go" (a release) too often; "pick" is "pick <object> up"
+        "grasp_verb": _alts("pick up", "grab", "take", "get", "fetch"),
         "bring": (("<bring_verb>", "<object>"),),
         "bring_verb": _alts("bring me", "give me", "hand me"),
         "release": _alts("put it down", "put down", "let go", "let it go", "drop it", "release", "release it", "open the gripper"),
