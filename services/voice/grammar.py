@@ -128,7 +128,8 @@ def command_grammar(places: tuple[str, ...] = ()) -> Grammar:
         "grasp_verb": _alts("pick up", "grab", "take", "get", "fetch"),
         "bring": (("<bring_verb>", "<object>"),),
         "bring_verb": _alts("bring me", "give me", "hand me"),
-        "release": _alts("put it down", "put down", "let go", "let it go", "drop it", "release", "release it", "open the gripper"),
+        # not "drop it": in British voices it was heard for "grab the ..." at high confidence
+        "release": _alts("put it down", "put down", "let go", "let it go", "release", "release it", "open the gripper"),
         "confirm": _alts("yes", "yeah", "yes please", "confirm", "correct", "go ahead", "do it", "okay"),
         "reject": _alts("no", "wrong", "not that one"),
         "manner": _alts(*MANNER),
