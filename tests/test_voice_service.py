@@ -197,4 +197,4 @@ async def test_a_spoken_command_picks_the_object_up_in_the_twin(bus, procs):
                                       cwd=ROOT, env=procs.env, capture_output=True, text=True, timeout=60)
         assert json.loads(yes.stdout.strip().splitlines()[-1])["intent"]["action"] == "confirm", yes.stdout
     opened = await recv_until(states, lambda s: not s.holding and s.width_m > 0.06, timeout_s=10)
-    assert opened.phase in ("idle", "opening", "open")
+    assert opened.phase in ("releasing", "opening", "idle") and not opened.faults
