@@ -32,7 +32,7 @@ from pathlib import Path
 from common.bus import BusConfig, BusConnectError
 from common.errors import ConfigError
 
-SERVICE_NAMES = ("sim", "vision", "motion", "base", "gripper", "voice")
+SERVICE_NAMES = ("sim", "vision", "motion", "base", "gripper", "voice", "console")
 
 
 def bus_options(parser: argparse.ArgumentParser) -> None:

@@ -115,7 +115,8 @@ def bus_config(router_port: int, robot: str) -> BusConfig:
 @pytest.fixture
 def child_env(router_port: int, robot: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MOBIGRASP_")}
-    env.update(MOBIGRASP_ROBOT=robot, MOBIGRASP_ZENOH_CONNECT=f"tcp/127.0.0.1:{router_port}", PYTHONUNBUFFERED="1")
+    env.update(MOBIGRASP_ROBOT=robot, MOBIGRASP_ZENOH_CONNECT=f"tcp/127.0.0.1:{router_port}", PYTHONUNBUFFERED="1",
+               MOBIGRASP_CONSOLE_HTTP_PORT="0")  # a console a test's deployment starts listens on a free port
     return env
 
 

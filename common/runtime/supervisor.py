@@ -28,7 +28,7 @@ from common.schemas import ServiceEvent
 
 log = logging.getLogger("mobigrasp.supervisor")
 
-SERVICES = ("sim", "vision", "motion", "base", "gripper", "voice")
+SERVICES = ("sim", "vision", "motion", "base", "gripper", "voice", "console")
 """Every service; ``sim`` (the twin) plays the hardware in sim deployments, the default."""
 
 
