@@ -133,6 +133,7 @@ class Console:
         self.last_prompt: SegmentationPrompt | None = None
         self.asking: dict | None = None
         """Voice's prompt waiting for a confirmation (its id, what was heard)."""
+        self._clock_warned = False
         self._grasps = ActionClient(bus, keys.GRASP)
         self._estop = bus.publisher(keys.ESTOP)
 
@@ -303,8 +304,14 @@ class Console:
         if not ok:
             raise ViewerError("JPEG encoding failed")
         h, w = frame.color.shape[:2]
+        age_ms: float | None = round((self.now_ns() - frame.stamp_ns) / 1e6, 1)
+        if not -1000.0 < age_ms < 3.6e6:  # stamped on another clock: the twin's time and a wall-clock console
+            if not self._clock_warned:
+                log.warning("frame stamps are on another clock than the console's (use_sim_time?)", extra={"age_ms": age_ms})
+                self._clock_warned = True
+            age_ms = None
         meta = {"type": "frame", "camera_id": frame.camera_id, "sequence": frame.sequence, "stamp_ns": frame.stamp_ns,
-                "age_ms": round((self.now_ns() - frame.stamp_ns) / 1e6, 1), "width": w, "height": h}
+                "age_ms": age_ms, "width": w, "height": h}
         return meta, jpeg.tobytes()
 
     async def tracks(self) -> None:
@@ -318,8 +325,9 @@ class Console:
         beats = self.bus.subscribe(keys.HEARTBEAT, service="*", instance="*", policy="fifo")
         last_sent = 0.0
         async for beat in beats:
+            changed = self.health.get(beat.service, {}).get("state") != beat.state
             self.health[beat.service] = {"state": beat.state, "detail": beat.detail, "instance": beat.instance, "t": time.time()}
-            if time.monotonic() - last_sent > 1.0:
+            if changed or time.monotonic() - last_sent > 1.0:  # a state change at once, details once a second
                 last_sent = time.monotonic()
                 self.broadcast({"type": "health", "services": self.health})
 

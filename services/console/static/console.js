@@ -36,7 +36,8 @@ const handlers = {
   },
   track: (m) => { state.track = m.lost ? [] : (m.polygon || []); drawOverlay(); },
   phase: (m) => {
-    if (m.phase === "sent") { state.phases = []; $("result").textContent = ""; }
+    if (m.phase === "sent") { state.phases = []; $("result").textContent = ""; delete $("result").dataset.outcome;
+                              state.outline = []; drawOverlay(); }  // the track's outline takes over
     else if (!state.phases.length || state.phases[state.phases.length - 1].phase !== m.phase) state.phases.push(m);
     renderPhases();
   },
@@ -66,7 +67,7 @@ function drawFrame(buffer) {
   createImageBitmap(blob).then((img) => {
     vctx.drawImage(img, 0, 0, video.width, video.height);
     state.frame = meta;
-    if (meta) $("age").textContent = Math.round(meta.age_ms + state.rttMs / 2);
+    if (meta) $("age").textContent = meta.age_ms === null ? "? (clocks differ)" : Math.round(meta.age_ms + state.rttMs / 2);
     state.frames += 1;
     const now = performance.now();
     if (now - state.fpsAt > 1000) { $("fps").textContent = (1000 * state.frames / (now - state.fpsAt)).toFixed(1); state.frames = 0; state.fpsAt = now; }
