@@ -174,3 +174,24 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
         await b.ws.close()
     streamer.cancel()
     await server.close()
+
+
+def test_the_map_message_is_a_png_with_row_zero_at_the_bottom():
+    import base64
+
+    from common.schemas import OccupancyGridMap, Pose2D
+    from services.console.bridge import map_message
+
+    cells = np.full((4, 6), -1, np.int8)
+    cells[0, :] = 0  # the bottom row (smallest y) is free
+    cells[3, 5] = 100  # the top right cell is occupied
+    grid = OccupancyGridMap(stamp_ns=1, resolution_m=0.05, origin_x_m=-1.0, origin_y_m=-0.5, cells=cells,
+                            path_xy_m=np.array([0.0, 0.0, 0.1, 0.05], np.float32))
+    message = map_message(grid, Pose2D(x_m=0.1, y_m=0.05, yaw_rad=0.3))
+    png = base64.b64decode(message["png"].split(",", 1)[1])
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert image.shape == (4, 6)
+    assert (image[3, :] == 255).all() and image[0, 5] == 0 and image[1, 1] == 128  # flipped: y up on the page
+    assert message["origin"] == [-1.0, -0.5] and message["height"] == 4
+    assert message["path"] == [[0.0, 0.0], [pytest.approx(0.1), pytest.approx(0.05)]]
+    assert message["pose"] == {"x_m": 0.1, "y_m": 0.05, "yaw_rad": 0.3}
