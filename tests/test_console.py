@@ -16,7 +16,7 @@ from common.bus.action import ActionServer
 from common.schemas import GraspFeedback, GraspResult, PixelBox, SegmentationResult, SegmentMask
 from common.testing import sample_rgbd_frame
 from services.console.bridge import ViewerError, outline, prompt_of
-from tests.conftest import free_port, recv_until, wait_alive
+from tests.conftest import free_port, wait_alive
 
 
 def test_outline_is_the_largest_contour():
@@ -187,11 +187,11 @@ def test_the_map_message_is_a_png_with_row_zero_at_the_bottom():
     cells[3, 5] = 100  # the top right cell is occupied
     grid = OccupancyGridMap(stamp_ns=1, resolution_m=0.05, origin_x_m=-1.0, origin_y_m=-0.5, cells=cells,
                             path_xy_m=np.array([0.0, 0.0, 0.1, 0.05], np.float32))
-    message = map_message(grid, Pose2D(x_m=0.1, y_m=0.05, yaw_rad=0.3))
+    message = map_message(grid, Pose2D(x_m=0.1, y_m=0.05, yaw_rad=0.3), (0.5, 0.2, 0.1))
     png = base64.b64decode(message["png"].split(",", 1)[1])
     image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert image.shape == (4, 6)
     assert (image[3, :] == 255).all() and image[0, 5] == 0 and image[1, 1] == 128  # flipped: y up on the page
     assert message["origin"] == [-1.0, -0.5] and message["height"] == 4
     assert message["path"] == [[0.0, 0.0], [pytest.approx(0.1), pytest.approx(0.05)]]
-    assert message["pose"] == {"x_m": 0.1, "y_m": 0.05, "yaw_rad": 0.3}
+    assert message["pose"] == {"x_m": 0.1, "y_m": 0.05, "yaw_rad": 0.3} and message["target"] == [0.5, 0.2]

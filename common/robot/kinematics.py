@@ -78,6 +78,22 @@ def T_base_arm(robot: Robot = ROBOT) -> np.ndarray:
     return translation(robot.base.arm_mount_xyz_m)
 
 
+def T_odom_arm(odom) -> np.ndarray:
+    """The arm base frame in the frame of a planar base pose (4 x 4): ``odom`` is an ``Odometry``
+    (its ``frame_id``, ``odom`` or ``map``, is the frame)."""
+    c, s = math.cos(odom.pose.yaw_rad), math.sin(odom.pose.yaw_rad)
+    T = np.eye(4)
+    T[:2, :2] = ((c, -s), (s, c))
+    T[:2, 3] = (odom.pose.x_m, odom.pose.y_m)
+    return T @ T_base_arm()
+
+
+def odom_point(odom, point_arm_m: Sequence[float]) -> tuple[float, float, float]:
+    """A point of the arm base frame in the frame of ``odom``: ``T_odom_arm @ p``."""
+    p = T_odom_arm(odom) @ np.array([*point_arm_m, 1.0])
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
 def T_base_lidar(robot: Robot = ROBOT) -> np.ndarray:
     return translation(robot.lidar.mount_xyz_m)
 

@@ -5,7 +5,7 @@ To each viewer (JSON text messages, and binary JPEG frames each after a ``frame`
 ``hello`` (its id, who holds control), ``frame`` (sequence, stamp, age at send), ``outline`` (a
 prompt's segmentation: polygon, score, click-to-outline time), ``track`` (the tracked target's
 polygon and 3D point), ``phase`` and ``result`` (the grasp), ``health`` (every service's last
-heartbeat), ``map`` (a PNG of the base's map, with the pose and path), ``transcript`` and
+heartbeat), ``map`` (a PNG of the base's map, with the pose, the path and the tracked target), ``transcript`` and
 ``ask`` (voice wants a confirmation), ``control`` (who holds it), ``estop``, ``error``.
 
 From a viewer: ``prompt`` (points, box, strokes, text, on the frame it shows), ``confirm``,
@@ -32,6 +32,7 @@ from common.bus import Bus, keys
 from common.bus.action import ActionClient, GoalHandle
 from common.bus.errors import BusError, RemoteError
 from common.errors import MobigraspError
+from common.robot.kinematics import odom_point
 from common.schemas import (AudioChunk, EStop, FrameRef, GraspGoal, OperatorPrompt, PixelBox, PromptPoint, PromptStroke,
                             RGBDFrame, SegmentationPrompt, SegmentationRequest)
 from services.console.config import ConsoleSettings
@@ -134,6 +135,8 @@ class Console:
         self.asking: dict | None = None
         """Voice's prompt waiting for a confirmation (its id, what was heard)."""
         self._clock_warned = False
+        self.target_base_m: tuple[float, float, float] | None = None
+        """The tracked target in the arm base frame (drawn on the map with the base's pose)."""
         self._grasps = ActionClient(bus, keys.GRASP)
         self._estop = bus.publisher(keys.ESTOP)
 
@@ -316,6 +319,7 @@ class Console:
 
     async def tracks(self) -> None:
         async for update in self.bus.subscribe(keys.TRACK, policy="latest"):
+            self.target_base_m = None if update.lost else update.point_base_m
             if self.viewers:
                 self.broadcast({"type": "track", "track_id": update.track_id, "lost": update.lost,
                                 "polygon": outline(update.mask) if update.mask is not None else [],
@@ -359,7 +363,7 @@ class Console:
 
         async def follow() -> None:
             async for pose in poses:
-                newest[:] = [pose.pose]
+                newest[:] = [pose]
 
         self.tasks.create_task(follow(), name="base-pose")
         while True:
@@ -370,13 +374,15 @@ class Console:
                 grid = await self.bus.query(keys.BASE_MAP, MapRequest(include_path=True), timeout_s=2.0)
             except (RemoteError, BusError, TimeoutError):
                 continue
-            self.broadcast(map_message(grid, newest[0] if newest else None))
+            pose = newest[0] if newest else None
+            target = odom_point(pose, self.target_base_m) if pose is not None and self.target_base_m is not None else None
+            self.broadcast(map_message(grid, pose.pose if pose is not None else None, target))
 
 
 OPERATOR_ONLY = ("prompt", "confirm", "cancel", "ptt")
 
 
-def map_message(grid, pose=None) -> dict:
+def map_message(grid, pose=None, target_xy_m=None) -> dict:
     """The base's map as a PNG (data URL; unknown grey, free white, occupied black, row 0 at the
     bottom) with what the page needs to draw the pose and path on it."""
     import base64
@@ -389,7 +395,8 @@ def map_message(grid, pose=None) -> dict:
     path = grid.path_xy_m.reshape(-1, 2).tolist() if grid.path_xy_m is not None else []
     return {"type": "map", "png": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode() if ok else None,
             "resolution_m": grid.resolution_m, "origin": [grid.origin_x_m, grid.origin_y_m], "height": int(cells.shape[0]),
-            "pose": pose.model_dump() if pose is not None else None, "path": path}
+            "pose": pose.model_dump() if pose is not None else None, "path": path,
+            "target": list(target_xy_m[:2]) if target_xy_m is not None else None}
 
 
 def dumps(message: dict) -> str:

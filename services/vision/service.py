@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 from collections import deque
 
-import numpy as np
 
 from common.bus import keys
 from common.bus.channel import RawSample
@@ -27,27 +25,11 @@ from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
 from services.vision.grounding import GROUNDERS
 from services.vision.segmentation import BACKENDS as SEGMENTERS, TORCH_BACKENDS
+from common.robot.kinematics import T_odom_arm, odom_point
 from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
 
 log = logging.getLogger("mobigrasp.vision")
-
-
-def odom_point(odom: Odometry, point_arm_m: tuple[float, float, float]) -> tuple[float, float, float]:
-    """A point of the arm base frame in the odometry frame: ``T_odom_arm @ p``."""
-    p = T_odom_arm(odom) @ np.array([*point_arm_m, 1.0])
-    return (float(p[0]), float(p[1]), float(p[2]))
-
-
-def T_odom_arm(odom: Odometry) -> np.ndarray:
-    """The arm base frame in the odometry frame (4 x 4), from the base's planar pose."""
-    from common.robot.kinematics import T_base_arm
-
-    c, s = math.cos(odom.pose.yaw_rad), math.sin(odom.pose.yaw_rad)
-    T = np.eye(4)
-    T[:2, :2] = ((c, -s), (s, c))
-    T[:2, 3] = (odom.pose.x_m, odom.pose.y_m)
-    return T @ T_base_arm()
 
 
 class JointStateHistory:

@@ -153,7 +153,9 @@ function drawMap(m) {
     ctx.drawImage(img, 0, 0, img.width * s, img.height * s);
     const px = ([x, y]) => [(x - m.origin[0]) / m.resolution_m * s, (m.height - (y - m.origin[1]) / m.resolution_m) * s];
     if (m.path.length > 1) { ctx.strokeStyle = "#c00"; ctx.beginPath(); m.path.forEach((p, i) => { const [u, v] = px(p); i ? ctx.lineTo(u, v) : ctx.moveTo(u, v); }); ctx.stroke(); }
-    if (m.pose) { const [u, v] = px([m.pose.x_m, m.pose.y_m]); ctx.fillStyle = "#06f"; ctx.beginPath(); ctx.arc(u, v, 4, 0, 7); ctx.fill(); }
+    if (m.pose) { const [u, v] = px([m.pose.x_m, m.pose.y_m]); ctx.fillStyle = "#06f"; ctx.beginPath(); ctx.arc(u, v, 4, 0, 7); ctx.fill();
+                  ctx.strokeStyle = "#06f"; ctx.beginPath(); ctx.moveTo(u, v); ctx.lineTo(u + 10 * Math.cos(m.pose.yaw_rad), v - 10 * Math.sin(m.pose.yaw_rad)); ctx.stroke(); }
+    if (m.target) { const [u, v] = px(m.target); ctx.strokeStyle = "#0a0"; ctx.lineWidth = 2; ctx.beginPath(); ctx.arc(u, v, 5, 0, 7); ctx.stroke(); ctx.lineWidth = 1; }
   };
   img.src = m.png;
 }
