@@ -82,6 +82,8 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
 
     async def segment(request):
         requests.append(request)
+        if request.prompt.text == "slow":
+            await asyncio.sleep(3.0)
         return SegmentationResult(request_id=request.request_id, frame_ref=request.frame_ref,
                                   masks=(SegmentMask(mask=mask, score=0.93, area_px=int(mask.sum()), box=PixelBox(x0_px=150, y0_px=100, x1_px=260, y1_px=200)),), backend="test")
 
@@ -160,6 +162,12 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
         chunk = await audio.recv(timeout_s=5)
         assert chunk.stream_id == f"console-{hello_a['viewer']}" and chunk.push_to_talk and len(chunk.samples) == 8000
         assert (await audio.recv(timeout_s=5)).push_to_talk is False
+
+        # the operator's STOP right behind a prompt that takes vision 3 s: it does not wait for it
+        await a.send(type="prompt", frame=ref, text="slow")
+        await a.send(type="stop")
+        estop = await estops.recv(timeout_s=1.0)
+        assert estop.engaged and estop.source == f"console:{hello_a['viewer']}"
 
         # STOP from the watcher: the e-stop, at once
         await b.send(type="stop")

@@ -187,12 +187,8 @@ class Console:
         if self.operator != viewer.id:
             raise ViewerError("take control first: another viewer operates, or nobody does" if kind in OPERATOR_ONLY
                               else f"unknown message type {kind!r}")
-        if kind == "prompt":
-            await self._prompt(viewer, message)
-        elif kind == "confirm":
-            await self._confirm(message)
-        elif kind == "cancel":
-            await self._cancel()
+        if kind in SLOW:  # a query or a goal to wait for: never in the way of this viewer's next message (a STOP)
+            self.tasks.create_task(self._reported(viewer, SLOW[kind](self, viewer, message)), name=f"{kind}-{viewer.id}")
         elif kind == "ptt":
             viewer.talking = bool(message.get("down"))
             if not viewer.talking:
@@ -220,6 +216,12 @@ class Console:
         viewer.audio_sequence = 0 if not push_to_talk else viewer.audio_sequence + 1
 
     # ------------------------------------------------------------------------------- requests
+    async def _reported(self, viewer: Viewer, request) -> None:
+        try:
+            await request
+        except ViewerError as exc:
+            viewer.put({"type": "error", "message": str(exc)})
+
     async def _prompt(self, viewer: Viewer, message: dict) -> None:
         prompt, ref = prompt_of(message)
         t0 = time.monotonic()
@@ -236,7 +238,7 @@ class Console:
                         "area_px": int(best.area_px), "frame": ref.model_dump(), "backend": result.backend,
                         "click_to_outline_ms": round(1000 * (time.monotonic() - t0), 1)})
 
-    async def _confirm(self, message: dict) -> None:
+    async def _confirm(self, viewer: Viewer, message: dict) -> None:
         if self.asking is not None and message.get("prompt_id") == self.asking["prompt_id"]:  # voice's question
             await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.asking["prompt_id"],
                                                                         source="click", intent="confirm"))
@@ -278,7 +280,7 @@ class Console:
             if self.grasp is handle:
                 self.grasp = None
 
-    async def _cancel(self) -> None:
+    async def _cancel(self, viewer: Viewer, message: dict) -> None:
         await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=uuid.uuid4().hex[:12],
                                                                     source="click", intent="cancel"))
         if self.grasp is not None:
@@ -380,6 +382,8 @@ class Console:
 
 
 OPERATOR_ONLY = ("prompt", "confirm", "cancel", "ptt")
+SLOW = {"prompt": Console._prompt, "confirm": Console._confirm, "cancel": Console._cancel}
+"""Requests that wait on the bus (a segmentation, a goal): each runs as its own task."""
 
 
 def map_message(grid, pose=None, target_xy_m=None) -> dict:
