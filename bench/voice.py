@@ -36,13 +36,13 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from services.voice.audio import AudioBlock  # noqa: E402
+from services.voice.audio import audio_chunks, send_paced  # noqa: E402
 from services.voice.config import VoiceSettings  # noqa: E402
 from services.voice.grammar import command_grammar, parse, words_of  # noqa: E402
 from services.voice.recognizer import PocketSphinxRecognizer  # noqa: E402
 from services.voice.service import vad_settings  # noqa: E402
 from services.voice.synth import NOISES, VOICES, synthesize, with_noise  # noqa: E402
-from services.voice.vad import UtteranceSegmenter  # noqa: E402
+from services.voice.vad import split  # noqa: E402
 
 COMMANDS = [
     "pick up the red cup", "grab the blue ball", "take the yellow cube", "pick up the black block", "grab the orange can",
@@ -76,12 +76,7 @@ def audio(item: dict, lead_s: float = 0.8, tail_s: float = 0.8) -> np.ndarray:
 
 def utterance_of(samples: np.ndarray, settings: VoiceSettings) -> np.ndarray:
     """What the service's voice activity hands the recognizer: the longest utterance found."""
-    seg = UtteranceSegmenter(vad_settings(settings))
-    found = []
-    for i in range(0, len(samples), 320):  # 20 ms blocks, as a microphone delivers them
-        found += seg.feed(AudioBlock(samples=samples[i:i + 320], sample_rate_hz=RATE_HZ, stamp_ns=i * 62_500))
-    if (last := seg.flush()) is not None:
-        found.append(last)
+    found = split(samples, RATE_HZ, vad_settings(settings))  # 20 ms blocks, as a microphone delivers them
     return max(found, key=lambda u: len(u.samples)).samples if found else samples
 
 
@@ -156,7 +151,6 @@ async def latency(items: list[dict], push_to_talk: bool, missed: list[str], extr
     within 10 s goes to ``missed``."""
     from bench.stack import router_and
     from common.bus import Bus, BusConfig, keys
-    from common.schemas import AudioChunk
 
     out: list[float] = []
     places = json.dumps({p: [0.0, 0.0, 0.0] for p in PLACES})
@@ -182,14 +176,8 @@ async def latency(items: list[dict], push_to_talk: bool, missed: list[str], extr
                 samples = with_noise(speech, item["snr_db"], item["noise"], lead_s=lead, tail_s=0.0 if push_to_talk else 1.2, seed=item["seed"])
                 voiced = np.flatnonzero(np.abs(speech.astype(np.int32)) > 0.02 * 32768)
                 end_sample = int(lead * RATE_HZ) + (int(voiced[-1]) if len(voiced) else len(speech))
-                step = 320
                 t0 = time.monotonic()
-                chunks = list(range(0, len(samples), step))
-                for k, i in enumerate(chunks):
-                    ptt = (k < len(chunks) - 1) if push_to_talk else None
-                    pub.put(AudioChunk(stamp_ns=time.time_ns(), stream_id="bench", sequence=k, sample_rate_hz=RATE_HZ,
-                                       samples=samples[i:i + step], push_to_talk=ptt))
-                    await asyncio.sleep(max(0.0, t0 + (k + 1) * step / RATE_HZ - time.monotonic()))
+                await send_paced(pub, audio_chunks(samples, "bench", chunk_ms=20.0, push_to_talk=True if push_to_talk else None))
                 if push_to_talk:  # the button goes up right after the speech
                     end_sample = len(samples)
                 spoken_end = t0 + end_sample / RATE_HZ
@@ -227,7 +215,7 @@ def main() -> None:
     sample = rng.sample(items, min(args.latency, len(items)))
     vad_missed: list[str] = []
     ptt_missed: list[str] = []
-    service_set = tuple(f"--set=fallback_lm={'true' if settings.fallback_lm else 'false'}" for _ in (0,))
+    service_set = (f"--set=fallback_lm={'true' if settings.fallback_lm else 'false'}",)
     vad_ms = asyncio.run(latency(sample, False, vad_missed, service_set)) if args.latency else []
     ptt_ms = asyncio.run(latency(sample, True, ptt_missed, service_set)) if args.latency else []
 

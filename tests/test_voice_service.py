@@ -8,7 +8,6 @@ import itertools
 import json
 import subprocess
 import sys
-import time
 import wave
 
 import numpy as np
@@ -16,7 +15,8 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.bus.action import ActionServer
-from common.schemas import AudioChunk, GraspResult
+from common.schemas import GraspResult
+from services.voice.audio import audio_chunks, send_paced
 from services.voice.config import VoiceSettings
 from services.voice.grammar import command_grammar, parse
 from services.voice.recognizer import PocketSphinxRecognizer
@@ -83,23 +83,9 @@ def test_transcribe_cli_prints_one_json_line(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ the process
-def _chunks(samples: np.ndarray, stream: str, push_to_talk: bool | None, chunk_ms: int = 40, start_seq: int = 0):
-    step = 16 * chunk_ms
-    parts = list(range(0, len(samples), step))
-    for n, i in enumerate(parts):
-        ptt = None if push_to_talk is None else (n < len(parts) - 1)
-        yield AudioChunk(stamp_ns=now_ns(), stream_id=stream, sequence=start_seq + n, sample_rate_hz=16000,
-                         samples=samples[i:i + step], push_to_talk=ptt)
-
-
-async def _speak(bus, samples: np.ndarray, stream: str = "test", push_to_talk: bool | None = None, pace: float = 1.0) -> float:
-    """Publish at ``pace`` times real time; returns the wall time the last chunk went out."""
-    pub = bus.publisher(keys.VOICE_AUDIO, stream=stream)
-    t0 = time.monotonic()
-    for n, chunk in enumerate(_chunks(samples, stream, push_to_talk)):
-        pub.put(chunk)
-        await asyncio.sleep(max(0.0, t0 + (n + 1) * 0.04 / pace - time.monotonic()))
-    return time.monotonic()
+async def _speak(bus, samples: np.ndarray, stream: str = "test", push_to_talk: bool | None = None) -> None:
+    """Publish at the audio's own pace, as a microphone would."""
+    await send_paced(bus.publisher(keys.VOICE_AUDIO, stream=stream), audio_chunks(samples, stream, push_to_talk=push_to_talk))
 
 
 @pytest.mark.slow
@@ -147,7 +133,7 @@ async def test_the_voice_process_turns_speech_into_prompts_goals_and_the_estop(b
     a = with_noise(synthesize("grab the blue ball", "en-us"), 25, lead_s=0.2, tail_s=0.2)
     b = with_noise(synthesize("cancel", "en-us+f2"), 25, lead_s=0.6, tail_s=0.2)
     pubs = {name: bus.publisher(keys.VOICE_AUDIO, stream=name) for name in ("a", "b")}
-    for left, right in itertools.zip_longest(_chunks(a, "a", True), _chunks(b, "b", True)):
+    for left, right in itertools.zip_longest(audio_chunks(a, "a"), audio_chunks(b, "b")):
         for chunk in (left, right):
             if chunk is not None:
                 pubs[chunk.stream_id].put(chunk)

@@ -24,21 +24,17 @@ from common.bus import Bus, BusConfig, keys
 from common.bus.errors import BusError
 from common.cli import bus_config, bus_options
 from common.errors import MobigraspError
-from common.schemas import AudioChunk
-from services.voice.audio import AudioBlock, read_wav, resample
+from services.voice.audio import audio_chunks, read_wav, resample, send_paced
 from services.voice.config import VoiceSettings
 from services.voice.grammar import parse
 from services.voice.service import make_recognizer, vad_settings
-from services.voice.vad import UtteranceSegmenter
+from services.voice.vad import split
 
 
 def speech_span(samples: np.ndarray, rate_hz: int, settings: VoiceSettings) -> np.ndarray:
     """The file's speech, from the first utterance's start to the last one's end (the whole file
     when voice activity finds none): a file is one push-to-talk utterance."""
-    segmenter = UtteranceSegmenter(vad_settings(settings))
-    found = segmenter.feed(AudioBlock(samples=samples, sample_rate_hz=rate_hz, stamp_ns=0))
-    if (last := segmenter.flush()) is not None:
-        found.append(last)
+    found = split(samples, rate_hz, vad_settings(settings))
     if not found:
         return samples
     start = max(0, round(found[0].start_ns * rate_hz / 1e9))
@@ -68,23 +64,14 @@ async def say(config: BusConfig, text: str, voice: str, snr_db: float | None, st
     with ``follow_s``, wait that long for what voice heard and the grasp goal it started."""
     from services.voice.synth import synthesize, with_noise
 
-    rate = 16000
     samples = with_noise(synthesize(text, voice), snr_db, lead_s=0.2, tail_s=0.2)
-    step = int(rate * chunk_ms / 1000)
     report: dict = {"said": text}
     async with await Bus.open(config, retry_until_s=10.0) as bus:
         transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
         results = bus.subscribe(keys.GRASP.result_topic, goal_id="*", policy="fifo")
         feedback = bus.subscribe(keys.GRASP.feedback_topic, goal_id="*", policy="fifo")
-        pub = bus.publisher(keys.VOICE_AUDIO, stream=stream)
         t0 = time.monotonic()
-        chunks = range(0, len(samples), step)
-        for n, i in enumerate(chunks):
-            last = n == len(chunks) - 1
-            pub.put(AudioChunk(stamp_ns=time.time_ns(), stream_id=stream, sequence=n, sample_rate_hz=rate,
-                               samples=samples[i:i + step], push_to_talk=not last))
-            await asyncio.sleep(max(0.0, t0 + (n + 1) * chunk_ms / 1000 - time.monotonic()))
-        report["chunks"] = len(chunks)
+        report["chunks"] = await send_paced(bus.publisher(keys.VOICE_AUDIO, stream=stream), audio_chunks(samples, stream, chunk_ms=chunk_ms))
         if follow_s <= 0:
             await asyncio.sleep(0.2)
             return report

@@ -343,3 +343,15 @@ class UtteranceSegmenter:
     def _append(out: list[Utterance], utterance: Utterance | None) -> None:
         if utterance is not None:
             out.append(utterance)
+
+
+def split(samples: np.ndarray, sample_rate_hz: int, settings: VadSettings = VadSettings(), block_samples: int = 320) -> list[Utterance]:
+    """Every utterance of a recording (stamped from 0 ns), the one still open at its end included:
+    fed in ``block_samples`` blocks, as a microphone delivers them."""
+    segmenter = UtteranceSegmenter(settings)
+    found = [u for i in range(0, len(samples), block_samples)
+             for u in segmenter.feed(AudioBlock(samples=samples[i:i + block_samples], sample_rate_hz=sample_rate_hz,
+                                                stamp_ns=round(i * 1e9 / sample_rate_hz)))]
+    if (last := segmenter.flush()) is not None:
+        found.append(last)
+    return found
