@@ -280,6 +280,7 @@ def _estop(argv: list[str]) -> int:
     from common.bus import Bus, keys
     from common.bus.errors import BusError
     from common.schemas import EStop
+    from common.schemas.types import clip
 
     parser = argparse.ArgumentParser(prog="mobigrasp estop", description=_estop.__doc__)
     parser.add_argument("--release", action="store_true", help="release the e-stop")
@@ -289,7 +290,7 @@ def _estop(argv: list[str]) -> int:
 
     async def send() -> None:
         async with await Bus.open(bus_config(args), retry_until_s=10.0) as bus:
-            await bus.publish(keys.ESTOP, EStop(stamp_ns=time.time_ns(), engaged=not args.release, source="cli", reason=args.reason))
+            await bus.publish(keys.ESTOP, EStop(stamp_ns=time.time_ns(), engaged=not args.release, source="cli", reason=clip(args.reason)))
             await asyncio.sleep(0.2)
 
     try:

@@ -149,6 +149,16 @@ def test_docs_and_constraints_are_not_breaking() -> None:
     assert _changed(retouch) == []
 
 
+def test_a_bound_added_or_lowered_is_drift_only() -> None:
+    # What a tighter bound may refuse is checked on real payloads: tests/test_golden.py decodes them.
+    bounded = copy.deepcopy(BASE)
+    bounded["properties"]["note"]["anyOf"][0]["maxLength"] = 1024
+    tighter = copy.deepcopy(bounded)
+    tighter["properties"]["note"]["anyOf"][0]["maxLength"] = 64
+    assert breaking_changes(BASE, bounded) == []
+    assert breaking_changes(bounded, tighter) == []
+
+
 def test_enum_values() -> None:
     assert _changed(lambda s: s["properties"]["mode"].update(enum=["a"])) == ["Thing.mode: enum values removed: ['b']"]
     assert _changed(lambda s: s["properties"]["mode"].update(enum=["a", "b", "c"])) == []

@@ -24,6 +24,7 @@ from common.schemas import ActionStatus, CancelRequest, CancelResponse, GoalResp
 from common.errors import DecodeError
 from common.schemas.action import TERMINAL_STATES
 from common.schemas.codec import decode
+from common.schemas.types import clip
 
 log = logging.getLogger("mobigrasp.action")
 
@@ -87,7 +88,7 @@ class ActionServer(Generic[G, F, R]):
         return list(self._active)
 
     async def _status(self, goal_id: str, state: str, detail: str = "", has_result: bool = False) -> None:
-        status = ActionStatus(stamp_ns=now_ns(), goal_id=goal_id, state=state, detail=detail, has_result=has_result)
+        status = ActionStatus(stamp_ns=now_ns(), goal_id=goal_id, state=state, detail=clip(detail), has_result=has_result)
         await self._bus.publish(self.action.status_topic, status, goal_id=goal_id)
 
     async def _on_goal(self, goal: G, key: str) -> GoalResponse:
@@ -101,7 +102,7 @@ class ActionServer(Generic[G, F, R]):
             reason = self._check(goal)
         if reason:
             log.info("goal rejected", extra={"goal_id": goal_id, "reason": reason})
-            return GoalResponse(stamp_ns=now_ns(), goal_id=goal_id, accepted=False, reason=reason)
+            return GoalResponse(stamp_ns=now_ns(), goal_id=goal_id, accepted=False, reason=clip(reason))
         ctx: GoalContext[G, F] = GoalContext(goal_id=goal_id, goal=goal, _server=self)
         task = self._bus.loop.create_task(self._run(ctx))
         self._active[goal_id] = (ctx, task)
@@ -203,7 +204,7 @@ class GoalHandle(Generic[F, R]):
 
     async def cancel(self, reason: str = "", timeout_s: float = 2.0) -> CancelResponse:
         """Ask the server to stop this goal (a controlled stop)."""
-        request = CancelRequest(stamp_ns=now_ns(), goal_id=self.goal_id, reason=reason)
+        request = CancelRequest(stamp_ns=now_ns(), goal_id=self.goal_id, reason=clip(reason))
         return await self._client._bus.query(self._client.action.cancel_query, request, timeout_s=timeout_s, goal_id=self.goal_id)
 
     def close(self) -> None:

@@ -25,6 +25,7 @@ from common.runtime.clock import SimTimeClock, WallClock
 from common.runtime.settings import ServiceSettings
 from common.schemas import Heartbeat, Probe
 from common.schemas.health import ServiceState
+from common.schemas.types import ADDRESS_MAX, clip
 
 log = logging.getLogger("mobigrasp.runtime")
 
@@ -64,7 +65,8 @@ class Service(Generic[S]):
         """The service's time source: ``self.clock.now_ns()`` for every stamp and timeout."""
 
     def set_health(self, state: ServiceState, detail: str = "") -> None:
-        """What the next heartbeat reports (``ready``, ``degraded`` with a reason, ``fault``)."""
+        """What the next heartbeat reports (``ready``, ``degraded`` with a reason, ``fault``); a
+        detail longer than the heartbeat's field is cut there, with an ellipsis."""
         if state != self._state:  # a detail may change every cycle (a measured rtt): not logged
             log.info("health", extra={"state": state, "detail": detail})
         self._state, self._detail = state, detail
@@ -100,7 +102,7 @@ class _Heartbeat:
         self._sequence = 0
         self._last_counts: dict[str, int] = {}
         self._last_t = self._started
-        self._host = socket.gethostname()[:255]
+        self._host = clip(socket.gethostname(), ADDRESS_MAX)
 
     def send(self) -> None:
         now = time.monotonic()
@@ -112,7 +114,7 @@ class _Heartbeat:
         self._pub.put(Heartbeat(
             stamp_ns=now_ns(), sequence=self._sequence, service=self._service.name, instance=self._instance,
             state=state, host=self._host, pid=os.getpid(), uptime_s=now - self._started,
-            period_s=self._service.settings.heartbeat_period_s, version=VERSION, rates_hz=rates, detail=detail,
+            period_s=self._service.settings.heartbeat_period_s, version=VERSION, rates_hz=rates, detail=clip(detail),
         ))
         self._sequence += 1
 

@@ -25,6 +25,7 @@ from common.errors import ConfigError
 from common.runtime.service import EXIT_BAD_SETTINGS, Service
 from common.runtime.settings import ServiceSettings
 from common.schemas import ServiceEvent
+from common.schemas.types import clip
 
 log = logging.getLogger("mobigrasp.supervisor")
 
@@ -105,6 +106,7 @@ class SupervisorService(Service[SupervisorSettings]):
         self.set_health("ready", f"supervising {', '.join(self.settings.services)}")
 
     def _event(self, service: str, event: str, restarts: int, **fields: object) -> None:
+        fields["detail"] = clip(str(fields.get("detail", "")))
         self._events.put(ServiceEvent(stamp_ns=now_ns(), service=service, event=event, restarts=restarts, **fields))
         log.info("child %s", event, extra={"child": service, "restarts": restarts, **fields})
 

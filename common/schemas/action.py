@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Literal
 
 from common.schemas.message import Message
-from common.schemas.types import Identifier, Stamp
+from common.schemas.types import Identifier, Stamp, Text
 
 ActionState = Literal["accepted", "executing", "canceling", "succeeded", "aborted", "canceled"]
 TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "aborted", "canceled"})
@@ -20,7 +20,7 @@ class GoalResponse(Message):
     stamp_ns: Stamp
     goal_id: Identifier
     accepted: bool
-    reason: str = ""
+    reason: Text = ""
 
 
 class ActionStatus(Message):
@@ -32,7 +32,7 @@ class ActionStatus(Message):
     stamp_ns: Stamp
     goal_id: Identifier
     state: ActionState
-    detail: str = ""
+    detail: Text = ""
     has_result: bool = False
     """In a terminal state: whether a result message was published for the goal."""
 
@@ -45,7 +45,7 @@ class CancelRequest(Message):
 
     stamp_ns: Stamp
     goal_id: Identifier
-    reason: str = ""
+    reason: Text = ""
 
 
 class CancelResponse(Message):
@@ -57,4 +57,4 @@ class CancelResponse(Message):
     stamp_ns: Stamp
     goal_id: Identifier
     accepted: bool
-    reason: str = ""
+    reason: Text = ""

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from common.schemas.message import Message, Struct
-from common.schemas.types import Fraction, Identifier, Sequence, Stamp, Vec3
+from common.schemas.types import Fraction, Identifier, Sequence, ShortText, Stamp, Vec3
 
 
 def _same_length(names: tuple[str, ...], **columns: tuple[float, ...]) -> None:
@@ -25,7 +25,7 @@ class JointState(Message):
     VERSION = 1
 
     stamp_ns: Stamp
-    names: tuple[str, ...] = Field(min_length=1, max_length=32)
+    names: tuple[ShortText, ...] = Field(min_length=1, max_length=32)
     position: tuple[float, ...]
     velocity: tuple[float, ...] = ()
     effort: tuple[float, ...] = ()
@@ -47,7 +47,7 @@ class JointSetpoint(Message):
 
     stamp_ns: Stamp
     sequence: Sequence
-    names: tuple[str, ...] = Field(min_length=1, max_length=32)
+    names: tuple[ShortText, ...] = Field(min_length=1, max_length=32)
     position: tuple[float, ...]
     velocity: tuple[float, ...] = ()
     acceleration: tuple[float, ...] = ()
@@ -79,7 +79,7 @@ class JointTrajectory(Message):
 
     stamp_ns: Stamp
     plan_id: Identifier
-    names: tuple[str, ...] = Field(min_length=1, max_length=32)
+    names: tuple[ShortText, ...] = Field(min_length=1, max_length=32)
     points: tuple[TrajectoryPoint, ...] = Field(min_length=1, max_length=100_000)
 
     @model_validator(mode="after")

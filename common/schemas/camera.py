@@ -8,7 +8,7 @@ from pydantic import Field, model_validator
 
 from common.schemas.arm import JointState
 from common.schemas.message import Message, Struct
-from common.schemas.types import ColorImage, DepthImage, Identifier, Sequence, Stamp
+from common.schemas.types import ColorImage, DepthImage, Identifier, Sequence, ShortText, Stamp
 
 
 class CameraIntrinsics(Struct):
@@ -38,7 +38,7 @@ class RGBDFrame(Message):
     stamp_ns: Stamp
     sequence: Sequence
     camera_id: Identifier = "wrist"
-    frame_id: str = "camera_color_optical"
+    frame_id: ShortText = "camera_color_optical"
     color: ColorImage
     depth: DepthImage
     depth_scale_m: float = Field(gt=0.0, le=1.0)

@@ -6,6 +6,12 @@ so the history of the wire format is in the tree. ``breaking_changes`` compares 
 message: a property removed or renamed, a type changed, a property added as or made required, or
 an enum value removed is breaking; an added optional property or a new enum value is not.
 Changes to constraints (bounds, lengths, patterns) and docs are drift: re-export, no bump needed.
+
+That includes a ``maxLength`` (or ``maxItems``) added or lowered: the bytes of a valid payload do
+not change, and refusing an over-long value from any peer, old or new, is what the bound is for.
+What a tighter bound must not refuse is what producers really send; ``tests/test_golden.py``
+decodes every golden payload (realistic values) with the current classes, so a bound below them
+fails there, not here. ``unbounded`` finds the text no bound limits at all.
 """
 
 from __future__ import annotations
@@ -195,6 +201,60 @@ class _Comparison:
             if name in new_required and name not in old_required:
                 self.out.append(f"{path}.{name}: property is now required")
             self.node(old_props[name], schema, f"{path}.{name}")
+
+
+def unbounded(schema: JsonSchema) -> list[str]:
+    """Where a message's JSON Schema lets a peer send any amount of text, as readable lines naming
+    the path (``EStop.source: string without maxLength``): a string (or bytes) with no
+    ``maxLength`` (an enum or a const is bounded by its values), an array holding text with no
+    ``maxItems``, a map with no ``maxProperties`` or with keys of no ``maxLength``."""
+    out: list[str] = []
+    _Bounds(schema, out).node(schema, schema.get("title") or "message")
+    return out
+
+
+class _Bounds:
+    """One walk over a schema document, resolving ``$ref`` into its ``$defs``."""
+
+    def __init__(self, doc: JsonSchema, out: list[str]) -> None:
+        self.doc = doc
+        self.out = out
+        self.active: set[str] = set()
+
+    def node(self, node: Any, path: str) -> bool:
+        """Report the unbounded text in ``node``; whether it holds text at all."""
+        if not isinstance(node, dict):
+            return False
+        if "$ref" in node:
+            ref = node["$ref"]
+            if ref in self.active:
+                return False  # a recursive struct: its fields are being walked further up
+            self.active.add(ref)
+            try:
+                return self.node(self.doc.get("$defs", {}).get(_ref_name(ref)), path)
+            finally:
+                self.active.discard(ref)
+        alternatives = [self.node(alt, path) for key in ("anyOf", "oneOf", "allOf") for alt in node.get(key, ())]
+        fields = [self.node(sub, f"{path}.{name}") for name, sub in node.get("properties", {}).items()]
+        members = [self.node(sub, f"{path}[{i}]") for i, sub in enumerate(node.get("prefixItems", ()))]
+        holds = any(alternatives) or any(fields) or any(members)
+        kinds = node.get("type", ())
+        if "string" in ([kinds] if isinstance(kinds, str) else kinds) and "enum" not in node and "const" not in node:
+            holds = True
+            if "maxLength" not in node:
+                self.out.append(f"{path}: string without maxLength")
+        if self.node(node.get("items"), f"{path}[]"):
+            holds = True
+            if "maxItems" not in node:
+                self.out.append(f"{path}: array of text without maxItems")
+        if isinstance(node.get("additionalProperties"), dict):
+            holds = True  # the keys are text
+            self.node(node["additionalProperties"], f"{path}{{}}")
+            if "maxProperties" not in node:
+                self.out.append(f"{path}: map without maxProperties")
+            if "maxLength" not in node.get("propertyNames", {}):
+                self.out.append(f"{path}: map keys without maxLength")
+        return holds
 
 
 def _alternatives(node: Any) -> list[Any]:

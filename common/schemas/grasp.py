@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from common.schemas.message import Message
-from common.schemas.types import Fraction, GripProfile, Identifier, Pose2D, Stamp, Vec3
+from common.schemas.types import Fraction, GripProfile, Identifier, Pose2D, Stamp, Text, Vec3
 from common.schemas.vision import SegmentationPrompt
 
 GraspPhase = Literal[
@@ -45,7 +45,7 @@ class GraspFeedback(Message):
 
     stamp_ns: Stamp
     phase: GraspPhase
-    detail: str = ""
+    detail: Text = ""
     target_base_m: Vec3 | None = None
     distance_to_target_m: float | None = Field(default=None, ge=0.0)
 
@@ -61,6 +61,6 @@ class GraspResult(Message):
     stamp_ns: Stamp
     outcome: Literal["succeeded", "failed", "canceled", "out_of_reach", "lost_target"]
     phase: GraspPhase
-    reason: str = ""
+    reason: Text = ""
     held: bool = False
     standoff: Pose2D | None = None

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from common.schemas.message import Message
-from common.schemas.types import GripProfile, Identifier, Stamp
+from common.schemas.types import GripProfile, Identifier, ShortText, Stamp
 
 GripperPhase = Literal["idle", "opening", "closing", "contact", "holding", "regrip", "releasing", "fault"]
 
@@ -50,4 +50,4 @@ class GripperState(Message):
     phase: GripperPhase
     contact: bool = False
     holding: bool = False
-    faults: tuple[str, ...] = ()
+    faults: tuple[ShortText, ...] = Field(default=(), max_length=32)

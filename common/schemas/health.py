@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.schemas.message import Message
-from common.schemas.types import Identifier, Sequence, Stamp
+from common.schemas.types import Address, Identifier, Sequence, ShortText, Stamp, Text
 
 ServiceState = Literal["starting", "ready", "degraded", "fault", "stopping"]
 
@@ -24,13 +24,13 @@ class Heartbeat(Message):
     service: Identifier
     instance: Identifier
     state: ServiceState
-    host: str = Field(max_length=255)
+    host: Address
     pid: int = Field(ge=0)
     uptime_s: float = Field(ge=0.0)
     period_s: float = Field(gt=0.0)
-    version: str = ""
-    rates_hz: dict[str, float] = Field(default_factory=dict, max_length=256)
-    detail: str = Field(default="", max_length=1024)
+    version: ShortText = ""
+    rates_hz: dict[Address, float] = Field(default_factory=dict, max_length=256)
+    detail: Text = ""
 
 
 class ServiceEvent(Message):
@@ -47,7 +47,7 @@ class ServiceEvent(Message):
     exit_code: int | None = None
     restarts: int = Field(ge=0)
     backoff_s: float = Field(default=0.0, ge=0.0)
-    detail: str = ""
+    detail: Text = ""
 
 
 class Probe(Message):
@@ -59,5 +59,5 @@ class Probe(Message):
 
     stamp_ns: Stamp
     sequence: Sequence
-    origin: str = Field(default="", max_length=64)
+    origin: ShortText = ""
     payload: bytes = Field(default=b"", max_length=16 * 1024 * 1024)

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from common.schemas.message import Message
-from common.schemas.types import Float32Vector, Identifier, OccupancyCells, Pose2D, Sequence, Stamp
+from common.schemas.types import Float32Vector, Identifier, OccupancyCells, Pose2D, Sequence, ShortText, Stamp, Text
 
 
 class Odometry(Message):
@@ -33,7 +33,7 @@ class LidarScan(Message):
 
     stamp_ns: Stamp
     sequence: Sequence
-    frame_id: str = "lidar"
+    frame_id: ShortText = "lidar"
     angle_min_rad: float
     angle_increment_rad: float = Field(gt=0.0)
     range_min_m: float = Field(ge=0.0)
@@ -61,7 +61,7 @@ class VelocityCommand(Message):
     stamp_ns: Stamp
     linear_m_s: float = Field(ge=-5.0, le=5.0)
     angular_rad_s: float = Field(ge=-10.0, le=10.0)
-    source: str = "navigation"
+    source: ShortText = "navigation"
 
 
 class NavigationGoal(Message):
@@ -113,7 +113,7 @@ class NavigationResult(Message):
     stamp_ns: Stamp
     outcome: Literal["succeeded", "failed", "canceled", "blocked", "lost_target"]
     pose: Pose2D
-    reason: str = ""
+    reason: Text = ""
 
 
 class OccupancyGridMap(Message):
@@ -176,4 +176,4 @@ class LocalizeResponse(Message):
     stamp_ns: Stamp
     accepted: bool
     pose: Pose2D
-    reason: str = ""
+    reason: Text = ""

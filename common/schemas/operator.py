@@ -8,7 +8,7 @@ from pydantic import Field, model_validator
 
 from common.schemas.camera import FrameRef
 from common.schemas.message import Message, Struct
-from common.schemas.types import Fraction, GripProfile, Identifier, PcmSamples, Sequence, Stamp
+from common.schemas.types import Fraction, GripProfile, Identifier, PcmSamples, Sequence, ShortText, Stamp, Text
 from common.schemas.vision import SegmentationPrompt
 
 
@@ -80,10 +80,10 @@ class VoiceTranscript(Message):
 
     stamp_ns: Stamp
     utterance_id: Identifier
-    text: str = Field(max_length=1024)
+    text: Text
     confidence: Fraction
     is_final: bool = True
-    backend: str = ""
+    backend: ShortText = ""
     speech_end_ns: Stamp | None = None
     grammar_match: bool = False
     intent: VoiceIntent | None = None
@@ -108,7 +108,7 @@ class OperatorPrompt(Message):
     prompt: SegmentationPrompt | None = None
     frame_ref: FrameRef | None = None
     profile: GripProfile = "normal"
-    operator_id: str = ""
+    operator_id: ShortText = ""
     needs_confirmation: bool = False
 
     @model_validator(mode="after")
@@ -127,5 +127,6 @@ class EStop(Message):
 
     stamp_ns: Stamp
     engaged: bool
-    source: str
-    reason: str = ""
+    source: ShortText
+    """Who engaged or released it (``console:<viewer>``, ``voice``, ``cli``...)."""
+    reason: Text = ""

@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import Field
 
 from common.schemas.message import Message, Struct
-from common.schemas.types import Identifier, Pose2D, Quaternion, Sequence, Stamp, Vec3
+from common.schemas.types import Identifier, Pose2D, Quaternion, Sequence, ShortText, Stamp, Vec3
 
 
 class SimClock(Message):
@@ -62,7 +62,7 @@ class SimObject(Struct):
     squeezed past its crush force), its segmentation id in rendered images."""
 
     name: Identifier
-    kind: str
+    kind: ShortText
     position_m: Vec3
     orientation_wxyz: Quaternion
     segmentation_id: int = Field(ge=0)
@@ -110,8 +110,8 @@ class SimResetDone(Message):
 
     stamp_ns: Stamp
     seed: int
-    variant: str
-    objects: tuple[str, ...]
+    variant: ShortText
+    objects: tuple[ShortText, ...] = Field(max_length=256)
 
 
 class SimProp(Message):

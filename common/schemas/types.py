@@ -42,6 +42,37 @@ Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
 Identifier = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:@-]+$")]
 """A short id: service names, goal ids, track ids. Safe to embed in a key expression."""
 
+# Every str of a message is bounded (tests/test_schema_bounds.py fails on one that is not), so a
+# hostile or buggy peer cannot make a service hold, log or forward megabytes of text.
+SHORT_TEXT_MAX = 64
+TEXT_MAX = 1024
+ADDRESS_MAX = 255
+
+ShortText = Annotated[str, Field(max_length=SHORT_TEXT_MAX)]
+"""A short free-form name that need not be key-safe: who sent it (``source``, ``operator_id``), a
+backend, a frame, joint, fault or object kind name."""
+
+Text = Annotated[str, Field(max_length=TEXT_MAX)]
+"""A sentence for people: a ``reason``, a ``detail``, a transcript (1024 characters: about a minute
+of speech). A producer that builds one from other input (an exception, another message) passes it
+through :func:`clip`, so a long input is cut, not a crash."""
+
+Address = Annotated[str, Field(max_length=ADDRESS_MAX)]
+"""A host name (DNS allows 253 characters) or a key expression (a few 64-character parts)."""
+
+ELLIPSIS = "\u2026"
+
+
+def clip(text: str, limit: int = TEXT_MAX) -> str:
+    """``text`` cut to at most ``limit`` characters (a field's ``max_length``), ending in an
+    ellipsis when it was cut: for free text put into a message, which would refuse it whole."""
+    if limit < len(ELLIPSIS):
+        raise ValueError(f"limit {limit} leaves no room for the ellipsis")
+    if len(text) <= limit:
+        return text
+    return text[: limit - len(ELLIPSIS)] + ELLIPSIS
+
+
 GripProfile = Literal["fragile", "normal", "firm"]
 """Force class of the object: picks the gripper's current target."""
 

@@ -8,7 +8,7 @@ from pydantic import Field, model_validator
 
 from common.schemas.camera import FrameRef, RGBDFrame
 from common.schemas.message import Message, Struct
-from common.schemas.types import Fraction, Identifier, MaskImage, PixelBox, Stamp, Vec3
+from common.schemas.types import Fraction, Identifier, MaskImage, PixelBox, ShortText, Stamp, Vec3
 
 
 class PromptPoint(Struct):
@@ -83,7 +83,7 @@ class SegmentationResult(Message):
     request_id: Identifier
     frame_ref: FrameRef
     masks: tuple[SegmentMask, ...] = Field(max_length=16)
-    backend: str
+    backend: ShortText
     embedding_cached: bool = False
     encoder_ms: float = Field(default=0.0, ge=0.0)
     decoder_ms: float = Field(default=0.0, ge=0.0)
@@ -116,8 +116,8 @@ class TrackUpdate(Message):
     point_odom_m: Vec3 | None = None
     """The same point in the odometry frame (``odom``), with the base pose at the frame's time:
     what the base navigates by while the arm moves."""
-    camera_frame: str = "camera_color_optical"
-    base_frame: str = "arm_base"
+    camera_frame: ShortText = "camera_color_optical"
+    base_frame: ShortText = "arm_base"
     extent_m: Vec3 | None = None
     major_axis_base: Vec3 | None = None
     top_z_m: float | None = None

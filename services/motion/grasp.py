@@ -57,6 +57,7 @@ from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
 from common.schemas import (FrameRef, GraspFeedback, GraspGoal, GraspResult, GripperCommand, GripperState, NavigationGoal, OperatorPrompt,
                             RGBDFrame, SegmentationRequest, TrackUpdate)
+from common.schemas.types import clip
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.ik import IKError
 
@@ -200,7 +201,7 @@ class GraspRun:
         if self.target is not None:
             distance = float(np.linalg.norm(self.svc.tcp_m() - self.target.grasp_m))
         log.info("grasp %s: %s %s", self.ctx.goal_id, phase, detail)
-        await self.ctx.feedback(GraspFeedback(stamp_ns=self.svc.clock.now_ns(), phase=phase, detail=detail,  # type: ignore[arg-type]
+        await self.ctx.feedback(GraspFeedback(stamp_ns=self.svc.clock.now_ns(), phase=phase, detail=clip(detail),  # type: ignore[arg-type]
                                               target_base_m=tuple(self.target.grasp_m.tolist()) if self.target is not None else None,
                                               distance_to_target_m=distance))
 
@@ -483,7 +484,7 @@ class GraspRun:
             self.verify(self.gripper)
             await self.feedback("done", "held")
             return GraspResult(stamp_ns=svc.clock.now_ns(), outcome="succeeded", phase="done", held=True,
-                               reason="held at " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items()))
+                               reason=clip("held at " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items())))
         except GraspStop as stop:
             if svc.moving:
                 svc.halt(f"grasp {self.ctx.goal_id}: {stop.reason}")
@@ -494,7 +495,7 @@ class GraspRun:
 
                 standoff = Pose2D(x_m=stop.standoff.x_m, y_m=stop.standoff.y_m, yaw_rad=stop.standoff.yaw_rad)
             held = bool(self.gripper is not None and self.gripper.holding)
-            return GraspResult(stamp_ns=svc.clock.now_ns(), outcome=stop.outcome, phase=self.phase, reason=stop.reason,  # type: ignore[arg-type]
+            return GraspResult(stamp_ns=svc.clock.now_ns(), outcome=stop.outcome, phase=self.phase, reason=clip(stop.reason),  # type: ignore[arg-type]
                                held=held, standoff=standoff)
         finally:
             tracker.cancel()

@@ -33,6 +33,7 @@ from common.bus.errors import BusError
 from common.errors import MobigraspError
 from common.schemas import (ArmCommand, EStop, FrameRef, GraspGoal, GripperCommand, NavigationGoal, OperatorPrompt, Pose2D,
                             RGBDFrame, SegmentationPrompt, VoiceIntent, VoiceTranscript)
+from common.schemas.types import clip
 from services.voice.config import VoiceSettings
 from services.voice.grammar import parse
 from services.voice.recognizer import Recognition
@@ -83,7 +84,7 @@ class Commander:
         unsure = intent is not None and self.needs_confirmation(intent, recognition.confidence)
         if intent is not None and intent.action in IMMEDIATE and not unsure:
             await self._immediate(intent, utterance_id, recognition.text)  # before the transcript: nothing goes first
-        transcript = VoiceTranscript(stamp_ns=self.now_ns(), utterance_id=utterance_id, text=recognition.text[:1024],
+        transcript = VoiceTranscript(stamp_ns=self.now_ns(), utterance_id=utterance_id, text=clip(recognition.text),
                                      confidence=recognition.confidence, backend=recognition.backend, speech_end_ns=speech_end_ns,
                                      grammar_match=recognition.grammar_match, intent=intent, needs_confirmation=unsure)
         await self.bus.publish(keys.VOICE_TRANSCRIPT, transcript)
@@ -145,7 +146,7 @@ class Commander:
     # ------------------------------------------------------------------------------------ acting
     async def _immediate(self, intent: VoiceIntent, utterance_id: str, text: str) -> None:
         if intent.action == "stop":
-            await self.bus.publish(keys.ESTOP, EStop(stamp_ns=self.now_ns(), engaged=True, source="voice", reason=f"heard {text!r}"[:200]))
+            await self.bus.publish(keys.ESTOP, EStop(stamp_ns=self.now_ns(), engaged=True, source="voice", reason=clip(f"heard {text!r}")))
             log.warning("e-stop engaged by voice", extra={"text": text})
         else:
             await self.bus.publish(keys.ARM_COMMAND, ArmCommand(stamp_ns=self.now_ns(), command_id=utterance_id, mode="halt"))
