@@ -8,10 +8,15 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from common.bus import BusConfig
+from common.runtime.safety import release_blocking
+
 ROOT = Path(__file__).resolve().parent.parent
+ACTUATORS = ("services.motion", "services.base", "services.gripper")
 
 
 def free_port() -> int:
@@ -21,10 +26,13 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def router_and(*services: list[str], robot: str = "bench", log_dir: str | None = None) -> Iterator[tuple[int, list[subprocess.Popen]]]:
+def router_and(*services: list[str], robot: str = "bench", log_dir: str | None = None, safety: bool = True) -> Iterator[tuple[int, list[subprocess.Popen]]]:
     """A router on a free port and one process per ``services`` entry (``python -m ...`` argv),
     all clients of it; yields (port, [service processes]). With ``log_dir`` (or the environment's
-    ``MOBIGRASP_BENCH_LOGS``) each process's output goes to ``<module>.log`` there."""
+    ``MOBIGRASP_BENCH_LOGS``) each process's output goes to ``<module>.log`` there. When an actuator
+    service (motion, base, gripper) is among them, the safety service is started first (its latch
+    in a temporary folder) and released, the deliberate step that starts work; with
+    ``safety=False`` it is not started (a benchmark that starts its own)."""
     port = free_port()
     env = {**os.environ, "MOBIGRASP_ROBOT": robot, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}",
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -43,8 +51,13 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
 
     procs = [start(["common.bus.router", "--listen", f"tcp/127.0.0.1:{port}"])]
     try:
+        if safety and any(argv[0] in ACTUATORS for argv in services):
+            state_dir = tempfile.mkdtemp(prefix="mobigrasp-safety-")
+            procs.append(start(["services.safety", "--set", f"state_dir={state_dir}"]))
+            release_blocking(BusConfig(robot=robot, connect=(f"tcp/127.0.0.1:{port}",)), "bench", "the benchmark starts work")
+        first = len(procs)
         procs += [start(argv) for argv in services]
-        yield port, procs[1:]
+        yield port, procs[first:]
     finally:
         for proc in reversed(procs):
             proc.terminate()

@@ -273,30 +273,41 @@ if __name__ == "__main__":
 
 
 def _estop(argv: list[str]) -> int:
-    """Engage the e-stop (every actuator halts), or release it: the only release there is."""
+    """Engage the e-stop (every actuator halts), or ask the safety service to release it: the only
+    release there is, refused while anything still moves."""
     import asyncio
-    import time
+    import getpass
 
     from common.bus import Bus, keys
     from common.bus.errors import BusError
+    from common.runtime.clock import bus_clock
+    from common.runtime.safety import request_release
     from common.schemas import EStop
-    from common.schemas.types import clip
+    from common.schemas.types import SHORT_TEXT_MAX, clip
 
     parser = argparse.ArgumentParser(prog="mobigrasp estop", description=_estop.__doc__)
-    parser.add_argument("--release", action="store_true", help="release the e-stop")
+    parser.add_argument("--release", action="store_true", help="ask the safety service to release the e-stop")
     parser.add_argument("--reason", default="", help="why, for the logs")
+    parser.add_argument("--wait", type=float, default=5.0, metavar="S", help="with --release: wait this long for the safety service, s")
     bus_options(parser)
     args = parser.parse_args(argv)
+    who = clip(f"cli:{getpass.getuser()}", SHORT_TEXT_MAX)
 
-    async def send() -> None:
+    async def send() -> dict:
         async with await Bus.open(bus_config(args), retry_until_s=10.0) as bus:
-            await bus.publish(keys.ESTOP, EStop(stamp_ns=time.time_ns(), engaged=not args.release, source="cli", reason=clip(args.reason)))
+            if args.release:
+                answer = await request_release(bus, who, clip(args.reason or "released from the command line"), args.wait)
+                return {"estop": "released" if answer.released else "engaged", "released": answer.released, "reason": answer.reason,
+                        "by": answer.state.by}
+            clock = await bus_clock(bus)  # stamped on the clock the services check it against
+            await bus.publish(keys.ESTOP, EStop(stamp_ns=clock.now_ns(), engaged=True, source=who, reason=clip(args.reason)))
             await asyncio.sleep(0.2)
+            return {"estop": "engaged"}
 
     try:
-        asyncio.run(send())
+        out = asyncio.run(send())
     except (BusError, BusConnectError, TimeoutError) as exc:
         print(f"mobigrasp estop: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps({"estop": "released" if args.release else "engaged"}))
-    return 0
+    print(json.dumps(out))
+    return 0 if out["estop"] == ("released" if args.release else "engaged") else 1

@@ -29,6 +29,9 @@ from common.schemas import (
     CancelRequest,
     CancelResponse,
     EStop,
+    SafetyReleaseRequest,
+    SafetyReleaseResponse,
+    SafetyState,
     GoalResponse,
     GraspFeedback,
     GraspGoal,
@@ -271,6 +274,12 @@ def sample_messages() -> dict[str, Message]:
         AudioChunk(stamp_ns=t, stream_id="console-1", sequence=12, sample_rate_hz=16000,
                    samples=rng.integers(-3000, 3000, 320).astype(np.int16), push_to_talk=True),
         EStop(stamp_ns=t, engaged=True, source="console", reason="operator e-stop button"),
+        SafetyState(stamp_ns=t, sequence=812, engaged=True, since_ns=t - 4_000_000_000, by="console:v3", reason="STOP pressed",
+                    latch_sequence=5, publish_hz=20.0),
+        SafetyReleaseRequest(stamp_ns=t, requester="cli:operator", reason="area checked, work resumes"),
+        SafetyReleaseResponse(stamp_ns=t, released=False, reason="still moving: the base (0.120 m/s, 0.000 rad/s)",
+                              state=SafetyState(stamp_ns=t, sequence=813, engaged=True, since_ns=t - 4_000_000_000, by="console:v3",
+                                                reason="STOP pressed", latch_sequence=5)),
         Probe(stamp_ns=t, sequence=77, origin="bench@gpu-box",
               payload=rng.integers(0, 256, 300, dtype=np.uint8).tobytes()),
         SimClock(stamp_ns=t, sim_time_ns=12_500_000_000, realtime_factor=0.98),
@@ -325,7 +334,7 @@ class NavigateDouble(Service[NavigateDoubleSettings]):
     settings_type = NavigateDoubleSettings
 
     async def run(self) -> None:
-        server = ActionServer(self.bus, keys.NAVIGATE, self._execute, check=self._check)
+        server = ActionServer(self.bus, keys.NAVIGATE, self._execute, check=self._check, clock_ns=self.clock.now_ns)
         self.resources.push_async_callback(server.close)
         self.set_health("ready")
 

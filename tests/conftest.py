@@ -40,15 +40,33 @@ def wait_port(port: int, timeout_s: float = 10.0) -> None:
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
+ACTUATORS = ("services.motion", "services.base", "services.gripper")
+
+
 class Procs:
-    """Child processes of a test; all are killed at teardown."""
+    """Child processes of a test; all are killed at teardown. Starting an actuator service starts
+    the safety service first and releases it (the deliberate step that starts work), unless the
+    test started safety itself (``start_safety``)."""
 
     def __init__(self, env: dict[str, str], log_dir: Path) -> None:
         self.env = env
         self.log_dir = log_dir
         self._procs: list[subprocess.Popen] = []
+        self.safety: subprocess.Popen | None = None
+
+    def start_safety(self, release: bool = True, *extra: str) -> subprocess.Popen:
+        """The safety service (its latch kept under the test's folder), released unless ``release`` is False."""
+        from common.runtime.safety import release_blocking
+
+        self.safety = self.start("-m", "services.safety", "--set", f"state_dir={self.log_dir / 'safety'}", *extra, name="safety")
+        if release:
+            config = BusConfig(robot=self.env["MOBIGRASP_ROBOT"], connect=(self.env["MOBIGRASP_ZENOH_CONNECT"],))
+            release_blocking(config, "test", "the test starts work")
+        return self.safety
 
     def start(self, *args: str, name: str | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
+        if self.safety is None and len(args) > 1 and args[0] == "-m" and args[1] in ACTUATORS:
+            self.start_safety()
         name = name or (args[1].replace(".", "_") if len(args) > 1 else "proc")
         log = open(self.log_dir / f"{name}-{len(self._procs)}.log", "wb")
         proc = subprocess.Popen(

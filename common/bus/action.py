@@ -28,6 +28,9 @@ from common.schemas.types import clip
 
 log = logging.getLogger("mobigrasp.action")
 
+MAX_GOAL_HORIZON_NS = 60_000_000_000
+"""A goal deadline further ahead than this is refused: the sender's clock is not the robot's."""
+
 G = TypeVar("G", bound=Message)
 F = TypeVar("F", bound=Message)
 R = TypeVar("R", bound=Message)
@@ -72,6 +75,7 @@ class ActionServer(Generic[G, F, R]):
         check: Callable[[G], str | None] | None = None,
         max_active: int = 1,
         cancel_grace_s: float = 2.0,
+        clock_ns: Callable[[], int] = now_ns,
     ) -> None:
         self._bus = bus
         self.action = action
@@ -79,6 +83,7 @@ class ActionServer(Generic[G, F, R]):
         self._check = check
         self._max_active = max_active
         self._cancel_grace_s = cancel_grace_s
+        self._clock_ns = clock_ns
         self._active: dict[str, tuple[GoalContext[G, F], asyncio.Task[None]]] = {}
         self._goals = bus.serve_wildcard(action.goal_query, self._on_goal)
         self._cancels = bus.serve_wildcard(action.cancel_query, self._on_cancel)
@@ -98,6 +103,8 @@ class ActionServer(Generic[G, F, R]):
             reason = f"goal id {goal_id} is already running"
         elif len(self._active) >= self._max_active:
             reason = f"busy: goal {next(iter(self._active))} is running"
+        elif (late := self._late(goal)) is not None:
+            reason = late
         elif self._check is not None:
             reason = self._check(goal)
         if reason:
@@ -107,6 +114,20 @@ class ActionServer(Generic[G, F, R]):
         task = self._bus.loop.create_task(self._run(ctx))
         self._active[goal_id] = (ctx, task)
         return GoalResponse(stamp_ns=now_ns(), goal_id=goal_id, accepted=True)
+
+    def _late(self, goal: G) -> str | None:
+        """A goal type with a ``deadline_ns`` must carry one, and arrive before it."""
+        if "deadline_ns" not in type(goal).model_fields:
+            return None
+        deadline = getattr(goal, "deadline_ns")
+        if deadline is None:
+            return "the goal carries no deadline_ns (send it with ActionClient, on the robot's clock)"
+        now = self._clock_ns()
+        if now > deadline:
+            return f"the goal arrived {(now - deadline) / 1e9:.3f} s after its deadline"
+        if deadline - now > MAX_GOAL_HORIZON_NS:
+            return f"the goal's deadline is {(deadline - now) / 1e9:.1f} s ahead (at most {MAX_GOAL_HORIZON_NS / 1e9:g} s: a wrong clock?)"
+        return None
 
     async def _run(self, ctx: GoalContext[G, F]) -> None:
         goal_id = ctx.goal_id
@@ -217,14 +238,19 @@ class GoalHandle(Generic[F, R]):
 class ActionClient(Generic[G, F, R]):
     """Sends goals to an :class:`ActionServer`."""
 
-    def __init__(self, bus: Bus, action: Action[G, F, R]) -> None:
+    def __init__(self, bus: Bus, action: Action[G, F, R], clock_ns: Callable[[], int] = now_ns) -> None:
         self._bus = bus
         self.action = action
+        self._clock_ns = clock_ns
+        """The robot's clock as the server reads it (a service's ``self.clock.now_ns``; the twin's
+        time in sim deployments, see ``common.runtime.clock.bus_clock``)."""
 
     async def send_goal(self, goal: G, *, goal_id: str | None = None, timeout_s: float = 2.0) -> GoalHandle[F, R]:
         """Send ``goal``; returns its handle once accepted. Raises :class:`GoalRejected` with the
         server's reason, or :class:`~common.bus.errors.QueryTimeout` if no server answers."""
         goal_id = goal_id or uuid.uuid4().hex[:16]
+        if "deadline_ns" in type(goal).model_fields and getattr(goal, "deadline_ns") is None:
+            goal = goal.model_copy(update={"deadline_ns": self._clock_ns() + int(timeout_s * 1e9)})
         feedback = self._bus.subscribe(self.action.feedback_topic, goal_id=goal_id)
         status = self._bus.subscribe(self.action.status_topic, goal_id=goal_id)
         result = self._bus.subscribe(self.action.result_topic, goal_id=goal_id)

@@ -43,6 +43,9 @@ from common.schemas import (
     AudioChunk,
     Probe,
     RGBDFrame,
+    SafetyReleaseRequest,
+    SafetyReleaseResponse,
+    SafetyState,
     SegmentationRequest,
     GripperMotorCommand,
     GripperMotorState,
@@ -203,7 +206,9 @@ GRIPPER_STATE = Topic(f"{ROOT}/{{robot}}/gripper/state", "gripper state at >= 10
 VOICE_AUDIO = Topic(f"{ROOT}/{{robot}}/voice/audio/{{stream}}", "audio to the voice service (console push-to-talk, remote microphones)", AudioChunk, policy="fifo", depth=128, priority="interactive")
 VOICE_TRANSCRIPT = Topic(f"{ROOT}/{{robot}}/voice/transcript", "speech recognized by the voice service", VoiceTranscript, policy="fifo")
 OPERATOR_PROMPT = Topic(f"{ROOT}/{{robot}}/operator/prompt", "operator requests (console, voice)", OperatorPrompt, policy="fifo", reliable_block=True, priority="interactive")
-ESTOP = Topic(f"{ROOT}/{{robot}}/safety/estop", "emergency stop (highest priority)", EStop, policy="fifo", reliable_block=True, express=True, priority="realtime")
+ESTOP = Topic(f"{ROOT}/{{robot}}/safety/estop", "engage the e-stop (anyone; the safety service latches it)", EStop, policy="fifo", reliable_block=True, express=True, priority="realtime")
+SAFETY_STATE = Topic(f"{ROOT}/{{robot}}/safety/state", "the latched e-stop state (on change and >= 10 Hz; none fresh = stopped)", SafetyState, express=True, priority="realtime")
+SAFETY_RELEASE = Query(f"{ROOT}/{{robot}}/safety/release", "release the e-stop latch (refused while anything moves)", SafetyReleaseRequest, SafetyReleaseResponse)
 
 # ------------------------------------------------------------------------------------- health
 HEARTBEAT = Topic(f"{ROOT}/{{robot}}/health/{{service}}/{{instance}}", "heartbeat of each service process", Heartbeat, policy="fifo", depth=256, priority="background")

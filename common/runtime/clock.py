@@ -57,3 +57,18 @@ class SimTimeClock:
     async def wait_ready(self, timeout_s: float) -> None:
         """Until the first tick arrives (``TimeoutError`` if the twin is not running)."""
         await asyncio.wait_for(self._ready.wait(), timeout_s)
+
+
+async def bus_clock(bus: Bus, wait_s: float = 0.5) -> WallClock | SimTimeClock:
+    """The robot's clock as seen from a tool (the CLI): the twin's when a twin is ticking on this
+    bus (sim deployments run every service on it), else the wall clock. Stamps and deadlines a tool
+    sends must be on the clock the services check them against."""
+    clock = SimTimeClock(bus)
+    try:
+        tick = await clock._sub.recv(timeout_s=wait_s)
+    except TimeoutError:
+        clock._sub.close()
+        return WallClock()
+    clock.update(tick)
+    bus.loop.create_task(clock.follow())
+    return clock

@@ -27,7 +27,11 @@ class ServiceSettings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    heartbeat_period_s: float = Field(default=1.0, gt=0.0, le=60.0, description="period of the heartbeat message, s")
+    # 10 Hz: what depends on a service notices it frozen within heartbeat_timeout_s (0.5 s), far
+    # sooner than zenoh's 10 s lease; a heartbeat is ~300 B, so 10 processes cost ~30 kB/s.
+    heartbeat_period_s: float = Field(default=0.1, gt=0.0, le=60.0, description="period of the heartbeat message, s")
+    heartbeat_timeout_s: float = Field(default=0.5, gt=0.0, le=60.0, description="a service it depends on silent this long (5 heartbeats) is frozen or gone, s")
+    safety_timeout_s: float = Field(default=0.3, gt=0.0, le=5.0, description="actuators: no safety/state this long (6 missed at 20 Hz) means stopped, s")
     connect_retry_s: float = Field(default=30.0, ge=0.0, description="keep trying to reach the router this long at start, s")
     log_level: Literal["debug", "info", "warning", "error"] = Field(default="info", description="log threshold")
     log_format: Literal["json", "text"] = Field(default="json", description="json lines (machines) or text (humans)")

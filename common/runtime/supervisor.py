@@ -29,7 +29,7 @@ from common.schemas.types import clip
 
 log = logging.getLogger("mobigrasp.supervisor")
 
-SERVICES = ("sim", "vision", "motion", "base", "gripper", "voice", "console")
+SERVICES = ("sim", "safety", "vision", "motion", "base", "gripper", "voice", "console")
 """Every service; ``sim`` (the twin) plays the hardware in sim deployments, the default."""
 
 

@@ -23,6 +23,7 @@ from common.schemas.mobile_base import (
     VelocityCommand,
 )
 from common.schemas.operator import AudioChunk, EStop, ObjectDescription, OperatorPrompt, VoiceIntent, VoiceTranscript
+from common.schemas.safety import SafetyReleaseRequest, SafetyReleaseResponse, SafetyState
 from common.schemas.sim import (
     GripperMotorCommand,
     GripperMotorState,
@@ -55,6 +56,7 @@ __all__ = [
     "LidarScan", "LocalizeRequest", "LocalizeResponse", "MapRequest", "NavigationFeedback", "NavigationGoal",
     "NavigationResult", "OccupancyGridMap", "Odometry", "VelocityCommand",
     "AudioChunk", "EStop", "ObjectDescription", "OperatorPrompt", "VoiceIntent", "VoiceTranscript",
+    "SafetyReleaseRequest", "SafetyReleaseResponse", "SafetyState",
     "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimProp", "SimReset", "SimResetDone",
     "PixelBox", "Pose2D", "Pose3D",
     "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",

@@ -111,6 +111,8 @@ class ArmCommand(Message):
     point_base_m: Vec3 | None = None
     approach: Literal["auto", "top", "front"] = "auto"
     speed_scale: Fraction = 1.0
+    source: ShortText = ""
+    """Who sends it (``console``, ``voice``, ``cli``...): command ids are unique per sender."""
 
     @model_validator(mode="after")
     def _target(self) -> "ArmCommand":

@@ -29,6 +29,9 @@ class GraspGoal(Message):
     lift_height_m: float = Field(default=0.10, ge=0.0, le=0.5)
     allow_base_motion: bool = True
     speed_scale: Fraction = 1.0
+    deadline_ns: Stamp | None = None
+    """The goal is refused if it reaches the server after this (robot clock); ``ActionClient``
+    sets it to the send time plus its timeout."""
 
     @model_validator(mode="after")
     def _target(self) -> "GraspGoal":

@@ -27,6 +27,8 @@ class GripperCommand(Message):
     speed_m_s: float = Field(default=0.05, gt=0.0, le=1.0)
     profile: GripProfile = "normal"
     current_target_a: float | None = Field(default=None, gt=0.0, le=20.0)
+    source: ShortText = ""
+    """Who sends it (``motion``, ``voice``...): command ids are unique per sender."""
 
     @model_validator(mode="after")
     def _width(self) -> "GripperCommand":

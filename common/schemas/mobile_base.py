@@ -82,6 +82,12 @@ class NavigationGoal(Message):
     position_tolerance_m: float = Field(default=0.05, gt=0.0)
     yaw_tolerance_rad: float = Field(default=0.1, gt=0.0)
     max_speed_m_s: float | None = Field(default=None, gt=0.0, le=5.0)
+    deadline_ns: Stamp | None = None
+    """The goal is refused if it reaches the server after this (robot clock); ``ActionClient``
+    sets it to the send time plus its timeout."""
+    requester: Identifier | None = None
+    """The service that commands the goal and must stay alive for it (motion, for a grasp's
+    approach): its heartbeat silent for ``heartbeat_timeout_s`` cancels the goal."""
 
     @model_validator(mode="after")
     def _target(self) -> "NavigationGoal":

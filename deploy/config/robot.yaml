@@ -1,6 +1,8 @@
 # Supervisor settings for the robot computer: everything except segmentation, which the GPU box
 # serves (deploy/gpu-node). Units in the names; see `mobigrasp run <service> --print-settings`.
-services: [vision, motion, base, gripper, voice, console]
+# The safety service starts engaged: work starts with `mobigrasp estop --release` (refused while
+# anything moves). It is the software layer; the hard-wired e-stop circuit stays hardware.
+services: [safety, vision, motion, base, gripper, voice, console]
 service_args:
   vision: ["--set", "role=capture"]
 log_dir: run/logs

@@ -27,6 +27,7 @@ from common.bus import Bus, BusConfig, keys
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
 from common.cli import bus_config, bus_options
+from common.runtime.clock import bus_clock
 from common.schemas import LocalizeRequest, MapRequest, NavigationGoal, OccupancyGridMap, Pose2D
 from services.base.grid import GridGeometry, MapFileError, OccupancyMap
 
@@ -84,7 +85,8 @@ def render(grid: OccupancyMap, path: np.ndarray, scale: int = 4) -> np.ndarray:
 
 
 async def _navigate(bus: Bus, goal: NavigationGoal, timeout_s: float) -> bool:
-    handle = await ActionClient(bus, keys.NAVIGATE).send_goal(goal)
+    clock = await bus_clock(bus)
+    handle = await ActionClient(bus, keys.NAVIGATE, clock_ns=clock.now_ns).send_goal(goal)
     result = asyncio.ensure_future(handle.result(timeout_s=timeout_s))
 
     async def follow() -> None:

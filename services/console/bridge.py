@@ -137,7 +137,7 @@ class Console:
         self._clock_warned = False
         self.target_base_m: tuple[float, float, float] | None = None
         """The tracked target in the arm base frame (drawn on the map with the base's pose)."""
-        self._grasps = ActionClient(bus, keys.GRASP)
+        self._grasps = ActionClient(bus, keys.GRASP, clock_ns=self.now_ns)
         self._estop = bus.publisher(keys.ESTOP)
 
     # ------------------------------------------------------------------------------- viewers

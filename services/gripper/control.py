@@ -93,6 +93,7 @@ class GripController:
         self.s = settings
         self.pid = Pid(settings.kp, settings.ki_per_s, settings.kd_s)
         self.phase: GripperPhase = "idle"
+        self._no_squeeze = False  # the safety latch closed: hold as it is, no regrip
         self.target_a = 0.0
         self.profile_a = 0.0
         self.setpoint_a = 0.0
@@ -127,6 +128,7 @@ class GripController:
         self._faults = ()
         self._fault_grip_a = None
         self._commanded = True
+        self._no_squeeze = False
         self.contact = self.holding = False
         self.pid.reset()
         if command.mode in ("open", "release"):
@@ -150,6 +152,19 @@ class GripController:
         elif command.mode == "stop":
             self._hold(fb, self.s.hold_current_a)
         self._positioning = False
+
+    def safe_hold(self, fb: ControllerFeedback) -> None:
+        """The safety latch closed: keep the present grip, squeezing no harder (no regrip, the
+        target capped at the current now), or hold the fingers where they are if they were
+        moving. Dropping a held object is not a safe stop. Lasts until the next command."""
+        self._no_squeeze = True
+        if self.phase in ("contact", "holding", "regrip"):
+            now_a = max(self._last_current_a, fb.current_a if math.isfinite(fb.current_a) else 0.0, self.s.hold_current_a)
+            self.target_a = min(self.target_a, now_a)
+            if self.phase == "regrip":
+                self.phase = "contact"
+        elif self.phase in ("opening", "releasing", "closing"):
+            self._hold(fb, self.s.hold_current_a)
 
     def _enter(self, phase: GripperPhase, now_s: float) -> None:
         self.phase, self._ticks, self._t_phase = phase, 0, now_s
@@ -256,7 +271,9 @@ class GripController:
             closed_further = fb.width_m < self._grip_width - s.slip_width_m
             weak = self._filtered_a < s.slip_current_ratio * self.target_a
             self._ticks = self._ticks + 1 if weak else 0
-            if closed_further or self._ticks * dt >= 0.05:
+            if (closed_further or self._ticks * dt >= 0.05) and self._no_squeeze:
+                self._ticks = 0  # stopped by the safety latch: no harder squeeze; the operator sees the slip in the state
+            elif closed_further or self._ticks * dt >= 0.05:
                 log.warning("gripper: slip (%s); regrip", f"fingers {1000 * (self._grip_width - fb.width_m):.1f} mm further closed"
                             if closed_further else f"current {self._filtered_a:.3f} A of {self.target_a:.3f} A")
                 self.regrips += 1

@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 
 from common.runtime.driver import DriverError
+from common.runtime.freshness import DuplicateCommand, RecentIds, stamp_problem
 from common.schemas import GripperCommand, GripperState
 from services.gripper.config import GripperSettings
 from services.gripper.control import CommandRefused, GripController, Output
@@ -18,6 +19,7 @@ from services.gripper.drivers import ControllerFeedback, MotorController
 
 log = logging.getLogger("mobigrasp.gripper")
 ENABLE_TIMEOUT_S = 1.0  # a command waits this long for the axis to report closed loop
+SAFE_MODES = ("hold", "stop")  # what the gripper still takes while stopped: neither moves the fingers
 
 
 class GripperLoop:
@@ -29,6 +31,9 @@ class GripperLoop:
         self.feedback = ControllerFeedback()
         self._deferred: tuple[GripperCommand, float] | None = None  # waiting for the axis to enter closed loop
         self._armed = False
+        self._command_ids = RecentIds()
+        self.stopped: str | None = None
+        """Why the fingers must not move (the safety latch, kept up to date by the service), or None."""
 
     def _refuse(self, command: GripperCommand, why: str) -> None:
         self.refused += 1
@@ -37,9 +42,15 @@ class GripperLoop:
 
     def command(self, command: GripperCommand) -> None:
         """Carry out ``command`` (now, or once the axis is re-armed); a refusal is logged and counted."""
-        age_s = (self.now_ns() - command.stamp_ns) / 1e9
-        if age_s > self.settings.command_max_age_s:
-            return self._refuse(command, f"stale gripper command refused ({age_s:.2f} s old)")
+        stale = stamp_problem(command.stamp_ns, self.now_ns(), self.settings.command_max_age_s, what="gripper command")
+        if stale:
+            return self._refuse(command, f"{stale}: refused")
+        try:
+            self._command_ids.check(command.source, command.command_id)
+        except DuplicateCommand as exc:
+            return self._refuse(command, f"{exc}: refused")
+        if self.stopped is not None and command.mode not in SAFE_MODES:
+            return self._refuse(command, f"stopped ({self.stopped}): {command.mode} refused until the e-stop is released")
         fb = self.controller.feedback()
         link = [f for f in fb.faults if not f.startswith("axis_")]
         if link:
@@ -53,6 +64,16 @@ class GripperLoop:
             log.info("gripper command", extra={"command_id": command.command_id, "mode": command.mode})
         except (CommandRefused, DriverError) as exc:
             self._refuse(command, str(exc))
+
+    def safety_stop(self, reason: str) -> None:
+        """The safety latch closed: keep the grip, stop moving fingers, forget a deferred command,
+        and send the hold at once."""
+        self.stopped = reason
+        self._deferred = None
+        fb = self.controller.feedback()
+        self.grip.safe_hold(fb)
+        if fb.enabled and not fb.faults:
+            self._send(self.grip.step(fb, time.monotonic(), 0.0))
 
     def tick(self, dt: float) -> GripperState:
         """One control period: read feedback, step the grip, send its output; the state."""

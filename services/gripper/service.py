@@ -7,13 +7,18 @@ the twin's gripper motor behind it; on the robot the same ``odrive`` driver talk
 drive on ``can_interface``/``can_channel``. Safety: commands older than ``command_max_age_s`` or
 arriving during a fault are refused (logged, counted in the heartbeat); any controller fault puts
 the grip in ``fault`` (hold where it is, no squeeze) and the service's health in ``fault`` with
-the faults named; the axis is re-armed only by a new command, never by itself.
+the faults named; the axis is re-armed only by a new command, never by itself. The safety latch
+(``common/runtime/safety.py``: engaged, or no fresh ``safety/state``) keeps the present grip
+without squeezing harder, holds moving fingers where they are, and refuses every finger-moving
+command (open, release, position, grip) until it is released: dropping a held object is not a
+safe stop. Command ids are unique per sender; a repeated one is refused.
 """
 
 from __future__ import annotations
 
 from common.bus import keys
 from common.runtime.driver import load_driver
+from common.runtime.safety import start_gate
 from common.runtime.service import Service
 from common.schemas import GripperState
 from services.gripper.config import GripperSettings
@@ -44,6 +49,8 @@ class GripperService(Service[GripperSettings]):
         await controller.connect()
         self.resources.push_async_callback(controller.close)
         self.loop = GripperLoop(controller, s, self.clock.now_ns)
+        self.safety = start_gate(self, self.loop.safety_stop)
+        self.loop.stopped = self.safety.stopped  # stopped until the first state says released
         self._state_pub = self.bus.publisher(keys.GRIPPER_STATE)
         commands = self.bus.subscribe(keys.GRIPPER_COMMAND, policy="fifo")
         self.tasks.create_task(self._commands(commands), name="gripper-commands")
@@ -56,6 +63,7 @@ class GripperService(Service[GripperSettings]):
     def _on_state(self, state: GripperState) -> None:
         self._state_pub.put(state)
         loop = self.loop
+        loop.stopped = self.safety.check()
         refused = f"; {loop.refused} commands refused (last: {loop.last_refusal})" if loop.refused else ""
         if loop.feedback.faults:
             self.set_health("fault", f"faults: {', '.join(loop.feedback.faults)}; phase {state.phase}{refused}")

@@ -18,6 +18,7 @@ import cv2
 
 from common.bus import Bus, BusConfig, RemoteError, keys
 from common.cli import bus_config, bus_options
+from common.runtime.clock import bus_clock
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
 from common.schemas import FrameRef, GraspGoal, SegmentationRequest
@@ -37,7 +38,8 @@ async def grasp(config: BusConfig, goal: GraspGoal, out: Path, timeout_s: float)
         print(f"selected: {selected.masks[0].area_px} px, score {selected.masks[0].score:.2f} ({selected.backend}); "
               f"outline in {out / '00_selected.png'}", flush=True)
 
-        handle = await ActionClient(bus, keys.GRASP).send_goal(goal)
+        clock = await bus_clock(bus)
+        handle = await ActionClient(bus, keys.GRASP, clock_ns=clock.now_ns).send_goal(goal)
         t0 = last = time.monotonic()
         n = 0
 

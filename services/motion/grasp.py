@@ -55,6 +55,7 @@ from common.bus.errors import BusError, GoalRejected, RemoteError
 from common.errors import MobigraspError
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
+from common.runtime.liveness import instance_of
 from common.schemas import (FrameRef, GraspFeedback, GraspGoal, GraspResult, GripperCommand, GripperState, NavigationGoal, OperatorPrompt,
                             RGBDFrame, SegmentationRequest, TrackUpdate)
 from common.schemas.types import clip
@@ -179,6 +180,7 @@ class GraspRun:
         self.svc, self.ctx, self.goal = svc, ctx, ctx.goal
         self.s = svc.settings
         self.phase = "locate"
+        self._grips = 0
         self.track_id = self.goal.track_id or ctx.goal_id
         self.updates: deque[TrackUpdate] = deque(maxlen=300)
         self.n_updates = 0  # fresh updates so far (the deque keeps the newest)
@@ -211,12 +213,18 @@ class GraspRun:
         if self.ctx.cancel_requested.is_set():
             raise GraspStop("canceled", f"canceled in {self.phase}")
         if svc.estop:
-            raise GraspStop("failed", "the e-stop is engaged")
+            raise GraspStop("failed", f"stopped: {svc.estop}")
         gone = self.vision_at_start - svc.alive["vision"]
         if gone and self.tracking_required:
             raise GraspStop("failed", f"the vision service is gone ({', '.join(sorted(gone))})")
         if not svc.alive["gripper"]:
             raise GraspStop("failed", "the gripper service is gone")
+        frozen = {"vision": svc.heartbeats.silent("vision", map(instance_of, self.vision_at_start)) if self.tracking_required else [],
+                  "gripper": svc.heartbeats.silent("gripper", map(instance_of, svc.alive["gripper"])),
+                  "base": svc.heartbeats.silent("base", map(instance_of, svc.alive["base"])) if self.phase == "approach_base" else []}
+        for name, silent in frozen.items():
+            if silent:
+                raise GraspStop("failed", f"the {name} service is frozen ({', '.join(silent)})")
         if svc.controlled_stop:
             raise GraspStop("failed", svc.controlled_stop)
         if self.tracking_required and self.phase == "execute":
@@ -350,8 +358,9 @@ class GraspRun:
         standoff_m = math.hypot(grasp[0] - stand.x_m, grasp[1] - stand.y_m) + ROBOT.base.arm_mount_xyz_m[0]
         await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
         goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m,
-                              position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s)
-        client = ActionClient(self.svc.bus, keys.NAVIGATE)
+                              position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s,
+                              requester="motion")
+        client = ActionClient(self.svc.bus, keys.NAVIGATE, clock_ns=self.svc.clock.now_ns)
         try:
             handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}-base")
         except (GoalRejected, BusError) as exc:
@@ -511,7 +520,9 @@ class GraspRun:
 
     # ----------------------------------------------------------------------------- gripper
     def grip(self, mode: str, **fields) -> None:
-        self.svc.gripper_command.put(GripperCommand(stamp_ns=self.svc.clock.now_ns(), command_id=f"{self.ctx.goal_id}-{mode}", mode=mode, **fields))
+        self._grips += 1  # ids are unique per sender: a second open in one goal is a new command
+        self.svc.gripper_command.put(GripperCommand(stamp_ns=self.svc.clock.now_ns(), command_id=f"{self.ctx.goal_id}-{mode}-{self._grips}",
+                                                    mode=mode, source="motion", **fields))
         self.gripper = None  # the verdict comes from states after the command
 
     async def follow_gripper(self) -> None:

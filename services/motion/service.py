@@ -3,8 +3,11 @@ motion to what ``motion/command`` asks (joints, a point through IK, hold, halt).
 
 At ``control_hz`` the streamer (ruckig) advances one cycle towards the present target and the
 setpoint goes to the arm driver; what the driver applied (after clamping) is published on
-``arm/applied``. Safety: a command older than ``command_max_age_s`` is refused; the e-stop
-(``safety/estop``) halts at once and refuses every command until it is released; joint state older
+``arm/applied``. Safety: a command older than ``command_max_age_s``, stamped more than 0.1 s in
+the future, or repeating a command id of its sender is refused; the safety latch
+(``common/runtime/safety.py``: engaged, or no fresh ``safety/state``) halts at once through ruckig
+(stop category 2: the servos stay powered and hold where the ramp ends) and refuses every command
+and goal until it is released, after which nothing moves until a new command or goal; joint state older
 than ``stale_state_s`` while moving gives a controlled stop (ruckig's velocity interface), and the
 arm does not move again until a new command arrives. A point out of reach is refused with the
 standoff pose the base would need; a motion that fails the pre-execution check (``check.py``:
@@ -12,7 +15,8 @@ joint range, floor, the base's body, self-collision) is refused with the reason.
 
 The grasp action (``motion/grasp``, ``grasp.py``) runs one goal at a time on the same streamer;
 while it runs, ``joints`` and ``point`` commands are refused and ``halt``/``hold`` stop it. The
-service watches the vision and gripper processes' liveliness tokens for it.
+service watches the vision, gripper and base processes for it: their liveliness tokens (gone)
+and their heartbeats (silent for ``heartbeat_timeout_s``: frozen).
 """
 
 from __future__ import annotations
@@ -28,8 +32,11 @@ from common.bus.action import ActionServer
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
 from common.runtime.driver import DriverError, load_driver
+from common.runtime.freshness import DuplicateCommand, RecentIds, stamp_problem
+from common.runtime.liveness import HeartbeatWatch
+from common.runtime.safety import start_gate
 from common.runtime.service import Service
-from common.schemas import ArmCommand, EStop, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
+from common.schemas import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from services.motion.check import PlanRejected, check_motion, plan_motion
 from services.motion.config import MotionSettings
 from services.motion.drivers import BACKENDS
@@ -56,8 +63,8 @@ class MotionService(Service[MotionSettings]):
         self.state: JointState | None = None
         self._state_at = 0.0
         self.moving = False
-        self.estop = False
         self.refused = 0
+        self._command_ids = RecentIds()
         self.last = ""
         self._seq = 0
         self._joint_state = self.bus.publisher(keys.JOINT_STATE)
@@ -66,14 +73,16 @@ class MotionService(Service[MotionSettings]):
         self._plan_seq = 0
         self.tasks.create_task(self._states(), name="arm-state")
         self.tasks.create_task(self._commands(self.bus.subscribe(keys.ARM_COMMAND, policy="fifo")), name="arm-commands")
-        self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
         self.controlled_stop = ""  # why the arm last stopped on its own (cleared by the next command)
         self.grasp: GraspRun | None = None
         self.alive: dict[str, set[str]] = {"vision": set(), "gripper": set(), "base": set()}
         for service in self.alive:
             self.tasks.create_task(self._liveliness(service), name=f"alive-{service}")
+        self.heartbeats = HeartbeatWatch(self.bus, self.alive, s.heartbeat_timeout_s)
+        self.tasks.create_task(self.heartbeats.run(), name="heartbeats")
+        self.safety = start_gate(self, self._safety_stop)
         self.gripper_command = self.bus.publisher(keys.GRIPPER_COMMAND)
-        self.grasps = ActionServer(self.bus, keys.GRASP, self._grasp, check=self._grasp_check)
+        self.grasps = ActionServer(self.bus, keys.GRASP, self._grasp, check=self._grasp_check, clock_ns=self.clock.now_ns)
         self.resources.push_async_callback(self.grasps.close)
         self.tasks.create_task(self._control(), name="arm-control")
 
@@ -84,9 +93,21 @@ class MotionService(Service[MotionSettings]):
                 if sample.deleted:
                     log.warning("%s is gone: %s", service, sample.key)
 
+    @property
+    def estop(self) -> str | None:
+        """Why the arm must stay stopped (the safety latch), or None."""
+        return self.safety.stopped
+
+    def _safety_stop(self, reason: str) -> None:
+        """The gate just closed: halt now (the first ramp setpoint goes out at once, not a period later)."""
+        self.last = f"stopped: {reason}"
+        if self.moving:
+            self.streamer.halt()
+            self._step()
+
     def _grasp_check(self, goal) -> str | None:
         if self.estop:
-            return "the e-stop is engaged"
+            return f"stopped: {self.estop}"
         if goal.speed_scale <= 0.0:
             return "speed_scale must be above 0"
         if self.state is None:
@@ -191,25 +212,20 @@ class MotionService(Service[MotionSettings]):
         self.last = f"{command.mode} refused: {why}"
         log.warning(self.last, extra={"command_id": command.command_id})
 
-    async def _estops(self, estops) -> None:
-        async for message in estops:
-            message: EStop
-            if message.engaged and not self.estop:
-                log.error("e-stop engaged (%s: %s): halting", message.source, message.reason)
-                self.streamer.halt()
-            self.estop = message.engaged
-            self.last = f"e-stop {'engaged' if message.engaged else 'released'} by {message.source}"
-
     async def _commands(self, commands) -> None:
         async for command in commands:
             self.command(command)
 
     def command(self, command: ArmCommand) -> None:
-        age_s = (self.clock.now_ns() - command.stamp_ns) / 1e9
-        if age_s > self.settings.command_max_age_s:
-            return self._refuse(command, f"stale ({age_s:.2f} s old)")
+        stale = stamp_problem(command.stamp_ns, self.clock.now_ns(), self.settings.command_max_age_s)
+        if stale:
+            return self._refuse(command, stale)
+        try:
+            self._command_ids.check(command.source, command.command_id)
+        except DuplicateCommand as exc:
+            return self._refuse(command, str(exc))
         if self.estop:
-            return self._refuse(command, "the e-stop is engaged")
+            return self._refuse(command, f"stopped: {self.estop}")
         if command.mode == "halt" or (command.mode == "hold" and self.grasp is not None):
             self.halt(f"{command.mode} command")
             if self.grasp is not None:
@@ -263,27 +279,32 @@ class MotionService(Service[MotionSettings]):
             if now - last_t > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
                 resumed_t = now
             last_t = now
+            self.safety.check()  # a latch gone quiet closes the gate here (and halts through _safety_stop)
             if self.moving:
                 if min(now - self._state_at, now - resumed_t) > s.stale_state_s and not self.streamer.halted:
                     log.error("joint state stale while moving: controlled stop")
                     self.streamer.halt()
                     self.last = self.controlled_stop = "controlled stop: joint state stale"
-                try:
-                    sp = self.streamer.step()
-                    self._seq += 1
-                    applied = self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
-                                                          position=tuple(sp.position.tolist()), velocity=tuple(sp.velocity.tolist()),
-                                                          acceleration=tuple(sp.acceleration.tolist())))
-                    self._applied.put(applied)
-                    if sp.finished:
-                        self.moving = False
-                except (DriverError, TrajectoryError) as exc:
-                    log.error("arm streaming stopped: %s", exc)
-                    self.moving = False
-                    self.controlled_stop = f"arm streaming stopped: {exc}"
+                self._step()
             grasp = f"grasp {self.grasp.ctx.goal_id}: {self.grasp.phase}" if self.grasp is not None else ""
             detail = "; ".join(x for x in ("moving" if self.moving else "idle", grasp, self.last,
                                            f"{self.refused} commands refused" if self.refused else "") if x)
-            self.set_health("ready", ("E-STOP; " if self.estop else "") + detail)
+            self.set_health("ready", (f"STOPPED ({self.estop}); " if self.estop else "") + detail)
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _step(self) -> None:
+        """One streaming cycle: ruckig's next setpoint to the driver, what it applied on the bus."""
+        try:
+            sp = self.streamer.step()
+            self._seq += 1
+            applied = self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
+                                                  position=tuple(sp.position.tolist()), velocity=tuple(sp.velocity.tolist()),
+                                                  acceleration=tuple(sp.acceleration.tolist())))
+            self._applied.put(applied)
+            if sp.finished:
+                self.moving = False
+        except (DriverError, TrajectoryError) as exc:
+            log.error("arm streaming stopped: %s", exc)
+            self.moving = False
+            self.controlled_stop = f"arm streaming stopped: {exc}"

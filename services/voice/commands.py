@@ -63,8 +63,8 @@ class Commander:
         self.goals: dict[str, GoalHandle] = {}
         """Goals voice started and not yet finished, by goal id."""
         self.counts = {"heard": 0, "acted": 0, "asked": 0, "ignored": 0, "failed": 0}
-        self._grasp = ActionClient(bus, keys.GRASP)
-        self._navigate = ActionClient(bus, keys.NAVIGATE)
+        self._grasp = ActionClient(bus, keys.GRASP, clock_ns=now_ns)
+        self._navigate = ActionClient(bus, keys.NAVIGATE, clock_ns=now_ns)
         self._wrist = None
 
     def needs_confirmation(self, intent: VoiceIntent, confidence: float) -> bool:
@@ -149,7 +149,7 @@ class Commander:
             await self.bus.publish(keys.ESTOP, EStop(stamp_ns=self.now_ns(), engaged=True, source="voice", reason=clip(f"heard {text!r}")))
             log.warning("e-stop engaged by voice", extra={"text": text})
         else:
-            await self.bus.publish(keys.ARM_COMMAND, ArmCommand(stamp_ns=self.now_ns(), command_id=utterance_id, mode="halt"))
+            await self.bus.publish(keys.ARM_COMMAND, ArmCommand(stamp_ns=self.now_ns(), command_id=utterance_id, mode="halt", source="voice"))
             await self._prompt(utterance_id, "cancel")
         self.pending = None
         self.counts["acted"] += 1
@@ -171,7 +171,7 @@ class Commander:
             self.tasks.create_task(self._run_goal(self._grasp, goal, prompt_id), name=f"grasp-{prompt_id}")
         elif intent.action == "release":
             await self._prompt(prompt_id, "release", intent)
-            await self.bus.publish(keys.GRIPPER_COMMAND, GripperCommand(stamp_ns=self.now_ns(), command_id=prompt_id, mode="release"))
+            await self.bus.publish(keys.GRIPPER_COMMAND, GripperCommand(stamp_ns=self.now_ns(), command_id=prompt_id, mode="release", source="voice"))
         elif intent.action == "goto" and intent.place is not None:
             x, y, yaw = self.s.places[intent.place]
             await self._prompt(prompt_id, "goto", intent)

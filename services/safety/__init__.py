@@ -1,0 +1,1 @@
+"""The safety service: the one owner of the e-stop latch."""
