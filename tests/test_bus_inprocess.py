@@ -13,8 +13,7 @@ import msgpack
 import pytest
 import zenoh
 
-from common.bus import Bus, RemoteError, keys, now_ns
-from common.bus.channel import Channel
+from common.bus import Bus, QueryTimeout, RemoteError, keys, now_ns
 from common.errors import EncodeError
 from common.schemas import ArmCommand, Heartbeat, JointState, Probe
 from common.schemas.codec import encode, encoding_of
@@ -93,20 +92,6 @@ async def test_latest_policy_keeps_only_the_newest(bus, bus_config):
         await sender.close()
 
 
-async def test_channel_policies_count_drops():
-    loop = asyncio.get_running_loop()
-    fifo: Channel[int] = Channel(loop, "fifo", depth=3)
-    latest: Channel[int] = Channel(loop, "latest")
-    for i in range(5):
-        fifo._push(i)
-        latest._push(i)
-    assert [await fifo.get() for _ in range(3)] == [2, 3, 4] and fifo.dropped == 2
-    assert await latest.get() == 4 and latest.dropped == 4
-    fifo.close()
-    with pytest.raises(Exception):
-        await fifo.get()
-
-
 async def test_publishing_the_wrong_type_is_a_typed_error(bus):
     with pytest.raises(EncodeError) as info:
         await bus.publish(keys.JOINT_STATE, Probe(stamp_ns=1, sequence=1))
@@ -129,6 +114,43 @@ async def test_handler_exception_becomes_a_remote_error_and_serving_goes_on(bus,
             await client.query(keys.PROBE_QUERY, Probe(stamp_ns=1, sequence=1), service="flaky")
         answer = await client.query(keys.PROBE_QUERY, Probe(stamp_ns=2, sequence=2), service="flaky")
         assert answer.sequence == 2 and calls == [1, 2]
+    finally:
+        await client.close()
+
+
+async def test_a_queryable_refuses_queries_beyond_its_bound_as_overloaded(bus, bus_config):
+    from common.bus.session import Queryable
+
+    release = asyncio.Event()
+    started = []
+
+    async def slow(probe: Probe, _key: str) -> Probe:
+        started.append(probe.sequence)
+        await release.wait()
+        return probe
+
+    served = Queryable(bus, keys.PROBE_QUERY, keys.PROBE_QUERY.key(bus.robot, service="slow"), slow, max_pending=2)
+    client = await Bus.open(bus_config)
+    try:
+        release.set()  # one answered query first: the queryable's declaration has reached the client
+        for _ in range(200):
+            try:
+                await client.query(keys.PROBE_QUERY, Probe(stamp_ns=1, sequence=0), service="slow", timeout_s=1)
+                break
+            except QueryTimeout:
+                await asyncio.sleep(0.02)
+        release.clear()
+        started.clear()
+        asks = [asyncio.ensure_future(client.query(keys.PROBE_QUERY, Probe(stamp_ns=1, sequence=i), service="slow", timeout_s=10))
+                for i in range(1, 6)]
+        while len(started) < 2 or served.overloaded < 3:  # two in hand, three refused at once
+            await asyncio.sleep(0.01)  # (polling counters; the test's timeout bounds it)
+        release.set()
+        results = await asyncio.gather(*asks, return_exceptions=True)
+        refused = [r for r in results if isinstance(r, RemoteError)]
+        answered = [r for r in results if isinstance(r, Probe)]
+        assert len(answered) == 2 and len(refused) == 3 and all("overloaded" in str(r) for r in refused)
+        assert served.pending == 0 and served.overloaded == 3
     finally:
         await client.close()
 

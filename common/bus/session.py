@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Generic, Literal, TypeVar
@@ -185,11 +186,20 @@ class Subscription(_Subscriber, Generic[M]):
         return self._last.key if self._last is not None else None
 
 
+MAX_PENDING_QUERIES = 32
+"""Queries one queryable holds at a time (handed to the loop or being answered). A query beyond it
+is answered at once, on zenoh's thread, with an error reply saying the server is overloaded: the
+querier learns why (a ``RemoteError``) instead of waiting for its timeout, and a flood of queries
+holds at most this many payloads and tasks."""
+
+
 class Queryable:
     """Serves one query key: decodes each request, awaits the handler, replies with its response.
-    A handler error is sent back as a zenoh error reply naming it; the queryable keeps serving."""
+    A handler error is sent back as a zenoh error reply naming it; the queryable keeps serving.
+    At most ``max_pending`` queries are in hand at once; ``overloaded`` counts those refused."""
 
-    def __init__(self, bus: "Bus", spec: Query[Req, Resp], key: str, handler: Callable[[Req, str], Awaitable[Resp]]) -> None:
+    def __init__(self, bus: "Bus", spec: Query[Req, Resp], key: str, handler: Callable[[Req, str], Awaitable[Resp]],
+                 max_pending: int = MAX_PENDING_QUERIES) -> None:
         import zenoh
 
         self.key = key
@@ -199,16 +209,38 @@ class Queryable:
         self._encoding = zenoh.Encoding(encoding_of(spec.response))
         self._error_encoding = zenoh.Encoding(ERROR_ENCODING)
         self._tasks: set[asyncio.Task[None]] = set()
+        self._lock = threading.Lock()
+        self.max_pending = max_pending
+        self.pending = 0
+        self.overloaded = 0
         loop = bus.loop
 
-        def on_query(query: Any) -> None:  # zenoh thread
+        def on_query(query: Any) -> None:  # zenoh thread: admit within the bound, or refuse at once
+            with self._lock:
+                admitted = self.pending < self.max_pending
+                if admitted:
+                    self.pending += 1
+                else:
+                    self.overloaded += 1
+            if not admitted:
+                bus._malformed_log.warning(f"overloaded {key}", f"query refused: {self.max_pending} pending", key=key)
+                try:
+                    query.reply_err(f"overloaded: {self.max_pending} queries pending on {key}", encoding=self._error_encoding)
+                finally:
+                    query.drop()
+                return
             try:
                 loop.call_soon_threadsafe(self._start, query)
-            except RuntimeError:
+            except RuntimeError:  # loop closed during shutdown
+                self._finished()
                 query.drop()
 
         self._queryable = bus.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
         bus._closers.append(self.close)
+
+    def _finished(self) -> None:
+        with self._lock:
+            self.pending -= 1
 
     def _start(self, query: Any) -> None:
         task = self._bus.loop.create_task(self._answer(query))
@@ -237,6 +269,7 @@ class Queryable:
                 query.reply_err(f"internal error: {type(exc).__name__}: {exc}", encoding=self._error_encoding)
         finally:
             query.drop()
+            self._finished()
 
     def close(self) -> None:
         try:
@@ -364,7 +397,11 @@ class Bus:
             else:
                 answer.set_result(value)
 
+        settled = threading.Event()  # only the first answer counts: later replies schedule nothing
+
         def on_reply(reply: Any) -> None:  # zenoh thread
+            if settled.is_set():
+                return
             ok = reply.ok
             if ok is not None:
                 value: tuple[bool, bytes] | None = (True, ok.payload.to_bytes())
@@ -372,12 +409,15 @@ class Bus:
                 value = (False, reply.err.payload.to_bytes())
             else:  # zenoh's own error reply: the query timed out before an answer came
                 value = None
+            settled.set()
             try:
                 loop.call_soon_threadsafe(settle, value)
             except RuntimeError:
                 pass
 
         def on_done() -> None:  # zenoh thread: all replies in, or timed out
+            if settled.is_set():
+                return
             try:
                 loop.call_soon_threadsafe(settle, None)
             except RuntimeError:
@@ -418,13 +458,9 @@ class Bus:
         found: list[str] = []
         done: asyncio.Future[None] = loop.create_future()
 
-        def on_reply(reply: Any) -> None:
+        def on_reply(reply: Any) -> None:  # zenoh thread: collect here, one hand-off when done
             if reply.ok is not None:
-                key = str(reply.ok.key_expr)
-                try:
-                    loop.call_soon_threadsafe(found.append, key)
-                except RuntimeError:  # loop closed during shutdown
-                    pass
+                found.append(str(reply.ok.key_expr))
 
         def on_done() -> None:
             try:
