@@ -161,23 +161,121 @@ async def wait_for_port(host: str, port: int, timeout_s: float) -> None:
             await asyncio.sleep(0.05)
 
 
+ROUTER_RESTART_MAX_DELAY_S = 1.0
+"""The longest pause before restarting the router: with its start-up it is back within 2 s."""
+
+
+class _RouterKeeper:
+    """The router, kept running: restarted at once when it exits unasked (after 0.1 s pauses once
+    it crashes quickly again and again, a port that does not bind yet, say; never more than
+    ``ROUTER_RESTART_MAX_DELAY_S``), never given up on. While it is down the services' clients
+    retry their connect endpoint by themselves, and the safety rule (no safety/state for 0.3 s)
+    stops every actuator."""
+
+    def __init__(self, spec: ChildSpec, settings: SupervisorSettings, endpoints: tuple[str, ...], supervisor) -> None:
+        self.spec = spec
+        self.settings = settings
+        self.endpoints = endpoints
+        host, _, port = endpoints[0].partition("/")[2].rpartition(":")
+        self.host, self.port = host.strip("[]"), int(port)
+        self._supervisor = supervisor  # () -> the running SupervisorService or None
+        self.proc: asyncio.subprocess.Process | None = None
+        self.restarts = 0
+        self._stopping = False
+        self._task: asyncio.Task | None = None
+        self._reports: set[asyncio.Task] = set()
+
+    async def start(self) -> None:
+        self.proc = await start_process(self.spec, self.settings.log_dir)
+        await wait_for_port(self.host, self.port, 10.0)
+        log.info("router started", extra={"pid": self.proc.pid, "listen": ",".join(self.endpoints)})
+        self._task = asyncio.create_task(self._keep(), name="router-keeper")
+
+    async def _up(self, proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> bool:
+        """Wait until the router accepts connections; False if it exited first or never did."""
+        deadline = time.monotonic() + timeout_s
+        while proc.returncode is None and time.monotonic() < deadline:
+            try:
+                _, writer = await asyncio.open_connection(self.host, self.port)
+                writer.close()
+                return True
+            except OSError:
+                await asyncio.sleep(0.05)
+        return False
+
+    async def _keep(self) -> None:
+        s = self.settings
+        quick = 0
+        assert self.proc is not None
+        started = time.monotonic()
+        while True:
+            proc = self.proc
+            code = await proc.wait()
+            if self._stopping:
+                return
+            ran_s = time.monotonic() - started
+            quick = 0 if ran_s >= s.stable_after_s else quick + 1
+            delay = 0.0 if quick <= 1 else (0.1 if quick <= 10 else ROUTER_RESTART_MAX_DELAY_S)
+            self.restarts += 1
+            log.warning("router exited; restarting", extra={"child": "router", "pid": proc.pid, "exit_code": code,
+                                                             "ran_s": round(ran_s, 3), "restarts": self.restarts, "backoff_s": delay})
+            if delay:
+                await asyncio.sleep(delay)
+            self.proc = await start_process(self.spec, s.log_dir)
+            started = time.monotonic()
+            if await self._up(self.proc):
+                log.info("router restarted", extra={"child": "router", "pid": self.proc.pid, "restarts": self.restarts,
+                                                    "listen": ",".join(self.endpoints)})
+                task = asyncio.create_task(self._report(self.proc.pid, self.restarts))
+                self._reports.add(task)
+                task.add_done_callback(self._reports.discard)
+            elif self.proc.returncode is None:
+                log.error("restarted router does not listen", extra={"child": "router", "pid": self.proc.pid, "port": self.port})
+
+    async def _report(self, pid: int, restarts: int) -> None:
+        """A ServiceEvent on the supervisor's bus once its client has had time to reconnect
+        (zenoh clients retry every second or so): best effort, the log has it anyway."""
+        await asyncio.sleep(1.5)
+        supervisor = self._supervisor()
+        if supervisor is None or getattr(supervisor, "_events", None) is None:
+            return
+        with contextlib.suppress(Exception):
+            supervisor._events.put(ServiceEvent(stamp_ns=now_ns(), service="router", event="started", restarts=restarts, pid=pid))
+
+    async def stop(self) -> None:
+        """Stop it for good (after the services): no restart from here on."""
+        self._stopping = True
+        for task in (self._task, *self._reports):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+        if self.proc is not None:
+            await stop_process(self.proc, self.settings.stop_grace_s)
+
+
 async def run_up(settings: SupervisorSettings, bus_config, *, with_router: bool, listen: tuple[str, ...]) -> int:
-    """Start the router (optionally), then supervise the services until a signal."""
+    """Start the router (optionally) and keep it running, then supervise the services until a signal."""
     from common.runtime.service import serve
+
+    running: list[SupervisorService] = []
+
+    class _Supervisor(SupervisorService):
+        async def run(self) -> None:
+            await super().run()
+            running.append(self)  # the router keeper reports a restart on this one's bus
 
     router = None
     if with_router:
-        endpoints = listen or bus_config.connect
+        endpoints = tuple(listen or bus_config.connect)
         argv = [sys.executable, "-m", "common.bus.router"]
         for endpoint in endpoints:
             argv += ["--listen", endpoint]
-        router = await start_process(ChildSpec("router", argv), settings.log_dir)
+        router = _RouterKeeper(ChildSpec("router", argv), settings, endpoints, lambda: running[0] if running else None)
     try:
         if router is not None:
-            host, _, port = endpoints[0].partition("/")[2].rpartition(":")
-            await wait_for_port(host.strip("[]"), int(port), 10.0)
-            log.info("router started", extra={"pid": router.pid, "listen": ",".join(endpoints)})
-        return await serve(SupervisorService, settings, bus_config)
+            await router.start()
+        return await serve(_Supervisor, settings, bus_config)
     finally:
         if router is not None:
-            await stop_process(router, settings.stop_grace_s)
+            await router.stop()
