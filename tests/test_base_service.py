@@ -3,7 +3,7 @@ the real SCIP 2.0 driver through the emulator on a pseudo-terminal (or on loopba
 process), everything on the twin's clock. Checked against the twin's ground truth: navigation
 around the work table, a map saved and shown by the CLI and loaded again, an obstacle the map
 does not have, the collision monitor stopping teleop before a wall, a stale scan stopping the
-base, the command watchdog, and the e-stop."""
+base, the command watchdog, and the e-stop; and fed from the test, a frozen lidar."""
 
 from __future__ import annotations
 
@@ -19,12 +19,13 @@ import pytest
 from common.bus import keys, now_ns
 from common.bus.action import ActionClient
 from common.bus.errors import GoalRejected
-from common.schemas import EStop, LocalizeRequest, NavigationGoal, Pose2D, SimProp, SimReset, VelocityCommand
+from common.schemas import EStop, LidarScan, LocalizeRequest, NavigationGoal, Odometry, Pose2D, SimProp, SimReset, VelocityCommand
 from services.base.emulator import ScipEmulator
 from services.base.grid import OccupancyMap
 from services.sim.scene import make_scene
 from services.sim.truth import room_obstacles
-from tests.conftest import ROOT, wait_alive
+from tests.conftest import ROOT, drain, recv_until, wait_alive
+from tests.support.feed import playing
 
 pytestmark = pytest.mark.slow
 BASE = ("-m", "services.base", "--set", "use_sim_time=true")
@@ -157,7 +158,8 @@ async def test_the_collision_monitor_stops_teleop_before_the_wall(bus, procs):
 
 
 async def test_a_stale_scan_stops_the_base_and_it_goes_on_when_scans_return(bus, procs):
-    emulator = ScipEmulator(lambda: np.full(1081, 4.0), listen="tcp://127.0.0.1:0").start()  # open space all around
+    rng = np.random.default_rng(0)  # open space all around, with a real sensor's range noise (bit-identical scans are a frozen lidar)
+    emulator = ScipEmulator(lambda: 4.0 + rng.normal(0.0, 0.01, 1081), listen="tcp://127.0.0.1:0").start()
     try:
         await _up(bus, procs, "--set", "lidar_driver=hokuyo", "--set", f"lidar_port={emulator.port}")
         driving = asyncio.create_task(_teleop(bus, -0.15, 12.0))  # backwards: the work table is just ahead
@@ -194,3 +196,43 @@ async def test_the_command_watchdog_and_the_estop_stop_the_base(bus, procs):
     await asyncio.sleep(1.5)
     assert await _speed(bus) > 0.05  # released: it moves again (backwards, away from the table)
     await driving
+
+async def test_a_frozen_lidar_is_reported_and_its_repeated_scans_are_not_used(bus, procs):
+    """The base's sim drivers fed from here at 40 Hz, no twin: odometry at rest and live scans (they
+    differ by range noise), then the same scan with advancing stamps. The repeats are dropped
+    where scans come in (not relayed on ``base/scan``, no ``base/pose`` from them: SLAM and the
+    collision monitor never see them, so the scan timeout stops the base) and the health names
+    the frozen lidar; changing scans bring it back."""
+    rng = np.random.default_rng(1)
+    feed = {"frozen": False}
+    scans, odometry = bus.publisher(keys.SIM_LIDAR), bus.publisher(keys.SIM_BASE_ODOM)
+    still = (4.0 + rng.normal(0.0, 0.01, 1081)).astype(np.float32)
+
+    def play(i: int) -> None:
+        t = now_ns()
+        ranges = still if feed["frozen"] else (4.0 + rng.normal(0.0, 0.01, 1081)).astype(np.float32)
+        odometry.put(Odometry(stamp_ns=t, pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), linear_m_s=0.0, angular_rad_s=0.0))
+        scans.put(LidarScan(stamp_ns=t, sequence=i, angle_min_rad=-0.75 * math.pi, angle_increment_rad=1.5 * math.pi / 1080,
+                            range_min_m=0.1, range_max_m=30.0, scan_time_s=0.025, ranges_m=ranges))
+
+    relayed = bus.subscribe(keys.LIDAR_SCAN, policy="fifo", depth=128)
+    poses = bus.subscribe(keys.BASE_POSE, policy="fifo", depth=128)
+    beats = bus.subscribe(keys.HEARTBEAT, service="base", policy="latest")
+    procs.start("-m", "services.base", name="base")
+    await wait_alive(bus, "base", timeout_s=40)
+    async with playing(play, rate_hz=40):
+        await relayed.recv(timeout_s=10)
+        await poses.recv(timeout_s=10)
+        feed["frozen"] = True
+        beat = await recv_until(beats, lambda b: "lidar (sim) is frozen" in b.detail, timeout_s=10)
+        assert beat.state == "degraded" and "the same data" in beat.detail
+        await asyncio.wait_for(drain(relayed), 10)  # what went out before the freeze was declared
+        await asyncio.wait_for(drain(poses), 10)
+        with pytest.raises(TimeoutError):
+            await relayed.recv(timeout_s=1.0)
+        with pytest.raises(TimeoutError):
+            await poses.recv(timeout_s=0.1)
+        feed["frozen"] = False
+        await recv_until(beats, lambda b: "frozen" not in b.detail, timeout_s=10)
+        await relayed.recv(timeout_s=5)
+        await poses.recv(timeout_s=5)

@@ -1,7 +1,9 @@
 """The vision service on the bus with the twin: frames published with the joint state at capture,
-segmentation queries by frame reference, typed refusals."""
+segmentation queries by frame reference, typed refusals; and fed from the test, a frozen camera."""
 
 from __future__ import annotations
+
+import asyncio
 
 import cv2
 import numpy as np
@@ -11,7 +13,8 @@ from common.bus import RemoteError, keys
 from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest
 from services.vision.localization import localize
 from services.vision.rgbd_segmenter import RGBDSegmenter
-from tests.conftest import wait_alive
+from tests.conftest import drain, recv_until, wait_alive
+from tests.support.feed import playing
 
 pytestmark = pytest.mark.slow
 
@@ -134,3 +137,57 @@ async def test_text_prompts_through_the_clip_grounder(bus, procs, tmp_path):
         assert isinstance(result, SegmentationResult) and result.masks
         assert any((result.masks[0].mask == m).all() for m in objects)  # one of the proposals, as CLIP ranked it
     assert (result.masks[0].mask == max(objects, key=lambda m: m.sum())).all()  # no noun phrase: the ordering word decides
+
+
+async def test_a_frozen_camera_is_reported_its_frames_stop_and_the_track_is_lost(bus, procs):
+    """Vision's sim driver fed from here at 30 Hz, no twin: live frames (they differ by noise), then
+    the same image with advancing stamps, then changing images with a stamp that stands still.
+    Each freeze degrades vision's health naming the camera, no repeat goes out on
+    ``vision/camera/wrist/rgbd``, and the track on it is reported lost; changing frames bring the
+    camera back (health ready, frames flowing)."""
+    from common.bus import now_ns
+    from common.schemas import OperatorPrompt
+    from common.testing import sample_rgbd_frame
+
+    live = [sample_rgbd_frame(320, 240, seed=i) for i in range(6)]
+    feed = {"mode": "live", "stamp_ns": 0}
+    camera = bus.publisher(keys.SIM_CAMERA, camera="wrist")
+
+    def play(i: int) -> None:
+        mode = feed["mode"]
+        frame = live[0] if mode == "same" else live[i % len(live)]
+        camera.put(frame.model_copy(update={"sequence": i, "stamp_ns": feed["stamp_ns"] if mode == "stuck" else now_ns()}))
+
+    async def frozen(mode: str, why: str) -> None:
+        feed.update(mode=mode, stamp_ns=now_ns())
+        beat = await recv_until(beats, lambda b: "wrist camera is frozen" in b.detail, timeout_s=10)
+        assert beat.state == "degraded" and why in beat.detail
+        await asyncio.wait_for(drain(frames), 10)  # what went out before the freeze was declared
+        with pytest.raises(TimeoutError):
+            await frames.recv(timeout_s=1.0)
+
+    async def back() -> None:
+        feed["mode"] = "live"
+        await recv_until(beats, lambda b: b.state == "ready" and "frozen" not in b.detail, timeout_s=10)
+        await frames.recv(timeout_s=5)
+
+    frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="fifo", depth=64)
+    tracks = bus.subscribe(keys.TRACK, policy="fifo", depth=256)
+    beats = bus.subscribe(keys.HEARTBEAT, service="vision", policy="latest")
+    procs.start("-m", "services.vision", name="vision")
+    await wait_alive(bus, "vision", timeout_s=30)
+    async with playing(play, rate_hz=30):
+        frame = await frames.recv(timeout_s=10)
+        click = PromptPoint(x_px=0.575 * 320, y_px=0.55 * 240)  # the blue box
+        await bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(
+            stamp_ns=now_ns(), prompt_id="p1", source="click", intent="confirm", prompt=SegmentationPrompt(points=(click,)),
+            frame_ref=FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)))
+        await recv_until(tracks, lambda u: u.track_id == "p1" and not u.lost and u.age_ms == 0.0, timeout_s=20)
+        await recv_until(beats, lambda b: b.state == "ready")
+
+        await frozen("same", "the same data")
+        lost = await recv_until(tracks, lambda u: u.track_id == "p1" and u.lost, timeout_s=5)
+        assert lost.confidence == 0.0 and lost.mask is None  # the tracker's own misses never reach zero
+        await back()
+        await frozen("stuck", "the device stamp does not advance")
+        await back()

@@ -20,6 +20,9 @@ class BaseSettings(ServiceSettings):
     lidar_intensities: bool = Field(default=False, description="hokuyo: scan with ME (ranges and intensities) instead of MD")
     lidar_reconnect_s: float = Field(default=1.0, gt=0.0, description="hokuyo: wait between reconnection attempts, s")
     sensor_timeout_s: float = Field(default=0.5, gt=0.0, description="no odometry or scan for this long: reported quiet, s")
+    # A repeated scan is never used (the collision monitor's scan_timeout_s stops the base first);
+    # this only says when to report it: 20 scans of the UTM-30LX, whose range noise never repeats.
+    lidar_frozen_s: float = Field(default=0.5, gt=0.0, description="the same scan or device stamp for this long: the lidar is reported frozen, s")
 
     # mapping and localization
     map_mode: Literal["mapping", "localization"] = Field(default="mapping", description="build the map as the base drives (SLAM), or localize on map_file")

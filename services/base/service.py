@@ -24,6 +24,7 @@ import numpy as np
 from common.bus import keys
 from common.bus.action import ActionServer
 from common.errors import ConfigError, MobigraspError
+from common.frozen import fresh_only
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
 from common.runtime.driver import DriverError, load_driver, relay_stream
@@ -33,7 +34,7 @@ from common.schemas import (EStop, LidarScan, LocalizeRequest, LocalizeResponse,
 from services.base.collision import CollisionMonitor, CollisionMonitorParams
 from services.base.config import BaseSettings
 from services.base.drive import VelocityLimiter
-from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS
+from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS, scan_signature
 from services.base.grid import OccupancyMap
 from services.base.navigation import NavigationEnded, NavigationParams, NavigationRun, Tick
 from services.base.planner import Costmap
@@ -101,7 +102,8 @@ class BaseService(Service[BaseSettings]):
             self._on_scan(scan)
 
         self.tasks.create_task(relay_stream(self, "base", self.base.read_odometry, on_odom, s.sensor_timeout_s), name="odometry")
-        self.tasks.create_task(relay_stream(self, "lidar", self.lidar.next_scan, on_scan, s.sensor_timeout_s), name="scans")
+        scans = fresh_only(self, "lidar", f"the lidar ({s.lidar_driver})", self.lidar.next_scan, scan_signature, s.lidar_frozen_s)
+        self.tasks.create_task(relay_stream(self, "lidar", scans, on_scan, s.sensor_timeout_s), name="scans")  # a repeated scan is no scan
         self.tasks.create_task(self._teleop(self.bus.subscribe(keys.CMD_VEL, policy="latest")), name="teleop")
         self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
         self.tasks.create_task(self._tracks(self.bus.subscribe(keys.TRACK, policy="fifo")), name="tracks")

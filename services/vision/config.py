@@ -20,6 +20,9 @@ class VisionSettings(ServiceSettings):
 
     camera_driver: str = Field(default="sim", description="camera driver: sim (the twin) or d415 (RealSense through pyrealsense2)")
     frame_timeout_s: float = Field(default=1.0, gt=0.0, description="no frame for this long: the camera is reported quiet, s")
+    # 15 frames at 30 Hz: a live sensor's noise never repeats that long, and the track is reported
+    # lost well before motion's track_stale_s (1 s) would stop a grasp anyway.
+    camera_frozen_s: float = Field(default=0.5, gt=0.0, description="the same image or device stamp for this long: the camera is reported frozen and the track lost, s")
     segmenter: str = Field(default="rgbd", description="segmentation backend: rgbd (embedded, no weights), sam or mobilesam (need segmenter_checkpoint)")
     segmenter_checkpoint: Path | None = Field(default=None, description="checkpoint file: sam_vit_b/l/h .pth for sam, mobile_sam.pt for mobilesam")
     segmenter_variant: Literal["vit_b", "vit_l", "vit_h", "vit_t"] = Field(default="vit_b", description="which SAM the checkpoint is (segmenter=sam; vit_t is MobileSAM)")

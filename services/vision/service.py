@@ -17,12 +17,14 @@ from collections import deque
 from common.bus import keys
 from common.bus.channel import RawSample
 from common.errors import MobigraspError
+from common.frozen import fresh_only
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
-from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest
+from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest, TrackUpdate
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
+from services.vision.frame_signature import encoded_frame_signature, frame_signature
 from services.vision.grounding import GROUNDERS
 from services.vision.segmentation import BACKENDS as SEGMENTERS, TORCH_BACKENDS
 from common.robot.kinematics import T_odom_arm, odom_point
@@ -94,7 +96,7 @@ class VisionService(Service[VisionSettings]):
 
     async def _track(self, frames_in) -> None:
         """Each newest frame while a target is tracked: one ``vision/track`` update."""
-        updates = self.bus.publisher(keys.TRACK)
+        updates = self._track_pub
         odometry = self.bus.subscribe(keys.ODOMETRY, policy="latest")
         last_odom = self.last_odom
 
@@ -117,7 +119,19 @@ class VisionService(Service[VisionSettings]):
                 continue
             if last_odom and update.point_base_m is not None:
                 update = update.model_copy(update={"point_odom_m": odom_point(last_odom[0], update.point_base_m)})
+            if self.camera_frozen:  # a view from before the freeze, done late: it must not look fresh
+                update = _source_lost(update)
+            self.last_track = update
             updates.put(update)
+
+    def _camera_freeze(self, frozen: bool, detail: str) -> None:
+        """The camera froze (or is back): the track it feeds is reported lost, once, so that a
+        grasp or an approach on it stops now; tracking goes on with the next fresh frame."""
+        self.camera_frozen = frozen
+        last = self.last_track
+        if frozen and last is not None and self.tracker.track is not None and last.track_id == self.tracker.track.track_id:
+            self._track_pub.put(_source_lost(last, since_ns=self.clock.now_ns()))
+            log.warning("track reported lost: the camera is frozen", extra={"track_id": last.track_id, "reason": detail})
 
     async def _cache_frames(self) -> None:
         async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8):
@@ -127,6 +141,9 @@ class VisionService(Service[VisionSettings]):
         s = self.settings
         self.last_odom: list[Odometry] = []
         """The newest base odometry (empty until the base publishes): carries tracks along as it drives."""
+        self.camera_frozen = False
+        """The camera repeats itself (``camera_frozen_s``): its frames are not published, the track is lost."""
+        self.last_track: TrackUpdate | None = None
         self.frames = FrameCache(s.frame_cache)
         if s.role in ("all", "capture"):
             extra = {}
@@ -148,15 +165,19 @@ class VisionService(Service[VisionSettings]):
                 self.frames.add_raw(sample)
 
             if self.camera.next_encoded is not None:
-                read, out = self.camera.next_encoded, relay
+                read, out, signature = self.camera.next_encoded, relay, encoded_frame_signature
             else:
-                read, out = self.camera.next_frame, publish
+                read, out, signature = self.camera.next_frame, publish, frame_signature
+            # every driver's frames pass the frozen-camera check: a repeat is never published
+            read = fresh_only(self, "camera", "the wrist camera", read, signature, s.camera_frozen_s,
+                              self._camera_freeze if s.role == "all" else None)
             self.tasks.create_task(relay_stream(self, "camera", read, out, s.frame_timeout_s))
         if s.role in ("all", "segment"):
             self.server = SegmentationServer(self._segmenter(self._grounder()), self.frames)
             self.bus.serve(keys.SEGMENT, self.server.handle)
             if s.role == "segment":  # frames come over the bus from the capture side
                 self.tasks.create_task(self._cache_frames(), name="frame-cache")
+            self._track_pub = self.bus.publisher(keys.TRACK)
             self.tracker = Tracker(self.server.segmenter if s.segmenter in TORCH_BACKENDS else self._segmenter())  # one SAM in memory
             self._tracker_lock = asyncio.Lock()
             prompts = self.bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
@@ -165,3 +186,9 @@ class VisionService(Service[VisionSettings]):
             self.tasks.create_task(self._track(frames_in), name="tracking")
         self.set_health("ready", f"{s.segmenter} segmenter, {s.grounder} grounder (role {s.role})" if s.role != "capture"
                         else f"camera {s.camera_driver} (role {s.role})")
+
+
+def _source_lost(update: TrackUpdate, since_ns: int | None = None) -> TrackUpdate:
+    """``update`` as a lost track: its camera gives no new view. ``since_ns``: now, to age it."""
+    age_ms = update.age_ms if since_ns is None else update.age_ms + max(0.0, (since_ns - update.stamp_ns) / 1e6)
+    return update.model_copy(update={"lost": True, "confidence": 0.0, "mask": None, "box": None, "age_ms": age_ms})

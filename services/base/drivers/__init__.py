@@ -5,6 +5,9 @@ emulator in ``services/base/emulator.py``). Base: ``sim`` (the twin's tracks); s
 
 from __future__ import annotations
 
+import numpy as np
+
+from common.frozen import Signature, digest
 from common.robot import ROBOT
 from common.runtime.driver import Driver
 from common.schemas import LidarScan, Odometry, VelocityCommand
@@ -48,6 +51,14 @@ class LidarDriver(Driver):
 
     async def next_scan(self, timeout_s: float) -> LidarScan:
         raise NotImplementedError
+
+
+def scan_signature(scan: LidarScan) -> Signature:
+    """What makes two scans the same, for the frozen-lidar check (``common/frozen.py``): the
+    stamp, and every range and intensity bit for bit. A live lidar's range noise (the twin's
+    too) never repeats over a scan's 1081 beams; a frozen one repeats them all."""
+    intensities = scan.intensities if scan.intensities is not None else np.empty(0, np.float32)
+    return scan.stamp_ns, digest(np.ascontiguousarray(scan.ranges_m), np.ascontiguousarray(intensities))
 
 
 def clamp_velocity(command: VelocityCommand) -> VelocityCommand:
