@@ -19,6 +19,7 @@ import pytest
 from common.bus import keys, now_ns
 from common.bus.action import ActionClient
 from common.bus.errors import GoalRejected
+from common.runtime.safety import request_release
 from common.schemas import EStop, LidarScan, LocalizeRequest, NavigationGoal, Odometry, Pose2D, SimProp, SimReset, VelocityCommand
 from services.base.emulator import ScipEmulator
 from services.base.grid import OccupancyMap
@@ -45,7 +46,9 @@ async def _truth(bus):
 
 
 async def _teleop(bus, linear: float, seconds: float, period_s: float = 0.05) -> None:
+    """A joystick: centred first (the base takes teleop only after a zero, at start and after a stop), then held."""
     pub = bus.publisher(keys.CMD_VEL)
+    pub.put(VelocityCommand(stamp_ns=now_ns(), linear_m_s=0.0, angular_rad_s=0.0, source="teleop"))
     for _ in range(int(seconds / period_s)):
         pub.put(VelocityCommand(stamp_ns=now_ns(), linear_m_s=linear, angular_rad_s=0.0, source="teleop"))
         await asyncio.sleep(period_s)
@@ -190,12 +193,13 @@ async def test_the_command_watchdog_and_the_estop_stop_the_base(bus, procs):
     with pytest.raises(GoalRejected, match="e-stop"):
         await ActionClient(bus, keys.NAVIGATE).send_goal(NavigationGoal(mode="pose", pose=Pose2D(x_m=-0.5, y_m=0.0, yaw_rad=0.0)))
     await driving
-    estop.put(EStop(stamp_ns=now_ns(), engaged=False, source="test", reason="released"))
+    assert (await request_release(bus, "test", "released")).released
     await asyncio.sleep(0.3)
     driving = asyncio.create_task(_teleop(bus, -0.15, 2.0))
     await asyncio.sleep(1.5)
     assert await _speed(bus) > 0.05  # released: it moves again (backwards, away from the table)
     await driving
+
 
 async def test_a_frozen_lidar_is_reported_and_its_repeated_scans_are_not_used(bus, procs):
     """The base's sim drivers fed from here at 40 Hz, no twin: odometry at rest and live scans (they

@@ -13,6 +13,7 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.robot.kinematics import T_base_arm, fk
+from common.runtime.safety import request_release
 from common.schemas import ArmCommand, EStop
 from tests.conftest import drain, recv_until, wait_alive
 
@@ -61,8 +62,13 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     estop.put(EStop(stamp_ns=now_ns(), engaged=True, source="test", reason="drill"))
     await asyncio.sleep(0.2)
     commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j2", mode="joints", joint_target=(0.0, 0.3, 0.8, 1.2, 0.0)))
-    await recv_until(beats, lambda b: "e-stop is engaged" in b.detail)
-    estop.put(EStop(stamp_ns=now_ns(), engaged=False, source="test"))
+    beat = await recv_until(beats, lambda b: "joints refused: stopped: e-stop engaged by test: drill" in b.detail)
+    refused = int(beat.detail.rsplit("; ", 1)[-1].split()[0])
+    estop.put(EStop(stamp_ns=now_ns(), engaged=False, source="test"))  # releases nothing: only the safety service's latch does
+    await asyncio.sleep(0.2)
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j2b", mode="joints", joint_target=(0.0, 0.3, 0.8, 1.2, 0.0)))
+    await recv_until(beats, lambda b: f"{refused + 1} commands refused" in b.detail)
+    assert (await request_release(bus, "test", "drill over")).released
     await asyncio.sleep(0.2)
 
     commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j3", mode="joints", joint_target=(-0.6, 0.2, 1.2, 1.4, 0.8)))

@@ -35,7 +35,7 @@ def test_no_router_exits_3_naming_the_endpoint(child_env):
 
 def test_print_settings_lists_units(child_env):
     out = subprocess.run([*MG, "run", "vision", "--print-settings"], cwd=ROOT, env=child_env, capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0 and "heartbeat_period_s: float = 1.0" in out.stdout and "role:" in out.stdout
+    assert out.returncode == 0 and "heartbeat_period_s: float = 0.1" in out.stdout and "role:" in out.stdout
 
 
 async def _supervise_until_it_gives_up(bus, procs, tmp_path, settings: dict) -> list:

@@ -30,6 +30,8 @@ log = logging.getLogger("mobigrasp.safety")
 
 STATE_TIMEOUT_S = 0.3
 """No ``safety/state`` for this long (6 missed at 20 Hz) on the receiving service's clock: stopped."""
+FIRST_SAFETY_STATE_S = 3.0
+"""An actuator service waits this long at start for the latch before it declares itself alive."""
 
 
 class SafetyGate:
@@ -48,6 +50,7 @@ class SafetyGate:
         self._resumed_at = self._checked_at
         self._direct: str | None = None  # an e-stop seen on safety/estop that the latch has not confirmed yet
         self._reason: str | None = "no safety state yet"
+        self._first = asyncio.Event()
         self.stops = 0
         """How often the gate closed (each one called ``on_stop``)."""
         self.releases = 0
@@ -69,11 +72,20 @@ class SafetyGate:
         self._update(now)
         return self._reason
 
+    async def first_state(self, timeout_s: float) -> None:
+        """Wait until the latch has been heard once, at most ``timeout_s`` (a service declares
+        itself alive after this, so "alive" means it knows whether it may move)."""
+        try:
+            await asyncio.wait_for(self._first.wait(), timeout_s)
+        except TimeoutError:
+            log.warning("no safety state within %g s: stopped until one comes", timeout_s)
+
     # ------------------------------------------------------------------ tasks
     async def states(self) -> None:
         async for state in self._bus.subscribe(keys.SAFETY_STATE, policy="latest"):
             state: SafetyState
             self.state, self._state_at = state, self._monotonic()
+            self._first.set()
             if state.engaged:
                 self._direct = None  # the latch has it now
             self._update(self._state_at)

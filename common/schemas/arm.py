@@ -102,7 +102,7 @@ class ArmCommand(Message):
     """
 
     SCHEMA = "ArmCommand"
-    VERSION = 1
+    VERSION = 2
 
     stamp_ns: Stamp
     command_id: Identifier

@@ -20,7 +20,7 @@ class GraspGoal(Message):
     """Pick up an object: the one tracked as ``track_id``, or the one ``prompt`` points out."""
 
     SCHEMA = "GraspGoal"
-    VERSION = 1
+    VERSION = 2
 
     track_id: Identifier | None = None
     prompt: SegmentationPrompt | None = None

@@ -18,7 +18,7 @@ class GripperCommand(Message):
     the current PID; ``hold`` freezes where it is; ``stop`` cuts the squeeze at once."""
 
     SCHEMA = "GripperCommand"
-    VERSION = 1
+    VERSION = 2
 
     stamp_ns: Stamp
     command_id: Identifier

@@ -69,10 +69,10 @@ class NavigationGoal(Message):
     the target ``standoff_m`` from the base's origin (horizontally) at ``standoff_bearing_rad``
     in ``base_link`` (0: straight ahead), keeping it in the camera's view, replanning as the track
     moves. ``max_speed_m_s`` caps the speed below the base's own limit.
-    Version 2 added ``standoff_bearing_rad`` and ``max_speed_m_s``."""
+    Version 2 added ``standoff_bearing_rad`` and ``max_speed_m_s``; 3 ``deadline_ns`` and ``requester``."""
 
     SCHEMA = "NavigationGoal"
-    VERSION = 2
+    VERSION = 3
 
     mode: Literal["pose", "approach"]
     pose: Pose2D | None = None

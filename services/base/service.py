@@ -7,8 +7,11 @@ a tracked target from ``vision/track``). One control loop at ``control_hz`` is t
 the motors: it takes the active goal's command, else a fresh ``base/cmd_vel`` (teleop; older than
 ``teleop_timeout_ms``, or while a goal runs, it is not used), else zero; speed and acceleration
 limits (``drive.py``) shape it, the collision monitor on the live scan has the last word (a scan
-older than ``scan_timeout_s`` stops the base), and the e-stop or stale odometry holds the base at
-zero.
+older than ``scan_timeout_s`` stops the base), and the safety latch (``common/runtime/safety.py``:
+engaged, or no fresh ``safety/state``) or stale odometry holds the base at zero. A stop ends the
+running goal, and teleop must send zero before it moves the base again; a ``base/cmd_vel``
+stamped too old or in the future is refused. A goal that names its ``requester`` ends when that
+service's heartbeat goes silent (a grasp's approach, when motion freezes or dies).
 """
 
 from __future__ import annotations
@@ -28,8 +31,11 @@ from common.frozen import fresh_only
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
 from common.runtime.driver import DriverError, load_driver, relay_stream
+from common.runtime.freshness import stamp_problem
+from common.runtime.liveness import HeartbeatWatch
+from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
 from common.runtime.service import Service
-from common.schemas import (EStop, LidarScan, LocalizeRequest, LocalizeResponse, MapRequest, NavigationFeedback, NavigationGoal,
+from common.schemas import (LidarScan, LocalizeRequest, LocalizeResponse, MapRequest, NavigationFeedback, NavigationGoal,
                             NavigationResult, OccupancyGridMap, Odometry, Pose2D, TrackUpdate, VelocityCommand)
 from services.base.collision import CollisionMonitor, CollisionMonitorParams
 from services.base.config import BaseSettings
@@ -80,8 +86,10 @@ class BaseService(Service[BaseSettings]):
         self._scan_points_map: np.ndarray | None = None
         self.limiter = VelocityLimiter(max_linear_m_s=min(s.max_linear_m_s, ROBOT.base.max_linear_m_s),
                                        max_angular_rad_s=min(s.max_angular_rad_s, ROBOT.base.max_angular_rad_s))
-        self.estop = False
         self.teleop: tuple[VelocityCommand, int] | None = None
+        self.teleop_armed = False  # after a stop (and at start) teleop must send zero before it moves the base
+        self.refused = 0
+        self._commanders: tuple[str, set[str]] | None = None  # the running goal's requester and its instances
         self.run_: NavigationRun | None = None
         self._run_done: asyncio.Future | None = None
         self.tracks: dict[str, tuple[TrackUpdate, np.ndarray, int]] = {}
@@ -105,13 +113,16 @@ class BaseService(Service[BaseSettings]):
         scans = fresh_only(self, "lidar", f"the lidar ({s.lidar_driver})", self.lidar.next_scan, scan_signature, s.lidar_frozen_s)
         self.tasks.create_task(relay_stream(self, "lidar", scans, on_scan, s.sensor_timeout_s), name="scans")  # a repeated scan is no scan
         self.tasks.create_task(self._teleop(self.bus.subscribe(keys.CMD_VEL, policy="latest")), name="teleop")
-        self.tasks.create_task(self._estops(self.bus.subscribe(keys.ESTOP, policy="fifo")), name="estop")
+        self.heartbeats = HeartbeatWatch(self.bus, ("motion", "voice", "console"), s.heartbeat_timeout_s)
+        self.tasks.create_task(self.heartbeats.run(), name="heartbeats")
+        self.safety = start_gate(self, self._safety_stop)
         self.tasks.create_task(self._tracks(self.bus.subscribe(keys.TRACK, policy="fifo")), name="tracks")
         self.bus.serve(keys.BASE_LOCALIZE, self._localize)
         self.bus.serve(keys.BASE_MAP, self._map)
-        self.navigate = ActionServer(self.bus, keys.NAVIGATE, self._navigate, check=self._check_goal)
+        self.navigate = ActionServer(self.bus, keys.NAVIGATE, self._navigate, check=self._check_goal, clock_ns=self.clock.now_ns)
         self.resources.push_async_callback(self.navigate.close)
         self.tasks.create_task(self._control(), name="control")
+        await self.safety.first_state(FIRST_SAFETY_STATE_S)
         self.set_health("ready", f"{s.map_mode}, lidar {s.lidar_driver}")
 
     async def _lidar(self):
@@ -229,16 +240,34 @@ class BaseService(Service[BaseSettings]):
     async def _teleop(self, sub) -> None:
         async for command in sub:
             command: VelocityCommand
+            stale = stamp_problem(command.stamp_ns, self.clock.now_ns(), self.settings.teleop_timeout_ms / 1000.0)
+            if stale:
+                self._refuse_teleop(command, stale)
+                continue
+            if not self.teleop_armed:
+                if command.linear_m_s or command.angular_rad_s:
+                    self._refuse_teleop(command, "teleop must send zero first (after a stop, or at start)")
+                    continue
+                if self.estop is None:
+                    self.teleop_armed = True
             self.teleop = (command, self.clock.now_ns())
 
-    async def _estops(self, sub) -> None:
-        async for message in sub:
-            message: EStop
-            if message.engaged and not self.estop:
-                log.warning("E-STOP from %s: %s", message.source, message.reason)
-            self.estop = message.engaged
-            if self.estop and self._run_done is not None and not self._run_done.done():
-                self._run_done.set_result(("failed", f"the e-stop is engaged ({message.source})"))
+    def _refuse_teleop(self, command: VelocityCommand, why: str) -> None:
+        self.refused += 1
+        if self.refused in (1, 10, 100) or self.refused % 1000 == 0:  # a teleop stream repeats it 20 times a second
+            log.warning("cmd_vel refused: %s", why, extra={"source": command.source, "refused": self.refused})
+
+    @property
+    def estop(self) -> str | None:
+        """Why the base must stay stopped (the safety latch), or None."""
+        return self.safety.stopped
+
+    def _safety_stop(self, reason: str) -> None:
+        """The gate just closed: the goal ends, teleop must pass through zero, the tracks get zero now."""
+        self.teleop, self.teleop_armed = None, False
+        if self._run_done is not None and not self._run_done.done():
+            self._run_done.set_result(("failed", f"stopped: {reason}"))
+        self._send(0.0, 0.0, "e-stop")
 
     async def _tracks(self, sub) -> None:
         """Each track's newest view, its point in the map (with the base's pose when the frame
@@ -296,7 +325,7 @@ class BaseService(Service[BaseSettings]):
     # ------------------------------------------------------------------------ navigation
     def _check_goal(self, goal: NavigationGoal) -> str | None:
         if self.estop:
-            return "the e-stop is engaged"
+            return f"stopped: {self.estop}"
         if self.pose() is None:
             return "no pose yet (no odometry)"
         return None
@@ -307,6 +336,7 @@ class BaseService(Service[BaseSettings]):
                                   progress_timeout_s=s.progress_timeout_s, max_recoveries=s.max_recoveries, track_stale_s=s.approach_track_stale_s)
         loop = asyncio.get_running_loop()
         self._run_done, self._last_tick = loop.create_future(), None
+        self._commanders = (goal.requester, self.heartbeats.fresh(goal.requester)) if goal.requester else None
         self.run_ = NavigationRun(goal, params, self._target(goal.track_id) if goal.mode == "approach" else None,
                                   clock=lambda: self.clock.now_ns() / 1e9)
         try:
@@ -321,7 +351,7 @@ class BaseService(Service[BaseSettings]):
                                                           distance_remaining_m=max(0.0, tick.distance_remaining_m)))
             outcome, reason = self._run_done.result()
         finally:
-            self.run_ = None
+            self.run_, self._commanders = None, None
         pose = self.pose()
         log.info("navigation %s: %s %s", ctx.goal_id, outcome, reason)
         return NavigationResult(stamp_ns=self.clock.now_ns(), outcome=outcome, pose=_pose2d(pose if pose is not None else np.zeros(3)), reason=reason)
@@ -331,6 +361,8 @@ class BaseService(Service[BaseSettings]):
         period = 1.0 / s.control_hz
         while True:
             await asyncio.sleep(period)
+            self.safety.check()  # a latch gone quiet closes the gate here (and zeroes the tracks through _safety_stop)
+            self._check_commander()
             v, w, source = 0.0, 0.0, "idle"
             pose = self.pose()
             run = self.run_
@@ -362,11 +394,24 @@ class BaseService(Service[BaseSettings]):
             if gate.action != self.gate_action and (v or w or gate.action == "pass"):
                 log.info("collision monitor: %s (%s)", gate.action, gate.reason)
                 self.gate_action = gate.action
-            try:
-                applied = self.base.send_velocity(VelocityCommand(stamp_ns=self.clock.now_ns(), linear_m_s=v, angular_rad_s=w, source=source))
-                self.applied = (applied.linear_m_s, applied.angular_rad_s)
-            except DriverError as exc:  # a driver that went away: reported, and the next period tries again
-                self.device_health("base", False, f"velocity command refused: {exc}")
+            self._send(v, w, source)
+
+    def _send(self, v: float, w: float, source: str) -> None:
+        try:
+            applied = self.base.send_velocity(VelocityCommand(stamp_ns=self.clock.now_ns(), linear_m_s=v, angular_rad_s=w, source=source))
+            self.applied = (applied.linear_m_s, applied.angular_rad_s)
+        except DriverError as exc:  # a driver that went away: reported, and the next period tries again
+            self.device_health("base", False, f"velocity command refused: {exc}")
+
+    def _check_commander(self) -> None:
+        """A goal's requester (motion, for a grasp's approach) frozen or dead: the goal ends now."""
+        if self._commanders is None or self._run_done is None or self._run_done.done():
+            return
+        requester, instances = self._commanders
+        silent = self.heartbeats.silent(requester, instances) if instances else []
+        if instances and len(silent) == len(instances):
+            log.error("navigation: its requester %s is silent (%s): canceling", requester, ", ".join(silent))
+            self._run_done.set_result(("canceled", f"the requester {requester} is frozen or gone ({', '.join(silent)})"))
 
 
 def _pose2d(pose) -> Pose2D:

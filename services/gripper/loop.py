@@ -32,8 +32,8 @@ class GripperLoop:
         self._deferred: tuple[GripperCommand, float] | None = None  # waiting for the axis to enter closed loop
         self._armed = False
         self._command_ids = RecentIds()
-        self.stopped: str | None = None
-        """Why the fingers must not move (the safety latch, kept up to date by the service), or None."""
+        self.stop_reason: Callable[[], str | None] = lambda: None
+        """Why the fingers must not move now (the service's safety latch), or None."""
 
     def _refuse(self, command: GripperCommand, why: str) -> None:
         self.refused += 1
@@ -49,8 +49,13 @@ class GripperLoop:
             self._command_ids.check(command.source, command.command_id)
         except DuplicateCommand as exc:
             return self._refuse(command, f"{exc}: refused")
-        if self.stopped is not None and command.mode not in SAFE_MODES:
-            return self._refuse(command, f"stopped ({self.stopped}): {command.mode} refused until the e-stop is released")
+        self._carry_out(command)
+
+    def _carry_out(self, command: GripperCommand) -> None:
+        """A fresh, new command: now, or once the axis is re-armed (a deferred one comes back here)."""
+        stopped = self.stop_reason()
+        if stopped is not None and command.mode not in SAFE_MODES:
+            return self._refuse(command, f"stopped ({stopped}): {command.mode} refused until the e-stop is released")
         fb = self.controller.feedback()
         link = [f for f in fb.faults if not f.startswith("axis_")]
         if link:
@@ -68,7 +73,6 @@ class GripperLoop:
     def safety_stop(self, reason: str) -> None:
         """The safety latch closed: keep the grip, stop moving fingers, forget a deferred command,
         and send the hold at once."""
-        self.stopped = reason
         self._deferred = None
         fb = self.controller.feedback()
         self.grip.safe_hold(fb)
@@ -86,7 +90,7 @@ class GripperLoop:
             command, deadline = self._deferred
             if fb.enabled and not fb.faults:
                 self._deferred = None
-                self.command(command.model_copy(update={"stamp_ns": self.now_ns()}))
+                self._carry_out(command)
             elif now > deadline:
                 self._deferred = None
                 self._refuse(command, f"the axis did not enter closed loop within {ENABLE_TIMEOUT_S} s: {command.mode} refused")

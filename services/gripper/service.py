@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from common.bus import keys
 from common.runtime.driver import load_driver
-from common.runtime.safety import start_gate
+from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
 from common.runtime.service import Service
 from common.schemas import GripperState
 from services.gripper.config import GripperSettings
@@ -50,11 +50,12 @@ class GripperService(Service[GripperSettings]):
         self.resources.push_async_callback(controller.close)
         self.loop = GripperLoop(controller, s, self.clock.now_ns)
         self.safety = start_gate(self, self.loop.safety_stop)
-        self.loop.stopped = self.safety.stopped  # stopped until the first state says released
+        self.loop.stop_reason = lambda: self.safety.stopped
         self._state_pub = self.bus.publisher(keys.GRIPPER_STATE)
         commands = self.bus.subscribe(keys.GRIPPER_COMMAND, policy="fifo")
         self.tasks.create_task(self._commands(commands), name="gripper-commands")
         self.tasks.create_task(self.loop.run(self._on_state, max(1, round(s.control_hz / s.state_hz))), name="gripper-control")
+        await self.safety.first_state(FIRST_SAFETY_STATE_S)
 
     async def _commands(self, commands) -> None:
         async for command in commands:
@@ -63,7 +64,7 @@ class GripperService(Service[GripperSettings]):
     def _on_state(self, state: GripperState) -> None:
         self._state_pub.put(state)
         loop = self.loop
-        loop.stopped = self.safety.check()
+        self.safety.check()
         refused = f"; {loop.refused} commands refused (last: {loop.last_refusal})" if loop.refused else ""
         if loop.feedback.faults:
             self.set_health("fault", f"faults: {', '.join(loop.feedback.faults)}; phase {state.phase}{refused}")

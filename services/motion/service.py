@@ -34,7 +34,7 @@ from common.robot.kinematics import T_base_arm, fk
 from common.runtime.driver import DriverError, load_driver
 from common.runtime.freshness import DuplicateCommand, RecentIds, stamp_problem
 from common.runtime.liveness import HeartbeatWatch
-from common.runtime.safety import start_gate
+from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
 from common.runtime.service import Service
 from common.schemas import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from services.motion.check import PlanRejected, check_motion, plan_motion
@@ -85,6 +85,7 @@ class MotionService(Service[MotionSettings]):
         self.grasps = ActionServer(self.bus, keys.GRASP, self._grasp, check=self._grasp_check, clock_ns=self.clock.now_ns)
         self.resources.push_async_callback(self.grasps.close)
         self.tasks.create_task(self._control(), name="arm-control")
+        await self.safety.first_state(FIRST_SAFETY_STATE_S)
 
     async def _liveliness(self, service: str) -> None:
         with self.bus.watch_liveliness(keys.ALIVE.wildcard(self.bus.robot, service=service)) as watch:
