@@ -19,6 +19,7 @@ import pytest
 from common.bus import keys, now_ns
 from common.bus.action import ActionClient
 from common.bus.errors import GoalRejected
+from common.runtime.clock import bus_clock  # the base runs on the twin's clock here: goals' deadlines too
 from common.runtime.safety import request_release
 from common.schemas import EStop, LidarScan, LocalizeRequest, NavigationGoal, Odometry, Pose2D, SimProp, SimReset, VelocityCommand
 from services.base.emulator import ScipEmulator
@@ -48,9 +49,10 @@ async def _truth(bus):
 async def _teleop(bus, linear: float, seconds: float, period_s: float = 0.05) -> None:
     """A joystick: centred first (the base takes teleop only after a zero, at start and after a stop), then held."""
     pub = bus.publisher(keys.CMD_VEL)
-    pub.put(VelocityCommand(stamp_ns=now_ns(), linear_m_s=0.0, angular_rad_s=0.0, source="teleop"))
+    clock = await bus_clock(bus)  # stamped on the base's clock (the twin's here): cmd_vel stamps are checked
+    pub.put(VelocityCommand(stamp_ns=clock.now_ns(), linear_m_s=0.0, angular_rad_s=0.0, source="teleop"))
     for _ in range(int(seconds / period_s)):
-        pub.put(VelocityCommand(stamp_ns=now_ns(), linear_m_s=linear, angular_rad_s=0.0, source="teleop"))
+        pub.put(VelocityCommand(stamp_ns=clock.now_ns(), linear_m_s=linear, angular_rad_s=0.0, source="teleop"))
         await asyncio.sleep(period_s)
 
 
@@ -69,7 +71,7 @@ async def test_navigates_around_the_work_table_and_the_map_is_saved_shown_and_re
     await _up(bus, procs, *HOKUYO_IN_THE_TWIN)
     start = await _truth(bus)
     goal = Pose2D(x_m=1.3, y_m=0.0, yaw_rad=math.pi)  # the far side of the work table, facing back
-    handle = await ActionClient(bus, keys.NAVIGATE).send_goal(NavigationGoal(mode="pose", pose=goal))
+    handle = await ActionClient(bus, keys.NAVIGATE, clock_ns=(await bus_clock(bus)).now_ns).send_goal(NavigationGoal(mode="pose", pose=goal))
     result = await handle.result(timeout_s=90)
     end = await _truth(bus)
     assert result.outcome == "succeeded", result.reason
@@ -108,7 +110,7 @@ async def test_an_obstacle_the_map_does_not_have_is_driven_around(bus, procs, tm
     await _up(bus, procs, "--set", "map_mode=localization", "--set", f"map_file={tmp_path / 'no_table.yaml'}")
     start = await _truth(bus)
     goal = Pose2D(x_m=1.5, y_m=0.1, yaw_rad=0.0)
-    result = await (await ActionClient(bus, keys.NAVIGATE).send_goal(NavigationGoal(mode="pose", pose=goal))).result(timeout_s=120)
+    result = await (await ActionClient(bus, keys.NAVIGATE, clock_ns=(await bus_clock(bus)).now_ns).send_goal(NavigationGoal(mode="pose", pose=goal))).result(timeout_s=120)
     end = await _truth(bus)
     assert end.collisions == start.collisions, result
     assert result.outcome == "succeeded", (result.reason, end.base_position_m, end.base_yaw_rad)  # the live scan put the table in the costmap
@@ -123,7 +125,7 @@ async def test_an_obstacle_that_appears_in_the_path_stops_the_base_short_of_it_a
     await asyncio.sleep(1.0)
     before = await _truth(bus)
     goal = Pose2D(x_m=1.4, y_m=1.6, yaw_rad=0.0)
-    handle = await ActionClient(bus, keys.NAVIGATE).send_goal(NavigationGoal(mode="pose", pose=goal))
+    handle = await ActionClient(bus, keys.NAVIGATE, clock_ns=(await bus_clock(bus)).now_ns).send_goal(NavigationGoal(mode="pose", pose=goal))
     truth = bus.subscribe(keys.SIM_TRUTH, policy="fifo")
     while (t := await truth.recv(timeout_s=5)).base_position_m[0] < -0.25:
         pass  # under way, at speed
@@ -191,7 +193,7 @@ async def test_the_command_watchdog_and_the_estop_stop_the_base(bus, procs):
     await asyncio.sleep(1.5)
     assert await _speed(bus) < 0.01  # teleop does not move an e-stopped base
     with pytest.raises(GoalRejected, match="e-stop"):
-        await ActionClient(bus, keys.NAVIGATE).send_goal(NavigationGoal(mode="pose", pose=Pose2D(x_m=-0.5, y_m=0.0, yaw_rad=0.0)))
+        await ActionClient(bus, keys.NAVIGATE, clock_ns=(await bus_clock(bus)).now_ns).send_goal(NavigationGoal(mode="pose", pose=Pose2D(x_m=-0.5, y_m=0.0, yaw_rad=0.0)))
     await driving
     assert (await request_release(bus, "test", "released")).released
     await asyncio.sleep(0.3)
