@@ -46,14 +46,18 @@ async def _truth(bus):
     return await bus.subscribe(keys.SIM_TRUTH, policy="latest").recv(timeout_s=5)
 
 
-async def _teleop(bus, linear: float, seconds: float, period_s: float = 0.05) -> None:
-    """A joystick: centred first (the base takes teleop only after a zero, at start and after a stop), then held."""
+async def _teleop(bus, linear: float, seconds: float, period_s: float = 0.05, let_go: bool = True) -> None:
+    """A joystick: centred first (the base takes teleop only after a zero, at start and after a stop),
+    held, then let go (centred again: a release is refused while teleop is not zero), or with
+    ``let_go=False`` its stream just ends (a joystick unplugged: the command watchdog's case)."""
     pub = bus.publisher(keys.CMD_VEL)
     clock = await bus_clock(bus)  # stamped on the base's clock (the twin's here): cmd_vel stamps are checked
     pub.put(VelocityCommand(stamp_ns=clock.now_ns(), linear_m_s=0.0, angular_rad_s=0.0, source="teleop"))
     for _ in range(int(seconds / period_s)):
         pub.put(VelocityCommand(stamp_ns=clock.now_ns(), linear_m_s=linear, angular_rad_s=0.0, source="teleop"))
         await asyncio.sleep(period_s)
+    if let_go:
+        pub.put(VelocityCommand(stamp_ns=clock.now_ns(), linear_m_s=0.0, angular_rad_s=0.0, source="teleop"))
 
 
 async def _speed(bus, window_s: float = 0.4) -> float:
@@ -183,7 +187,7 @@ async def test_a_stale_scan_stops_the_base_and_it_goes_on_when_scans_return(bus,
 
 async def test_the_command_watchdog_and_the_estop_stop_the_base(bus, procs):
     await _up(bus, procs)
-    await _teleop(bus, -0.15, 1.5)
+    await _teleop(bus, -0.15, 1.5, let_go=False)
     await asyncio.sleep(1.0)  # no command since: the watchdog (250 ms) stopped it
     assert await _speed(bus) < 0.01
     estop = bus.publisher(keys.ESTOP)

@@ -112,7 +112,8 @@ class BaseService(Service[BaseSettings]):
         self.tasks.create_task(relay_stream(self, "base", self.base.read_odometry, on_odom, s.sensor_timeout_s), name="odometry")
         scans = fresh_only(self, "lidar", f"the lidar ({s.lidar_driver})", self.lidar.next_scan, scan_signature, s.lidar_frozen_s)
         self.tasks.create_task(relay_stream(self, "lidar", scans, on_scan, s.sensor_timeout_s), name="scans")  # a repeated scan is no scan
-        self.tasks.create_task(self._teleop(self.bus.subscribe(keys.CMD_VEL, policy="latest")), name="teleop")
+        # fifo, not latest: the zero a joystick sends before it pushes must not be overwritten by the push
+        self.tasks.create_task(self._teleop(self.bus.subscribe(keys.CMD_VEL, policy="fifo", depth=32)), name="teleop")
         self.heartbeats = HeartbeatWatch(self.bus, ("motion", "voice", "console"), s.heartbeat_timeout_s)
         self.tasks.create_task(self.heartbeats.run(), name="heartbeats")
         self.safety = start_gate(self, self._safety_stop)
