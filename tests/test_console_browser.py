@@ -24,9 +24,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 async def _robot_with_console(bus, procs, seed: int) -> str:
     from tests.test_grasp import _stack
 
-    await _stack(bus, procs, seed=seed)
+    await _stack(bus, procs, seed=seed, sim_time=True)
     port = free_port()
-    # the twin stamps frames with its own time: the console's frame age is on that clock
+    # every service on the twin's clock, as in a sim deployment: the console's frame age and the
+    # deadlines of the goals it sends are on that clock
     procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "use_sim_time=true", name="console")
     await wait_alive(bus, "console", timeout_s=30)
     await recv_until(bus.subscribe(keys.HEARTBEAT, service="console", instance="*", policy="fifo"), lambda b: b.state == "ready", timeout_s=20)

@@ -15,6 +15,7 @@ import pytest
 
 from common.bus import keys
 from common.bus.action import ActionClient
+from common.runtime.clock import bus_clock
 from common.robot import ROBOT
 from common.schemas import GraspGoal, SegmentationPrompt
 from tests.conftest import recv_until, wait_alive
@@ -23,12 +24,16 @@ pytestmark = pytest.mark.slow
 PHASES = ["locate", "ik", "plan", "precheck", "execute", "pregrasp", "approach", "grasp", "verify", "lift", "done"]
 
 
-async def _stack(bus, procs, seed: int, lidar: bool = False) -> dict:
+async def _stack(bus, procs, seed: int, lidar: bool = False, sim_time: bool = False) -> dict:
+    """The twin, vision, gripper and motion; with ``sim_time`` every service runs on the twin's
+    clock, as the supervisor runs a sim deployment (then the test's goals go out on that clock
+    too: ``bus_clock``)."""
+    env = {"MOBIGRASP_USE_SIM_TIME": "1"} if sim_time else None
     running = {
         "sim": procs.start("-m", "services.sim", "--set", f"seed={seed}", "--set", f"lidar_hz={40 if lidar else 0}", name="sim"),
-        "vision": procs.start("-m", "services.vision", name="vision"),
-        "gripper": procs.start("-m", "services.gripper", name="gripper"),
-        "motion": procs.start("-m", "services.motion", name="motion"),
+        "vision": procs.start("-m", "services.vision", name="vision", env=env),
+        "gripper": procs.start("-m", "services.gripper", name="gripper", env=env),
+        "motion": procs.start("-m", "services.motion", name="motion", env=env),
     }
     for name in running:
         await wait_alive(bus, name, timeout_s=40)
@@ -124,7 +129,7 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     from common.schemas import LocalizeRequest, Pose2D, PromptPoint, SimReset
     from services.sim.truth import view, visible_objects
 
-    await _stack(bus, procs, seed=0, lidar=True)
+    await _stack(bus, procs, seed=0, lidar=True, sim_time=True)  # the base checks the twin's stamps: all on its clock
     procs.start("-m", "services.base", "--set", "use_sim_time=true", name="base")
     await wait_alive(bus, "base", timeout_s=40)
     back = Pose2D(x_m=-0.3, y_m=0.0, yaw_rad=0.0)
@@ -135,7 +140,7 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     x, y = next(click for obj, _, click in visible_objects(twin, geoms) if obj.name == "obj2_cube")
     before = await _truth(bus, "obj2_cube")
     start = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
-    handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))))
+    handle = await ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns).send_goal(GraspGoal(prompt=SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))))
     phases = []
 
     async def follow() -> None:

@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from common.bus import keys
+from common.runtime.settings import ServiceSettings
 from tests.conftest import ROOT, free_port, wait_port
 
 pytestmark = pytest.mark.slow
@@ -170,7 +171,8 @@ async def test_deployed_stack_status_echo_hz_ping(robot, tmp_path):
 
         hz = json.loads((await _run_cli(env, "hz", "health/*/*", "--duration", "3.5", "--json")).stdout.splitlines()[-1])
         rates = {k.split("/")[3]: v["rate_hz"] for k, v in hz["keys"].items()}
-        assert rates["gripper"] == pytest.approx(1.0, rel=0.2) and rates["motion"] == pytest.approx(1.0, rel=0.2)
+        beat_hz = 1.0 / ServiceSettings.model_fields["heartbeat_period_s"].default  # 10 Hz: liveness within 0.5 s
+        assert rates["gripper"] == pytest.approx(beat_hz, rel=0.2) and rates["motion"] == pytest.approx(beat_hz, rel=0.2)
     finally:
         os.killpg(up.pid, signal.SIGTERM)
         code = up.wait(30)

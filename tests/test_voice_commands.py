@@ -141,7 +141,7 @@ async def test_a_sure_grasp_prompts_vision_and_sends_motion_a_goal(bus):
     prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
     transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
     async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), lambda: 1, tasks)
+        commander = Commander(bus, settings(), now_ns, tasks)
         await asyncio.sleep(0.3)
         transcript = await commander.heard("u1", heard("pick up the red cup gently", 0.9), speech_end_ns=5)
         assert transcript.intent.action == "grasp" and not transcript.needs_confirmation and transcript.speech_end_ns == 5
@@ -178,7 +178,7 @@ async def test_stop_publishes_the_estop_before_anything_else(bus):
         order.append(name)
 
     async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), lambda: 1, tasks)
+        commander = Commander(bus, settings(), now_ns, tasks)
         await asyncio.sleep(0.3)
         watchers = [tasks.create_task(watch(estops, "estop")), tasks.create_task(watch(transcripts, "transcript"))]
         await commander.heard("u1", heard("emergency stop", 0.3))
@@ -190,7 +190,7 @@ async def test_an_unsure_command_waits_for_yes(bus):
     goals = Goals(bus)
     prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
     async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), lambda: 1, tasks)
+        commander = Commander(bus, settings(), now_ns, tasks)
         await asyncio.sleep(0.3)
         transcript = await commander.heard("u1", heard("grab the blue ball", 0.3))
         assert transcript.needs_confirmation
@@ -240,7 +240,7 @@ async def test_no_or_a_late_yes_drops_the_unsure_command(bus):
 async def test_release_needs_more_confidence_and_opens_the_gripper(bus):
     grips = bus.subscribe(keys.GRIPPER_COMMAND, policy="fifo")
     async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), lambda: 1, tasks)
+        commander = Commander(bus, settings(), now_ns, tasks)
         await asyncio.sleep(0.3)
         assert (await commander.heard("u1", heard("let go", 0.7))).needs_confirmation  # below release_confidence 0.75
         assert await drain(grips, 0.3) == []
@@ -253,7 +253,7 @@ async def test_go_to_a_place_sends_a_navigation_goal_and_unknown_words_do_nothin
     goals = Goals(bus)
     transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
     async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), lambda: 1, tasks)
+        commander = Commander(bus, settings(), now_ns, tasks)
         await asyncio.sleep(0.3)
         await commander.heard("u1", heard("go to the table", 0.9))
         await recv_until_true(lambda: goals.navigations)
