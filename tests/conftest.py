@@ -20,6 +20,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # the twin renders headless on the CP
 
 from common.bus import Bus, BusConfig  # noqa: E402
 
+# hypothesis's pytest plugin imports this module at the session's end, through pytest's assertion
+# rewriter (an ast.parse); CPython 3.11's ast.parse can then fail with "AST constructor recursion
+# depth mismatch" (an INTERNALERROR after all tests ran). Imported here, at collection, it is parsed
+# before any test starts a thread.
+import hypothesis.internal.observability  # noqa: E402, F401
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

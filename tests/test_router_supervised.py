@@ -16,6 +16,7 @@ import pytest
 from common.bus import Bus, keys, now_ns
 from common.bus.config import BusConfig
 from tests.conftest import ROOT, free_port, wait_port
+from tests.support.chaos import children
 
 pytestmark = pytest.mark.slow
 
@@ -24,19 +25,7 @@ MG = [sys.executable, "-m", "common.cli"]
 
 def router_pids(parent: int) -> list[int]:
     """The pids of the routers the supervisor ``parent`` runs (its children running common.bus.router)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ")
-        except OSError:
-            continue
-        ppid = int(stat.rpartition(")")[2].split()[1])
-        if ppid == parent and b"common.bus.router" in cmdline:
-            pids.append(int(entry.name))
-    return pids
+    return children(parent, "common.bus.router")
 
 
 async def _until(check, timeout_s: float, what: str):

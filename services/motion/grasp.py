@@ -31,9 +31,13 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   ``lift``: up ``lift_height_m``, and the hold verified again.
 
 Safety, checked every control period while a goal runs: a cancel, the e-stop, a vision or
-gripper process vanishing (liveliness), the track going stale or lost before the pre-grasp
-estimate is final, or the arm's own controlled stop (stale joint state) stop the arm through
-ruckig (controlled) and end the goal; nothing moves again until a new goal or command.
+gripper process vanishing (liveliness) or frozen (its heartbeat silent), in every phase, the
+base frozen while it approaches, the track going stale or lost before the pre-grasp estimate is
+final, or the arm's own controlled stop (stale joint state) stop the arm through ruckig
+(controlled) and end the goal; nothing moves again until a new goal or command. Vision counts in
+every phase, also after the track is handed off (its views are final then): the operator watches
+the grasp through vision's relay and overlay, and a frozen perception process means a sick
+stack, not one to go on moving with.
 """
 
 from __future__ import annotations
@@ -215,11 +219,11 @@ class GraspRun:
         if svc.estop:
             raise GraspStop("failed", f"stopped: {svc.estop}")
         gone = self.vision_at_start - svc.alive["vision"]
-        if gone and self.tracking_required:
+        if gone:
             raise GraspStop("failed", f"the vision service is gone ({', '.join(sorted(gone))})")
         if not svc.alive["gripper"]:
             raise GraspStop("failed", "the gripper service is gone")
-        frozen = {"vision": svc.heartbeats.silent("vision", map(instance_of, self.vision_at_start)) if self.tracking_required else [],
+        frozen = {"vision": svc.heartbeats.silent("vision", map(instance_of, self.vision_at_start)),
                   "gripper": svc.heartbeats.silent("gripper", map(instance_of, svc.alive["gripper"])),
                   "base": svc.heartbeats.silent("base", map(instance_of, svc.alive["base"])) if self.phase == "approach_base" else []}
         for name, silent in frozen.items():

@@ -1,6 +1,8 @@
 """The twin's D415 and UTM-30LX: rendering and ray casting, with the sensors' own imperfections.
 
-D415 depth (aligned to color): noise with the stereo model ``sigma = z^2 * subpixel / (f * B)``,
+D415 color: the sensor's read noise (about 1.5 levels of 255, so no two frames are the same,
+as no two from a real camera are: a frozen-camera check must not fire on a still scene). D415
+depth (aligned to color): noise with the stereo model ``sigma = z^2 * subpixel / (f * B)``,
 no data below the minimum range or beyond the maximum, holes at depth edges and on dark surfaces,
 and a sprinkle of random dropouts. Depth is reported in the device's units (1 mm). The lidar
 casts its 1081 beams from its mount in the base plane, sees the environment and objects (not the
@@ -38,7 +40,9 @@ class WristCamera:
         c = -(far + near) / (far - near)
         d = -(np.float32(2) * far * near) / (far - near)
         self._c, self._d = np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d  # reversed-Z, as mujoco.Renderer
-        self._noise = _NoiseBank(h, w, np.random.default_rng(noise_seed))
+        rng = np.random.default_rng(noise_seed)
+        self._noise = _NoiseBank(h, w, rng)
+        self._color_noise = _ColorNoise(h, w, rng)
 
     def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """(color H x W x 3 uint8 RGB, depth H x W uint16 in depth units)."""
@@ -47,7 +51,7 @@ class WristCamera:
         r._gl_context.make_current()
         mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
         mujoco.mjr_readPixels(self._rgb, self._depth, r._rect, r._mjr_context)
-        color = np.ascontiguousarray(self._rgb[::-1])  # OpenGL rows run bottom-up
+        color = self._color_noise.add(np.ascontiguousarray(self._rgb[::-1]))  # OpenGL rows run bottom-up
         z = self._d / (self._depth[::-1] + self._c)
         return color, d415_depth(z, color, self.spec, self._noise)
 
@@ -83,6 +87,25 @@ class _NoiseBank:
         y, x = (int(v) for v in self.rng.integers(0, self.margin, 2))
         y2, x2 = (int(v) for v in self.rng.integers(0, self.margin, 2))
         return self.gauss[y:y + self.h, x:x + self.w], self.uniform[y2:y2 + self.h, x2:x2 + self.w]
+
+
+class _ColorNoise:
+    """A color sensor's read noise: a pre-drawn field of rounded Gaussian noise (``sigma`` levels),
+    cropped at a random offset per frame and added with saturation (as two unsigned parts, for
+    OpenCV's saturating add and subtract: about 1 ms a 640 x 480 frame)."""
+
+    def __init__(self, h: int, w: int, rng: np.random.Generator, sigma: float = 1.5, margin: int = 64) -> None:
+        self.rng, self.h, self.w, self.margin = rng, h, w, margin
+        n = np.clip(np.rint(rng.normal(0.0, sigma, (h + margin, w + margin, 3))), -8, 8).astype(np.int16)
+        self.up = np.maximum(n, 0).astype(np.uint8)
+        self.down = np.maximum(-n, 0).astype(np.uint8)
+
+    def add(self, color: np.ndarray) -> np.ndarray:
+        y, x = (int(v) for v in self.rng.integers(0, self.margin, 2))
+        up, down = self.up[y:y + self.h, x:x + self.w], self.down[y:y + self.h, x:x + self.w]
+        cv2.add(color, up, dst=color)
+        cv2.subtract(color, down, dst=color)
+        return color
 
 
 def d415_depth(z_m: np.ndarray, color: np.ndarray, cam: DepthCamera, noise: _NoiseBank) -> np.ndarray:
