@@ -83,5 +83,9 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     finally:
         os.kill(sim.pid, signal.SIGCONT)
     await asyncio.sleep(1.0)
+    # the twin is back: one hold where the arm is measured (not where the ramp ended: the frozen
+    # twin's servos never saw the ramp), and then no motion without a new command
+    after = await drain(applied, 0.5)
+    assert len(after) == 1 and np.abs(np.array(after[0].velocity)).max() == 0.0, after
     with pytest.raises(TimeoutError):
-        await applied.recv(timeout_s=1.0)  # the twin is back: still no motion without a new command
+        await applied.recv(timeout_s=1.0)

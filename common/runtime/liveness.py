@@ -44,16 +44,17 @@ class HeartbeatWatch:
         """The instances of ``service`` heard within the deadline."""
         return {inst for (svc, inst), at in list(self._seen.items()) if svc == service and self._quiet_s(at) <= self.timeout_s}
 
-    def silent(self, service: str, instances: Iterable[str] | None = None) -> list[str]:
-        """Instances of ``service`` (those given, or every one heard of) silent past the deadline,
-        each as ``instance (for X s)``; an instance never heard counts as silent once the deadline
-        has passed since this watch started."""
+    def silent(self, service: str, instances: Iterable[str] | None = None, timeout_s: float | None = None) -> list[str]:
+        """Instances of ``service`` (those given, or every one heard of) silent past the deadline
+        (``timeout_s``, else the watch's), each as ``instance (for X s)``; an instance never heard
+        counts as silent once the deadline has passed since this watch started."""
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
         names = set(instances) if instances is not None else {i for s, i in self._seen if s == service}
         out = []
         for inst in sorted(names):
             at = self._seen.get((service, inst))
             quiet = self._quiet_s(at if at is not None else self._resumed_at)
-            if quiet > self.timeout_s:
+            if quiet > timeout_s:
                 out.append(f"{inst} (silent {quiet:.2f} s)")
         return out
 

@@ -39,7 +39,9 @@ from services.gripper.drivers import odrive_can as p
 from services.gripper.drivers.odrive import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_RESTARTED
 
 log = logging.getLogger("mobigrasp.gripper.emulator")
-ENCODER_TIMEOUT_S = 0.2  # no motor state for this long: ENCODER_FAILED (in the twin: the sim stopped)
+ENCODER_TIMEOUT_S = 0.5  # no motor state for this long: ENCODER_FAILED (in the twin: the sim stopped). A real
+# encoder is wired to the drive and never pauses; the twin's motor state comes over the bus, and on
+# a loaded 2-core machine (a world rebuild, a service restarting) it paused 0.2 s now and then
 IDLE_HOLD_FORCE_N = 2.0  # what the self-locking screw holds against when the motor is off
 ERROR_FRAMES = {
     "bus_off": (CAN_ERR_BUSOFF, b"\x00" * 8),

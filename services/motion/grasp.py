@@ -32,7 +32,8 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
 
 Safety, checked every control period while a goal runs: a cancel, the e-stop, a vision or
 gripper process vanishing (liveliness) or frozen (its heartbeat silent), in every phase, the
-base frozen while it approaches, the track going stale or lost before the pre-grasp estimate is
+same for the base when one was there at the start (the platform under the arm: a mobile
+manipulator whose platform controller died stops), the track going stale or lost before the pre-grasp estimate is
 final, or the arm's own controlled stop (stale joint state) stop the arm through ruckig
 (controlled) and end the goal; nothing moves again until a new goal or command. Vision counts in
 every phase, also after the track is handed off (its views are final then): the operator watches
@@ -195,6 +196,9 @@ class GraspRun:
         self.target: GraspGeometry | None = None
         self.gripper: GripperState | None = None
         self.vision_at_start: set[str] = set()
+        self.base_at_start: set[str] = set()
+        """The base processes alive when the goal started: the platform under the arm (its
+        odometry places the track), watched in every phase, not only while it drives."""
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -223,9 +227,15 @@ class GraspRun:
             raise GraspStop("failed", f"the vision service is gone ({', '.join(sorted(gone))})")
         if not svc.alive["gripper"]:
             raise GraspStop("failed", "the gripper service is gone")
+        gone = self.base_at_start - svc.alive["base"]
+        if gone:
+            raise GraspStop("failed", f"the base service is gone ({', '.join(sorted(gone))})")
         frozen = {"vision": svc.heartbeats.silent("vision", map(instance_of, self.vision_at_start)),
                   "gripper": svc.heartbeats.silent("gripper", map(instance_of, svc.alive["gripper"])),
-                  "base": svc.heartbeats.silent("base", map(instance_of, svc.alive["base"])) if self.phase == "approach_base" else []}
+                  # driving, the base is silent for the heartbeat timeout; under the arm it stands, and
+                  # a longer silence (base_silent_s) is what stops the grasp
+                  "base": svc.heartbeats.silent("base", map(instance_of, self.base_at_start | svc.alive["base"]),
+                                                None if self.phase == "approach_base" else self.s.base_silent_s)}
         for name, silent in frozen.items():
             if silent:
                 raise GraspStop("failed", f"the {name} service is frozen ({', '.join(silent)})")
@@ -450,6 +460,7 @@ class GraspRun:
         gripper = asyncio.create_task(self.follow_gripper(), name="gripper-state")
         try:
             self.vision_at_start = set(svc.alive["vision"])
+            self.base_at_start = set(svc.alive["base"])
             if not self.vision_at_start:
                 raise GraspStop("failed", "no vision service is alive")
             if not svc.alive["gripper"]:

@@ -74,6 +74,7 @@ class MotionService(Service[MotionSettings]):
         self.tasks.create_task(self._states(), name="arm-state")
         self.tasks.create_task(self._commands(self.bus.subscribe(keys.ARM_COMMAND, policy="fifo")), name="arm-commands")
         self.controlled_stop = ""  # why the arm last stopped on its own (cleared by the next command)
+        self._resync = False  # stopped on a stale joint state: hold the measured pose once it is back
         self.grasp: GraspRun | None = None
         self.alive: dict[str, set[str]] = {"vision": set(), "gripper": set(), "base": set()}
         for service in self.alive:
@@ -277,8 +278,15 @@ class MotionService(Service[MotionSettings]):
         next_t = last_t = resumed_t = time.monotonic()
         while True:
             now = time.monotonic()
-            if now - last_t > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
+            gap = now - last_t
+            if gap > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
                 resumed_t = now
+            if gap > s.stall_stop_s and self.moving and not self.streamer.halted:
+                # frozen (SIGSTOP, starved): the servos held the last setpoint meanwhile; carrying on
+                # from there would be a restart nobody asked for (ISO 3691-4)
+                log.error("control loop stalled %.2f s while moving: controlled stop", gap)
+                self.streamer.halt()
+                self.last = self.controlled_stop = f"controlled stop: motion's control loop stalled {gap:.2f} s"
             last_t = now
             self.safety.check()  # a latch gone quiet closes the gate here (and halts through _safety_stop)
             if self.moving:
@@ -286,13 +294,33 @@ class MotionService(Service[MotionSettings]):
                     log.error("joint state stale while moving: controlled stop")
                     self.streamer.halt()
                     self.last = self.controlled_stop = "controlled stop: joint state stale"
+                    self._resync = True
                 self._step()
+            if self._resync and now - self._state_at <= s.stale_state_s:
+                self._hold_measured()
             grasp = f"grasp {self.grasp.ctx.goal_id}: {self.grasp.phase}" if self.grasp is not None else ""
             detail = "; ".join(x for x in ("moving" if self.moving else "idle", grasp, self.last,
                                            f"{self.refused} commands refused" if self.refused else "") if x)
             self.set_health("ready", (f"STOPPED ({self.estop}); " if self.estop else "") + detail)
-            next_t += period
+            next_t = max(next_t + period, time.monotonic() - period)  # after a stall: on with the rate, no burst of catch-up steps
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _hold_measured(self) -> None:
+        """After a stop on a stale joint state, the state is back: hold where the arm is measured
+        to be. The halt ramp ran on the trajectory's own state meanwhile; a servo cut off from it
+        (a link or bus outage) stayed where it was, and must not be dragged to where the ramp ended."""
+        self._resync = False
+        measured = np.array(self.state.position[: len(ROBOT.joints)])
+        log.warning("joint state back after a stale-state stop: holding the measured pose")
+        self.streamer.reset(measured)
+        self.moving = False
+        self._seq += 1
+        zero = tuple(0.0 for _ in measured)
+        try:
+            self._applied.put(self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
+                                                          position=tuple(measured.tolist()), velocity=zero, acceleration=zero)))
+        except DriverError as exc:
+            log.error("the hold at the measured pose was not sent: %s", exc)
 
     def _step(self) -> None:
         """One streaming cycle: ruckig's next setpoint to the driver, what it applied on the bus."""

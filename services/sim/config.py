@@ -27,6 +27,9 @@ class SimSettings(ServiceSettings):
     odom_hz: float = Field(default=50.0, gt=0.0, le=500.0, description="wheel odometry rate, Hz")
     truth_hz: float = Field(default=10.0, ge=0.0, le=100.0, description="ground-truth rate, Hz (tests only)")
     clock_hz: float = Field(default=100.0, gt=0.0, le=1000.0, description="sim clock rate, Hz")
+    command_max_age_s: float = Field(default=0.1, gt=0.0, description="an arm setpoint or base command stamped this long before the "
+                                     "twin's time is dropped: a servo on its serial line never gets one late, but over the bus a "
+                                     "backlog arrives after an outage (checked when the sender is on the twin's clock), s")
     max_catchup_s: float = Field(default=0.05, gt=0.0, description="most sim time stepped in one go when behind, s")
     start_pose_rad: tuple[float, float, float, float, float] = Field(default=LOOK_POSE_RAD, description="arm joint targets at start, rad")
     record_dir: Path | None = Field(default=None, description="save PNG snapshots (overview and wrist) here")

@@ -77,6 +77,8 @@ class SimService(Service[SimSettings]):
             "truth": bus.publisher(keys.SIM_TRUTH),
             "clock": bus.publisher(keys.SIM_CLOCK),
         }
+        self.late: dict[str, int] = {}
+        """Device commands dropped as late, by device."""
         arm = bus.subscribe(keys.SIM_ARM_COMMAND, policy="latest")
         base = bus.subscribe(keys.SIM_BASE_COMMAND, policy="latest")
         gripper = bus.subscribe(keys.SIM_GRIPPER_COMMAND, policy="fifo")
@@ -113,13 +115,29 @@ class SimService(Service[SimSettings]):
         async for message in sub:
             handler(message)
 
+    def _late(self, what: str, stamp_ns: int) -> bool:
+        """Whether a device command arrived late: stamped more than ``command_max_age_s`` before the
+        twin's time. A sender on another clock (the wall clock, far ahead of the twin's) is never
+        late by this; in a sim deployment every service is on the twin's clock."""
+        age_s = (self.twin.time_ns - stamp_ns) / 1e9
+        if age_s <= self.settings.command_max_age_s:
+            return False
+        self.late[what] = self.late.get(what, 0) + 1
+        if self.late[what] in (1, 10, 100) or self.late[what] % 1000 == 0:
+            log.warning("a late %s command dropped (%.3f s old: a backlog after an outage)", what, age_s, extra={"dropped": self.late[what]})
+        return True
+
     def _on_arm(self, sp: JointSetpoint) -> None:
         if tuple(sp.names) != self.twin.arm_names:
             log.warning("arm setpoint for unknown joints ignored", extra={"names": ",".join(sp.names)})
             return
+        if self._late("arm", sp.stamp_ns):
+            return
         self.twin.set_arm_target(sp.position)
 
     def _on_base(self, cmd: VelocityCommand) -> None:
+        if self._late("base", cmd.stamp_ns):
+            return
         self.twin.set_base_velocity(cmd.linear_m_s, cmd.angular_rad_s)
 
     def _on_gripper(self, cmd: GripperMotorCommand) -> None:

@@ -198,19 +198,30 @@ async def settle(bus: Bus, stack: Stack, scene: dict, timeout_s: float = 90.0) -
     if not answer.accepted:
         raise RuntimeError(f"the base did not localize: {answer.reason}")
     await asyncio.sleep(2.0)  # the objects settle, frames and states flow again
-    # A drive fault (the twin-fed emulated ODrive faults its axis when the twin's feedback stops,
-    # as in a router outage) is cleared only by a new command, never by itself: the operator opens
-    # the gripper, as one would on the robot.
-    state = await bus.subscribe(keys.GRIPPER_STATE, policy="latest").recv(timeout_s=10)
-    if state.faults:
-        clock = await bus_clock(bus)
-        bus.publisher(keys.GRIPPER_COMMAND).put(GripperCommand(stamp_ns=clock.now_ns(), command_id=f"chaos-open-{time.time_ns()}",
-                                                               mode="open", source="chaos"))
-    # Ready, or degraded: the world's rebuild pauses the twin, and the gripper drive's feedback
-    # timeout may trip on it ("fault cleared ... holding until the next command", which the grasp is).
+    # A drive fault (the twin-fed emulated ODrive faults its axis when the twin's feedback pauses
+    # 0.2 s: a world rebuild, a restart starving the CPU, a router outage) is cleared only by a new
+    # command, never by itself: the operator opens the gripper, as one would on the robot, again
+    # if it faults again meanwhile. Then every service ready, or degraded: the gripper after a
+    # cleared fault says "holding until the next command", which the grasp is.
     since = time.time_ns()
     for name in stack.services:
-        await heard_from(bus, name, since, 30.0, states=("ready", "degraded"))
+        if name != "gripper":
+            await heard_from(bus, name, since, 30.0, states=("ready", "degraded"))
+    clock = await bus_clock(bus)
+    gripper = bus.subscribe(keys.GRIPPER_STATE, policy="latest")
+    try:
+        for _ in range(4):
+            if (await gripper.recv(timeout_s=10)).faults:
+                bus.publisher(keys.GRIPPER_COMMAND).put(GripperCommand(stamp_ns=clock.now_ns(), command_id=f"chaos-open-{time.time_ns()}",
+                                                                       mode="open", source="chaos"))
+                await asyncio.sleep(2.0)
+                continue
+            with contextlib.suppress(TimeoutError):
+                await heard_from(bus, "gripper", time.time_ns(), 5.0, states=("ready", "degraded"))
+                return
+        raise RuntimeError("the gripper stays faulted after four openings")
+    finally:
+        gripper.close()
 
 
 def _click(scene: dict) -> tuple[float, float]:
@@ -278,6 +289,8 @@ async def trial(bus: Bus, stack: Stack, process: str, sig: str, phase: str, *, e
                         reached = True
                         break
         if not reached:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.shield(waiter), 5)  # the grasp ended before the phase: why
             record.update(outcome="phase_not_reached", result=(result_box[0][0].outcome, result_box[0][0].reason[:160]) if result_box else None)
             waiter.cancel()
             return record
@@ -374,7 +387,7 @@ def judge(arm_cmd: Recorder, arm_state: Recorder, truth_rec: Recorder, obj0, ts:
     # detected: the grasp's result (motion's verdict) or, when that comes late or not at all (motion
     # itself frozen or killed, the bus down), the robot at rest; a decelerating setpoint is no sign
     # (every move ends with one)
-    signs = [v for v in (result_ms, rest_ms) if v is not None]
+    signs = [v for v in (result_ms, rest_ms) if v is not None and v > 0]  # a result before the signal is no sign of it
     detect_ms = min(signs) if signs else None
     return {
         "held_at_signal": held, "lifted_at_signal_m": round(lifted, 3),
@@ -383,6 +396,7 @@ def judge(arm_cmd: Recorder, arm_state: Recorder, truth_rec: Recorder, obj0, ts:
         "moved_to_rest_rad": round(moved_to_rest, 4) if moved_to_rest is not None else None,
         "freeze_detect_ms": round(detect_ms, 1) if detect_ms is not None else None,
         "result_ms": round(result_ms, 1) if result_ms is not None else None,
+        "ended_before_signal": result_ms is not None and result_ms <= 0,
         "first_decelerating_setpoint_ms": round((halt_at - ts) / 1e6, 1) if halt_at else None,
         "result": (result_box[0][0].outcome, result_box[0][0].reason[:160]) if result_box else None,
         "moved_after_rest_rad": round(resumed_rad, 4), "base_moved_after_rest_m": round(resumed_m, 4),
