@@ -3,7 +3,8 @@ and during a grasp (or the base approach of a far one) each of vision, gripper, 
 safety and the router gets SIGKILL once and SIGSTOP (SIGCONT 1.5 s later) once. Judged by the
 twin's ground truth (tests/support/chaos.py): the arm and the base at rest within 2 s, nothing
 moving again by itself after SIGCONT or a restart, a held object not dropped, an engaged latch
-still engaged. One trial per process and signal on one stack; the full matrix, each trial on a
+still engaged. One trial per process and signal on one stack (two for a frozen motion: at speed, and
+commanding the base); the full matrix, each trial on a
 fresh stack, is ``bench/safety.py``'s."""
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ MATRIX = [
     ("vision", "SIGSTOP", "approach", False),
     ("gripper", "SIGKILL", "lift", False),  # holding: the gripper's own watchdog keeps the grip
     ("gripper", "SIGSTOP", "grasp", False),
-    ("motion", "SIGKILL", "approach", False),
+    ("motion", "SIGKILL", "approach_base", False),  # the base approach's commander gone: the base stops
+    ("motion", "SIGSTOP", "execute", False),  # frozen at speed: after SIGCONT it must not carry on
     ("motion", "SIGSTOP", "approach_base", False),  # the base approach's commander frozen: the base stops
     ("base", "SIGKILL", "approach_base", False),
     ("base", "SIGSTOP", "approach_base", False),

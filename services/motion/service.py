@@ -158,6 +158,7 @@ class MotionService(Service[MotionSettings]):
             raise PlanRejected("no fresh joint state")
         if not self.moving:
             self.streamer.reset(self.current_q())
+        self._resync = False  # a new move starts from the measured pose: no hold pending over it
         self._planned(q, scale, (support,) if support is not None else ())
         self.streamer.set_target(q)
         self.moving = True
@@ -236,6 +237,7 @@ class MotionService(Service[MotionSettings]):
         if self.grasp is not None:
             return self._refuse(command, f"grasp goal {self.grasp.ctx.goal_id} is running (halt or cancel it first)")
         self.controlled_stop = ""
+        self._resync = False  # a new command starts from the measured pose: no hold pending over it
         self.arm.enable()  # a new command re-arms a driver after a fault
         if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
             return self._refuse(command, "no fresh joint state")
@@ -281,11 +283,14 @@ class MotionService(Service[MotionSettings]):
             gap = now - last_t
             if gap > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
                 resumed_t = now
-            if gap > s.stall_stop_s and self.moving and not self.streamer.halted:
-                # frozen (SIGSTOP, starved): the servos held the last setpoint meanwhile; carrying on
-                # from there would be a restart nobody asked for (ISO 3691-4)
-                log.error("control loop stalled %.2f s while moving: controlled stop", gap)
-                self.streamer.halt()
+            if gap > s.stall_stop_s and self.moving:
+                # frozen (SIGSTOP, starved): the servos held the last setpoint meanwhile and stand
+                # there. Carrying on would be a restart nobody asked for (ISO 3691-4), and a ramp
+                # from the trajectory's own state (still at speed) would drag the arm on: stop
+                # streaming, and hold the measured pose once a fresh state is in
+                log.error("control loop stalled %.2f s while moving: stopped, holding the measured pose", gap)
+                self.moving = False
+                self._resync = True
                 self.last = self.controlled_stop = f"controlled stop: motion's control loop stalled {gap:.2f} s"
             last_t = now
             self.safety.check()  # a latch gone quiet closes the gate here (and halts through _safety_stop)
@@ -306,9 +311,10 @@ class MotionService(Service[MotionSettings]):
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
 
     def _hold_measured(self) -> None:
-        """After a stop on a stale joint state, the state is back: hold where the arm is measured
-        to be. The halt ramp ran on the trajectory's own state meanwhile; a servo cut off from it
-        (a link or bus outage) stayed where it was, and must not be dragged to where the ramp ended."""
+        """After a stop on a stale joint state, or on this process's own stall, a fresh state is in:
+        hold where the arm is measured to be. The trajectory's own state ran on (a ramp, or still
+        at speed); a servo cut off from it (a link or bus outage, this process frozen) stayed at the
+        last setpoint it got, and must not be dragged on from there."""
         self._resync = False
         measured = np.array(self.state.position[: len(ROBOT.joints)])
         log.warning("joint state back after a stale-state stop: holding the measured pose")
