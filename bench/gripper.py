@@ -2,7 +2,7 @@
 size, mass and friction ranges, plus the heaviest, least grippy can and the lightest, most
 slippery egg) is grasped top-down, lifted 10 cm and held for a second, by the gripper's own code
 (the emulated ODrive on a virtual CAN bus, the ``odrive`` driver, the control loop) on the
-in-process grasp rig (``services/sim/rig.py``: the twin stepped in real time).
+in-process grasp rig (``tests/support/gripper_rig.py``: the twin stepped in real time).
 
 Per object: ``time_to_grip_ms`` (grip command to holding), ``contact_detect_ms`` (the pads'
 first touch in the physics to the loop's ``contact``), ``current_error_pct`` (steady-state: the
@@ -30,7 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from services.sim.rig import GraspRig, GripperStack  # noqa: E402
+from tests.support.gripper_rig import GraspRig, GripperStack  # noqa: E402
 
 PROFILE = {"egg": "fragile", "cup": "fragile", "ball": "normal", "block": "normal", "can": "firm", "cube": "firm"}
 CASES = [(kind, {}) for kind in PROFILE] + [("can", {"mass_kg": 0.4, "friction": 0.6}), ("egg", {"mass_kg": 0.05, "friction": 0.5})]

@@ -1,4 +1,7 @@
 """The ``mobigrasp`` command: run services, the router and the supervisor; look at the bus.
+Each service adds its own subcommands (``segment``, ``grasp``, ``map``...) through the
+``mobigrasp.commands`` entry points in ``pyproject.toml``, and its service class through
+``mobigrasp.services``: nothing here imports a service.
 
   mobigrasp run NAME [service options]    one service in the foreground (= python -m services.NAME)
   mobigrasp router [--listen EP]          the zenoh router
@@ -14,7 +17,7 @@
   mobigrasp grasp --text "..." | --click X,Y | --box ...   pick it up (exit 0: held)
   mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
   mobigrasp voice transcribe FILE.wav | say "..."   speech to a command (JSON) / speak to the robot
-  mobigrasp estop [--release]             engage (or release) the e-stop
+  mobigrasp estop [--release]             engage the e-stop, or ask the safety service to release it
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
   mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
@@ -23,83 +26,51 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import sys
 from pathlib import Path
 
-from common.bus import BusConfig, BusConnectError
+from importlib.metadata import EntryPoint, entry_points
+
+from common.bus import BusConnectError
+from common.bus.options import bus_config, bus_options
 from common.errors import ConfigError
+from common.runtime.supervisor import SERVICES
 
-SERVICE_NAMES = ("sim", "vision", "motion", "base", "gripper", "voice", "console")
-
-
-def bus_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", help="robot name (env MOBIGRASP_ROBOT, default mg1)")
-    parser.add_argument("--connect", action="append", help="router endpoint (env MOBIGRASP_ZENOH_CONNECT)")
+COMMANDS_GROUP = "mobigrasp.commands"
+SERVICES_GROUP = "mobigrasp.services"
 
 
-def bus_config(args: argparse.Namespace) -> BusConfig:
-    return BusConfig.from_env(robot=args.robot, connect=tuple(args.connect) if args.connect else None)
+def registered(group: str) -> dict[str, EntryPoint]:
+    """The entry points of ``group`` by name (the installed package's, from ``pyproject.toml``)."""
+    return {ep.name: ep for ep in entry_points(group=group)}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["run"]:
         return _run(argv[1:])
-    if argv[:1] == ["sim"]:
-        if "--export-scene" in argv:
-            return _export_scene(argv[1:])
-        if "--reset" in argv:
-            return _reset_twin(argv[1:])
-        return _run(["sim", *_record_option(argv[1:])])
-    if argv[:1] == ["segment"]:
-        from services.vision.cli import main as segment_main  # a vision tool: vision's own module
-
-        return segment_main(argv[1:])
-    if argv[:1] == ["grasp"]:
-        from services.motion.cli import main as grasp_main  # the main job: motion's own module
-
-        return grasp_main(argv[1:])
-    if argv[:1] == ["map"]:
-        from services.base.cli import main as map_main  # a base tool: the base's own module
-
-        return map_main(argv[1:])
-    if argv[:1] == ["navigate"]:
-        from services.base.cli import navigate_main
-
-        return navigate_main(argv[1:])
-    if argv[:1] == ["calibrate"]:
-        from services.vision.handeye import main as calibrate_main
-
-        return calibrate_main(argv[1:])
-    if argv[:1] == ["voice"]:
-        from services.voice.cli import main as voice_main
-
-        return voice_main(argv[1:])
     if argv[:1] == ["estop"]:
         return _estop(argv[1:])
     if argv[:1] == ["router"]:
         from common.bus.router import main as router_main
 
         return router_main(argv[1:])
+    commands = registered(COMMANDS_GROUP)
+    if argv[:1] and argv[0] in commands:  # a service's own tool, in that service's package
+        return commands[argv[0]].load()(argv[1:])
     parser = argparse.ArgumentParser(prog="mobigrasp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("run", help="run one service (mobigrasp run NAME --help)")
     sub.add_parser("router", help="run the zenoh router")
-    sub.add_parser("sim", help="run the MuJoCo twin headless (mobigrasp sim --help)")
-    sub.add_parser("segment", help="segment an object in the live camera (mobigrasp segment --help)")
-    sub.add_parser("grasp", help="pick up a pointed-out object (mobigrasp grasp --help)")
-    sub.add_parser("calibrate", help="hand-eye calibration (mobigrasp calibrate hand-eye --twin)")
-    sub.add_parser("map", help="the base's map: build, save (PGM + YAML), show (mobigrasp map --help)")
-    sub.add_parser("voice", help="speech tools: transcribe a WAV file, say a command (mobigrasp voice --help)")
     sub.add_parser("estop", help="engage the e-stop, or --release it")
-    sub.add_parser("navigate", help="drive the base to a pose in the map (mobigrasp navigate X,Y[,YAW])")
+    for name, ep in sorted(commands.items()):
+        sub.add_parser(name, help=f"{ep.module.split('.')[1]}'s tool (mobigrasp {name} --help)")
 
     up = sub.add_parser("up", help="router + services under the supervisor")
     bus_options(up)
-    up.add_argument("--services", help=f"comma-separated subset of {','.join(SERVICE_NAMES)}")
+    up.add_argument("--services", help=f"comma-separated subset of {','.join(SERVICES)}")
     up.add_argument("--no-router", action="store_true", help="connect to an existing router instead")
     up.add_argument("--listen", action="append", help="router listen endpoint (default: the connect endpoint)")
     up.add_argument("--config", type=Path, help="supervisor settings YAML")
@@ -207,69 +178,18 @@ def _up(args: argparse.Namespace) -> int:
     return run_async(run_up(settings, config, with_router=not args.no_router, listen=tuple(args.listen or ())))
 
 
-def _reset_twin(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="mobigrasp sim --reset")
-    parser.add_argument("--reset", type=int, required=True, metavar="SEED", help="rebuild the running twin's world from this seed")
-    parser.add_argument("--base", metavar="X,Y,YAW", help="the robot's start in the world (m, rad; the base's map starts there too)")
-    bus_options(parser)
-    args = parser.parse_args(argv)
-    from services.sim.reset import main as reset_main
-
-    base = None
-    if args.base is not None:
-        try:
-            base = tuple(float(v) for v in args.base.split(","))
-        except ValueError:
-            parser.error(f"--base {args.base!r} is not X,Y,YAW")
-        if len(base) != 3:
-            parser.error(f"--base {args.base!r} is not X,Y,YAW")
-    return reset_main(bus_config(args), args.reset, base)
-
-
-def _export_scene(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="mobigrasp sim --export-scene")
-    parser.add_argument("--export-scene", required=True, metavar="FILE", help="write the scene's MJCF here")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--variant", choices=("indoor", "outdoor"), default="indoor")
-    args = parser.parse_args(argv)
-    from services.sim.scene import export_scene
-
-    print(export_scene(args.export_scene, args.seed, args.variant))
-    return 0
-
-
-def _record_option(argv: list[str]) -> list[str]:
-    """``mobigrasp sim --record DIR`` is ``--set record_dir=DIR`` (PNG snapshots of the overview
-    and wrist cameras, every ``record_period_s``)."""
-    out, i = [], 0
-    while i < len(argv):
-        if argv[i] == "--record" and i + 1 < len(argv):
-            out += ["--set", f"record_dir={json.dumps(argv[i + 1])}"]
-            i += 2
-        elif argv[i].startswith("--record="):
-            out += ["--set", f"record_dir={json.dumps(argv[i].split('=', 1)[1])}"]
-            i += 1
-        else:
-            out.append(argv[i])
-            i += 1
-    return out
-
-
 def _run(argv: list[str]) -> int:
-    if not argv or argv[0] not in SERVICE_NAMES:
-        print(f"usage: mobigrasp run {{{','.join(SERVICE_NAMES)}}} [options]", file=sys.stderr)
+    services = registered(SERVICES_GROUP)
+    if not argv or argv[0] not in services:
+        print(f"usage: mobigrasp run {{{','.join(n for n in SERVICES if n in services)}}} [options]", file=sys.stderr)
         return 2
     from common.runtime.main import run_service
 
     if argv[0] == "sim":
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; set before mujoco loads
-    module = importlib.import_module(f"services.{argv[0]}.service")
-    service_cls = next(v for v in vars(module).values() if isinstance(v, type) and getattr(v, "name", None) == argv[0])
-    return run_service(service_cls, argv[1:])
+    return run_service(services[argv[0]].load(), argv[1:])
 
 
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def _estop(argv: list[str]) -> int:
@@ -311,3 +231,7 @@ def _estop(argv: list[str]) -> int:
         return 1
     print(json.dumps(out))
     return 0 if out["estop"] == ("released" if args.release else "engaged") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,7 +13,7 @@ import pytest
 
 from services.gripper.config import GripperSettings
 from services.gripper.control import Pid
-from services.sim.rig import GraspRig, GripperStack
+from tests.support.gripper_rig import GraspRig, GripperStack
 
 _channels = itertools.count()
 

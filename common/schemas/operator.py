@@ -119,8 +119,8 @@ class OperatorPrompt(Message):
 
 
 class EStop(Message):
-    """Emergency stop. ``engaged`` True halts every actuator at once; only an explicit message with
-    ``engaged`` False releases it."""
+    """Emergency stop. ``engaged`` True latches it in the safety service and halts every actuator
+    at once; ``engaged`` False releases nothing (the release is a ``safety/release`` request)."""
 
     SCHEMA = "EStop"
     VERSION = 1
@@ -128,5 +128,5 @@ class EStop(Message):
     stamp_ns: Stamp
     engaged: bool
     source: ShortText
-    """Who engaged or released it (``console:<viewer>``, ``voice``, ``cli``...)."""
+    """Who engaged it (``console:<viewer>``, ``voice``, ``cli:<user>``...)."""
     reason: Text = ""

@@ -26,7 +26,7 @@ import numpy as np
 from common.bus import Bus, BusConfig, keys
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
-from common.cli import bus_config, bus_options
+from common.bus.options import bus_config, bus_options
 from common.runtime.clock import bus_clock
 from common.schemas import LocalizeRequest, MapRequest, NavigationGoal, OccupancyGridMap, Pose2D
 from services.base.grid import GridGeometry, MapFileError, OccupancyMap

@@ -17,12 +17,12 @@ from pathlib import Path
 import cv2
 
 from common.bus import Bus, BusConfig, RemoteError, keys
-from common.cli import bus_config, bus_options
+from common.bus.options import bus_config, bus_options
 from common.runtime.clock import bus_clock
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
 from common.schemas import FrameRef, GraspGoal, SegmentationRequest
-from services.vision.cli import add_prompt_options, overlay, prompt_from
+from common.prompts import add_prompt_options, overlay, prompt_from
 
 
 async def grasp(config: BusConfig, goal: GraspGoal, out: Path, timeout_s: float) -> dict:

@@ -22,7 +22,7 @@ import numpy as np
 
 from common.bus import Bus, BusConfig, keys
 from common.bus.errors import BusError
-from common.cli import bus_config, bus_options
+from common.bus.options import bus_config, bus_options
 from common.errors import MobigraspError
 from services.voice.audio import audio_chunks, read_wav, resample, send_paced
 from services.voice.config import VoiceSettings
