@@ -19,7 +19,7 @@ class MotionSettings(ServiceSettings):
     state_timeout_s: float = Field(default=0.5, gt=0.0, description="no joint state for this long: the arm is reported quiet, s")
     control_hz: float = Field(default=100.0, ge=50.0, le=1000.0, description="ruckig streaming rate, Hz")
     stale_state_s: float = Field(default=0.2, gt=0.0, description="joint state older than this while moving: controlled stop, s")
-    base_silent_s: float = Field(default=1.0, gt=0.0, description="a grasp ends when the base under the arm (not driving) is silent "
+    base_silent_s: float = Field(default=1.5, gt=0.0, description="a grasp ends when the base under the arm (not driving) is silent "
                                  "this long; while it drives for the grasp, the heartbeat timeout (0.5 s) holds, s")
     stall_stop_s: float = Field(default=0.5, gt=0.0, description="this process's own control loop stalled this long while moving "
                                 "(frozen, starved): controlled stop, the goal ends; nothing carries on after a freeze, s")
