@@ -48,6 +48,9 @@ class SupervisorSettings(ServiceSettings):
     services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name (the twin included: a sim deployment)")
     modules: dict[str, str] = Field(default_factory=dict, description="python module of a service not under services/ (name -> module)")
     service_args: dict[str, list[str]] = Field(default_factory=dict, description="extra command-line arguments per service")
+    niceness: dict[str, int] = Field(default_factory=lambda: {"sim": 5, "vision": 5, "voice": 5, "console": 5},
+                                     description="nice value per service: the twin and perception yield the CPU to the safety "
+                                     "and actuator loops (safety, motion, base, gripper), which must not starve on a busy machine")
     log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
     backoff_initial_s: float = Field(default=0.5, gt=0.0, description="first restart delay, s; doubles per quick crash")
     backoff_max_s: float = Field(default=10.0, gt=0.0, description="longest restart delay, s")
@@ -56,8 +59,11 @@ class SupervisorSettings(ServiceSettings):
     stop_grace_s: float = Field(default=5.0, gt=0.0, description="SIGTERM to SIGKILL, s")
 
 
-def service_child(name: str, module: str | None = None, extra: list[str] | None = None) -> ChildSpec:
-    return ChildSpec(name, [sys.executable, "-m", module or f"services.{name}", *(extra or [])])
+def service_child(name: str, module: str | None = None, extra: list[str] | None = None, niceness: int = 0) -> ChildSpec:
+    """The child's command line; a positive ``niceness`` runs it through ``nice`` (which execs it:
+    the pid stays the service's)."""
+    prefix = ["nice", "-n", str(niceness)] if niceness > 0 else []
+    return ChildSpec(name, [*prefix, sys.executable, "-m", module or f"services.{name}", *(extra or [])])
 
 
 async def start_process(spec: ChildSpec, log_dir: Path) -> asyncio.subprocess.Process:
@@ -98,7 +104,7 @@ class SupervisorService(Service[SupervisorSettings]):
         self._restarts: dict[str, int] = {}
         sim_deployment = "sim" in self.settings.services
         for name in self.settings.services:
-            spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name))
+            spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name), self.settings.niceness.get(name, 0))
             if sim_deployment and name != "sim":  # the twin plays the hardware: everyone runs on its clock
                 spec.env["MOBIGRASP_USE_SIM_TIME"] = "1"
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")

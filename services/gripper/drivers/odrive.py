@@ -38,6 +38,7 @@ CAN_ERR_CRTL, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED = 0x004, 0x040, 0x100
 CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE, CAN_ERR_CRTL_ACTIVE = 0x10, 0x20, 0x40
 PASSIVE_CLEAR_S = 2.0  # error-passive is over after this long without error frames (if no "active" report)
 ENABLE_GRACE_S = 0.25  # the axis reports closed loop in its next heartbeat (100 ms)
+POLL_CREDIT_S = 0.02  # a poll counts for at most this much listening (the control loop polls every 10 ms)
 
 
 class OdriveCan(MotorController):
@@ -62,7 +63,9 @@ class OdriveCan(MotorController):
         self._bus_off = self._passive = False
         self._t_error = -math.inf
         self._t_enable = -math.inf
-        self._t_polled = self._t_resumed = -math.inf  # the last feedback() call; the end of the last gap in them
+        self._t_polled = -math.inf  # the last feedback() call
+        self._listened = {"feedback": [-math.inf, 0.0], "heartbeat": [-math.inf, 0.0]}
+        """Per stream: [the frame time it refers to, how long this process has listened since it]."""
         self._send_failures = 0
         self.bad_frames = 0
 
@@ -222,26 +225,42 @@ class OdriveCan(MotorController):
         elif state == can.BusState.PASSIVE:
             self._passive = True
 
+    def _silence(self, stream: str, t_frame: float, now: float, credit: float) -> float:
+        """How long this process has listened on ``stream`` since its last frame at ``t_frame``
+        (infinite when never heard)."""
+        if math.isinf(t_frame):
+            return math.inf
+        entry = self._listened[stream]
+        if entry[0] != t_frame:  # a new frame: listening starts from it (no more than one poll's credit)
+            entry[0], entry[1] = t_frame, min(now - t_frame, POLL_CREDIT_S)
+        elif math.isinf(credit):  # this process stalled: what came meanwhile is not read yet
+            entry[1] = 0.0
+        else:
+            entry[1] += credit
+        return entry[1]
+
     def feedback(self) -> ControllerFeedback:
-        """The latest state. The link timeouts count from the last frame, or from when this process
-        last came back to polling after a gap longer than the feedback timeout (this process
-        stalled: the frames queued meanwhile had no chance to be read, so silence then says
-        nothing of the link). Meanwhile the ages tell the feedback is stale. A drive never heard
+        """The latest state. A link times out after this process has *listened* that long since
+        the last frame. A gap in polling longer than the feedback timeout is a stall of this
+        process (the frames queued meanwhile had no chance to be read): listening starts again
+        after it. A shorter gap (a late poll on a busy machine) counts for at most
+        ``POLL_CREDIT_S``. Meanwhile the ages tell the feedback is stale. A drive never heard
         from is not up: a fault from the start."""
         g = ROBOT.gripper
         now = self._clock()
-        if now - self._t_polled > self.feedback_timeout_s:
-            self._t_resumed = now
+        gap = max(now - self._t_polled, 0.0)
+        # a gap longer than the feedback timeout is a stall: listening starts again from here;
+        # a shorter one (a late poll) counts for at most POLL_CREDIT_S
+        credit = -math.inf if gap > self.feedback_timeout_s else min(gap, POLL_CREDIT_S)
         self._t_polled = now
         self._bus_state()
         fb_age, hb_age = now - self._t_feedback, now - self._t_heartbeat
         faults = []
         if not self._connected:
             faults.append("not_connected")
-        since_resumed = now - self._t_resumed
-        if (hb_age if math.isinf(hb_age) else min(hb_age, since_resumed)) > self.heartbeat_timeout_s:
+        if self._silence("heartbeat", self._t_heartbeat, now, credit) > self.heartbeat_timeout_s:
             faults.append("no_heartbeat")  # never heard: not up yet, a fault from the start
-        if (fb_age if math.isinf(fb_age) else min(fb_age, since_resumed)) > self.feedback_timeout_s:
+        if self._silence("feedback", self._t_feedback, now, credit) > self.feedback_timeout_s:
             faults.append("no_feedback")
         if self._bus_off:
             faults.append("bus_off")
