@@ -218,7 +218,12 @@ async def test_the_gripper_refuses_finger_moves_while_stopped(bus, procs):
     procs.start("-m", "services.gripper", name="gripper")
     await wait_alive(bus, "gripper", timeout_s=40)
     gripper = bus.subscribe(keys.GRIPPER_STATE, policy="latest")
-    before = await recv_until(gripper, lambda s: not s.faults, timeout_s=15)
+    await recv_until(gripper, lambda s: not s.faults, timeout_s=15)
+    # at rest first: just up, the drive takes the fingers into closed loop where they are, and they
+    # settle (the first fault-free state once came while they still moved)
+    before = await recv_until(gripper, lambda s: not s.faults and abs(s.velocity_m_s) < 1e-4, timeout_s=10)
+    await asyncio.sleep(0.3)
+    before = await recv_until(gripper, lambda s: not s.faults and abs(s.velocity_m_s) < 1e-4, timeout_s=10)
     bus.publisher(keys.GRIPPER_COMMAND).put(GripperCommand(stamp_ns=now_ns(), command_id="open-1", mode="position", width_m=0.02, source="test"))
     await asyncio.sleep(1.5)
     after = await gripper.recv(timeout_s=2)
