@@ -320,23 +320,24 @@ class MotionService(Service[MotionSettings]):
         log.warning("joint state back after a stale-state stop: holding the measured pose")
         self.streamer.reset(measured)
         self.moving = False
-        self._seq += 1
-        zero = tuple(0.0 for _ in measured)
+        zero = np.zeros_like(measured)
         try:
-            self._applied.put(self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
-                                                          position=tuple(measured.tolist()), velocity=zero, acceleration=zero)))
+            self._send(measured, zero, zero)
         except DriverError as exc:
             log.error("the hold at the measured pose was not sent: %s", exc)
+
+    def _send(self, position, velocity, acceleration) -> None:
+        """One setpoint to the driver; what it applied goes out on the bus (``DriverError`` passes)."""
+        self._seq += 1
+        self._applied.put(self.arm.send(JointSetpoint(
+            stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names, position=tuple(np.asarray(position).tolist()),
+            velocity=tuple(np.asarray(velocity).tolist()), acceleration=tuple(np.asarray(acceleration).tolist()))))
 
     def _step(self) -> None:
         """One streaming cycle: ruckig's next setpoint to the driver, what it applied on the bus."""
         try:
             sp = self.streamer.step()
-            self._seq += 1
-            applied = self.arm.send(JointSetpoint(stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names,
-                                                  position=tuple(sp.position.tolist()), velocity=tuple(sp.velocity.tolist()),
-                                                  acceleration=tuple(sp.acceleration.tolist())))
-            self._applied.put(applied)
+            self._send(sp.position, sp.velocity, sp.acceleration)
             if sp.finished:
                 self.moving = False
         except (DriverError, TrajectoryError) as exc:
