@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 from services.base.footprint import circumscribed_radius_m  # noqa: E402
 from services.base.planner import Costmap, CostmapParams, PlanningError, plan_path  # noqa: E402
 from services.sim.scene import make_scene  # noqa: E402
-from services.sim.truth import room_obstacles  # noqa: E402
+from tests.support.rooms import room_obstacles  # noqa: E402
 
 STANDOFF_M = 0.49
 
@@ -135,8 +135,9 @@ async def navigation_trials(bus, seeds, n_goals: int) -> tuple[list[dict], list[
 def far_starts(seeds, rng):
     """(seed, start pose, object, click) for each object graspable from the origin and seen from a
     start 0.2-0.35 m back."""
+    from bench.judge import graspable
     from services.motion.ik import ArmIK
-    from services.sim.truth import graspable, view, visible_objects
+    from services.sim.truth import view, visible_objects
 
     ik = ArmIK()
     for seed in seeds:
@@ -161,12 +162,11 @@ async def reset_at(bus, seed: int, start) -> None:
 async def approach_trial(bus, seed: int, start, obj, click) -> dict:
     from common.bus import keys
     from common.bus.action import ActionClient, GoalFailed
-    from common.schemas import (FrameRef, NavigationGoal, NavigationResult, OperatorPrompt, Pose2D, PromptPoint, SegmentationPrompt,
-                                SegmentationRequest)
+    from common.schemas import NavigationGoal, NavigationResult, OperatorPrompt, Pose2D, PromptPoint, SegmentationPrompt, SegmentationRequest
 
     await reset_at(bus, seed, start)
     frame = await bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest").recv(timeout_s=5)
-    ref = FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    ref = frame.ref()
     prompt = SegmentationPrompt(points=(PromptPoint(x_px=click[0], y_px=click[1]),))
     track_id = f"approach-{seed}-{obj.name}"
     await bus.query(keys.SEGMENT, SegmentationRequest(request_id=track_id, frame_ref=ref, prompt=prompt))

@@ -41,12 +41,12 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from bench.stack import free_port  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
 from common.bus.session import qos  # noqa: E402
 from common.schemas import Probe, RGBDFrame  # noqa: E402
 from common.schemas.codec import decode, encode  # noqa: E402
 from common.testing import sample_rgbd_frame  # noqa: E402
+from tests.support.stack import free_port  # noqa: E402
 
 ROBOT = "bench"
 TIMEOUT_S = 2.0

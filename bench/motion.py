@@ -41,11 +41,12 @@ from services.sim.truth import reachable_grasp_targets, top_down_pose  # noqa: E
 
 async def grasp_trials(seeds) -> list[dict]:
     from bench.gripper import PROFILE  # the same profile by kind as the gripper's own benchmark
+    from bench.judge import graspable
     from bench.stack import router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
     from common.schemas import GraspGoal, PromptPoint, SegmentationPrompt, SimReset
-    from services.sim.truth import graspable, view, visible_objects
+    from services.sim.truth import view, visible_objects
 
     seeds = list(seeds)
     trials: list[dict] = []

@@ -37,8 +37,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import tempfile
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,7 +69,7 @@ async def open_bus(port: int):
 
 async def ready(bus) -> None:
     from common.bus import keys
-    from tests.conftest import recv_until, wait_alive
+    from tests.support.stack import recv_until, wait_alive
     for name in ("sim", "safety", "motion", "base", "gripper", "vision"):
         await wait_alive(bus, name, timeout_s=60)
     await recv_until(bus.subscribe(keys.GRIPPER_STATE), lambda s: not s.faults, timeout_s=20)
@@ -180,8 +180,8 @@ def plan(i: int) -> tuple[str, str, str, bool]:
 
 
 async def chaos_trial(i: int, log_dir: Path) -> dict:
-    from tests.conftest import free_port
     from tests.support.chaos import Stack, trial
+    from tests.support.stack import free_port
 
     process, sig, phase, engage_first = plan(i)
     stack = Stack(robot="bench", port=free_port(), log_dir=log_dir / f"trial-{i}").start()

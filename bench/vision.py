@@ -37,13 +37,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
 from bench.stack import router_and  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
-from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest  # noqa: E402
+from common.schemas import PromptPoint, SegmentationPrompt, SegmentationRequest  # noqa: E402
 from services.sim.truth import iou, view, visible_centroid_arm, visible_objects  # noqa: E402
 from services.vision.localization import LocalizationError, localize  # noqa: E402
 from services.vision.rgbd_segmenter import RGBDSegmenter  # noqa: E402
@@ -97,7 +96,7 @@ async def bus_latency(port: int, views: list, timeout_s: float = 10.0) -> dict:
             frame = frame.model_copy(update={"sequence": 1000 + n})
             frames.put(frame)
             await asyncio.sleep(0.1)  # the cache takes it in
-            ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+            ref = frame.ref()
             for k, (_, _, (x, y)) in enumerate(visible_objects(twin, geoms)):
                 t0 = time.perf_counter()
                 try:
@@ -176,8 +175,9 @@ def sam_timing(frame, variant: str, repeats: int = 2) -> dict:
 def mobilesam_over_the_bus(views: list, seed_list: list[int], frames: int, mobile: dict) -> dict:
     """The ``mobilesam`` backend, as deployed: a vision process with a checkpoint file (random
     weights, official layout); and its tracker's update rate in this process."""
-    from services.vision.sam.backend import MobileSamSegmenter, load_sam
     import torch
+
+    from services.vision.sam.backend import MobileSamSegmenter, load_sam
 
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(tmp) / "mobile_sam_random.pt"
@@ -197,7 +197,7 @@ def reference_encoder_ratio(repeats: int = 3) -> dict:
     """Our MobileSAM encoder against MobileSAM's own TinyViT code (test-only packaging, when it is
     installed) on the same 1024x1024 input in this process: the speed ratio, ours / reference."""
     try:
-        from tests.sam_reference import ReferenceTinyViT
+        from tests.support.sam_reference import ReferenceTinyViT
     except ImportError:
         return {"encoder_vs_reference": None}
     import torch

@@ -25,7 +25,6 @@ import argparse
 import asyncio
 import collections
 import json
-import os
 import random
 import sys
 import time
@@ -238,5 +237,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("MUJOCO_GL", "egl")
     main()

@@ -27,11 +27,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-from pathlib import Path
-
 from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
 
 from common.bus import BusConnectError
 from common.bus.options import bus_config, bus_options
@@ -185,8 +183,6 @@ def _run(argv: list[str]) -> int:
         return 2
     from common.runtime.main import run_service
 
-    if argv[0] == "sim":
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; set before mujoco loads
     return run_service(services[argv[0]].load(), argv[1:])
 
 

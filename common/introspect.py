@@ -11,7 +11,8 @@ import json
 import math
 import sys
 import time
-from typing import Any
+from collections.abc import Coroutine
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
@@ -20,6 +21,8 @@ from common.bus import Bus, BusConfig, keys
 from common.errors import DecodeError
 from common.schemas import Heartbeat, Message, Struct
 from common.schemas.codec import decode, schema_of_encoding
+
+T = TypeVar("T")
 
 
 def full_key(bus_robot: str, key: str) -> str:
@@ -212,5 +215,5 @@ def print_keys() -> None:
         print(f"{kind:<11}{decl.pattern:<46}{schema}")
 
 
-def run(coro: Any) -> int:
+def run(coro: Coroutine[Any, Any, T]) -> T:
     return asyncio.run(coro)

@@ -26,17 +26,17 @@ from common.runtime.settings import ServiceSettings
 from common.schemas import (
     ActionStatus,
     ArmCommand,
+    AudioChunk,
     CancelRequest,
     CancelResponse,
     EStop,
-    SafetyReleaseRequest,
-    SafetyReleaseResponse,
-    SafetyState,
     GoalResponse,
     GraspFeedback,
     GraspGoal,
     GraspResult,
     GripperCommand,
+    GripperMotorCommand,
+    GripperMotorState,
     GripperState,
     Heartbeat,
     JointSetpoint,
@@ -50,31 +50,32 @@ from common.schemas import (
     NavigationFeedback,
     NavigationGoal,
     NavigationResult,
+    ObjectDescription,
     OccupancyGridMap,
     Odometry,
     OperatorPrompt,
-    GripperMotorCommand,
-    GripperMotorState,
     Probe,
+    RGBDFrame,
+    SafetyReleaseRequest,
+    SafetyReleaseResponse,
+    SafetyState,
+    SegmentationRequest,
+    SegmentationResult,
+    ServiceEvent,
     SimClock,
     SimGroundTruth,
     SimObject,
     SimProp,
     SimReset,
     SimResetDone,
-    RGBDFrame,
-    SegmentationRequest,
-    SegmentationResult,
-    ServiceEvent,
     TrackUpdate,
     VelocityCommand,
-    VoiceTranscript,
     VoiceIntent,
-    ObjectDescription,
-    AudioChunk,
+    VoiceTranscript,
 )
 from common.schemas.arm import TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef
+from common.schemas.grasp import GraspOutcome
 from common.schemas.types import PixelBox, Pose2D
 from common.schemas.vision import PromptPoint, PromptStroke, SegmentationPrompt, SegmentMask
 
@@ -161,7 +162,7 @@ def _box_mask(height: int, width: int, box: PixelBox, rng: np.random.Generator) 
 
 def _vision_samples(frame: RGBDFrame, rng: np.random.Generator) -> list[Message]:
     h, w = frame.depth.shape
-    ref = FrameRef(camera_id="wrist", sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    ref = frame.ref()
     prompt = SegmentationPrompt(
         points=(PromptPoint(x_px=18.5, y_px=30.0), PromptPoint(x_px=5.0, y_px=4.0, positive=False)),
         box=PixelBox(x0_px=10.0, y0_px=20.0, x1_px=23.0, y1_px=38.0),
@@ -242,7 +243,7 @@ def sample_messages() -> dict[str, Message]:
                    approach="front", speed_scale=0.5),
         GraspFeedback(stamp_ns=t, phase="approach", detail="closing in", target_base_m=(0.41, 0.09, 0.03),
                       distance_to_target_m=0.062),
-        GraspResult(stamp_ns=t, outcome="out_of_reach", phase="ik", reason="0.9 m beyond reach",
+        GraspResult(stamp_ns=t, outcome=GraspOutcome.OUT_OF_REACH, phase="ik", reason="0.9 m beyond reach",
                     held=False, standoff=pose),
         GripperCommand(stamp_ns=t, command_id="grip-3", mode="grip", width_m=0.04, speed_m_s=0.02,
                        profile="firm", current_target_a=1.8),

@@ -12,13 +12,10 @@ import pytest
 from common.errors import ConfigError, MobigraspError
 from common.robot import ROBOT
 from services.base.collision import CollisionMonitor, CollisionMonitorParams, Gate
-from services.base.controller import (CollisionAheadError, ControllerInputError, RegulatedPurePursuit,
-                                      simulate_collision, wrap_angle)
-from services.base.footprint import (circumscribed_radius_m, footprint_collides, footprint_in_world, footprint_polygon,
-                                     inscribed_radius_m, points_in_footprint)
+from services.base.controller import CollisionAheadError, ControllerInputError, RegulatedPurePursuit, simulate_collision, wrap_angle
+from services.base.footprint import circumscribed_radius_m, footprint_collides, footprint_in_world, footprint_polygon, inscribed_radius_m, points_in_footprint
 from services.base.grid import GridGeometry, OccupancyMap
-from services.base.planner import (LETHAL, Costmap, CostmapParams, GoalBlockedError, NoPathError, Path, PlanningError,
-                                   StartBlockedError, plan_path)
+from services.base.planner import LETHAL, Costmap, CostmapParams, GoalBlockedError, NoPathError, Path, PlanningError, StartBlockedError, plan_path
 
 RES = 0.05
 HALF_L, HALF_W = ROBOT.base.length_m / 2, ROBOT.base.width_m / 2

@@ -25,9 +25,9 @@ from common.schemas import EStop, LidarScan, LocalizeRequest, NavigationGoal, Od
 from services.base.emulator import ScipEmulator
 from services.base.grid import OccupancyMap
 from services.sim.scene import make_scene
-from services.sim.truth import room_obstacles
-from tests.conftest import ROOT, drain, recv_until, wait_alive
 from tests.support.feed import playing
+from tests.support.rooms import room_obstacles
+from tests.support.stack import ROOT, drain, recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
 BASE = ("-m", "services.base", "--set", "use_sim_time=true")

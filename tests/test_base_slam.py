@@ -17,8 +17,8 @@ from services.base.planner import Costmap
 from services.base.slam import LikelihoodField, Slam, SlamSettings, compose, inverse, match_scan, transform_points
 from services.sim.scene import make_scene
 from services.sim.sensors import LidarCaster
-from services.sim.truth import room_obstacles
 from services.sim.twin import Twin
+from tests.support.rooms import room_obstacles
 
 
 def test_cells_and_world_points_agree_and_poses_compose():

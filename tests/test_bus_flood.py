@@ -9,8 +9,8 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.schemas import Probe
-from tests.conftest import wait_alive
 from tests.support.flood import MOTION_KEYS, flood
+from tests.support.stack import wait_alive
 
 pytestmark = pytest.mark.slow
 

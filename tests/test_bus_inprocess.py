@@ -17,7 +17,7 @@ from common.bus import Bus, QueryTimeout, RemoteError, keys, now_ns
 from common.errors import EncodeError
 from common.schemas import ArmCommand, Heartbeat, JointState, Probe
 from common.schemas.codec import encode, encoding_of
-from tests.conftest import ROOT, free_port, wait_port
+from tests.support.stack import ROOT, free_port, wait_port
 
 
 def _joints(i: int) -> JointState:

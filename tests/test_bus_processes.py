@@ -21,7 +21,7 @@ from common.schemas import (
     SegmentationRequest,
 )
 from common.schemas.codec import encoding_of
-from tests.conftest import wait_alive
+from tests.support.stack import wait_alive
 
 pytestmark = pytest.mark.slow
 

@@ -16,8 +16,8 @@ import uuid
 
 import pytest
 
-from tests.conftest import free_port
 from tests.support import chaos
+from tests.support.stack import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ import sys
 from common.cli import COMMANDS_GROUP, SERVICES_GROUP, registered
 from common.runtime.service import Service
 from common.runtime.supervisor import SERVICES
-from tests.conftest import ROOT
+from tests.support.stack import ROOT
 
 
 def test_every_service_is_registered_once_under_its_name():

@@ -15,24 +15,12 @@ from services.vision.clip.grounder import MERGES_FILE, ClipGrounder
 from services.vision.clip.model import load_clip
 from services.vision.clip.tokenizer import Tokenizer
 from services.vision.grounding import Region
-from tests.clip_reference import MERGES_FILE as REFERENCE_MERGES
-from tests.clip_reference import model as reference
-from tests.clip_reference import simple_tokenizer
+from tests.support.clip_reference import MERGES_FILE as REFERENCE_MERGES
+from tests.support.clip_reference import simple_tokenizer, tiny_reference
 
 PHRASES = ["the red cup", "A photo of the BIGGEST box on the left!", "the robot's gripper, 3 cm wide", "café crème &amp; naïve ‘quotes’",
            "x_y__z 12345 ...", "tabs\tand\n\nnew   lines", "日本語のカップ", "an apple 🍎", "it's, we're, they'll, I'd, you've, I'm",
            "<|startoftext|> literal specials <|endoftext|>", ""]
-
-
-def tiny_reference(seed: int = 0):
-    """OpenAI's CLIP class at a small size (the full vocabulary), random weights."""
-    ref = reference.CLIP(embed_dim=32, image_resolution=32, vision_layers=2, vision_width=128, vision_patch_size=8, context_length=16,
-                         vocab_size=49408, transformer_width=128, transformer_heads=2, transformer_layers=2).eval()
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in ref.parameters():
-            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
-    return ref
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from common.bus.keys import InvalidKeyError
 from common.errors import ConfigError
 from common.runtime.settings import ServiceSettings, describe_settings, load_settings
 from services.vision.config import VisionSettings
-from tests.conftest import ROOT
+from tests.support.stack import ROOT
 
 
 def test_every_key_is_under_mg_robot_and_unique():

@@ -16,7 +16,7 @@ from common.bus.action import ActionServer
 from common.schemas import GraspFeedback, GraspResult, PixelBox, SegmentationResult, SegmentMask
 from common.testing import sample_rgbd_frame
 from services.console.bridge import ViewerError, outline, prompt_of
-from tests.conftest import free_port, wait_alive
+from tests.support.stack import free_port, wait_alive
 
 
 def test_outline_is_the_largest_contour():

@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 
 from common.bus import keys
-from tests.conftest import ROOT, free_port, recv_until, wait_alive
-from tests.test_grasp import _truth
+from tests.support.stack import ROOT, free_port, object_truth, recv_until, wait_alive
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")]
 ARTIFACTS = ROOT / "run" / "test-artifacts" / "console"
@@ -22,9 +21,9 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 
 
 async def _robot_with_console(bus, procs, seed: int) -> str:
-    from tests.test_grasp import _stack
+    from tests.support.stack import grasp_stack
 
-    await _stack(bus, procs, seed=seed, sim_time=True)
+    await grasp_stack(bus, procs, seed=seed, sim_time=True)
     port = free_port()
     # every service on the twin's clock, as in a sim deployment: the console's frame age and the
     # deadlines of the goals it sends are on that clock
@@ -85,7 +84,7 @@ async def test_click_confirm_and_the_object_is_picked_up(bus, procs):
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     url = await _robot_with_console(bus, procs, seed=3)
     x, y = await asyncio.to_thread(_click_of, 3, "obj1_block")
-    before = await _truth(bus, "obj1_block")
+    before = await object_truth(bus, "obj1_block")
     async with async_playwright() as p:
         browser, page = await _open(p, url)
         watcher = await browser.new_page()  # a second viewer watches
@@ -102,7 +101,7 @@ async def test_click_confirm_and_the_object_is_picked_up(bus, procs):
         assert "ready" in await page.inner_text("#health")
         await browser.close()
     await asyncio.sleep(1.0)
-    after = await _truth(bus, "obj1_block")
+    after = await object_truth(bus, "obj1_block")
     assert after.position_m[2] - before.position_m[2] > 0.07 and not after.crushed  # lifted with the arm
 
 

@@ -164,6 +164,18 @@ def test_enum_values() -> None:
     assert _changed(lambda s: s["properties"]["mode"].update(enum=["a", "b", "c"])) == []
 
 
+def test_a_literal_turned_into_a_named_enum_is_the_same_on_the_wire() -> None:
+    def to_enum(values):
+        def edit(s):
+            s["properties"]["mode"] = {"$ref": "#/$defs/Mode", "default": "a"}
+            s["$defs"]["Mode"] = {"title": "Mode", "type": "string", "enum": values}
+        return edit
+    assert _changed(to_enum(["a", "b"])) == []
+    assert _changed(to_enum(["a"])) == ["Thing.mode: enum values removed: ['b']"]
+    assert _changed(lambda s: s["$defs"].update(Mode={"title": "Mode", "type": "integer", "enum": [1, 2]})
+                    or s["properties"].update(mode={"$ref": "#/$defs/Mode"})) == ["Thing.mode: type string -> integer"]
+
+
 def test_recursive_structs_terminate() -> None:
     tree = {
         "title": "Tree", "type": "object", "properties": {"root": {"$ref": "#/$defs/Node"}}, "required": ["root"],

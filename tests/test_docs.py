@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from common.bus import keys
 from common.runtime.supervisor import SERVICES
-from tests.conftest import ROOT
+from tests.support.stack import ROOT
 
 
 def test_architecture_lists_every_key_and_service():

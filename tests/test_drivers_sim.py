@@ -15,7 +15,7 @@ from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS
 from services.gripper.drivers import MOTOR_BACKENDS
 from services.motion.drivers import BACKENDS as ARM_BACKENDS
 from services.vision.drivers import BACKENDS as CAMERA_BACKENDS
-from tests.conftest import wait_alive
+from tests.support.stack import wait_alive
 
 
 def test_unknown_driver_is_a_config_error():

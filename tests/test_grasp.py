@@ -15,36 +15,13 @@ import pytest
 
 from common.bus import keys
 from common.bus.action import ActionClient
-from common.runtime.clock import bus_clock
 from common.robot import ROBOT
+from common.runtime.clock import bus_clock
 from common.schemas import GraspGoal, SegmentationPrompt
-from tests.conftest import recv_until, wait_alive
+from tests.support.stack import grasp_stack, object_truth, wait_alive
 
 pytestmark = pytest.mark.slow
 PHASES = ["locate", "ik", "plan", "precheck", "execute", "pregrasp", "approach", "grasp", "verify", "lift", "done"]
-
-
-async def _stack(bus, procs, seed: int, lidar: bool = False, sim_time: bool = False) -> dict:
-    """The twin, vision, gripper and motion; with ``sim_time`` every service runs on the twin's
-    clock, as the supervisor runs a sim deployment (then the test's goals go out on that clock
-    too: ``bus_clock``)."""
-    env = {"MOBIGRASP_USE_SIM_TIME": "1"} if sim_time else None
-    running = {
-        "sim": procs.start("-m", "services.sim", "--set", f"seed={seed}", "--set", f"lidar_hz={40 if lidar else 0}", name="sim"),
-        "vision": procs.start("-m", "services.vision", name="vision", env=env),
-        "gripper": procs.start("-m", "services.gripper", name="gripper", env=env),
-        "motion": procs.start("-m", "services.motion", name="motion", env=env),
-    }
-    for name in running:
-        await wait_alive(bus, name, timeout_s=40)
-    await recv_until(bus.subscribe(keys.GRIPPER_STATE), lambda s: not s.faults, timeout_s=15)
-    await bus.subscribe(keys.CAMERA_RGBD, camera="wrist").recv(timeout_s=15)
-    return running
-
-
-async def _truth(bus, name: str):
-    truth = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
-    return next(o for o in truth.objects if o.name == name)
 
 
 async def _feedback_until(handle, phase: str, timeout_s: float = 30.0) -> None:
@@ -56,8 +33,8 @@ async def _feedback_until(handle, phase: str, timeout_s: float = 30.0) -> None:
 
 
 async def test_a_prompted_object_is_picked_up(bus, procs):
-    await _stack(bus, procs, seed=3)
-    before = await _truth(bus, "obj1_block")  # the purple block, in reach
+    await grasp_stack(bus, procs, seed=3)
+    before = await object_truth(bus, "obj1_block")  # the purple block, in reach
     handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(text="the purple block"), profile="normal"))
     phases = []
 
@@ -71,7 +48,7 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
     assert result.outcome == "succeeded" and result.held, result.reason
     assert phases == PHASES
     await asyncio.sleep(1.0)
-    after = await _truth(bus, "obj1_block")
+    after = await object_truth(bus, "obj1_block")
     assert after.position_m[2] - before.position_m[2] > 0.07  # lifted 10 cm with the arm
     assert not after.crushed
     state = await bus.subscribe(keys.GRIPPER_STATE).recv(timeout_s=2)
@@ -79,7 +56,7 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
 
 
 async def test_what_cannot_be_grasped_ends_with_the_reason_and_a_cancel_stops_the_arm(bus, procs):
-    await _stack(bus, procs, seed=2)
+    await grasp_stack(bus, procs, seed=2)
     client = ActionClient(bus, keys.GRASP)
     nothing = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the green ball")))).result(timeout_s=30)
     assert nothing.outcome == "lost_target" and nothing.phase == "locate" and "vision could not segment" in nothing.reason
@@ -98,7 +75,7 @@ async def test_what_cannot_be_grasped_ends_with_the_reason_and_a_cancel_stops_th
 
 
 async def test_a_killed_vision_service_stops_the_arm_and_it_does_not_resume(bus, procs):
-    running = await _stack(bus, procs, seed=3)
+    running = await grasp_stack(bus, procs, seed=3)
     states = bus.subscribe(keys.JOINT_STATE, policy="latest")
     handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(text="the purple block")))
     await _feedback_until(handle, "execute")
@@ -129,7 +106,7 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     from common.schemas import LocalizeRequest, Pose2D, PromptPoint, SimReset
     from services.sim.truth import view, visible_objects
 
-    await _stack(bus, procs, seed=0, lidar=True, sim_time=True)  # the base checks the twin's stamps: all on its clock
+    await grasp_stack(bus, procs, seed=0, lidar=True, sim_time=True)  # the base checks the twin's stamps: all on its clock
     procs.start("-m", "services.base", "--set", "use_sim_time=true", name="base")
     await wait_alive(bus, "base", timeout_s=40)
     back = Pose2D(x_m=-0.3, y_m=0.0, yaw_rad=0.0)
@@ -138,7 +115,7 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     await asyncio.sleep(2.0)
     _, _, geoms, twin = view(0, settle_steps=300, base_pose=(back.x_m, back.y_m, back.yaw_rad))
     x, y = next(click for obj, _, click in visible_objects(twin, geoms) if obj.name == "obj2_cube")
-    before = await _truth(bus, "obj2_cube")
+    before = await object_truth(bus, "obj2_cube")
     start = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
     handle = await ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns).send_goal(GraspGoal(prompt=SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))))
     phases = []
@@ -154,5 +131,5 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     assert phases[:3] == ["locate", "ik", "approach_base"] and phases[-1] == "done"
     end = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
     assert end.base_position_m[0] - start.base_position_m[0] > 0.15  # the base drove closer
-    after = await _truth(bus, "obj2_cube")
+    after = await object_truth(bus, "obj2_cube")
     assert after.position_m[2] - before.position_m[2] > 0.05 and not after.crushed

@@ -37,8 +37,9 @@ async def test_the_loop_sends_nothing_on_stale_feedback():
     """After a stall of its process the driver gives the link its grace (no fault), and the loop
     computes no output from the stale feedback meanwhile: not one frame goes out until fresh
     frames are read."""
-    import can
     import struct
+
+    import can
 
     from services.gripper.drivers import odrive_can as p
     from services.gripper.drivers.odrive import OdriveCan

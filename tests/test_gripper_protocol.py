@@ -102,7 +102,7 @@ async def test_driver_frames_on_the_bus_byte_for_byte():
 async def _poll(driver: OdriveCan, seconds: float):
     """``feedback()`` at 200 Hz for ``seconds``, as the control loop polls it; the last."""
     for _ in range(round(seconds / 0.005)):
-        fb = driver.feedback()
+        driver.feedback()
         await asyncio.sleep(0.005)
     return driver.feedback()
 

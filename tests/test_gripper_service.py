@@ -13,7 +13,7 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.schemas import GripperCommand
-from tests.conftest import recv_until, wait_alive
+from tests.support.stack import recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
 

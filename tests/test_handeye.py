@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from common.robot.calibration import solve_ax_xb
+from common.robot.calibration import CalibrationError, calibrate, solve_ax_xb, write_mount
 from common.robot.kinematics import T_flange_camera, fk
-from services.vision.handeye import CalibrationError, calibrate, twin_views
+from services.sim.handeye import twin_views
 
 LOOK = np.array([0.0, -0.2, 0.9, 1.6, 0.0])
 
@@ -48,7 +48,6 @@ def test_write_mount_rewrites_only_the_camera_mount():
     from pathlib import Path
 
     import common.robot.description as description
-    from services.vision.handeye import write_mount
 
     source = Path(description.__file__).read_text()
     X = T_flange_camera().copy()

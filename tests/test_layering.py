@@ -10,17 +10,9 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-from tests.conftest import ROOT
+from tests.support.stack import ROOT
 
-STILL_CROSSING = {
-    # the benchmark's judge of "graspable" is the planner it scores: to bench/ (issue 18 too)
-    ("services/sim/truth.py", "services.motion"),
-    ("services/sim/truth.py", "services.base"),
-    # hand-eye calibration in the twin renders the twin: its twin feed to services/sim/
-    ("services/vision/handeye.py", "services.sim"),
-    # the stand-alone SCIP emulator of the twin's room: its twin feed to services/sim/
-    ("services/base/emulator.py", "services.sim"),
-}
+STILL_CROSSING: set[tuple[str, str]] = set()
 
 
 def imports(source: str, package: str) -> set[str]:
@@ -64,6 +56,19 @@ def test_common_imports_no_service_and_no_service_imports_another():
     assert not new, "imports across rooms (common -> services, or services.X -> services.Y): " + "; ".join(f"{f} imports {m}" for f, m in new)
     gone = sorted(STILL_CROSSING - found)
     assert not gone, "no longer crossing, strike from STILL_CROSSING: " + "; ".join(f"{f} -> {m}" for f, m in gone)
+
+
+def test_no_test_module_imports_another():
+    """What tests share lives in ``tests/support/`` (launchers, rigs, references) and fixtures in
+    ``conftest.py``; a test module imports neither another test module nor the conftest."""
+    found = []
+    for path in sorted(ROOT.glob("tests/**/*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        for name in imports(path.read_text(), "tests"):
+            leaf = name.split(".")[-1]
+            if name.startswith("tests.") and (leaf.startswith("test_") or leaf == "conftest"):
+                found.append(f"{rel} imports {name}")
+    assert not found, "; ".join(found)
 
 
 def test_the_walk_sees_imports_in_functions_and_relative_ones():

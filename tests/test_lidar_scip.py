@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 from common.runtime.driver import DriverError
 from services.base.drivers import scip
 from services.base.drivers.hokuyo import HokuyoLidar
-from services.base.emulator import STEPS, ScipEmulator, twin_room_ranges
+from services.base.emulator import STEPS, ScipEmulator
+from services.sim.truth import room_ranges
 
 # ---------------------------------------------------------------------------------- the protocol
 # Hokuyo's URG wiki (sourceforge.net/p/urgnetwork/wiki/scip_status_en): a URG-04LX's VV and PP replies
@@ -392,7 +393,7 @@ async def test_the_twins_room_through_the_emulator_and_the_driver():
     caster = LidarCaster(twin.model, dataclasses.replace(ROBOT.lidar, noise_m=0.0))
     truth = caster.scan(twin.model, twin.data, np.random.default_rng(0))
     clock = SimTime()
-    with ScipEmulator(twin_room_ranges(0, noise=False)) as emulator:
+    with ScipEmulator(room_ranges(0, noise=False)) as emulator:
         async with HokuyoLidar(port=emulator.port, clock=clock) as lidar:
             scans = await _scans(lidar, 3)
     assert all(0 <= clock.now_ns() - scan.stamp_ns < 1_000_000_000 for scan in scans)  # stamps in the clock's time

@@ -154,7 +154,7 @@ def test_the_grasp_comes_from_what_the_track_says():
     """Top from the visible points, the finger tips 8 mm above the bottom of an object as tall
     as its views showed (or as deep as the fingers go), the fingers across the narrow side, the
     gripper opened to the width plus the margin (within its range)."""
-    from services.motion.grasp import GraspStop, grasp_geometry
+    from services.motion.grasp_plan import GraspStop, grasp_geometry
 
     g = ROBOT.gripper
     arm_point = np.array([0.45, 0.05, 0.10])
@@ -186,7 +186,7 @@ def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
     """In reach: a top-down line from the pre-grasp pose down to the grasp, the wrist roll
     continuous along it; out of reach: ``out_of_reach`` with where the base should stand."""
     from services.motion.check import check_motion
-    from services.motion.grasp import GraspStop, grasp_geometry, plan_grasp
+    from services.motion.grasp_plan import GraspStop, grasp_geometry, plan_grasp
 
     geometry = grasp_geometry(_update((0.40, -0.05, 0.05), (0.05, 0.03, 0.05), (0.0, 1.0, 0.0)), 0.05, 0.03)
     plan = plan_grasp(ik, geometry, "auto", 0.12, 4)

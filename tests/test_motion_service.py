@@ -15,7 +15,7 @@ from common.bus import keys, now_ns
 from common.robot.kinematics import T_base_arm, fk
 from common.runtime.safety import request_release
 from common.schemas import ArmCommand, EStop
-from tests.conftest import drain, recv_until, wait_alive
+from tests.support.stack import drain, recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
 

@@ -15,8 +15,8 @@ import pytest
 
 from common.bus import Bus, keys, now_ns
 from common.bus.config import BusConfig
-from tests.conftest import ROOT, free_port, wait_port
 from tests.support.chaos import children
+from tests.support.stack import ROOT, free_port, wait_port
 
 pytestmark = pytest.mark.slow
 

@@ -14,7 +14,7 @@ import yaml
 
 from common.bus import keys
 from common.runtime.settings import ServiceSettings
-from tests.conftest import ROOT, free_port, wait_port
+from tests.support.stack import ROOT, free_port, wait_port
 
 pytestmark = pytest.mark.slow
 

@@ -20,7 +20,7 @@ from common.runtime.safety import request_release
 from common.schemas import ArmCommand, EStop, GripperCommand, JointState, Odometry, SafetyState, VelocityCommand
 from common.schemas.types import Pose2D
 from services.safety.latch import Latch, LatchFile, Limits, start_latch, what_moves
-from tests.conftest import recv_until, wait_alive
+from tests.support.stack import recv_until, wait_alive
 
 ARM = ("joint0", "joint1", "joint2", "joint3", "joint4")
 

@@ -9,11 +9,10 @@ from __future__ import annotations
 from functools import partial
 
 import pytest
-
 import torch  # noqa: E402
 
 from services.vision.sam import modules as ours  # noqa: E402
-from tests.sam_reference import ReferenceTinyViT, reference  # noqa: E402  (installs the stand-ins first)
+from tests.support.sam_reference import ReferenceTinyViT, reference  # noqa: E402  (installs the stand-ins first)
 
 
 def _randomize(module, seed: int = 0) -> None:
@@ -149,9 +148,9 @@ def test_sam_backend_runs_end_to_end_and_refuses_what_it_cannot_do(tmp_path, bac
     import numpy as np
 
     from common.errors import ConfigError
+    from common.runtime.driver import load_driver
     from common.schemas import PixelBox, PromptPoint, SegmentationPrompt
     from services.sim.truth import view
-    from common.runtime.driver import load_driver
     from services.vision.sam.backend import load_sam
     from services.vision.segmentation import BACKENDS, SegmentationError
 

@@ -223,7 +223,7 @@ def test_exported_scene_file_loads_in_mujoco(tmp_path):
 
     import mujoco
 
-    from tests.conftest import ROOT
+    from tests.support.stack import ROOT
 
     path = tmp_path / "scene.xml"
     subprocess.run([sys.executable, "-m", "common.cli", "sim", "--export-scene", str(path), "--seed", "9"], cwd=ROOT, check=True, timeout=60)

@@ -9,7 +9,7 @@ import pytest
 from common.bus import keys, now_ns
 from common.robot import ROBOT
 from common.schemas import GripperMotorCommand, JointSetpoint, Probe, SimReset, VelocityCommand
-from tests.conftest import wait_alive
+from tests.support.stack import wait_alive
 
 pytestmark = pytest.mark.slow
 

@@ -20,6 +20,7 @@ from services.vision.rgbd_segmenter import RGBDSegmenter
 from services.vision.segmentation import SegmentationError
 from services.vision.server import FrameCache, SegmentationServer
 
+
 def twin_view(seed: int):
     return view(seed)
 
@@ -117,7 +118,7 @@ async def test_server_caches_the_embedding_and_serves_frames_by_reference(views)
     server = SegmentationServer(RGBDSegmenter(), cache)
     _, _, geoms, twin = views[2]
     _, truth, (x, y) = next(visible_objects(twin, geoms))
-    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    ref = frame.ref()
     first = await server.handle(SegmentationRequest(request_id="r1", frame_ref=ref, prompt=click(x, y)))
     second = await server.handle(SegmentationRequest(request_id="r2", frame_ref=ref, prompt=click(x, y), multimask=True))
     assert not first.embedding_cached and first.encoder_ms > 0 and second.embedding_cached and second.encoder_ms == 0
@@ -144,7 +145,7 @@ def test_frame_cache_keeps_encoded_frames_and_decodes_on_request(views):
         payload = SimpleNamespace(to_bytes=lambda data=encode(frame): data)
         cache.add_raw(RawSample(SimpleNamespace(payload=payload, key_expr="mg/t/vision/camera/wrist/rgbd", encoding="")))
     newest = frames[-1]
-    got = cache.get(FrameRef(sequence=newest.sequence, stamp_ns=newest.stamp_ns))
+    got = cache.get(newest.ref())
     assert got.sequence == newest.sequence and got.depth.shape == newest.depth.shape
     with pytest.raises(SegmentationError, match="not in the cache"):  # the oldest fell out
         cache.get(FrameRef(sequence=frames[0].sequence, stamp_ns=frames[0].stamp_ns))

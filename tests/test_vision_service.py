@@ -13,8 +13,8 @@ from common.bus import RemoteError, keys
 from common.schemas import FrameRef, PromptPoint, SegmentationPrompt, SegmentationRequest
 from services.vision.localization import localize
 from services.vision.rgbd_segmenter import RGBDSegmenter
-from tests.conftest import drain, recv_until, wait_alive
 from tests.support.feed import playing
+from tests.support.stack import drain, recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +27,7 @@ async def test_segment_a_live_frame_by_reference(bus, procs):
     frame = await frames.recv(timeout_s=20)
     assert frame.joint_state is not None and frame.camera_id == "wrist"
     # click inside the largest object on the table (found here with the same embedded backend)
-    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    ref = frame.ref()
     local = RGBDSegmenter()
     emb = local.set_image(frame)
     biggest = max(local.objects(emb), key=lambda m: m.sum())
@@ -54,7 +54,7 @@ async def test_mobigrasp_segment_prints_the_result_and_saves_an_overlay(bus, pro
     import subprocess
     import sys
 
-    from tests.conftest import ROOT
+    from tests.support.stack import ROOT
 
     procs.start("-m", "services.sim", "--set", "seed=2", name="sim")
     procs.start("-m", "services.vision", name="vision")
@@ -90,7 +90,7 @@ async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
     y, x = np.unravel_index(np.argmax(inside), inside.shape)
     confirm = OperatorPrompt(stamp_ns=now_ns(), prompt_id="p1", source="click", intent="confirm",
                              prompt=SegmentationPrompt(points=(PromptPoint(x_px=float(x), y_px=float(y)),)),
-                             frame_ref=FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns))
+                             frame_ref=frame.ref())
     await bus.publish(keys.OPERATOR_PROMPT, confirm)
     updates = [await tracks.recv(timeout_s=10) for _ in range(10)]
     assert all(u.track_id == "p1" and not u.lost and u.mask is not None for u in updates)
@@ -115,8 +115,8 @@ async def test_text_prompts_through_the_clip_grounder(bus, procs, tmp_path):
 
     from common.schemas import SegmentationResult
     from services.vision.clip.grounder import MERGES_FILE
-    from tests.clip_reference import MERGES_FILE as REFERENCE_MERGES
-    from tests.test_clip import tiny_reference
+    from tests.support.clip_reference import MERGES_FILE as REFERENCE_MERGES
+    from tests.support.clip_reference import tiny_reference
 
     torch.save(tiny_reference().state_dict(), tmp_path / "clip.pt")
     shutil.copy(REFERENCE_MERGES, tmp_path / MERGES_FILE)
@@ -129,7 +129,7 @@ async def test_text_prompts_through_the_clip_grounder(bus, procs, tmp_path):
     procs.start("-m", "services.vision", "--set", "grounder=clip", "--set", f"grounder_checkpoint={tmp_path / 'clip.pt'}", name="vision")
     await wait_alive(bus, "vision", timeout_s=30)
     frame = await frames.recv(timeout_s=20)
-    ref = FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+    ref = frame.ref()
     local = RGBDSegmenter()
     objects = local.objects(local.set_image(frame))
     for k, text in enumerate(("the stapler", "the biggest object")):
@@ -181,7 +181,7 @@ async def test_a_frozen_camera_is_reported_its_frames_stop_and_the_track_is_lost
         click = PromptPoint(x_px=0.575 * 320, y_px=0.55 * 240)  # the blue box
         await bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(
             stamp_ns=now_ns(), prompt_id="p1", source="click", intent="confirm", prompt=SegmentationPrompt(points=(click,)),
-            frame_ref=FrameRef(sequence=frame.sequence, stamp_ns=frame.stamp_ns)))
+            frame_ref=frame.ref()))
         await recv_until(tracks, lambda u: u.track_id == "p1" and not u.lost and u.age_ms == 0.0, timeout_s=20)
         await recv_until(beats, lambda b: b.state == "ready")
 

@@ -14,10 +14,9 @@ from common.schemas import GraspResult, NavigationResult, ObjectDescription
 from services.vision import grounding
 from services.voice.commands import Commander
 from services.voice.config import VoiceSettings
-from services.voice.grammar import (COLOURS, KINDS, POSITIONS_BEFORE, SIZES, GrammarError, Grammar, command_grammar, parse,
-                                    words_of)
+from services.voice.grammar import COLOURS, KINDS, POSITIONS_BEFORE, SIZES, Grammar, GrammarError, command_grammar, parse, words_of
 from services.voice.recognizer import PocketSphinxRecognizer, Recognition, RecognizerError
-from tests.conftest import drain, recv_until
+from tests.support.stack import drain, recv_until
 
 GRAMMAR = command_grammar(("home", "table"))
 

@@ -21,7 +21,7 @@ from services.voice.config import VoiceSettings
 from services.voice.grammar import command_grammar, parse
 from services.voice.recognizer import PocketSphinxRecognizer
 from services.voice.synth import synthesize, with_noise
-from tests.conftest import ROOT, recv_until, wait_alive
+from tests.support.stack import ROOT, recv_until, wait_alive
 
 COMMANDS = ["pick up the red cup", "grab the blue ball", "stop", "bring me the green can", "take the yellow cube", "cancel",
             "give me the white egg", "pick up the cup on the left", "put it down", "yes", "grab the biggest box", "never mind"]
@@ -154,13 +154,13 @@ async def test_the_voice_process_turns_speech_into_prompts_goals_and_the_estop(b
 async def test_a_spoken_command_picks_the_object_up_in_the_twin(bus, procs):
     """The whole stack in the twin, and voice: "pick up the purple block" spoken (espeak-ng, in
     noise) by ``mobigrasp voice say`` is picked up; "let go" opens the gripper."""
-    from tests.test_grasp import _stack, _truth
+    from tests.support.stack import grasp_stack, object_truth
 
-    await _stack(bus, procs, seed=3)
+    await grasp_stack(bus, procs, seed=3)
     procs.start("-m", "services.voice", name="voice")
     await wait_alive(bus, "voice", timeout_s=30)
     await recv_until(bus.subscribe(keys.HEARTBEAT, service="voice", instance="*", policy="fifo"), lambda b: b.state == "ready", timeout_s=20)
-    before = await _truth(bus, "obj1_block")
+    before = await object_truth(bus, "obj1_block")
     said = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "common.cli", "voice", "say", "pick up the purple block",
                                                    "--snr", "25", "--follow", "120"], cwd=ROOT, env=procs.env, capture_output=True,
                                    text=True, timeout=150)
@@ -169,7 +169,7 @@ async def test_a_spoken_command_picks_the_object_up_in_the_twin(bus, procs):
     assert report["intent"] == {"action": "grasp", "object": {"kind": "block", "colour": "purple"}, "profile": "normal"}
     assert "locate" in said.stdout and "lift" in said.stdout  # the grasp's phases, printed as they came
     await asyncio.sleep(1.0)
-    lifted = await _truth(bus, "obj1_block")
+    lifted = await object_truth(bus, "obj1_block")
     assert lifted.position_m[2] - before.position_m[2] > 0.07 and not lifted.crushed
 
     states = bus.subscribe(keys.GRIPPER_STATE, policy="latest")

@@ -20,9 +20,9 @@ from typing import Generic, TypeVar
 from common.bus.errors import BusError, GoalRejected
 from common.bus.keys import Action
 from common.bus.session import Bus, Subscription, now_ns
-from common.schemas import ActionStatus, CancelRequest, CancelResponse, GoalResponse, Message
 from common.errors import DecodeError
-from common.schemas.action import TERMINAL_STATES
+from common.schemas import ActionStatus, CancelRequest, CancelResponse, GoalResponse, Message
+from common.schemas.action import TERMINAL_STATES, ActionState
 from common.schemas.codec import decode
 from common.schemas.types import clip
 
@@ -92,7 +92,7 @@ class ActionServer(Generic[G, F, R]):
     def active_goals(self) -> list[str]:
         return list(self._active)
 
-    async def _status(self, goal_id: str, state: str, detail: str = "", has_result: bool = False) -> None:
+    async def _status(self, goal_id: str, state: ActionState, detail: str = "", has_result: bool = False) -> None:
         status = ActionStatus(stamp_ns=now_ns(), goal_id=goal_id, state=state, detail=clip(detail), has_result=has_result)
         await self._bus.publish(self.action.status_topic, status, goal_id=goal_id)
 
@@ -149,7 +149,7 @@ class ActionServer(Generic[G, F, R]):
                 log.exception("action result not sent", extra={"goal_id": goal_id})
                 await self._status(goal_id, "aborted", f"result not sent: {type(exc).__name__}: {exc}")
                 return
-            final = "canceled" if ctx.cancel_requested.is_set() else "succeeded"
+            final: ActionState = "canceled" if ctx.cancel_requested.is_set() else "succeeded"
             await self._status(goal_id, final, has_result=True)
         finally:
             self._active.pop(goal_id, None)

@@ -174,8 +174,9 @@ class Subscription(_Subscriber, Generic[M]):
                 message = decode(raw.payload, self.topic.message)
             except DecodeError as exc:  # the key is read only here: each read crosses into zenoh
                 self.malformed += 1
-                err = exc.with_context(key=raw.key)
-                self._warn.warning(err.key, f"dropped malformed sample: {err}", key=err.key, schema=err.schema, field=err.field)
+                key = raw.key
+                err = exc.with_context(key=key)
+                self._warn.warning(key, f"dropped malformed sample: {err}", key=key, schema=err.schema, field=err.field)
                 continue
             self._last = raw
             return message
@@ -345,7 +346,7 @@ class Bus:
 
     async def publish(self, topic: Topic[M], message: M, **parts: str) -> None:
         """Encode and send ``message`` on ``topic`` (zenoh's put does not block on a DROP key)."""
-        self.publisher(topic, **parts).put(message)
+        self.publisher(topic, options=DEFAULT_OPTIONS, **parts).put(message)
 
     def subscribe(
         self,
@@ -462,9 +463,13 @@ class Bus:
             if reply.ok is not None:
                 found.append(str(reply.ok.key_expr))
 
+        def finish() -> None:  # loop thread
+            if not done.done():
+                done.set_result(None)
+
         def on_done() -> None:
             try:
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+                loop.call_soon_threadsafe(finish)
             except RuntimeError:
                 pass
 

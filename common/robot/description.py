@@ -111,6 +111,14 @@ class DepthCamera:
     mass_kg: float = 0.072
     size_m: Vec3 = (0.099, 0.023, 0.020)
 
+    def intrinsics(self):
+        """The color (and aligned depth) stream's intrinsics as the ``CameraIntrinsics`` a frame
+        carries: the one place the twin's camera model is turned into a message field."""
+        from common.schemas import CameraIntrinsics
+
+        c = self.color
+        return CameraIntrinsics(width_px=c.width_px, height_px=c.height_px, fx_px=c.fx_px, fy_px=c.fy_px, cx_px=c.cx_px, cy_px=c.cy_px)
+
     @property
     def hfov_rad(self) -> float:
         return 2 * math.atan(self.color.width_px / (2 * self.color.fx_px))

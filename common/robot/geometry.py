@@ -24,7 +24,8 @@ class LinkBody:
 
     @property
     def com_m(self) -> tuple[float, float, float]:
-        return tuple((np.add(self.start_m, self.end_m) / 2).tolist())  # type: ignore[return-value]
+        x, y, z = (np.add(self.start_m, self.end_m) / 2).tolist()
+        return x, y, z
 
     @property
     def length_m(self) -> float:

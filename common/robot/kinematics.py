@@ -11,6 +11,9 @@ import numpy as np
 
 from common.robot.description import ROBOT, Joint, Robot
 
+Joints = Sequence[float] | np.ndarray
+"""Joint positions (rad), in the arm's joint order: a tuple from a message, or an array."""
+
 
 def dh_transform(theta_rad: float, d_m: float, a_m: float, alpha_rad: float) -> np.ndarray:
     """Standard DH: ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``."""
@@ -98,7 +101,7 @@ def T_base_lidar(robot: Robot = ROBOT) -> np.ndarray:
     return translation(robot.lidar.mount_xyz_m)
 
 
-def link_frames(q: Sequence[float], robot: Robot = ROBOT) -> list[np.ndarray]:
+def link_frames(q: Joints, robot: Robot = ROBOT) -> list[np.ndarray]:
     """``T_arm_link_i`` for i = 0..n-1 (DH frames 1..n: after each joint's full row)."""
     if len(q) != len(robot.joints):
         raise ValueError(f"expected {len(robot.joints)} joint positions, got {len(q)}")
@@ -110,7 +113,7 @@ def link_frames(q: Sequence[float], robot: Robot = ROBOT) -> list[np.ndarray]:
     return frames
 
 
-def fk(q: Sequence[float], frame: str = "flange", robot: Robot = ROBOT) -> np.ndarray:
+def fk(q: Joints, frame: str = "flange", robot: Robot = ROBOT) -> np.ndarray:
     """Pose of ``flange``, ``tcp`` or ``camera`` in the arm base frame, for joint positions ``q`` (rad)."""
     T = link_frames(q, robot)[-1]
     if frame == "flange":
@@ -122,6 +125,6 @@ def fk(q: Sequence[float], frame: str = "flange", robot: Robot = ROBOT) -> np.nd
     raise ValueError(f"unknown frame {frame!r}: flange, tcp or camera")
 
 
-def T_arm_camera(q: Sequence[float], robot: Robot = ROBOT) -> np.ndarray:
+def T_arm_camera(q: Joints, robot: Robot = ROBOT) -> np.ndarray:
     """Camera optical frame in the arm base frame, for the joint state at capture."""
     return fk(q, "camera", robot)

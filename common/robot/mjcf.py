@@ -45,7 +45,7 @@ def _inertial(mass: float, com, diag_or_full) -> str:
 
 def robot_body(robot: Robot = ROBOT) -> str:
     """The ``base_link`` body with everything on it, to go in a ``<worldbody>``."""
-    b, g, cam, lid = robot.base, robot.gripper, robot.camera, robot.lidar
+    b, g, cam = robot.base, robot.gripper, robot.camera
     chassis_h = b.height_m - b.ground_clearance_m
     lines = [
         '<body name="base_link" pos="0 0 0">',

@@ -9,6 +9,7 @@ simulator and a laptop without a camera SDK both run.
 
 from __future__ import annotations
 
+import asyncio
 import importlib
 from typing import Any, TypeVar
 
@@ -101,7 +102,9 @@ class SubscribedStream:
 
 async def relay_stream(service: Any, name: str, read: Any, publish: Any, timeout_s: float) -> None:
     """Publish every sample a driver reads; the service's health says when the device goes quiet
-    (``timeout_s`` without data) and when it is back."""
+    (``timeout_s`` without data) and when it is back. It yields to the event loop after every
+    sample: a read that has samples queued returns without waiting, and a backlog relayed in one
+    go would starve the service's other tasks (its heartbeat, its control loop) meanwhile."""
     healthy: bool | None = None
     while True:
         try:
@@ -115,3 +118,4 @@ async def relay_stream(service: Any, name: str, read: Any, publish: Any, timeout
         if healthy is not True:
             service.device_health(name, True)
             healthy = True
+        await asyncio.sleep(0)

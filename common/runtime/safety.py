@@ -83,7 +83,6 @@ class SafetyGate:
     # ------------------------------------------------------------------ tasks
     async def states(self) -> None:
         async for state in self._bus.subscribe(keys.SAFETY_STATE, policy="latest"):
-            state: SafetyState
             self.state, self._state_at = state, self._monotonic()
             self._first.set()
             if state.engaged:

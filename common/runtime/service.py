@@ -183,9 +183,9 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
             for exc in group.exceptions:
                 log.error("bad settings: %s", exc)
             bad_settings = True
-        except* Exception as group:
-            for exc in group.exceptions:
-                log.error("service crashed", exc_info=exc)
+        except* Exception as crashes:
+            for crash in crashes.exceptions:
+                log.error("service crashed", exc_info=crash)
             crashed = True
         finally:
             if service is not None and heartbeat is not None:

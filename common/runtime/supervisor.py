@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypedDict, Unpack
 
 from pydantic import Field
 
@@ -25,12 +26,17 @@ from common.errors import ConfigError
 from common.runtime.service import EXIT_BAD_SETTINGS, Service
 from common.runtime.settings import ServiceSettings
 from common.schemas import ServiceEvent
+from common.schemas.health import ServiceEventKind
 from common.schemas.types import clip
 
 log = logging.getLogger("mobigrasp.supervisor")
 
 SERVICES = ("sim", "safety", "vision", "motion", "base", "gripper", "voice", "console")
 """Every service; ``sim`` (the twin) plays the hardware in sim deployments, the default."""
+
+NICENESS = {"sim": 5, "vision": 5, "voice": 5, "console": 5}
+"""The nice value a deployment gives a service (0 when not listed): the twin and perception yield
+the CPU to the safety and actuator loops (safety, motion, base, gripper)."""
 
 
 @dataclass
@@ -48,7 +54,7 @@ class SupervisorSettings(ServiceSettings):
     services: tuple[str, ...] = Field(default=SERVICES, description="services to run, by name (the twin included: a sim deployment)")
     modules: dict[str, str] = Field(default_factory=dict, description="python module of a service not under services/ (name -> module)")
     service_args: dict[str, list[str]] = Field(default_factory=dict, description="extra command-line arguments per service")
-    niceness: dict[str, int] = Field(default_factory=lambda: {"sim": 5, "vision": 5, "voice": 5, "console": 5},
+    niceness: dict[str, int] = Field(default_factory=lambda: dict(NICENESS),
                                      description="nice value per service: the twin and perception yield the CPU to the safety "
                                      "and actuator loops (safety, motion, base, gripper), which must not starve on a busy machine")
     log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
@@ -89,6 +95,15 @@ async def stop_process(proc: asyncio.subprocess.Process, grace_s: float) -> int:
     return proc.returncode  # type: ignore[return-value]
 
 
+class _EventFields(TypedDict, total=False):
+    """The optional fields of a ``ServiceEvent``, as ``SupervisorService._event`` takes them."""
+
+    pid: int | None
+    exit_code: int | None
+    backoff_s: float
+    detail: str
+
+
 class SupervisorService(Service[SupervisorSettings]):
     """Runs and restarts the services of this machine."""
 
@@ -111,7 +126,7 @@ class SupervisorService(Service[SupervisorSettings]):
         self.resources.push_async_callback(self._stop_all)
         self.set_health("ready", f"supervising {', '.join(self.settings.services)}")
 
-    def _event(self, service: str, event: str, restarts: int, **fields: object) -> None:
+    def _event(self, service: str, event: ServiceEventKind, restarts: int, **fields: Unpack[_EventFields]) -> None:
         fields["detail"] = clip(str(fields.get("detail", "")))
         self._events.put(ServiceEvent(stamp_ns=now_ns(), service=service, event=event, restarts=restarts, **fields))
         log.info("child %s", event, extra={"child": service, "restarts": restarts, **fields})

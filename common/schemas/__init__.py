@@ -6,7 +6,7 @@ Importing this package registers all message types (``REGISTRY``, by ``mg.<Name>
 from common.schemas.action import ActionStatus, CancelRequest, CancelResponse, GoalResponse
 from common.schemas.arm import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef, RGBDFrame
-from common.schemas.grasp import GraspFeedback, GraspGoal, GraspResult
+from common.schemas.grasp import GraspFeedback, GraspGoal, GraspOutcome, GraspResult
 from common.schemas.gripper import GripperCommand, GripperState
 from common.schemas.health import Heartbeat, Probe, ServiceEvent
 from common.schemas.message import REGISTRY, Message, Struct, message_type
@@ -50,7 +50,7 @@ __all__ = [
     "ActionStatus", "CancelRequest", "CancelResponse", "GoalResponse",
     "ArmCommand", "JointSetpoint", "JointState", "JointTrajectory", "TrajectoryPoint",
     "CameraIntrinsics", "FrameRef", "RGBDFrame",
-    "GraspFeedback", "GraspGoal", "GraspResult",
+    "GraspFeedback", "GraspGoal", "GraspOutcome", "GraspResult",
     "GripperCommand", "GripperState",
     "Heartbeat", "Probe", "ServiceEvent",
     "LidarScan", "LocalizeRequest", "LocalizeResponse", "MapRequest", "NavigationFeedback", "NavigationGoal",

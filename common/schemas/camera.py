@@ -10,6 +10,8 @@ from common.schemas.arm import JointState
 from common.schemas.message import Message, Struct
 from common.schemas.types import ColorImage, DepthImage, Identifier, Sequence, ShortText, Stamp
 
+DistortionModel = Literal["none", "brown_conrady", "inverse_brown_conrady", "kannala_brandt4"]
+
 
 class CameraIntrinsics(Struct):
     """Pinhole intrinsics in pixels, with the distortion model and coefficients as librealsense
@@ -21,7 +23,7 @@ class CameraIntrinsics(Struct):
     fy_px: float = Field(gt=0.0)
     cx_px: float
     cy_px: float
-    model: Literal["none", "brown_conrady", "inverse_brown_conrady", "kannala_brandt4"] = "none"
+    model: DistortionModel = "none"
     distortion: tuple[float, ...] = Field(default=(), max_length=8)
 
 
@@ -55,6 +57,10 @@ class RGBDFrame(Message):
                 f"intrinsics {self.intrinsics.width_px}x{self.intrinsics.height_px} do not match the image {w}x{h}"
             )
         return self
+
+    def ref(self) -> "FrameRef":
+        """The reference to this frame that requests and tracks carry (camera, sequence, stamp)."""
+        return FrameRef(camera_id=self.camera_id, sequence=self.sequence, stamp_ns=self.stamp_ns)
 
 
 class FrameRef(Struct):

@@ -351,7 +351,7 @@ def decode(
     elif schema != expected:
         raise DecodeError(f"payload is {schema!r}, expected {expected!r}", key=key, schema=expected)
     try:
-        return cls.__pydantic_validator__.validate_python(fields, strict=True)  # type: ignore[union-attr,return-value]
+        return cls.__pydantic_validator__.validate_python(fields, strict=True)  # type: ignore[union-attr]
     except pydantic.ValidationError as exc:
         raise _validation_error(exc, key, schema) from exc
     except RecursionError as exc:

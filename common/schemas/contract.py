@@ -108,7 +108,8 @@ class _Comparison:
         self.active: set[tuple[str, str]] = set()
 
     def node(self, old: Any, new: Any, path: str) -> None:
-        old_alts, new_alts = _alternatives(old), _alternatives(new)
+        old_alts = [self._inline(a, 0) for a in _alternatives(old)]
+        new_alts = [self._inline(a, 1) for a in _alternatives(new)]
         old_kinds = [_kind(a) for a in old_alts]
         new_kinds = [_kind(a) for a in new_alts]
         if Counter(old_kinds) != Counter(new_kinds):
@@ -150,6 +151,15 @@ class _Comparison:
         elif isinstance(old_extra, dict) != isinstance(new_extra, dict) and "properties" not in new:
             self.out.append(f"{path}: map values {old_extra!r} -> {new_extra!r}")
 
+    def _inline(self, node: Any, side: int) -> Any:
+        """A ``$ref`` to a named value type (an enum, not a struct) as the type it names: a
+        ``Literal`` turned into an ``Enum`` is the same on the wire."""
+        if isinstance(node, dict) and "$ref" in node:
+            target = self._resolve(node, side)
+            if "properties" not in target and "x-unresolved-ref" not in target:
+                return target
+        return node
+
     def _resolve(self, node: JsonSchema, side: int) -> JsonSchema:
         ref = node["$ref"]
         target = self.docs[side].get("$defs", {}).get(_ref_name(ref))
@@ -175,7 +185,7 @@ class _Comparison:
             shape = {True: "tuple", False: "list"}
             self.out.append(f"{path}: {shape[old_prefix is not None]} -> {shape[new_prefix is not None]}")
             return
-        if old_prefix is not None:
+        if old_prefix is not None and new_prefix is not None:  # both or neither, checked above
             if len(old_prefix) != len(new_prefix):
                 self.out.append(f"{path}: tuple of {len(old_prefix)} -> tuple of {len(new_prefix)}")
                 return

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from enum import StrEnum
+from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import BeforeValidator, Field, model_validator
 
 from common.schemas.message import Message
 from common.schemas.types import Fraction, GripProfile, Identifier, Pose2D, Stamp, Text, Vec3
@@ -14,6 +15,16 @@ GraspPhase = Literal[
     "locate", "approach_base", "ik", "plan", "precheck", "execute",
     "pregrasp", "approach", "grasp", "verify", "lift", "done",
 ]
+
+
+class GraspOutcome(StrEnum):
+    """How a grasp ended (``GraspResult.outcome``; the motion service's ``GraspStop`` carries one)."""
+
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELED = "canceled"
+    OUT_OF_REACH = "out_of_reach"
+    LOST_TARGET = "lost_target"
 
 
 class GraspGoal(Message):
@@ -62,7 +73,7 @@ class GraspResult(Message):
     VERSION = 1
 
     stamp_ns: Stamp
-    outcome: Literal["succeeded", "failed", "canceled", "out_of_reach", "lost_target"]
+    outcome: Annotated[GraspOutcome, BeforeValidator(GraspOutcome)]  # the wire's string, also under strict decoding
     phase: GraspPhase
     reason: Text = ""
     held: bool = False

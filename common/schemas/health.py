@@ -10,6 +10,7 @@ from common.schemas.message import Message
 from common.schemas.types import Address, Identifier, Sequence, ShortText, Stamp, Text
 
 ServiceState = Literal["starting", "ready", "degraded", "fault", "stopping"]
+ServiceEventKind = Literal["started", "exited", "restarting", "gave_up", "stopped"]
 
 
 class Heartbeat(Message):
@@ -42,7 +43,7 @@ class ServiceEvent(Message):
 
     stamp_ns: Stamp
     service: Identifier
-    event: Literal["started", "exited", "restarting", "gave_up", "stopped"]
+    event: ServiceEventKind
     pid: int | None = None
     exit_code: int | None = None
     restarts: int = Field(ge=0)

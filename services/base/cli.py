@@ -70,7 +70,7 @@ def save(message: OccupancyGridMap, yaml_path: Path) -> Path:
 def render(grid: OccupancyMap, path: np.ndarray, scale: int = 4) -> np.ndarray:
     """BGR picture: free white, occupied black, unknown grey; the path red, start green, end blue."""
     p = grid.probability()
-    image = np.full(grid.geometry.shape, 128, np.uint8)
+    image: np.ndarray = np.full(grid.geometry.shape, 128, np.uint8)
     image[p < 0.35] = 255
     image[p > 0.65] = 0
     image = cv2.cvtColor(image[::-1], cv2.COLOR_GRAY2BGR)

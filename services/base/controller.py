@@ -13,8 +13,8 @@ import numpy as np
 
 from common.errors import ConfigError, MobigraspError
 from common.robot import ROBOT
-from services.base.frames import wrap
 from services.base.footprint import HALF_LENGTH_M, HALF_WIDTH_M, circumscribed_radius_m, inscribed_radius_m
+from services.base.frames import wrap
 from services.base.planner import Costmap, Path
 
 ControlStatus = Literal["driving", "rotating", "aligning", "arrived"]

@@ -97,13 +97,13 @@ class ScipEmulator:
         self._slave: int | None = None
         self.device: str | None = None
         """The pty's terminal now (``/dev/pts/N``)."""
+        self._dir: str | None = None  # pty: the folder of the port's symlink
         if listen == "pty":
             self._dir = tempfile.mkdtemp(prefix="scip-emulator-")
             self.port = os.path.join(self._dir, "ttyACM0")
         elif listen.startswith("tcp://"):
             host, _, port = listen.removeprefix("tcp://").rpartition(":")
             self._address = (host, int(port))
-            self._dir = None
         else:
             raise ValueError(f"scip emulator: listen must be 'pty' or 'tcp://HOST:PORT', got {listen!r}")
         self._plug()
@@ -233,6 +233,8 @@ class ScipEmulator:
             self._flush()
 
     def _accept(self) -> None:
+        if self._listener is None:
+            return  # unplugged meanwhile
         conn, _ = self._listener.accept()
         if self._client is not None:  # one host at a time: the newest wins
             self._client.close()
@@ -393,6 +395,8 @@ class ScipEmulator:
 
     def _scan_tick(self) -> None:
         m = self._measurement
+        if m is None:
+            return
         now, due_s = time.monotonic(), m["next_s"]
         m["next_s"] += SCAN_PERIOD_S
         if m["next_s"] < now:  # fell behind: no burst to catch up
@@ -414,25 +418,9 @@ class ScipEmulator:
             self._changed.notify_all()
 
 
-def twin_room_ranges(seed: int, noise: bool = True) -> Callable[[], np.ndarray]:
-    """The twin's room (``make_scene(seed)``) as the lidar on the robot at its start pose sees
-    it: each call casts the 1081 beams (m, NaN = no return), with the twin's range noise unless
-    ``noise`` is False."""
-    import dataclasses
-
-    from common.robot import ROBOT
-    from services.sim.scene import make_scene
-    from services.sim.sensors import LidarCaster
-    from services.sim.twin import Twin
-
-    twin = Twin(make_scene(seed))
-    caster = LidarCaster(twin.model, ROBOT.lidar if noise else dataclasses.replace(ROBOT.lidar, noise_m=0.0))
-    return lambda: caster.scan(twin.model, twin.data, twin.rng)
-
-
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="A Hokuyo UTM-30LX (SCIP 2.0) seeing the twin's room.")
-    parser.add_argument("--seed", type=int, default=0, help="the twin scene's seed")
+    parser = argparse.ArgumentParser(description="An emulated Hokuyo UTM-30LX (SCIP 2.0), for a SCIP client to talk to.")
+    parser.add_argument("--ranges", metavar="FILE.npy", help="the scan it measures: 1081 ranges (m, NaN = no return); default a 2 m circle")
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on tcp://127.0.0.1:PORT (0: a free port)")
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (the default)")
@@ -441,7 +429,10 @@ def main(argv: list[str] | None = None) -> None:
     for sig in (signal.SIGINT, signal.SIGTERM):  # either way the pty's symlink is removed
         signal.signal(sig, lambda *_: stop.set())
     listen = f"tcp://127.0.0.1:{args.tcp}" if args.tcp is not None else "pty"
-    with ScipEmulator(twin_room_ranges(args.seed), listen=listen) as emulator:
+    ranges = np.load(args.ranges).astype(float).ravel() if args.ranges else np.full(STEPS, 2.0)
+    if ranges.shape != (STEPS,):
+        parser.error(f"--ranges: {args.ranges} holds {ranges.size} ranges, the UTM-30LX measures {STEPS}")
+    with ScipEmulator(lambda: ranges, listen=listen) as emulator:
         print(emulator.port, flush=True)
         while not stop.wait(0.5):
             pass

@@ -27,9 +27,9 @@ import numpy as np
 
 from common.schemas import NavigationGoal
 from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit
+from services.base.frames import wrap
 from services.base.path import Path
 from services.base.planner import Costmap, PlanningError, plan_path
-from services.base.frames import wrap
 
 log = logging.getLogger("mobigrasp.base.navigation")
 

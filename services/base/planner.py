@@ -157,9 +157,9 @@ class Costmap:
         half side ``radius_m`` about world (x, y), m."""
         r0, c0 = self.geometry.world_to_cell(x - radius_m, y - radius_m)
         r1, c1 = self.geometry.world_to_cell(x + radius_m, y + radius_m)
-        r0, c0 = max(int(r0), 0), max(int(c0), 0)
-        rows, cols = np.nonzero(mask[r0:max(int(r1) + 1, 0), c0:max(int(c1) + 1, 0)])
-        return rows + r0, cols + c0
+        top, left = max(int(r0), 0), max(int(c0), 0)
+        rows, cols = np.nonzero(mask[top:max(int(r1) + 1, 0), left:max(int(c1) + 1, 0)])
+        return rows + top, cols + left
 
     def pose_collides(self, x: float, y: float, yaw: float, padding_m: float = 0.0) -> bool:
         """Whether the true (padded) rectangle at pose (x m, y m, yaw rad) overlaps an obstacle cell

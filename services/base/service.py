@@ -24,7 +24,7 @@ from collections import deque
 
 import numpy as np
 
-from common.bus import keys
+from common.bus import Subscription, keys
 from common.bus.action import ActionServer
 from common.errors import ConfigError, MobigraspError
 from common.frozen import fresh_only
@@ -35,16 +35,28 @@ from common.runtime.freshness import stamp_problem
 from common.runtime.liveness import HeartbeatWatch
 from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
 from common.runtime.service import Service
-from common.schemas import (LidarScan, LocalizeRequest, LocalizeResponse, MapRequest, NavigationFeedback, NavigationGoal,
-                            NavigationResult, OccupancyGridMap, Odometry, Pose2D, TrackUpdate, VelocityCommand)
+from common.schemas import (
+    LidarScan,
+    LocalizeRequest,
+    LocalizeResponse,
+    MapRequest,
+    NavigationFeedback,
+    NavigationGoal,
+    NavigationResult,
+    OccupancyGridMap,
+    Odometry,
+    Pose2D,
+    TrackUpdate,
+    VelocityCommand,
+)
 from services.base.collision import CollisionMonitor, CollisionMonitorParams
 from services.base.config import BaseSettings
 from services.base.drive import VelocityLimiter
 from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS, scan_signature
+from services.base.frames import compose, inverse, transform_points, wrap
 from services.base.grid import OccupancyMap
 from services.base.navigation import NavigationEnded, NavigationParams, NavigationRun, Tick
 from services.base.planner import Costmap
-from services.base.frames import compose, inverse, transform_points, wrap
 from services.base.slam import Slam, SlamSettings, integrate_scan, scan_points
 
 log = logging.getLogger("mobigrasp.base")
@@ -80,7 +92,7 @@ class BaseService(Service[BaseSettings]):
         self.odom: Odometry | None = None
         self._odom_history: deque[tuple[int, np.ndarray]] = deque(maxlen=256)
         self._near_memory: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
-        self._pending_pose: tuple[float, float, float] | None = tuple(s.initial_pose)
+        self._pending_pose: tuple[float, float, float] | None = s.initial_pose
         self.monitor = CollisionMonitor(CollisionMonitorParams(stop_margin_m=s.stop_margin_m, slow_margin_m=s.slow_margin_m,
                                                                scan_timeout_s=s.scan_timeout_s))
         self._scan_points_map: np.ndarray | None = None
@@ -92,7 +104,7 @@ class BaseService(Service[BaseSettings]):
         self._commanders: tuple[str, set[str]] | None = None  # the running goal's requester and its instances
         self.run_: NavigationRun | None = None
         self._run_done: asyncio.Future | None = None
-        self.tracks: dict[str, tuple[TrackUpdate, np.ndarray, int]] = {}
+        self.tracks: dict[str, tuple[TrackUpdate, np.ndarray | None, int]] = {}
         self._costmap: tuple | None = None
         self._odom_at = 0
         self.applied = (0.0, 0.0)
@@ -238,9 +250,8 @@ class BaseService(Service[BaseSettings]):
         return Costmap(grid.geometry, occupied, unknown, self._scan_points_map)
 
     # ------------------------------------------------------------------------ inputs
-    async def _teleop(self, sub) -> None:
+    async def _teleop(self, sub: Subscription[VelocityCommand]) -> None:
         async for command in sub:
-            command: VelocityCommand
             stale = stamp_problem(command.stamp_ns, self.clock.now_ns(), self.settings.teleop_timeout_ms / 1000.0)
             if stale:
                 self._refuse_teleop(command, stale)
@@ -270,11 +281,10 @@ class BaseService(Service[BaseSettings]):
             self._run_done.set_result(("failed", f"stopped: {reason}"))
         self._send(0.0, 0.0, "e-stop")
 
-    async def _tracks(self, sub) -> None:
+    async def _tracks(self, sub: Subscription[TrackUpdate]) -> None:
         """Each track's newest view, its point in the map (with the base's pose when the frame
         was taken), and when it arrived."""
         async for update in sub:
-            update: TrackUpdate
             if update.point_base_m is None:
                 self.tracks[update.track_id] = (update, self.tracks.get(update.track_id, (None, None, 0))[1], self.clock.now_ns())
                 continue

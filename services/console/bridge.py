@@ -33,8 +33,7 @@ from common.bus.action import ActionClient, GoalHandle
 from common.bus.errors import BusError, RemoteError
 from common.errors import MobigraspError
 from common.robot.kinematics import odom_point
-from common.schemas import (AudioChunk, EStop, FrameRef, GraspGoal, OperatorPrompt, PixelBox, PromptPoint, PromptStroke,
-                            RGBDFrame, SegmentationPrompt, SegmentationRequest)
+from common.schemas import AudioChunk, EStop, FrameRef, GraspGoal, OperatorPrompt, PixelBox, PromptPoint, PromptStroke, RGBDFrame, SegmentationPrompt, SegmentationRequest
 from services.console.config import ConsoleSettings
 
 log = logging.getLogger("mobigrasp.console")
@@ -245,20 +244,21 @@ class Console:
             self.asking = None
             self.broadcast({"type": "ask", "prompt_id": None})
             return
-        if self.last_prompt is None:
+        prompt = self.last_prompt
+        if prompt is None:
             raise ViewerError("nothing to confirm: point out an object first")
         if self.grasp is not None:
             raise ViewerError("a grasp is running: cancel it first")
         profile = message.get("profile", "normal")
         try:
-            goal = GraspGoal(prompt=self.last_prompt, profile=profile)
+            goal = GraspGoal(prompt=prompt, profile=profile)
         except ValidationError as exc:
             raise ViewerError(f"bad grasp: {exc.errors()[0]['msg']}") from None
         try:
             self.grasp = await self._grasps.send_goal(goal)
         except (MobigraspError, TimeoutError) as exc:
             raise ViewerError(f"motion did not take the grasp: {exc or type(exc).__name__}") from None
-        self.broadcast({"type": "phase", "phase": "sent", "detail": goal.prompt.text or "", "goal_id": self.grasp.goal_id})
+        self.broadcast({"type": "phase", "phase": "sent", "detail": prompt.text or "", "goal_id": self.grasp.goal_id})
         self.tasks.create_task(self._follow(self.grasp), name=f"grasp-{self.grasp.goal_id}")
 
     async def _follow(self, handle: GoalHandle) -> None:
@@ -309,8 +309,9 @@ class Console:
         if not ok:
             raise ViewerError("JPEG encoding failed")
         h, w = frame.color.shape[:2]
-        age_ms: float | None = round((self.now_ns() - frame.stamp_ns) / 1e6, 1)
-        if not -1000.0 < age_ms < 3.6e6:  # stamped on another clock: the twin's time and a wall-clock console
+        age = round((self.now_ns() - frame.stamp_ns) / 1e6, 1)
+        age_ms: float | None = age
+        if not -1000.0 < age < 3.6e6:  # stamped on another clock: the twin's time and a wall-clock console
             if not self._clock_warned:
                 log.warning("frame stamps are on another clock than the console's (use_sim_time?)", extra={"age_ms": age_ms})
                 self._clock_warned = True

@@ -61,7 +61,7 @@ class ConsoleService(Service[ConsoleSettings]):
             self.set_health("fault", f"cannot listen on {s.http_host}:{s.http_port}: {exc.strerror or exc}")
             log.error("console not served", extra={"host": s.http_host, "port": s.http_port, "reason": str(exc)})
             return
-        port = site._server.sockets[0].getsockname()[1]  # the real port when http_port is 0
+        port = site.port  # the real (bound) port when http_port is 0
         self.url = f"{'https' if tls else 'http'}://{s.http_host}:{port}/"
         log.info("console serving", extra={"url": self.url})
         for name, stream in (("video", self.console.video), ("tracks", self.console.tracks), ("health", self.console.heartbeats),

@@ -28,7 +28,6 @@ from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, T_flange_tcp, fk, link_frames
 from services.motion.trajectory import JointStreamer
 
-
 MIN_SPEED_SCALE = 0.02  # the collaborative cap lowers the speed scale no further
 
 
@@ -161,7 +160,7 @@ def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.
                 break
         else:
             raise PlanRejected(f"the motion does not finish within {max_s} s")
-        if not measure or peak <= tool_speed_cap_m_s or speed_scale <= MIN_SPEED_SCALE:
+        if tool_speed_cap_m_s is None or peak <= tool_speed_cap_m_s or speed_scale <= MIN_SPEED_SCALE:
             return CheckedMotion(i * dt_s, speed_scale, peak, tuple(samples))
         # the tool is about proportional to the joints; each try lowers the scale by 5 % or more
         speed_scale = max(MIN_SPEED_SCALE, speed_scale * 0.95 * tool_speed_cap_m_s / peak)

@@ -17,12 +17,12 @@ from pathlib import Path
 import cv2
 
 from common.bus import Bus, BusConfig, RemoteError, keys
-from common.bus.options import bus_config, bus_options
-from common.runtime.clock import bus_clock
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected
-from common.schemas import FrameRef, GraspGoal, SegmentationRequest
+from common.bus.options import bus_config, bus_options
 from common.prompts import add_prompt_options, overlay, prompt_from
+from common.runtime.clock import bus_clock
+from common.schemas import GraspGoal, SegmentationRequest
 
 
 async def grasp(config: BusConfig, goal: GraspGoal, out: Path, timeout_s: float) -> dict:
@@ -32,7 +32,7 @@ async def grasp(config: BusConfig, goal: GraspGoal, out: Path, timeout_s: float)
         frame = await frames.recv(timeout_s=10.0)
         assert goal.prompt is not None
         request = SegmentationRequest(request_id=uuid.uuid4().hex[:12], prompt=goal.prompt,
-                                      frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns))
+                                      frame_ref=frame.ref())
         selected = await bus.query(keys.SEGMENT, request)
         cv2.imwrite(str(out / "00_selected.png"), overlay(frame.color, selected.masks[0].mask, goal.prompt))
         print(f"selected: {selected.masks[0].area_px} px, score {selected.masks[0].score:.2f} ({selected.backend}); "

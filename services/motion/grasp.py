@@ -48,150 +48,87 @@ import contextlib
 import logging
 import math
 import time
-from collections import deque
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any, Literal, Protocol, TypeVar
 
 import numpy as np
 
 from common.bus import keys
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected, RemoteError
-from common.errors import MobigraspError
 from common.robot import ROBOT
-from common.robot.kinematics import T_base_arm
-from common.runtime.liveness import instance_of
-from common.schemas import (FrameRef, GraspFeedback, GraspGoal, GraspResult, GripperCommand, GripperState, NavigationGoal, OperatorPrompt,
-                            RGBDFrame, SegmentationRequest, TrackUpdate)
-from common.schemas.types import clip
+from common.runtime.liveness import HeartbeatWatch, instance_of
+from common.schemas import GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
+from common.schemas.grasp import GraspPhase
+from common.schemas.types import Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
-from services.motion.ik import IKError
+from services.motion.config import MotionSettings
+from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, plan_grasp
+from services.motion.ik import ArmIK, IKError, Standoff
+from services.motion.track_filter import TrackFilter
 
 if TYPE_CHECKING:
+    from common.bus import Bus
     from common.bus.action import GoalContext
-    from services.motion.service import MotionService
 
 log = logging.getLogger("mobigrasp.motion.grasp")
 
-TIP_CLEARANCE_M = 0.008  # finger tips above the object's estimated bottom
-MIN_HEIGHT_M = 0.02  # an object is assumed at least this tall
-SUPPORT_BELOW_M = 0.02  # the support surface box's top, below the estimated bottom
-SUPPORT_HALF_M = 0.25  # and its half size around the object
-MIN_PREGRASP_M = 0.06  # the shortest approach line
-WAYPOINT_TOL_M = 0.005  # the approach line's waypoints before the grasp pose: near enough
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
+FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, GraspOutcome.OUT_OF_REACH
+T = TypeVar("T")
 
 
-class GraspStop(MobigraspError):
-    """The goal ends here: ``outcome`` and ``reason`` go into the result."""
+class Arm(Protocol):
+    """What a grasp needs of the arm: the motion service's streamer and joint state (the service
+    is the one implementation; a test may pass another)."""
 
-    def __init__(self, outcome: str, reason: str, standoff=None) -> None:
-        super().__init__(reason)
-        self.outcome, self.reason, self.standoff = outcome, reason, standoff
-
-
-@dataclass(frozen=True)
-class GraspGeometry:
-    """Where to grasp, ``base_link`` frame: the TCP at ``grasp_m``, the fingers closing along
-    ``closing_yaw_rad`` (across the object's narrow side), opened to ``open_width_m`` first; the
-    object's estimated ``top_z_m`` and ``bottom_z_m``."""
-
-    grasp_m: np.ndarray
-    closing_yaw_rad: float
-    open_width_m: float
-    top_z_m: float
-    bottom_z_m: float
+    ik: ArmIK
+    controlled_stop: str
+    """Why the arm stopped on its own (stale joint state, a stalled loop); empty while it did not."""
 
     @property
-    def support(self) -> Box:
-        """The surface the object stands on, as an obstacle for the pre-execution check."""
-        x, y, z = self.grasp_m[0], self.grasp_m[1], self.bottom_z_m - SUPPORT_BELOW_M
-        return Box("support surface", (x - SUPPORT_HALF_M, y - SUPPORT_HALF_M, z - 0.05), (x + SUPPORT_HALF_M, y + SUPPORT_HALF_M, z))
+    def estop(self) -> str | None:
+        """Why the safety layer stops the arm now; None while it may move."""
 
+    @property
+    def moving(self) -> bool: ...
 
-def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -> GraspGeometry:
-    """The grasp for the object as ``update`` sees it: the finger tips ``TIP_CLEARANCE_M`` above
-    its bottom, or as deep as the fingers go, whichever is higher. The top and the bottom are
-    the track's (its highest points, the surface around it) where it has them; else the top
-    from the visible points' centroid and spread, and the object ``height_m`` tall (the
-    tallest its views have shown it)."""
-    if update.point_base_m is None or update.extent_m is None:
-        raise GraspStop("lost_target", f"track {update.track_id} gives no 3D point in the arm frame")
-    g = ROBOT.gripper
-    T = T_base_arm()
-    p = (T @ np.array([*update.point_base_m, 1.0]))[:3]
-    _, minor, vertical = update.extent_m
+    @property
+    def halted(self) -> bool:
+        """The last move was stopped (halted) rather than finished."""
 
-    def height_in_base(z_arm: float) -> float:
-        return float((T @ np.array([update.point_base_m[0], update.point_base_m[1], z_arm, 1.0]))[2])
+    def current_q(self) -> np.ndarray: ...
 
-    top = height_in_base(update.top_z_m) if update.top_z_m is not None else float(p[2] + vertical / 2)
-    support = height_in_base(update.support_z_m) if update.support_z_m is not None else None
-    if support is not None and support < top - 0.75 * MIN_HEIGHT_M:
-        height = top - support
-    else:  # no surface seen around it (or not below its top): what the views showed
-        height = max(height_m, vertical, MIN_HEIGHT_M)
-    depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
-    tcp_z = top - depth + g.finger_length_m / 2
-    major = update.major_axis_base or (1.0, 0.0, 0.0)
-    closing = math.atan2(major[1], major[0]) + math.pi / 2  # across the narrow side
-    open_width = min(g.max_width_m, max(minor + open_margin_m, 0.05))
-    return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height)
+    def tcp_m(self) -> np.ndarray: ...
 
+    def at(self, q: Any) -> bool: ...
 
-@dataclass(frozen=True)
-class GraspPlan:
-    pregrasp: np.ndarray  # joints at the start of the approach line
-    line: list  # joints along it, the grasp pose last
-    axis: np.ndarray  # the approach direction (base_link)
-    distance_m: float  # the approach line's length
-    mode: str  # top or front
+    def speed_scale(self, wanted: float) -> float: ...
 
+    async def fresh_state(self) -> None: ...
 
-def plan_grasp(ik, geometry: GraspGeometry, approach: str = "auto", distance_m: float = 0.12, steps: int = 4, seed=None) -> GraspPlan:
-    """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
-    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
-    (``out_of_reach``, with the standoff pose where the base should stand) if there is none."""
-    mode = "top" if approach == "auto" else approach  # auto: top-down (see the module's ik)
-    try:
-        grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
-        axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
-        why = ""
-        for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
-            line: list[np.ndarray] = []
-            try:
-                for f in np.linspace(0.0, 1.0, steps + 1)[1:]:  # from the grasp back along the approach
-                    point = geometry.grasp_m - axis * distance * f
-                    line.append(ik.solve(point, mode, geometry.closing_yaw_rad, seed=line[-1] if line else grasp.q,
-                                         tolerance_m=WAYPOINT_TOL_M).q)
-            except IKError as exc:
-                why = f"no {mode} approach line to the grasp: {exc}"
-                continue
-            line.reverse()
-            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode)
-    except IKError as exc:
-        why = str(exc)
-    try:
-        stand = ik.standoff(geometry.grasp_m, mode)
-    except IKError:
-        stand = None
-    raise GraspStop("out_of_reach", why, stand)
+    def start_move(self, q: Any, scale: float, support: Box | None = None) -> None:
+        """Check the motion to ``q`` (``PlanRejected``) and start streaming to it."""
+
+    def retarget(self, q: Any) -> None:
+        """Move the streaming target to ``q`` without a stop."""
+
+    def halt(self, why: str) -> None: ...
 
 
 class GraspRun:
-    """One grasp goal on the motion service (``svc``): its phases, its watchdogs, its result."""
+    """One grasp goal on ``arm``: its phases, its watchdogs (the goal's cancel, the safety layer,
+    the arm's own stops, the services it needs alive and beating), its result."""
 
-    def __init__(self, svc: MotionService, ctx: GoalContext[GraspGoal, GraspFeedback]) -> None:
-        self.svc, self.ctx, self.goal = svc, ctx, ctx.goal
-        self.s = svc.settings
-        self.phase = "locate"
+    def __init__(self, arm: Arm, ctx: GoalContext[GraspGoal, GraspFeedback], *, bus: Bus, now_ns: Callable[[], int], settings: MotionSettings,
+                 alive: Mapping[str, set[str]], heartbeats: HeartbeatWatch, send_gripper: Callable[[GripperCommand], None]) -> None:
+        self.arm, self.ctx, self.goal = arm, ctx, ctx.goal
+        self.bus, self.now_ns, self.s = bus, now_ns, settings
+        self.alive, self.heartbeats, self.send_gripper = alive, heartbeats, send_gripper
+        self.phase: GraspPhase = "locate"
         self._grips = 0
         self.track_id = self.goal.track_id or ctx.goal_id
-        self.updates: deque[TrackUpdate] = deque(maxlen=300)
-        self.n_updates = 0  # fresh updates so far (the deque keeps the newest)
-        self._fresh_at = -math.inf  # monotonic time of the last fresh track update
-        self._lost = ""
-        self._jumps = 0
+        self.track = TrackFilter(self.track_id, settings.min_track_confidence, settings.max_track_jump_m)
         self.tracking_required = True
         self.target: GraspGeometry | None = None
         self.gripper: GripperState | None = None
@@ -203,52 +140,52 @@ class GraspRun:
         self.phase_s: dict[str, float] = {}
 
     # ----------------------------------------------------------------------------- plumbing
-    async def feedback(self, phase: str, detail: str = "") -> None:
+    async def feedback(self, phase: GraspPhase, detail: str = "") -> None:
         now = time.monotonic()
         self.phase_s[self.phase] = self.phase_s.get(self.phase, 0.0) + now - self.t_phase
         self.phase, self.t_phase = phase, now
         distance = None
         if self.target is not None:
-            distance = float(np.linalg.norm(self.svc.tcp_m() - self.target.grasp_m))
+            distance = float(np.linalg.norm(self.arm.tcp_m() - self.target.grasp_m))
         log.info("grasp %s: %s %s", self.ctx.goal_id, phase, detail)
-        await self.ctx.feedback(GraspFeedback(stamp_ns=self.svc.clock.now_ns(), phase=phase, detail=clip(detail),  # type: ignore[arg-type]
+        await self.ctx.feedback(GraspFeedback(stamp_ns=self.now_ns(), phase=phase, detail=clip(detail),
                                               target_base_m=tuple(self.target.grasp_m.tolist()) if self.target is not None else None,
                                               distance_to_target_m=distance))
 
     def watch(self) -> None:
         """Raise ``GraspStop`` if the goal must end now (see the module's Safety)."""
-        svc = self.svc
+        alive, beats = self.alive, self.heartbeats
         if self.ctx.cancel_requested.is_set():
-            raise GraspStop("canceled", f"canceled in {self.phase}")
-        if svc.estop:
-            raise GraspStop("failed", f"stopped: {svc.estop}")
-        gone = self.vision_at_start - svc.alive["vision"]
+            raise GraspStop(GraspOutcome.CANCELED, f"canceled in {self.phase}")
+        if self.arm.estop:
+            raise GraspStop(FAILED, f"stopped: {self.arm.estop}")
+        gone = self.vision_at_start - alive["vision"]
         if gone:
-            raise GraspStop("failed", f"the vision service is gone ({', '.join(sorted(gone))})")
-        if not svc.alive["gripper"]:
-            raise GraspStop("failed", "the gripper service is gone")
-        gone = self.base_at_start - svc.alive["base"]
+            raise GraspStop(FAILED, f"the vision service is gone ({', '.join(sorted(gone))})")
+        if not alive["gripper"]:
+            raise GraspStop(FAILED, "the gripper service is gone")
+        gone = self.base_at_start - alive["base"]
         if gone:
-            raise GraspStop("failed", f"the base service is gone ({', '.join(sorted(gone))})")
-        frozen = {"vision": svc.heartbeats.silent("vision", map(instance_of, self.vision_at_start)),
-                  "gripper": svc.heartbeats.silent("gripper", map(instance_of, svc.alive["gripper"])),
+            raise GraspStop(FAILED, f"the base service is gone ({', '.join(sorted(gone))})")
+        frozen = {"vision": beats.silent("vision", map(instance_of, self.vision_at_start)),
+                  "gripper": beats.silent("gripper", map(instance_of, alive["gripper"])),
                   # driving, the base is silent for the heartbeat timeout; under the arm it stands, and
                   # a longer silence (base_silent_s) is what stops the grasp
-                  "base": svc.heartbeats.silent("base", map(instance_of, self.base_at_start | svc.alive["base"]),
-                                                None if self.phase == "approach_base" else self.s.base_silent_s)}
+                  "base": beats.silent("base", map(instance_of, self.base_at_start | alive["base"]),
+                                       None if self.phase == "approach_base" else self.s.base_silent_s)}
         for name, silent in frozen.items():
             if silent:
-                raise GraspStop("failed", f"the {name} service is frozen ({', '.join(silent)})")
-        if svc.controlled_stop:
-            raise GraspStop("failed", svc.controlled_stop)
+                raise GraspStop(FAILED, f"the {name} service is frozen ({', '.join(silent)})")
+        if self.arm.controlled_stop:
+            raise GraspStop(FAILED, self.arm.controlled_stop)
         if self.tracking_required and self.phase == "execute":
-            if self._lost:
-                raise GraspStop("lost_target", self._lost)
-            age = time.monotonic() - self._fresh_at
+            if self.track.lost:
+                raise GraspStop(LOST, self.track.lost)
+            age = time.monotonic() - self.track.fresh_at
             if age > self.s.track_stale_s:
-                raise GraspStop("lost_target", f"no fresh track update for {age:.2f} s (limit {self.s.track_stale_s:g} s)")
+                raise GraspStop(LOST, f"no fresh track update for {age:.2f} s (limit {self.s.track_stale_s:g} s)")
 
-    async def wait(self, condition, timeout_s: float, what: str):
+    async def wait(self, condition: Callable[[], T | None], timeout_s: float, what: str) -> T:
         """Watch every control period until ``condition()`` is truthy; its value."""
         deadline = time.monotonic() + timeout_s
         period = 1.0 / self.s.control_hz
@@ -258,127 +195,95 @@ class GraspRun:
             if value:
                 return value
             if time.monotonic() > deadline:
-                raise GraspStop("failed", f"{what} did not happen within {timeout_s:g} s")
+                raise GraspStop(FAILED, f"{what} did not happen within {timeout_s:g} s")
             await asyncio.sleep(period)
 
-    async def move(self, q, scale: float, what: str, on_tick=None) -> None:
+    async def move(self, q: np.ndarray, scale: float, what: str, on_tick: Callable[[], None] | None = None) -> None:
         """Stream to ``q`` (checked first) and wait until there; ``on_tick`` each period."""
         try:
-            if not self.svc.moving:
-                await self.svc.fresh_state()
-            self.svc.start_move(q, scale, self.target.support if self.target is not None else None)
+            if not self.arm.moving:
+                await self.arm.fresh_state()
+            self.arm.start_move(q, scale, self.target.support if self.target is not None else None)
         except PlanRejected as exc:
-            raise GraspStop("failed", f"{what}: {exc}") from None
+            raise GraspStop(FAILED, f"{what}: {exc}") from None
 
         def arrived() -> bool:
             if on_tick is not None:
                 on_tick()
-            return not self.svc.moving
+            return not self.arm.moving
         await self.wait(arrived, self.s.move_timeout_s, what)
-        if self.svc.streamer.halted and not self.svc.at(q):
-            raise GraspStop("failed", f"{what}: the arm stopped short")
+        if self.arm.halted and not self.arm.at(q):
+            raise GraspStop(FAILED, f"{what}: the arm stopped short")
 
     # ----------------------------------------------------------------------------- tracking
     async def follow_track(self) -> None:
-        async for update in self.svc.bus.subscribe(keys.TRACK, policy="latest"):
-            if update.track_id != self.track_id:
-                continue
-            if update.lost:
-                self._lost = f"the tracker lost {self.track_id}"
-                continue
-            if (update.point_base_m is None or update.extent_m is None or update.age_ms > 0.0
-                    or update.confidence < self.s.min_track_confidence):
-                continue  # a miss (the last estimate, aged) or a doubtful view: not fresh
-            if self.updates and np.linalg.norm(np.subtract(update.point_base_m, self.updates[-1].point_base_m)) > self.s.max_track_jump_m:
-                self._jumps += 1
-                if self._jumps < 3:
-                    continue  # a jump, once or twice: a partial view or a wrong match; three running: the object moved
-            self._jumps = 0
-            self._lost = ""
-            self.updates.append(update)
-            self.n_updates += 1
-            self._fresh_at = time.monotonic()
+        async for update in self.bus.subscribe(keys.TRACK, policy="latest"):
+            self.track.offer(update, time.monotonic())
 
     def estimate(self, last: int = 1) -> GraspGeometry:
-        """The grasp from ``last`` fresh updates (their median): the most confident of the newest
-        ``3 * last``, the newer first among equals (confidence in steps of 0.1). Close up, a dark
-        object's depth thins out and its views lose confidence: the better views before count."""
-        newest = list(self.updates)[-3 * last:]
-        ranked = sorted(range(len(newest)), key=lambda i: (round(newest[i].confidence, 1), i), reverse=True)
-        recent = [newest[i] for i in sorted(ranked[:last])]
-        height = float(np.percentile([u.extent_m[2] for u in self.updates], 80))  # type: ignore[index]
-        if len(recent) > 1:
-            def median(values):
-                values = [v for v in values if v is not None]
-                return float(np.median(values)) if values else None
-            point = tuple(np.median([u.point_base_m for u in recent], axis=0).tolist())
-            extent = tuple(np.median([u.extent_m for u in recent], axis=0).tolist())
-            recent = [recent[-1].model_copy(update={"point_base_m": point, "extent_m": extent, "top_z_m": median(u.top_z_m for u in recent)})]
-        supports = [u.support_z_m for u in self.updates if u.support_z_m is not None]
-        if supports:  # the surface does not rise: a close view's ring may lie on the object itself
-            recent = [recent[-1].model_copy(update={"support_z_m": float(np.percentile(supports, 20))})]
-        return grasp_geometry(recent[-1], height, self.s.open_margin_m)
+        """The grasp from the track's ``last`` best newest views (``TrackFilter.estimate``)."""
+        return self.track.estimate(self.s.open_margin_m, last)
 
     # ----------------------------------------------------------------------------- phases
     async def locate(self) -> None:
-        goal, svc = self.goal, self.svc
+        goal = self.goal
         if goal.prompt is not None:
-            frames = svc.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
+            frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
             try:
                 frame: RGBDFrame = await frames.recv(timeout_s=self.s.locate_timeout_s)
             except TimeoutError:
-                raise GraspStop("lost_target", f"no wrist camera frame within {self.s.locate_timeout_s:g} s") from None
+                raise GraspStop(LOST, f"no wrist camera frame within {self.s.locate_timeout_s:g} s") from None
             finally:
                 frames.close()
-            ref = FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+            ref = frame.ref()
             request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=goal.prompt)
             try:
-                result = await svc.bus.query(keys.SEGMENT, request)
+                result = await self.bus.query(keys.SEGMENT, request)
             except (RemoteError, BusError) as exc:
-                raise GraspStop("lost_target", f"vision could not segment the prompt: {exc}") from None
+                raise GraspStop(LOST, f"vision could not segment the prompt: {exc}") from None
             if not result.masks:
-                raise GraspStop("lost_target", "vision found nothing for the prompt")
-            source = "text" if goal.prompt.text else "box" if goal.prompt.box else "draw" if goal.prompt.strokes else "click"
-            await svc.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=svc.clock.now_ns(), prompt_id=self.ctx.goal_id, source=source,
+                raise GraspStop(LOST, "vision found nothing for the prompt")
+            source: Literal["text", "box", "draw", "click"] = "text" if goal.prompt.text else "box" if goal.prompt.box else "draw" if goal.prompt.strokes else "click"
+            await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id, source=source,
                                                                         intent="confirm", prompt=goal.prompt, frame_ref=ref, profile=goal.profile))
-        await self.wait(lambda: self.updates, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
+        await self.wait(lambda: self.track.accepted, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
 
-    def solve(self, geometry: GraspGeometry, seed=None):
+    def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry``; GraspStop if out of reach."""
-        plan = plan_grasp(self.svc.ik, geometry, self.goal.approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
+        plan = plan_grasp(self.arm.ik, geometry, self.goal.approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
         self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
         return plan.pregrasp, plan.line
 
-    async def solve_or_approach(self):
+    async def solve_or_approach(self, target: GraspGeometry) -> tuple[np.ndarray, list[np.ndarray]]:
         """``solve``; out of reach, the base brings the target into reach (``approach_base``:
         the base's Approach action on this track, as often as ``max_base_approaches``) and the
         grasp is solved again from views taken after the base stopped."""
         for attempt in range(self.s.max_base_approaches + 1):
             try:
-                return self.solve(self.target)
+                return self.solve(target)
             except GraspStop as stop:
-                if (stop.outcome != "out_of_reach" or stop.standoff is None or not self.goal.allow_base_motion
-                        or attempt == self.s.max_base_approaches or not self.svc.alive["base"]):
+                if (stop.outcome != OUT_OF_REACH or stop.standoff is None or not self.goal.allow_base_motion
+                        or attempt == self.s.max_base_approaches or not self.alive["base"]):
                     raise
-                await self.approach_base(stop.standoff)
+                await self.approach_base(target, stop.standoff)
                 await self.feedback("ik", "from views after the base stopped")
-                self.target = self.estimate()
+                self.target = target = self.estimate()
         raise AssertionError("unreachable")  # the loop returns or raises
 
-    async def approach_base(self, stand) -> None:
+    async def approach_base(self, target: GraspGeometry, stand: Standoff) -> None:
         """Drive the base until the target is ``stand`` away (the standoff ``ik.standoff`` gave, in
         the arm's base frame), guided by the track; then wait for fresh views from there."""
-        grasp = self.target.grasp_m
+        grasp = target.grasp_m
         standoff_m = math.hypot(grasp[0] - stand.x_m, grasp[1] - stand.y_m) + ROBOT.base.arm_mount_xyz_m[0]
         await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
         goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m,
                               position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
-        client = ActionClient(self.svc.bus, keys.NAVIGATE, clock_ns=self.svc.clock.now_ns)
+        client = ActionClient(self.bus, keys.NAVIGATE, clock_ns=self.now_ns)
         try:
             handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}-base")
         except (GoalRejected, BusError) as exc:
-            raise GraspStop("out_of_reach", f"the base did not take the approach: {exc}") from None
+            raise GraspStop(OUT_OF_REACH, f"the base did not take the approach: {exc}") from None
         result = asyncio.ensure_future(handle.result(timeout_s=self.s.base_approach_timeout_s))
         try:
             while not result.done():
@@ -392,84 +297,91 @@ class GraspRun:
             try:
                 outcome = result.result()
             except (GoalFailed, BusError, TimeoutError) as exc:
-                raise GraspStop("out_of_reach", f"the base's approach ended without a result: {exc}") from None
+                raise GraspStop(OUT_OF_REACH, f"the base's approach ended without a result: {exc}") from None
         finally:
             result.cancel()
             handle.close()
         if outcome.outcome == "lost_target":
-            raise GraspStop("lost_target", f"the base lost the target on the way: {outcome.reason}")
+            raise GraspStop(LOST, f"the base lost the target on the way: {outcome.reason}")
         if outcome.outcome == "canceled":  # by someone else: the operator's console, say
-            raise GraspStop("failed", f"the base's approach was canceled: {outcome.reason}")
+            raise GraspStop(FAILED, f"the base's approach was canceled: {outcome.reason}")
         if outcome.outcome != "succeeded":  # stopped short (blocked, out of time): it may be near enough; the views say
             log.info("grasp %s: the base's approach %s (%s); solving from where it stopped", self.ctx.goal_id, outcome.outcome, outcome.reason)
         # the points so far are in the arm's frame as it stood before the drive; the base reports
         # success only after standing still, so the views from here on are from where it stopped
-        self.updates.clear()
-        await self.wait(lambda: len(self.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+        self.track.clear()
+        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
                         "fresh views of the target after the base stopped")
 
-    def precheck(self, pregrasp, line) -> None:
+    def precheck(self, pregrasp: np.ndarray, line: list[np.ndarray]) -> None:
         support = (self.target.support,) if self.target is not None else ()
         try:
-            check_motion(self.svc.current_q(), pregrasp, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale)
+            check_motion(self.arm.current_q(), pregrasp, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale)
             for a, b in zip([pregrasp, *line[:-1]], line):
                 check_motion(a, b, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale * self.s.approach_speed_scale)
         except PlanRejected as exc:
-            raise GraspStop("failed", f"the pre-execution check rejected the plan: {exc}") from None
+            raise GraspStop(FAILED, f"the pre-execution check rejected the plan: {exc}") from None
+
+    @property
+    def aim(self) -> GraspGeometry:
+        """The present target (set from the first estimate on)."""
+        if self.target is None:  # a bug: the goal fails, nothing crashes
+            raise GraspStop(FAILED, f"no grasp target in {self.phase}")
+        return self.target
 
     @property
     def scale(self) -> float:
-        return self.svc.speed_scale(self.goal.speed_scale)
+        return self.arm.speed_scale(self.goal.speed_scale)
 
-    async def execute(self, pregrasp) -> None:
+    async def execute(self, pregrasp: np.ndarray) -> None:
         """To the pre-grasp pose, the ruckig target moved on every fresh track update."""
-        seen = self.n_updates
+        seen = self.track.accepted
         target = [pregrasp]
-        aimed = [self.target.grasp_m - self.axis * self.pregrasp_distance_m]
+        aimed = [self.aim.grasp_m - self.axis * self.pregrasp_distance_m]
 
         def retarget() -> None:
             nonlocal seen
             if not self.tracking_required:
                 return  # handed off: the pose the arm is heading for stands
-            if np.linalg.norm(self.svc.tcp_m() - aimed[0]) < self.s.handoff_m:
+            if np.linalg.norm(self.arm.tcp_m() - aimed[0]) < self.s.handoff_m:
                 self.tracking_required = False  # the camera is too close from here on: the views so far are final
                 log.info("grasp %s: tracking handed off %.0f mm before the pre-grasp pose", self.ctx.goal_id, 1000 * self.s.handoff_m)
                 return
-            if self.n_updates == seen:
+            if self.track.accepted == seen:
                 return
-            seen = self.n_updates
+            seen = self.track.accepted
             try:  # the pre-grasp pose only (one IK from the present target): the line is planned again at the pose
                 self.target = self.estimate()
                 pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
                 if np.linalg.norm(pre - aimed[0]) < RETARGET_DEADBAND_M:
                     return  # the same target, give or take the views' jitter
-                q = self.svc.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M).q
+                q = self.arm.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M).q
             except (GraspStop, IKError) as exc:
                 log.info("retarget skipped: %s", exc)
                 return
             target[0], aimed[0] = q, pre
-            self.svc.retarget(q)
+            self.arm.retarget(q)
 
         await self.move(pregrasp, self.scale, "reaching the pre-grasp pose", on_tick=retarget)
-        if not self.svc.at(target[0]):
+        if not self.arm.at(target[0]):
             await self.move(target[0], self.scale, "reaching the pre-grasp pose")
 
     async def run(self) -> GraspResult:
-        svc = self.svc
+        arm = self.arm
         tracker = asyncio.create_task(self.follow_track(), name=f"track-{self.track_id}")
         gripper = asyncio.create_task(self.follow_gripper(), name="gripper-state")
         try:
-            self.vision_at_start = set(svc.alive["vision"])
-            self.base_at_start = set(svc.alive["base"])
+            self.vision_at_start = set(self.alive["vision"])
+            self.base_at_start = set(self.alive["base"])
             if not self.vision_at_start:
-                raise GraspStop("failed", "no vision service is alive")
-            if not svc.alive["gripper"]:
-                raise GraspStop("failed", "no gripper service is alive")
+                raise GraspStop(FAILED, "no vision service is alive")
+            if not self.alive["gripper"]:
+                raise GraspStop(FAILED, "no gripper service is alive")
             await self.feedback("locate", f"track {self.track_id}" if self.goal.track_id else "segmenting the prompt")
             await self.locate()
             await self.feedback("ik")
             self.target = self.estimate()
-            pregrasp, line = await self.solve_or_approach()
+            pregrasp, line = await self.solve_or_approach(self.target)
             await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm")
             await self.feedback("precheck")
             self.precheck(pregrasp, line)
@@ -479,12 +391,13 @@ class GraspRun:
             self.tracking_required = False
             await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
             self.target = self.estimate(self.s.settle_updates)
-            pregrasp, line = self.solve(self.target, seed=svc.current_q())
+            pregrasp, line = self.solve(self.target, seed=arm.current_q())
             self.precheck(pregrasp, line)
             await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
             self.grip("position", width_m=self.target.open_width_m)
-            await self.wait(lambda: self.gripper is not None and self.gripper.phase == "idle"
-                            and self.gripper.width_m >= self.target.open_width_m - 0.004, self.s.grip_timeout_s, "opening the gripper")
+            width = self.target.open_width_m
+            await self.wait(lambda: self.gripper is not None and self.gripper.phase == "idle" and self.gripper.width_m >= width - 0.004,
+                            self.s.grip_timeout_s, "opening the gripper")
             await self.feedback("approach", f"open to {self.target.open_width_m * 1000:.0f} mm, down {self.pregrasp_distance_m * 1000:.0f} mm")
             for q in line:
                 await self.move(q, self.scale * self.s.approach_speed_scale, "the approach")
@@ -492,34 +405,32 @@ class GraspRun:
             self.grip("grip", profile=self.goal.profile)
             await self.wait(lambda: self.gripper is not None and self.gripper.phase in ("closing", "contact", "holding"), 1.0,
                             "the gripper starting to close")
-            held = await self.wait(lambda: self.gripper is not None and (self.gripper.holding or self.gripper.phase in ("idle", "fault"))
-                                   and self.gripper, self.s.grip_timeout_s, "the grip")
+            grip = await self.wait(lambda: self.gripper if self.gripper is not None and (self.gripper.holding or self.gripper.phase in ("idle", "fault"))
+                                   else None, self.s.grip_timeout_s, "the grip")
             await self.feedback("verify")
-            self.verify(held)
+            self.verify(grip)
             await self.feedback("lift")
-            lift = svc.tcp_m() + (0.0, 0.0, self.goal.lift_height_m)
+            lift = arm.tcp_m() + (0.0, 0.0, self.goal.lift_height_m)
             try:
-                q_lift = svc.ik.solve(lift, "auto", self.target.closing_yaw_rad, seed=svc.current_q()).q
+                q_lift = arm.ik.solve(lift, "auto", self.target.closing_yaw_rad, seed=arm.current_q()).q
             except IKError as exc:
-                raise GraspStop("failed", f"cannot lift: {exc}") from None
+                raise GraspStop(FAILED, f"cannot lift: {exc}") from None
             self.target = None
             await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
             await asyncio.sleep(self.s.settle_s)
             self.verify(self.gripper)
             await self.feedback("done", "held")
-            return GraspResult(stamp_ns=svc.clock.now_ns(), outcome="succeeded", phase="done", held=True,
+            return GraspResult(stamp_ns=self.now_ns(), outcome=GraspOutcome.SUCCEEDED, phase="done", held=True,
                                reason=clip("held at " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items())))
         except GraspStop as stop:
-            if svc.moving:
-                svc.halt(f"grasp {self.ctx.goal_id}: {stop.reason}")
+            if arm.moving:
+                arm.halt(f"grasp {self.ctx.goal_id}: {stop.reason}")
             log.warning("grasp %s ended in %s: %s", self.ctx.goal_id, self.phase, stop.reason)
             standoff = None
             if stop.standoff is not None:
-                from common.schemas.types import Pose2D
-
                 standoff = Pose2D(x_m=stop.standoff.x_m, y_m=stop.standoff.y_m, yaw_rad=stop.standoff.yaw_rad)
             held = bool(self.gripper is not None and self.gripper.holding)
-            return GraspResult(stamp_ns=svc.clock.now_ns(), outcome=stop.outcome, phase=self.phase, reason=clip(stop.reason),  # type: ignore[arg-type]
+            return GraspResult(stamp_ns=self.now_ns(), outcome=stop.outcome, phase=self.phase, reason=clip(stop.reason),
                                held=held, standoff=standoff)
         finally:
             tracker.cancel()
@@ -529,17 +440,17 @@ class GraspRun:
         g = ROBOT.gripper
         if state is None or not state.holding:
             phase = state.phase if state is not None else "no state"
-            raise GraspStop("failed", f"the gripper is not holding ({phase}{', faults ' + ', '.join(state.faults) if state and state.faults else ''})")
+            raise GraspStop(FAILED, f"the gripper is not holding ({phase}{', faults ' + ', '.join(state.faults) if state and state.faults else ''})")
         if state.width_m <= g.min_width_m + self.s.min_held_width_m:
-            raise GraspStop("failed", f"the fingers closed to {state.width_m * 1000:.0f} mm: nothing between them")
+            raise GraspStop(FAILED, f"the fingers closed to {state.width_m * 1000:.0f} mm: nothing between them")
 
     # ----------------------------------------------------------------------------- gripper
-    def grip(self, mode: str, **fields) -> None:
+    def grip(self, mode: Literal["position", "grip"], **fields: Any) -> None:
         self._grips += 1  # ids are unique per sender: a second open in one goal is a new command
-        self.svc.gripper_command.put(GripperCommand(stamp_ns=self.svc.clock.now_ns(), command_id=f"{self.ctx.goal_id}-{mode}-{self._grips}",
-                                                    mode=mode, source="motion", **fields))
+        self.send_gripper(GripperCommand(stamp_ns=self.now_ns(), command_id=f"{self.ctx.goal_id}-{mode}-{self._grips}",
+                                         mode=mode, source="motion", **fields))
         self.gripper = None  # the verdict comes from states after the command
 
     async def follow_gripper(self) -> None:
-        async for state in self.svc.bus.subscribe(keys.GRIPPER_STATE, policy="latest"):
+        async for state in self.bus.subscribe(keys.GRIPPER_STATE, policy="latest"):
             self.gripper = state

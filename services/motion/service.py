@@ -119,7 +119,8 @@ class MotionService(Service[MotionSettings]):
     async def _grasp(self, ctx):
         self.controlled_stop = ""
         self.arm.enable()
-        self.grasp = GraspRun(self, ctx)
+        self.grasp = GraspRun(self, ctx, bus=self.bus, now_ns=self.clock.now_ns, settings=self.settings, alive=self.alive,
+                              heartbeats=self.heartbeats, send_gripper=self.gripper_command.put)
         try:
             return await self.grasp.run()
         finally:
@@ -187,6 +188,11 @@ class MotionService(Service[MotionSettings]):
 
     def at(self, q, tolerance_rad: float = 2e-3) -> bool:
         return bool(np.abs(np.array(self.streamer.inp.current_position) - np.asarray(q)).max() < tolerance_rad)
+
+    @property
+    def halted(self) -> bool:
+        """The streamer's last move was halted, not finished."""
+        return bool(self.streamer.halted)
 
     def halt(self, why: str) -> None:
         self.streamer.halt()
@@ -316,6 +322,8 @@ class MotionService(Service[MotionSettings]):
         at speed); a servo cut off from it (a link or bus outage, this process frozen) stayed at the
         last setpoint it got, and must not be dragged on from there."""
         self._resync = False
+        if self.state is None:
+            return  # called on a fresh state only
         measured = np.array(self.state.position[: len(ROBOT.joints)])
         log.warning("joint state back after a stale-state stop: holding the measured pose")
         self.streamer.reset(measured)

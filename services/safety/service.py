@@ -17,16 +17,18 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from typing import TypeVar
 
 from common.bus import keys
 from common.errors import DecodeError
 from common.runtime.freshness import stamp_problem
 from common.runtime.service import Service
-from common.schemas import (EStop, GripperState, JointState, Odometry, SafetyReleaseRequest, SafetyReleaseResponse,
-                            SafetyState, VelocityCommand)
+from common.schemas import EStop, GripperState, JointState, Odometry, SafetyReleaseRequest, SafetyReleaseResponse, SafetyState, VelocityCommand
 from common.schemas.codec import decode
 from services.safety.config import SafetySettings
 from services.safety.latch import Latch, LatchFile, Limits, start_latch, what_moves
+
+T = TypeVar("T")
 
 log = logging.getLogger("mobigrasp.safety")
 
@@ -103,19 +105,25 @@ class SafetyService(Service[SafetySettings]):
         async for message in sub:
             self.latest[name] = (message, time.monotonic())
 
-    def _fresh(self, name: str, window_s: float):
+    def _fresh(self, name: str, window_s: float, kind: type[T]) -> T | None:
+        """The newest ``name`` message if it is younger than ``window_s``, else None."""
         entry = self.latest.get(name)
-        return entry[0] if entry is not None and time.monotonic() - entry[1] < window_s else None
+        if entry is None or time.monotonic() - entry[1] >= window_s:
+            return None
+        message = entry[0]
+        if not isinstance(message, kind):  # run() subscribes each name to its own topic: a bug, never bad input
+            raise TypeError(f"safety: the {name} state is a {type(message).__name__}, not a {kind.__name__}")
+        return message
 
     # ------------------------------------------------------------------ releasing
     async def _release(self, request: SafetyReleaseRequest) -> SafetyReleaseResponse:
         s = self.settings
         refused = stamp_problem(request.stamp_ns, self.clock.now_ns(), s.release_max_age_s, what="release request")
         if refused is None and self.latch.engaged:
-            arm: JointState | None = self._fresh("arm", s.state_fresh_s)  # type: ignore[assignment]
-            base: Odometry | None = self._fresh("base", s.state_fresh_s)  # type: ignore[assignment]
-            gripper: GripperState | None = self._fresh("gripper", s.state_fresh_s)  # type: ignore[assignment]
-            teleop: VelocityCommand | None = self._fresh("teleop", s.teleop_window_s)  # type: ignore[assignment]
+            arm = self._fresh("arm", s.state_fresh_s, JointState)
+            base = self._fresh("base", s.state_fresh_s, Odometry)
+            gripper = self._fresh("gripper", s.state_fresh_s, GripperState)
+            teleop = self._fresh("teleop", s.teleop_window_s, VelocityCommand)
             moving = what_moves(self.limits, arm, base, gripper, teleop)
             if moving:
                 refused = "still moving: " + "; ".join(moving)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 from common.bus.options import bus_config, bus_options
 
@@ -19,7 +18,6 @@ def main(argv: list[str]) -> int:
         return _export_scene(argv)
     if "--reset" in argv:
         return _reset_twin(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on the CPU; set before mujoco loads
     from common.runtime.main import run_service
     from services.sim.service import SimService
 
@@ -37,11 +35,10 @@ def _reset_twin(argv: list[str]) -> int:
     base = None
     if args.base is not None:
         try:
-            base = tuple(float(v) for v in args.base.split(","))
+            x, y, yaw = (float(v) for v in args.base.split(","))
         except ValueError:
             parser.error(f"--base {args.base!r} is not X,Y,YAW")
-        if len(base) != 3:
-            parser.error(f"--base {args.base!r} is not X,Y,YAW")
+        base = (x, y, yaw)
     return reset_main(bus_config(args), args.reset, base)
 
 

@@ -164,7 +164,7 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
             color=names[int(rng.integers(len(names)))], position_m=(x, y, table_h + half[2] + 0.002),
             yaw_rad=float(rng.uniform(-math.pi, math.pi)),
         ))
-    return SceneSpec(seed, variant, tuple(boxes), tuple(objects), table_h, diffuse, direction)  # type: ignore[arg-type]
+    return SceneSpec(seed, variant, tuple(boxes), tuple(objects), table_h, diffuse, direction)
 
 
 def _v(values) -> str:

@@ -13,14 +13,15 @@ import asyncio
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 
 from common.bus import keys, now_ns
+from common.bus.session import Publisher
 from common.robot import ROBOT
 from common.runtime.service import Service
 from common.schemas import (
-    CameraIntrinsics,
     GripperMotorCommand,
     GripperMotorState,
     JointSetpoint,
@@ -68,7 +69,7 @@ class SimService(Service[SimSettings]):
     async def run(self) -> None:
         self._build(self.settings.seed, self.settings.variant)
         bus = self.bus
-        self._pubs = {
+        self._pubs: dict[str, Publisher[Any]] = {
             "camera": bus.publisher(keys.SIM_CAMERA, camera="wrist"),
             "lidar": bus.publisher(keys.SIM_LIDAR),
             "arm": bus.publisher(keys.SIM_ARM_STATE),
@@ -97,16 +98,14 @@ class SimService(Service[SimSettings]):
         if base_pose is not None:
             self.twin.place_base(base_pose.x_m, base_pose.y_m, base_pose.yaw_rad)
         self.camera = WristCamera(self.twin.model, noise_seed=seed + 2) if s.camera_hz > 0 else None
-        self.overview = None
+        self.overview: Any = None  # the record overview's mujoco.Renderer, made on the first record
         self.lidar = LidarCaster(self.twin.model)
         self._schedules = {name: _Schedule(hz) for name, hz in (
             ("camera", s.camera_hz), ("lidar", s.lidar_hz), ("arm", s.joint_state_hz), ("gripper", s.gripper_hz),
             ("odom", s.odom_hz), ("truth", s.truth_hz), ("clock", s.clock_hz), ("record", 1.0 / s.record_period_s if s.record_dir else 0.0),
         )}
         self._seq = dict.fromkeys(self._schedules, 0)
-        self._intrinsics = CameraIntrinsics(
-            width_px=ROBOT.camera.color.width_px, height_px=ROBOT.camera.color.height_px, fx_px=ROBOT.camera.color.fx_px,
-            fy_px=ROBOT.camera.color.fy_px, cx_px=ROBOT.camera.color.cx_px, cy_px=ROBOT.camera.color.cy_px)
+        self._intrinsics = ROBOT.camera.intrinsics()
         self._seed, self._variant = seed, variant
 
     # ----------------------------------------------------------------------------- commands
@@ -133,7 +132,7 @@ class SimService(Service[SimSettings]):
             return
         if self._late("arm", sp.stamp_ns):
             return
-        self.twin.set_arm_target(sp.position)
+        self.twin.set_arm_target(list(sp.position))
 
     def _on_base(self, cmd: VelocityCommand) -> None:
         if self._late("base", cmd.stamp_ns):
@@ -159,7 +158,7 @@ class SimService(Service[SimSettings]):
         for schedule in self._schedules.values():
             schedule.next = t
         self._wall0 = time.monotonic() - t / self.settings.realtime_factor if self.settings.realtime_factor > 0 else time.monotonic()
-        self._rtf_window = []
+        self._rtf_window: list[tuple[float, float]] = []
         log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant})
         self.set_health("ready", f"seed {request.seed} ({request.variant}), {len(self.twin.object_names)} objects")
         return SimResetDone(stamp_ns=now_ns(), seed=request.seed, variant=request.variant, objects=tuple(self.twin.object_names))
@@ -168,7 +167,7 @@ class SimService(Service[SimSettings]):
     async def _physics(self) -> None:
         s = self.settings
         self._wall0 = time.monotonic()
-        self._rtf_window: list[tuple[float, float]] = []
+        self._rtf_window = []
         while True:
             await asyncio.sleep(0)  # let commands, queries and heartbeats in, even when behind real time
             rtf_window = self._rtf_window
@@ -260,9 +259,10 @@ class SimService(Service[SimSettings]):
         directory.mkdir(parents=True, exist_ok=True)
         if self.overview is None:
             self.overview = mujoco.Renderer(self.twin.model, 480, 640)
-        self.overview.update_scene(self.twin.data, camera="overview")
+        overview = self.overview
+        overview.update_scene(self.twin.data, camera="overview")
         frame = self._seq["record"] = self._seq["record"] + 1
-        cv2.imwrite(str(directory / f"overview_{frame:05d}.png"), cv2.cvtColor(self.overview.render(), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(directory / f"overview_{frame:05d}.png"), cv2.cvtColor(overview.render(), cv2.COLOR_RGB2BGR))
         if self.camera is not None:
             color, depth = self.camera.render(self.twin.data)
             cv2.imwrite(str(directory / f"wrist_{frame:05d}.png"), cv2.cvtColor(color, cv2.COLOR_RGB2BGR))

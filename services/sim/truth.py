@@ -3,21 +3,20 @@ as the vision service would get it, with the noise-free depth and the geom id of
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
 
 from common.robot import ROBOT
-from common.schemas import CameraIntrinsics, JointState, RGBDFrame
+from common.schemas import JointState, RGBDFrame
 from services.sim.config import LOOK_POSE_RAD
 from services.sim.scene import ObjectSpec, make_scene
-from services.sim.sensors import WristCamera
+from services.sim.sensors import LidarCaster, WristCamera
 from services.sim.twin import Twin
 
 _C = ROBOT.camera.color
-INTRINSICS = CameraIntrinsics(width_px=_C.width_px, height_px=_C.height_px, fx_px=_C.fx_px, fy_px=_C.fy_px, cx_px=_C.cx_px, cy_px=_C.cy_px)
+INTRINSICS = ROBOT.camera.intrinsics()
 
 
 def view(seed: int, pose=LOOK_POSE_RAD, settle_steps: int = 200, base_pose=None) -> tuple[RGBDFrame, np.ndarray, np.ndarray, Twin]:
@@ -121,7 +120,7 @@ def world_to_arm(twin: Twin, point_world) -> np.ndarray:
     return (np.linalg.inv(T_world_base @ T_base_arm()) @ np.append(np.asarray(point_world, float), 1.0))[:3]
 
 
-def _pose_yaw(twin: Twin, obj: ObjectSpec) -> tuple[np.ndarray, float]:
+def object_pose_yaw(twin: Twin, obj: ObjectSpec) -> tuple[np.ndarray, float]:
     """Where ``obj`` is (world) and its yaw."""
     position, (w, x, y, z) = twin.object_pose(obj.name)
     return position, float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
@@ -132,7 +131,7 @@ def grasp_plan(twin: Twin, obj: ObjectSpec, steps: int = 6) -> tuple[list[np.nda
     straight vertical line, near enough), and 10 cm up again, for a top-down grasp of ``obj`` where it lies,
     the fingers across its narrow side, as deep as the palm allows (5 mm above the object's top)
     with the finger tips 5 mm above the table."""
-    position, yaw = _pose_yaw(twin, obj)
+    position, yaw = object_pose_yaw(twin, obj)
     hx, hy = obj.half_size_m[0], obj.half_size_m[1]
     axis = yaw if hx <= hy else yaw + np.pi / 2
     half_finger = ROBOT.gripper.finger_length_m / 2  # the TCP is mid-finger: tips below, palm above
@@ -163,50 +162,12 @@ def reachable_grasp_targets(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def true_grasp(twin: Twin, obj: ObjectSpec):
-    """The grasp the motion service would plan for ``obj`` if vision saw it perfectly (its true
-    centre, top, support, height and narrow side, ``base_link`` frame): a ``GraspGeometry``."""
-    from common.schemas import FrameRef, TrackUpdate
-    from services.motion.config import MotionSettings
-    from services.motion.grasp import grasp_geometry
+def room_ranges(seed: int, noise: bool = True) -> Callable[[], np.ndarray]:
+    """The twin's room (``make_scene(seed)``) as the lidar on the robot at its start pose sees
+    it: each call casts the 1081 beams (m, NaN = no return), with the twin's range noise unless
+    ``noise`` is False. What a lidar emulator (``services/base/emulator.py``) serves in tests."""
+    import dataclasses
 
-    position, yaw = _pose_yaw(twin, obj)
-    hx, hy, hz = obj.half_size_m
-    major = yaw if hx >= hy else yaw + np.pi / 2
-    top_arm = world_to_arm(twin, (position[0], position[1], position[2] + hz))
-    update = TrackUpdate(stamp_ns=0, track_id="truth", frame_ref=FrameRef(sequence=0, stamp_ns=0), point_base_m=tuple(top_arm.tolist()),
-                         extent_m=(2 * max(hx, hy), 2 * min(hx, hy), 0.0), major_axis_base=(float(np.cos(major)), float(np.sin(major)), 0.0),
-                         top_z_m=float(top_arm[2]), support_z_m=float(top_arm[2] - 2 * hz), confidence=1.0, age_ms=0.0)
-    return grasp_geometry(update, 2 * hz, MotionSettings.model_fields["open_margin_m"].default)
-
-
-def graspable(twin: Twin, obj: ObjectSpec, ik=None) -> bool:
-    """Whether the motion service can plan a grasp of ``obj`` from where the base stands."""
-    from services.motion.grasp import GraspStop, plan_grasp
-    from services.motion.ik import ArmIK
-
-    try:
-        plan_grasp(ik or ArmIK(), true_grasp(twin, obj))
-        return True
-    except GraspStop:
-        return False
-
-
-def room_obstacles(seed: int, resolution_m: float = 0.05, leave_out: str = ""):
-    """The true obstacles of the room of ``seed`` as a grid (``services.base.grid.GridGeometry``,
-    bool cells): walls, cabinets and whole tables (their tops' outline: the robot cannot pass
-    under them); boxes whose name starts with ``leave_out`` (if given) are left out."""
-    from services.base.grid import GridGeometry
-
-    g = GridGeometry(resolution_m, -6.0, -6.0, int(12 / resolution_m), int(12 / resolution_m))
-    occupied = np.zeros(g.shape, np.uint8)
-    for box in make_scene(seed).boxes:
-        if "leg" in box.name or "apron" in box.name or (leave_out and box.name.startswith(leave_out)):
-            continue  # legs and aprons lie inside the table top's outline
-        c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
-        hx, hy = box.half_size_m[:2]
-        corners = np.array([[box.center_m[0] + c * dx - s * dy, box.center_m[1] + s * dx + c * dy]
-                            for dx, dy in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))])
-        r, col = g.fractional(corners[:, 0], corners[:, 1])
-        cv2.fillPoly(occupied, [np.round(np.stack([col, r], axis=1) * 4).astype(np.int32)], 1, shift=2)
-    return g, occupied.astype(bool)
+    twin = Twin(make_scene(seed))
+    caster = LidarCaster(twin.model, ROBOT.lidar if noise else dataclasses.replace(ROBOT.lidar, noise_m=0.0))
+    return lambda: caster.scan(twin.model, twin.data, twin.rng)

@@ -96,10 +96,14 @@ class Twin:
 
     # ---------------------------------------------------------------- commands
     def set_arm_target(self, positions_rad: np.ndarray | list[float]) -> np.ndarray:
-        """Clamp to the joint limits; returns the target that will be applied."""
+        """Clamp to the joint limits; returns the target that will be applied. A target that is not
+        finite is refused (``ValueError``): MuJoCo would take a NaN control and reset the world."""
         lower = [j.lower_rad for j in ROBOT.joints]
         upper = [j.upper_rad for j in ROBOT.joints]
-        self.arm_target = np.clip(np.asarray(positions_rad, dtype=float), lower, upper)
+        target = np.asarray(positions_rad, dtype=float)
+        if target.shape != (len(ROBOT.joints),) or not np.isfinite(target).all():
+            raise ValueError(f"arm target must be {len(ROBOT.joints)} finite joint positions, got {target.tolist()}")
+        self.arm_target = np.clip(target, lower, upper)
         return self.arm_target.copy()
 
     def place_arm(self, positions_rad) -> None:

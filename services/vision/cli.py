@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 
 from common.bus import Bus, BusConfig, RemoteError, keys
-from common.bus.options import bus_config, bus_options
 from common.bus.errors import BusError
+from common.bus.options import bus_config, bus_options
 from common.prompts import add_prompt_options, overlay, prompt_from
-from common.schemas import FrameRef, SegmentationPrompt, SegmentationRequest
+from common.schemas import SegmentationPrompt, SegmentationRequest
 from services.vision.localization import LocalizationError, localize
 
 
@@ -27,7 +27,7 @@ async def segment(config: BusConfig, prompt: SegmentationPrompt, out: Path, time
         frames = bus.subscribe(keys.CAMERA_RGBD, camera="wrist")
         frame = await frames.recv(timeout_s=timeout_s)
         request = SegmentationRequest(request_id=uuid.uuid4().hex[:12], prompt=prompt,
-                                      frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns))
+                                      frame_ref=frame.ref())
         t0 = time.perf_counter()
         result = await bus.query(keys.SEGMENT, request, timeout_s=timeout_s)
         round_trip_ms = (time.perf_counter() - t0) * 1e3

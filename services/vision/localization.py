@@ -131,5 +131,6 @@ def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float
     centred = points - points.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     proj = centred @ vt.T
-    extent = tuple(float(v) for v in np.ptp(proj, axis=0))
-    return extent, tuple(float(v) for v in vt[0]), float(extent[1])  # type: ignore[return-value]
+    ptp, major = np.ptp(proj, axis=0), vt[0]  # 3 each: the points are N x 3
+    extent = (float(ptp[0]), float(ptp[1]), float(ptp[2]))
+    return extent, (float(major[0]), float(major[1]), float(major[2])), extent[1]

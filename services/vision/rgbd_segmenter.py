@@ -256,7 +256,7 @@ class RGBDSegmenter:
             grown[unknown] = similar
         else:
             grown = mask.copy()
-        grown = cv2.morphologyEx(grown.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        grown = np.asarray(cv2.morphologyEx(grown.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)), np.uint8)
         filled = grown.copy()
         flood = np.zeros((filled.shape[0] + 2, filled.shape[1] + 2), np.uint8)
         cv2.floodFill(filled, flood, (0, 0), 1)

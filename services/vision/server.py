@@ -13,7 +13,7 @@ from typing import Any
 from common.bus.channel import RawSample
 from common.schemas import FrameRef, RGBDFrame, SegmentationRequest, SegmentationResult, SegmentMask
 from common.schemas.codec import decode
-from services.vision.segmentation import Segmenter, SegmentationError
+from services.vision.segmentation import SegmentationError, Segmenter
 
 
 class FrameCache:
@@ -80,7 +80,7 @@ class SegmentationServer:
         t2 = time.perf_counter()
         return SegmentationResult(
             request_id=request.request_id,
-            frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns),
+            frame_ref=frame.ref(),
             masks=tuple(SegmentMask(mask=c.mask, score=c.score, box=c.box, area_px=c.area_px) for c in candidates),
             backend=self.segmenter.name, embedding_cached=cached,
             encoder_ms=0.0 if cached else (t1 - t0) * 1e3, decoder_ms=(t2 - t1) * 1e3,

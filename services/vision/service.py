@@ -12,12 +12,14 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import deque
+from collections.abc import Callable
+from typing import Any
 
-
-from common.bus import keys
+from common.bus import Publisher, keys
 from common.bus.channel import RawSample
 from common.errors import MobigraspError
-from common.frozen import fresh_only
+from common.frozen import Signature, fresh_only
+from common.robot.kinematics import T_odom_arm, odom_point
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
 from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest, TrackUpdate
@@ -26,8 +28,8 @@ from services.vision.config import VisionSettings
 from services.vision.drivers import BACKENDS
 from services.vision.frame_signature import encoded_frame_signature, frame_signature
 from services.vision.grounding import GROUNDERS
-from services.vision.segmentation import BACKENDS as SEGMENTERS, TORCH_BACKENDS
-from common.robot.kinematics import T_odom_arm, odom_point
+from services.vision.segmentation import BACKENDS as SEGMENTERS
+from services.vision.segmentation import TORCH_BACKENDS
 from services.vision.server import FrameCache, SegmentationServer
 from services.vision.tracker import Tracker
 
@@ -58,6 +60,12 @@ class VisionService(Service[VisionSettings]):
 
     name = "vision"
     settings_type = VisionSettings
+
+    # made in run() (segment role), used by the tasks it starts
+    tracker: Tracker
+    _tracker_lock: asyncio.Lock
+    _track_pub: Publisher[TrackUpdate]
+    last_track: TrackUpdate | None
 
     def _grounder(self):
         s = self.settings
@@ -143,7 +151,7 @@ class VisionService(Service[VisionSettings]):
         """The newest base odometry (empty until the base publishes): carries tracks along as it drives."""
         self.camera_frozen = False
         """The camera repeats itself (``camera_frozen_s``): its frames are not published, the track is lost."""
-        self.last_track: TrackUpdate | None = None
+        self.last_track = None
         self.frames = FrameCache(s.frame_cache)
         if s.role in ("all", "capture"):
             extra = {}
@@ -164,6 +172,8 @@ class VisionService(Service[VisionSettings]):
                 frames.put_bytes(sample.zbytes)
                 self.frames.add_raw(sample)
 
+            out: Callable[[Any], None]  # a RawSample or an RGBDFrame, as read gives
+            signature: Callable[[Any], Signature | None]
             if self.camera.next_encoded is not None:
                 read, out, signature = self.camera.next_encoded, relay, encoded_frame_signature
             else:

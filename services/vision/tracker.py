@@ -22,9 +22,14 @@ import cv2
 import numpy as np
 
 from common.robot.kinematics import fk
-from common.schemas import FrameRef, PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
+from common.schemas import PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
 from services.vision.localization import LocalizationError, localize
-from services.vision.segmentation import Segmenter, SegmentationError
+from services.vision.segmentation import SegmentationError, Segmenter
+
+
+def _point(v: np.ndarray) -> tuple[float, float, float]:
+    """A 3-vector as the (x, y, z) floats of a message."""
+    return float(v[0]), float(v[1]), float(v[2])
 
 
 def colour_signature(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -112,7 +117,7 @@ class Tracker:
         track.confidence *= 0.7
         track.lost = track.misses >= self.lost_after
         track.mask = None
-        return self._update_message(frame, tuple(float(x) for x in p), seen=False)
+        return self._update_message(frame, _point(p), seen=False)
 
     def _search(self, frame: RGBDFrame, u: float, v: float, wide: bool):
         h, w = frame.depth.shape
@@ -150,9 +155,9 @@ class Tracker:
             box = PixelBox(x0_px=float(xs.min()), y0_px=float(ys.min()), x1_px=float(xs.max() + 1), y1_px=float(ys.max() + 1))
         return TrackUpdate(
             stamp_ns=frame.stamp_ns, track_id=track.track_id,
-            frame_ref=FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns),
+            frame_ref=frame.ref(),
             mask=track.mask if seen else None, box=box, point_camera_m=point_camera,
-            point_base_m=tuple(float(x) for x in track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
+            point_base_m=_point(track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
             top_z_m=track.top_z, support_z_m=track.support_z,
             confidence=float(np.clip(track.confidence, 0.0, 1.0)), age_ms=max(0.0, (frame.stamp_ns - track.last_seen_ns) / 1e6),
             lost=track.lost,

@@ -27,12 +27,11 @@ import logging
 import uuid
 from dataclasses import dataclass
 
-from common.bus import Bus, keys
+from common.bus import Bus, Subscription, keys
 from common.bus.action import ActionClient, GoalHandle
 from common.bus.errors import BusError
 from common.errors import MobigraspError
-from common.schemas import (ArmCommand, EStop, FrameRef, GraspGoal, GripperCommand, NavigationGoal, OperatorPrompt, Pose2D,
-                            RGBDFrame, SegmentationPrompt, VoiceIntent, VoiceTranscript)
+from common.schemas import ArmCommand, EStop, FrameRef, GraspGoal, GripperCommand, NavigationGoal, OperatorPrompt, Pose2D, RGBDFrame, SegmentationPrompt, VoiceIntent, VoiceTranscript
 from common.schemas.types import clip
 from services.voice.config import VoiceSettings
 from services.voice.grammar import parse
@@ -65,7 +64,7 @@ class Commander:
         self.counts = {"heard": 0, "acted": 0, "asked": 0, "ignored": 0, "failed": 0}
         self._grasp = ActionClient(bus, keys.GRASP, clock_ns=now_ns)
         self._navigate = ActionClient(bus, keys.NAVIGATE, clock_ns=now_ns)
-        self._wrist = None
+        self._wrist: Subscription[RGBDFrame] | None = None
 
     def needs_confirmation(self, intent: VoiceIntent, confidence: float) -> bool:
         if intent.action in IMMEDIATE:
@@ -175,8 +174,8 @@ class Commander:
         elif intent.action == "goto" and intent.place is not None:
             x, y, yaw = self.s.places[intent.place]
             await self._prompt(prompt_id, "goto", intent)
-            goal = NavigationGoal(mode="pose", pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw))
-            self.tasks.create_task(self._run_goal(self._navigate, goal, prompt_id), name=f"goto-{prompt_id}")
+            trip = NavigationGoal(mode="pose", pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw))
+            self.tasks.create_task(self._run_goal(self._navigate, trip, prompt_id), name=f"goto-{prompt_id}")
         elif intent.action == "goto" and intent.object is not None:
             ref = await self._wrist_frame()
             if ref is None:
@@ -185,17 +184,17 @@ class Commander:
                 return
             await self._prompt(prompt_id, "goto", intent)
             await self._prompt(prompt_id, "confirm", intent, frame_ref=ref)  # vision tracks it as track prompt_id
-            goal = NavigationGoal(mode="approach", track_id=prompt_id)
-            self.tasks.create_task(self._run_goal(self._navigate, goal, prompt_id), name=f"goto-{prompt_id}")
+            trip = NavigationGoal(mode="approach", track_id=prompt_id)
+            self.tasks.create_task(self._run_goal(self._navigate, trip, prompt_id), name=f"goto-{prompt_id}")
 
     async def _wrist_frame(self) -> FrameRef | None:
         if self._wrist is None:
             self._wrist = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
         try:
-            frame: RGBDFrame = await self._wrist.recv(timeout_s=2.0)
+            frame = await self._wrist.recv(timeout_s=2.0)
         except TimeoutError:
             return None
-        return FrameRef(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns)
+        return frame.ref()
 
     async def _run_goal(self, client: ActionClient, goal, prompt_id: str) -> None:
         goal_id = f"{prompt_id}-{uuid.uuid4().hex[:6]}"

@@ -12,7 +12,8 @@ from common.runtime.settings import ServiceSettings
 class VoiceSettings(ServiceSettings):
     """Voice: speech to operator prompts."""
 
-    audio_sources: tuple[str, ...] = Field(default=("bus",), description="where speech comes from: bus (voice/audio/*: the console's push-to-talk, remote microphones), microphone (sounddevice), file (audio_file, once)")
+    audio_sources: tuple[str, ...] = Field(default=("bus",), description="where speech comes from: bus (voice/audio/*: the console's "
+                                           "push-to-talk, remote microphones), microphone (sounddevice), file (audio_file, once)")
     microphone_device: str | None = Field(default=None, description="microphone: a PortAudio device name or index (default: the system's input)")
     microphone_rate_hz: int = Field(default=16000, ge=8000, le=48000, description="microphone: capture rate, Hz")
     audio_file: Path | None = Field(default=None, description="file: a WAV file played into the service at its own pace (demos)")
@@ -28,7 +29,8 @@ class VoiceSettings(ServiceSettings):
 
     vad_threshold_db: float = Field(default=9.0, gt=0.0, le=40.0, description="voice activity: speech-band energy this far above the noise floor is speech, dB")
     vad_hangover_ms: float = Field(default=400.0, ge=100.0, le=3000.0, description="voice activity: this much silence ends an utterance, ms")
-    vad_pre_roll_ms: float = Field(default=400.0, ge=0.0, le=1000.0, description="voice activity: audio kept before the onset, ms (measured: 260 ms lost word starts; 400 ms gave 43/60 right against 39/60)")
+    vad_pre_roll_ms: float = Field(default=400.0, ge=0.0, le=1000.0, description="voice activity: audio kept before the onset, ms "
+                                   "(measured: 260 ms lost word starts; 400 ms gave 43/60 right against 39/60)")
     vad_post_roll_ms: float = Field(default=300.0, ge=0.0, le=1000.0, description="voice activity: audio kept after the last voiced frame, ms (within the hang-over: no added latency)")
     max_utterance_s: float = Field(default=8.0, ge=1.0, le=30.0, description="an utterance is cut at this length, s")
     utterance_queue: int = Field(default=8, ge=1, le=64, description="utterances waiting for the recognizer; the oldest is dropped beyond, counted")

@@ -17,6 +17,8 @@ from functools import lru_cache
 
 from common.errors import MobigraspError
 from common.schemas import ObjectDescription, VoiceIntent
+from common.schemas.operator import VoiceAction
+from common.schemas.types import GripProfile
 
 
 class GrammarError(MobigraspError):
@@ -30,10 +32,10 @@ KINDS = ("cup", "mug", "can", "cube", "block", "box", "ball", "egg", "bottle", "
 SIZES = ("big", "small", "large", "little", "biggest", "smallest")
 POSITIONS_BEFORE = ("left", "right", "leftmost", "rightmost", "nearest", "closest", "farthest", "middle")
 POSITIONS_AFTER = ("left", "right", "middle")  # "on the left", "in the middle"
-MANNER = {"gently": "fragile", "carefully": "fragile", "firmly": "firm"}
+MANNER: dict[str, GripProfile] = {"gently": "fragile", "carefully": "fragile", "firmly": "firm"}
 
 # Verb phrases of each action, longest first where one is a prefix of another.
-ACTIONS: dict[str, tuple[str, ...]] = {
+ACTIONS: dict[VoiceAction, tuple[str, ...]] = {
     "stop": ("emergency stop", "stop", "halt", "freeze"),
     "cancel": ("never mind", "cancel", "abort"),
     "bring": ("bring me", "give me", "hand me", "bring"),
@@ -187,7 +189,7 @@ def _parse(text: str, places: tuple[str, ...]) -> VoiceIntent | None:
             continue
         i, phrase = min(hits)
         rest = words[i + len(phrase.split()):]
-        profile = next((MANNER[w] for w in words if w in MANNER), "normal")
+        profile: GripProfile = next((MANNER[w] for w in words if w in MANNER), "normal")
         if action == "goto":
             tail = " ".join(w for w in rest if w != "the")
             place = next((p for p in places if p == tail), None)
@@ -202,7 +204,7 @@ def _parse(text: str, places: tuple[str, ...]) -> VoiceIntent | None:
             return VoiceIntent(action=action, object=obj, profile=profile)
         if action == "release":
             return VoiceIntent(action="release", object=describe(words))
-        return VoiceIntent(action=action)  # type: ignore[arg-type]
+        return VoiceIntent(action=action)
     return None
 
 

@@ -190,15 +190,28 @@ class UtteranceSegmenter:
         self._post_roll_frames = math.ceil(s.post_roll_ms / frame_ms - 1e-9)
         self._max_samples = int(round(s.max_utterance_s * rate_hz))
         self._history = deque(maxlen=self._window_frames + self._pre_roll_frames)
-        self._recent_db = deque(maxlen=max(2, int(round(s.floor_window_s * 1000.0 / frame_ms))))
+        self._recent_db: deque[float] = deque(maxlen=max(2, int(round(s.floor_window_s * 1000.0 / frame_ms))))
         self._hann = np.hanning(self._frame_len)
         freqs_hz = np.fft.rfftfreq(self._frame_len, 1.0 / rate_hz)
         self._band = (freqs_hz >= SPEECH_BAND_HZ[0]) & (freqs_hz <= SPEECH_BAND_HZ[1])
         self._power_scale = 2.0 / (self._frame_len * float(np.sum(self._hann**2)))
 
+    @property
+    def _rate(self) -> int:
+        """The stream's sample rate, Hz (set by the first block)."""
+        if self._rate_hz is None:
+            raise RuntimeError("UtteranceSegmenter: no sample rate before the first block")
+        return self._rate_hz
+
+    def _floor(self) -> float:
+        """The noise floor, dB (set by the first frame)."""
+        if self._floor_db is None:
+            raise RuntimeError("UtteranceSegmenter: no noise floor before the first frame")
+        return self._floor_db
+
     def _ns(self, n_samples: int) -> int:
         """Duration of ``n_samples`` in ns."""
-        return round(n_samples * 1e9 / self._rate_hz)
+        return round(n_samples * 1e9 / self._rate)
 
     def _vad(self, block: AudioBlock, may_speak: bool) -> list[Utterance]:
         """Cut the pending samples plus ``block`` into whole frames and run each through the VAD;
@@ -237,7 +250,7 @@ class UtteranceSegmenter:
             self._first_db.append(level_db)
             self._floor_db = float(np.percentile(self._first_db, 20))
         self._recent_db.append(level_db)
-        floor_db = min(self._floor_db, level_db)  # a floor above a quiet frame is wrong: follow it down
+        floor_db = min(self._floor(), level_db)  # a floor above a quiet frame is wrong: follow it down
         if len(self._recent_db) == self._recent_db.maxlen:  # louder for a whole window: the noise rose
             floor_db = max(floor_db, min(self._recent_db))
         loud = energy_db >= s.min_level_dbfs and energy_db - floor_db >= s.threshold_db
@@ -275,7 +288,7 @@ class UtteranceSegmenter:
         voiced = frames[last_voiced]
         return Utterance(
             samples=np.concatenate([f.samples for f in frames]),
-            sample_rate_hz=self._rate_hz,
+            sample_rate_hz=self._rate,
             start_ns=frames[0].start_ns,
             end_ns=voiced.start_ns + self._ns(voiced.samples.shape[0]),
             reason=reason,
@@ -285,6 +298,8 @@ class UtteranceSegmenter:
         """End the VAD utterance: keep its frames up to the last voiced one plus the post-roll; the
         frames after them go back to the history (pre-roll of the next)."""
         speech, self._speech = self._speech, None
+        if speech is None:
+            raise RuntimeError("UtteranceSegmenter: no VAD utterance to end")
         if speech.last_voiced is None:  # only what followed a max_length cut, and no speech in it
             self._history.extend(speech.frames)
             return None
@@ -299,9 +314,11 @@ class UtteranceSegmenter:
         a muted microphone came on) than that the floor is right: it is raised to the quiet end of
         the utterance, so that the detector does not stay stuck in speech."""
         speech = self._speech
+        if speech is None:
+            raise RuntimeError("UtteranceSegmenter: no VAD utterance to cut")
         self._speech = _Speech(unvoiced_run=speech.unvoiced_run)
         quiet_db = float(np.percentile([f.level_db for f in speech.frames], 20))
-        self._floor_db = max(self._floor_db, quiet_db)
+        self._floor_db = max(self._floor(), quiet_db)
         if speech.last_voiced is None:
             return []
         return [self._utterance(speech.frames, speech.last_voiced, "max_length")]
@@ -335,9 +352,11 @@ class UtteranceSegmenter:
 
     def _end_push_to_talk(self, end_ns: int, reason: UtteranceReason) -> Utterance | None:
         ptt, self._ptt = self._ptt, None
+        if ptt is None:
+            raise RuntimeError("UtteranceSegmenter: no push-to-talk utterance to end")
         if ptt.n_samples == 0:
             return None
-        return Utterance(np.concatenate(ptt.chunks), self._rate_hz, ptt.start_ns, end_ns, reason)
+        return Utterance(np.concatenate(ptt.chunks), self._rate, ptt.start_ns, end_ns, reason)
 
     @staticmethod
     def _append(out: list[Utterance], utterance: Utterance | None) -> None:

@@ -129,7 +129,7 @@ class Stack:
     def start(self) -> Stack:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MOBIGRASP_")}
         env.update(MOBIGRASP_ROBOT=self.robot, MOBIGRASP_ZENOH_CONNECT=self.endpoint, PYTHONUNBUFFERED="1",
-                   MOBIGRASP_SAFETY_STATE_DIR=str(self.log_dir / "safety"), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), **self.env)
+                   MOBIGRASP_SAFETY_STATE_DIR=str(self.log_dir / "safety"), **self.env)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_dir / "up.log", "ab") as out:
             self.proc = subprocess.Popen(

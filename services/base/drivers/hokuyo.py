@@ -31,8 +31,7 @@ import numpy as np
 
 from common.runtime.driver import DriverError
 from common.schemas import LidarScan
-from services.base.drivers import LidarDriver
-from services.base.drivers import scip
+from services.base.drivers import LidarDriver, scip
 
 log = logging.getLogger("mobigrasp.base.hokuyo")
 MAX_RESPONSE_BYTES = 64 * 1024  # a UTM-30LX scan is about 3.4 kB: anything this long without LF LF is noise
@@ -60,6 +59,9 @@ class _Link:
                     self._buffer.clear()
                     raise scip.ScipFramingError(f"hokuyo lidar: {MAX_RESPONSE_BYTES} bytes from {self.where} without LF LF")
                 self._buffer += await self._receive()
+
+    async def open(self) -> None:
+        raise NotImplementedError
 
     async def _receive(self) -> bytes:
         raise NotImplementedError
@@ -151,9 +153,15 @@ class _TcpLink(_Link):
         except (OSError, TimeoutError) as exc:
             raise DriverError(f"hokuyo lidar: cannot connect to {self.where}: {exc or 'timed out'}") from exc
 
+    def _streams(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        if self._reader is None or self._writer is None:
+            raise DriverError(f"hokuyo lidar: {self.where} is not open")
+        return self._reader, self._writer
+
     async def _receive(self) -> bytes:
+        reader, _ = self._streams()
         try:
-            chunk = await self._reader.read(65536)
+            chunk = await reader.read(65536)
         except OSError as exc:
             raise DriverError(f"hokuyo lidar: reading {self.where} failed: {exc}") from exc
         if not chunk:
@@ -161,9 +169,10 @@ class _TcpLink(_Link):
         return chunk
 
     async def send(self, data: bytes) -> None:
+        _, writer = self._streams()
         try:
-            self._writer.write(data)
-            await self._writer.drain()
+            writer.write(data)
+            await writer.drain()
         except OSError as exc:
             raise DriverError(f"hokuyo lidar: writing to {self.where} failed: {exc}") from exc
 
@@ -241,8 +250,15 @@ class HokuyoLidar(LidarDriver):
 
     async def next_scan(self, timeout_s: float) -> LidarScan:
         self._require()
+        queue = self._scans()
         async with asyncio.timeout(timeout_s):
-            return await self._queue.get()
+            return await queue.get()
+
+    def _scans(self) -> asyncio.Queue[LidarScan]:
+        """The scan queue, made by ``connect``."""
+        if self._queue is None:
+            raise DriverError(f"hokuyo lidar on {self.port} is not connected")
+        return self._queue
 
     # ------------------------------------------------------------------ the session
     async def _open_session(self) -> None:
@@ -325,7 +341,7 @@ class HokuyoLidar(LidarDriver):
                 self._link = None
                 await asyncio.shield(link.close())  # closed even if close() cancels this task meanwhile
                 with contextlib.suppress(asyncio.QueueEmpty):
-                    self._queue.get_nowait()  # a scan from before the loss is stale
+                    self._scans().get_nowait()  # a scan from before the loss is stale
             await asyncio.sleep(self.reconnect_s)
             try:
                 await self._open_session()
@@ -380,6 +396,7 @@ class HokuyoLidar(LidarDriver):
 
     def _deliver(self, message: LidarScan) -> None:
         self.stats["scans"] += 1
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(message)
+        queue = self._scans()
+        if queue.full():
+            queue.get_nowait()
+        queue.put_nowait(message)

@@ -117,7 +117,7 @@ def decode_array(text: bytes, chars: int) -> np.ndarray:
     if bad.size:
         raise ScipFramingError(f"SCIP: data character {bytes(raw[bad[:1]])!r} at {bad[0]} is outside the encoding (0x30..0x6F)")
     six = (raw - 0x30).astype(np.uint32).reshape(-1, chars)
-    value = np.zeros(six.shape[0], dtype=np.uint32)
+    value: np.ndarray = np.zeros(six.shape[0], dtype=np.uint32)
     for k in range(chars):
         value = (value << 6) | six[:, k]
     return value

@@ -29,7 +29,9 @@ class SimBase(BaseDriver):
 class SimLidar(LidarDriver):
     def __init__(self, bus: Bus) -> None:
         super().__init__()
-        self._scans = SubscribedStream(bus, keys.SIM_LIDAR)
+        # the newest scan only, as the Hokuyo driver's one-slot queue gives: a base behind on its
+        # scans acts on the present, not on a backlog of the past
+        self._scans = SubscribedStream(bus, keys.SIM_LIDAR, policy="latest")
         self._streams.append(self._scans)
 
     async def next_scan(self, timeout_s: float) -> LidarScan:

@@ -58,7 +58,8 @@ class OdriveCan(MotorController):
         self._enabled_wanted = False
         self._pos_rev = self._vel_rev_s = math.nan
         self._iq_set = self._iq = 0.0
-        self._axis_error, self._axis_state = 0, p.AxisState.UNDEFINED
+        self._axis_error = 0
+        self._axis_state: int = p.AxisState.UNDEFINED  # the heartbeat's raw byte: states beyond AxisState's come too
         self._t_feedback = self._t_heartbeat = -math.inf
         self._bus_off = self._passive = False
         self._t_error = -math.inf

@@ -51,9 +51,9 @@ class DynamixelArm(ArmDriver):
         n = len(ROBOT.joints)
         self.port = port or getattr(settings, "arm_port", "/dev/ttyUSB0")
         self.baudrate = baudrate or getattr(settings, "arm_baudrate", 1_000_000)
-        self.ids = tuple(ids or getattr(settings, "arm_ids", range(1, n + 1)))
-        self.zero_counts = tuple(zero_counts or getattr(settings, "arm_zero_counts", (X.CENTER,) * n))
-        self.directions = tuple(directions or getattr(settings, "arm_directions", (1,) * n))
+        self.ids = tuple(ids) if ids else tuple(getattr(settings, "arm_ids", range(1, n + 1)))
+        self.zero_counts = tuple(zero_counts) if zero_counts else tuple(getattr(settings, "arm_zero_counts", (X.CENTER,) * n))
+        self.directions = tuple(directions) if directions else tuple(getattr(settings, "arm_directions", (1,) * n))
         for name, values in (("ids", self.ids), ("zero_counts", self.zero_counts), ("directions", self.directions)):
             if len(values) != n:
                 raise DriverError(f"dynamixel arm: {name} needs {n} values (joint0..joint{n - 1}), got {len(values)}")

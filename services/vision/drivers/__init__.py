@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
+
+from common.bus import RawSample
 from common.runtime.driver import Driver
 from common.schemas import RGBDFrame
 
@@ -18,6 +21,6 @@ class CameraDriver(Driver):
         """The next frame; ``TimeoutError`` if none within ``timeout_s``."""
         raise NotImplementedError
 
-    next_encoded = None
+    next_encoded: Callable[[float], Awaitable[RawSample]] | None = None
     """Optional: ``async (timeout_s) -> RawSample`` for a camera whose frames arrive encoded with
     our codec (the twin's); the service then relays them without decoding."""

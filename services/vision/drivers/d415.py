@@ -19,11 +19,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from common.schemas import CameraIntrinsics, JointState, RGBDFrame
+from common.schemas.camera import DistortionModel
 from services.vision.drivers import CameraDriver
 
 log = logging.getLogger("mobigrasp.vision.d415")
 
-DISTORTION_MODELS = {"none": "none", "brown_conrady": "brown_conrady", "inverse_brown_conrady": "inverse_brown_conrady",
+DISTORTION_MODELS: dict[str, DistortionModel] = {"none": "none", "brown_conrady": "brown_conrady", "inverse_brown_conrady": "inverse_brown_conrady",
                      "kannala_brandt4": "kannala_brandt4"}
 
 

@@ -22,13 +22,13 @@ import torch.nn.functional as F
 
 from common.errors import ConfigError
 from common.schemas import RGBDFrame, SegmentationPrompt
-from services.vision.sam.modules import ImageEncoderViT, MaskDecoder, PromptEncoder, TwoWayTransformer
-from services.vision.sam.tiny_vit import CLASSIFIER_KEYS, TinyViT
 from services.vision.grounding import Grounder
 from services.vision.rgbd_segmenter import RGBDSegmenter
+from services.vision.sam.modules import ImageEncoderViT, MaskDecoder, PromptEncoder, TwoWayTransformer
+from services.vision.sam.tiny_vit import CLASSIFIER_KEYS, TinyViT
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt
 
-VARIANTS = {  # embed_dim, depth, heads, global attention blocks: as Meta's build_sam
+VARIANTS: dict[str, tuple[int, int, int, tuple[int, ...]] | None] = {  # embed_dim, depth, heads, global attention blocks: as Meta's build_sam
     "vit_b": (768, 12, 12, (2, 5, 8, 11)),
     "vit_l": (1024, 24, 16, (5, 11, 17, 23)),
     "vit_h": (1280, 32, 16, (7, 15, 23, 31)),
@@ -43,14 +43,18 @@ class SamModel(torch.nn.Module):
     """The three networks under the checkpoint's names (``image_encoder.*``, ``prompt_encoder.*``,
     ``mask_decoder.*``, plus ``pixel_mean``/``pixel_std``)."""
 
+    pixel_mean: torch.Tensor  # buffers, registered in __init__
+    pixel_std: torch.Tensor
+
     def __init__(self, variant: str = "vit_b") -> None:
         super().__init__()
         if variant not in VARIANTS:
             raise ConfigError(f"unknown SAM variant {variant!r}; one of {', '.join(VARIANTS)}")
-        if variant == "vit_t":
+        spec = VARIANTS[variant]
+        if spec is None:  # vit_t
             self.image_encoder: torch.nn.Module = TinyViT()
         else:
-            dim, depth, heads, global_idx = VARIANTS[variant]
+            dim, depth, heads, global_idx = spec
             self.image_encoder = ImageEncoderViT(embed_dim=dim, depth=depth, num_heads=heads, global_attn_indexes=global_idx)
         self.prompt_encoder = PromptEncoder()
         self.mask_decoder = MaskDecoder(transformer=TwoWayTransformer())

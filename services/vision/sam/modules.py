@@ -8,6 +8,7 @@ transformer mask decoder. Shapes follow the paper: a 1024x1024 image gives a 256
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -159,6 +160,8 @@ class ImageEncoderViT(nn.Module):
 
 
 class PositionEmbeddingRandom(nn.Module):
+    positional_encoding_gaussian_matrix: torch.Tensor  # a buffer, registered in __init__
+
     def __init__(self, num_pos_feats: int = 64, scale: float = 1.0) -> None:
         super().__init__()
         self.register_buffer("positional_encoding_gaussian_matrix", scale * torch.randn((2, num_pos_feats)))
@@ -205,6 +208,10 @@ class PromptEncoder(nn.Module):
     def get_dense_pe(self) -> torch.Tensor:
         return self.pe_layer(self.image_embedding_size).unsqueeze(0)
 
+    def _point_embedding(self, label: int) -> torch.Tensor:
+        """The learned embedding of point label ``label`` (0, 1: clicks; 2, 3: box corners)."""
+        return cast(nn.Embedding, self.point_embeddings[label]).weight  # the ModuleList holds the 4 nn.Embedding of __init__
+
     def _points(self, points: torch.Tensor, labels: torch.Tensor, pad: bool) -> torch.Tensor:
         points = points + 0.5  # the centre of the pixel
         if pad:
@@ -213,20 +220,20 @@ class PromptEncoder(nn.Module):
         emb = self.pe_layer.forward_with_coords(points, self.input_image_size)
         emb[labels == -1] = 0.0
         emb[labels == -1] += self.not_a_point_embed.weight
-        emb[labels == 0] += self.point_embeddings[0].weight
-        emb[labels == 1] += self.point_embeddings[1].weight
+        emb[labels == 0] += self._point_embedding(0)
+        emb[labels == 1] += self._point_embedding(1)
         return emb
 
     def _boxes(self, boxes: torch.Tensor) -> torch.Tensor:
         corners = self.pe_layer.forward_with_coords((boxes + 0.5).reshape(-1, 2, 2), self.input_image_size)
-        corners[:, 0, :] += self.point_embeddings[2].weight
-        corners[:, 1, :] += self.point_embeddings[3].weight
+        corners[:, 0, :] += self._point_embedding(2)
+        corners[:, 1, :] += self._point_embedding(3)
         return corners
 
     def forward(self, points: tuple[torch.Tensor, torch.Tensor] | None, boxes: torch.Tensor | None,
                 masks: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         bs = points[0].shape[0] if points is not None else boxes.shape[0] if boxes is not None else masks.shape[0] if masks is not None else 1
-        device = self.point_embeddings[0].weight.device
+        device = self._point_embedding(0).device
         sparse = torch.empty((bs, 0, self.embed_dim), device=device)
         if points is not None:
             sparse = torch.cat([sparse, self._points(points[0], points[1], pad=boxes is None)], dim=1)

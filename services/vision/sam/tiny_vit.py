@@ -17,6 +17,7 @@ part of the segmenter; the loader drops it.
 from __future__ import annotations
 
 import itertools
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -41,8 +42,14 @@ class Conv2dBN(nn.Sequential):
     def folded(self) -> nn.Conv2d:
         """One convolution equal to this pair in eval mode (the batch norm folded into it)."""
         c, bn = self.c, self.bn
+        if bn.running_mean is None or bn.running_var is None:
+            raise RuntimeError("Conv2dBN.folded: the batch norm keeps no running statistics")
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-        conv = nn.Conv2d(c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding, groups=c.groups, bias=True)
+        # nn.Conv2d holds kernel_size, stride and a padding given as a number (as in __init__) as pairs
+        kernel, stride, pad = cast(tuple[int, int], c.kernel_size), cast(tuple[int, int], c.stride), cast(tuple[int, int], c.padding)
+        conv = nn.Conv2d(c.in_channels, c.out_channels, kernel, stride, pad, groups=c.groups, bias=True)
+        if conv.bias is None:
+            raise RuntimeError("Conv2dBN.folded: nn.Conv2d(bias=True) made no bias")
         conv.weight.copy_(c.weight * scale[:, None, None, None])
         conv.bias.copy_(bn.bias - bn.running_mean * scale)
         return conv.to(c.weight.device, c.weight.dtype)
@@ -115,6 +122,8 @@ class Mlp(nn.Module):
 class WindowAttention(nn.Module):
     """Multi-head attention inside one ``window`` x ``window`` window, with a learned bias per head
     and per (|dy|, |dx|) offset between the two tokens (LeViT's attention bias)."""
+
+    attention_bias_idxs: torch.Tensor  # a buffer, registered in __init__
 
     def __init__(self, dim: int, heads: int, window: int) -> None:
         super().__init__()
@@ -217,7 +226,7 @@ class TinyViT(nn.Module):
         layout, so do it after loading a checkpoint, on a model that will not be trained or saved."""
         self.eval()
         fold_batch_norms_(self)
-        self.to(memory_format=torch.channels_last)
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
         self.channels_last = True
         return self
 

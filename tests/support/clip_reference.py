@@ -9,6 +9,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import torch
+
 _PACKAGE = Path(importlib.util.find_spec("clip").submodule_search_locations[0])
 MERGES_FILE = _PACKAGE / "bpe_simple_vocab_16e6.txt.gz"
 
@@ -23,3 +25,14 @@ def _load(name: str):
 
 model = _load("model")
 simple_tokenizer = _load("simple_tokenizer")
+
+
+def tiny_reference(seed: int = 0):
+    """OpenAI's CLIP class at a small size (the full vocabulary), random weights."""
+    ref = model.CLIP(embed_dim=32, image_resolution=32, vision_layers=2, vision_width=128, vision_patch_size=8, context_length=16,
+                     vocab_size=49408, transformer_width=128, transformer_heads=2, transformer_layers=2).eval()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in ref.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+    return ref

@@ -1,0 +1,125 @@
+"""Where and how to grasp, as pure functions of what the track says: the grasp pose from a track
+update (``grasp_geometry``) and a straight approach line to it solved with the arm's IK
+(``plan_grasp``). No bus, no clock, no arm: the phase runner (``grasp.py``) calls these, and the
+tests and the benchmarks' judge (``bench/judge.py``) call them on synthetic or true tracks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import MobigraspError
+from common.robot import ROBOT
+from common.robot.kinematics import T_base_arm
+from common.schemas import GraspOutcome, TrackUpdate
+from services.motion.check import Box
+from services.motion.ik import Approach, ArmIK, IKError, Standoff
+
+TIP_CLEARANCE_M = 0.008  # finger tips above the object's estimated bottom
+MIN_HEIGHT_M = 0.02  # an object is assumed at least this tall
+SUPPORT_BELOW_M = 0.02  # the support surface box's top, below the estimated bottom
+SUPPORT_HALF_M = 0.25  # and its half size around the object
+MIN_PREGRASP_M = 0.06  # the shortest approach line
+WAYPOINT_TOL_M = 0.005  # the approach line's waypoints before the grasp pose: near enough
+RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
+
+
+class GraspStop(MobigraspError):
+    """The goal ends here: ``outcome`` and ``reason`` go into the result; ``standoff`` (an
+    ``ik.standoff`` pose) where the base should stand, for ``out_of_reach``."""
+
+    def __init__(self, outcome: GraspOutcome, reason: str, standoff: Standoff | None = None) -> None:
+        super().__init__(reason)
+        self.outcome, self.reason, self.standoff = GraspOutcome(outcome), reason, standoff
+
+
+@dataclass(frozen=True)
+class GraspGeometry:
+    """Where to grasp, ``base_link`` frame: the TCP at ``grasp_m``, the fingers closing along
+    ``closing_yaw_rad`` (across the object's narrow side), opened to ``open_width_m`` first; the
+    object's estimated ``top_z_m`` and ``bottom_z_m``."""
+
+    grasp_m: np.ndarray
+    closing_yaw_rad: float
+    open_width_m: float
+    top_z_m: float
+    bottom_z_m: float
+
+    @property
+    def support(self) -> Box:
+        """The surface the object stands on, as an obstacle for the pre-execution check."""
+        x, y, z = self.grasp_m[0], self.grasp_m[1], self.bottom_z_m - SUPPORT_BELOW_M
+        return Box("support surface", (x - SUPPORT_HALF_M, y - SUPPORT_HALF_M, z - 0.05), (x + SUPPORT_HALF_M, y + SUPPORT_HALF_M, z))
+
+
+def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -> GraspGeometry:
+    """The grasp for the object as ``update`` sees it: the finger tips ``TIP_CLEARANCE_M`` above
+    its bottom, or as deep as the fingers go, whichever is higher. The top and the bottom are
+    the track's (its highest points, the surface around it) where it has them; else the top
+    from the visible points' centroid and spread, and the object ``height_m`` tall (the
+    tallest its views have shown it)."""
+    if update.point_base_m is None or update.extent_m is None:
+        raise GraspStop(GraspOutcome.LOST_TARGET, f"track {update.track_id} gives no 3D point in the arm frame")
+    g = ROBOT.gripper
+    T = T_base_arm()
+    x, y, z = update.point_base_m
+    p = (T @ np.array([x, y, z, 1.0]))[:3]
+    _, minor, vertical = update.extent_m
+
+    def height_in_base(z_arm: float) -> float:
+        return float((T @ np.array([x, y, z_arm, 1.0]))[2])
+
+    top = height_in_base(update.top_z_m) if update.top_z_m is not None else float(p[2] + vertical / 2)
+    support = height_in_base(update.support_z_m) if update.support_z_m is not None else None
+    if support is not None and support < top - 0.75 * MIN_HEIGHT_M:
+        height = top - support
+    else:  # no surface seen around it (or not below its top): what the views showed
+        height = max(height_m, vertical, MIN_HEIGHT_M)
+    depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
+    tcp_z = top - depth + g.finger_length_m / 2
+    major = update.major_axis_base or (1.0, 0.0, 0.0)
+    closing = math.atan2(major[1], major[0]) + math.pi / 2  # across the narrow side
+    open_width = min(g.max_width_m, max(minor + open_margin_m, 0.05))
+    return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height)
+
+
+@dataclass(frozen=True)
+class GraspPlan:
+    pregrasp: np.ndarray  # joints at the start of the approach line
+    line: list[np.ndarray]  # joints along it, the grasp pose last
+    axis: np.ndarray  # the approach direction (base_link)
+    distance_m: float  # the approach line's length
+    mode: Approach  # top or front
+
+
+def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", distance_m: float = 0.12, steps: int = 4,
+               seed: np.ndarray | None = None) -> GraspPlan:
+    """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
+    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
+    (``out_of_reach``, with the standoff pose where the base should stand) if there is none."""
+    mode: Approach = "top" if approach == "auto" else approach  # auto: top-down (see the module's ik)
+    try:
+        grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
+        axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
+        why = ""
+        for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
+            line: list[np.ndarray] = []
+            try:
+                for f in np.linspace(0.0, 1.0, steps + 1)[1:]:  # from the grasp back along the approach
+                    point = geometry.grasp_m - axis * distance * f
+                    line.append(ik.solve(point, mode, geometry.closing_yaw_rad, seed=line[-1] if line else grasp.q,
+                                         tolerance_m=WAYPOINT_TOL_M).q)
+            except IKError as exc:
+                why = f"no {mode} approach line to the grasp: {exc}"
+                continue
+            line.reverse()
+            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode)
+    except IKError as exc:
+        why = str(exc)
+    try:
+        stand = ik.standoff(geometry.grasp_m, mode)
+    except IKError:
+        stand = None
+    raise GraspStop(GraspOutcome.OUT_OF_REACH, why, stand)

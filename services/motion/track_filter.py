@@ -1,0 +1,94 @@
+"""What a grasp believes about its target, from the tracker's updates: which updates count as
+fresh views (a 3D point, not aged, confident enough, and not a jump), and the grasp estimated
+from the best of them. Pure: no bus and no clock of its own (the caller passes the time), so the
+tests drive it with synthetic updates.
+
+* **Fresh**: an update with a 3D point and an extent, ``age_ms == 0`` (the tracker saw it in this
+  frame; a miss repeats the last estimate, aged) and ``confidence >= min_confidence``.
+* **The jump gate**: a fresh update more than ``max_jump_m`` from the last accepted one is set
+  aside once or twice (a partial view, a wrong match); ``jumps_to_accept`` in a row mean the
+  object moved, and the last of them is accepted.
+* **Lost**: a ``lost`` update marks the target lost until the next fresh update.
+* **The estimate**: the median of the ``last`` most confident of the newest ``3 * last`` fresh
+  views (confidence in steps of 0.1, the newer first among equals): close up, a dark object's
+  depth thins out and its views lose confidence, and the better views before count. The height
+  is the 80th percentile of every view's, the support the 20th percentile of the surfaces seen
+  (the surface does not rise: a close view's ring may lie on the object itself).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.schemas import TrackUpdate
+from services.motion.grasp_plan import GraspGeometry, grasp_geometry
+
+
+@dataclass
+class TrackFilter:
+    track_id: str
+    min_confidence: float
+    max_jump_m: float
+    jumps_to_accept: int = 3
+    keep: int = 300
+
+    def __post_init__(self) -> None:
+        self.updates: deque[TrackUpdate] = deque(maxlen=self.keep)
+        self.accepted = 0
+        """Fresh updates accepted so far (``updates`` keeps the newest ``keep``)."""
+        self.fresh_at = -math.inf
+        """When the last one was accepted (the caller's clock, s)."""
+        self.lost = ""
+        """Why the target is lost, until the next fresh update; empty while it is not."""
+        self._jumps = 0
+
+    def offer(self, update: TrackUpdate, now_s: float) -> bool:
+        """Take one update of any track; whether it was accepted as a fresh view of this one."""
+        if update.track_id != self.track_id:
+            return False
+        if update.lost:
+            self.lost = f"the tracker lost {self.track_id}"
+            return False
+        if update.point_base_m is None or update.extent_m is None or update.age_ms > 0.0 or update.confidence < self.min_confidence:
+            return False  # a miss (the last estimate, aged) or a doubtful view: not fresh
+        last = self.updates[-1].point_base_m if self.updates else None
+        if last is not None and float(np.linalg.norm(np.subtract(update.point_base_m, last))) > self.max_jump_m:
+            self._jumps += 1
+            if self._jumps < self.jumps_to_accept:
+                return False
+        self._jumps = 0
+        self.lost = ""
+        self.updates.append(update)
+        self.accepted += 1
+        self.fresh_at = now_s
+        return True
+
+    def clear(self) -> None:
+        """Forget the views so far (the base moved: their points are in the frame it left)."""
+        self.updates.clear()
+        self._jumps = 0
+
+    def estimate(self, open_margin_m: float, last: int = 1) -> GraspGeometry:
+        """The grasp from the median of the ``last`` best of the newest views (see the module)."""
+        if not self.updates:
+            raise ValueError(f"no fresh view of track {self.track_id} to estimate a grasp from")
+        newest = list(self.updates)[-3 * last:]
+        ranked = sorted(range(len(newest)), key=lambda i: (round(newest[i].confidence, 1), i), reverse=True)
+        recent = [newest[i] for i in sorted(ranked[:last])]  # fresh views: each has a point and an extent (``offer``)
+        height = float(np.percentile([u.extent_m[2] for u in self.updates if u.extent_m is not None], 80))
+        best = recent[-1]
+        if len(recent) > 1:
+            tops = [u.top_z_m for u in recent if u.top_z_m is not None]
+            points = [u.point_base_m for u in recent if u.point_base_m is not None]
+            extents = [u.extent_m for u in recent if u.extent_m is not None]
+            best = best.model_copy(update={"point_base_m": tuple(np.median(points, axis=0).tolist()),
+                                           "extent_m": tuple(np.median(extents, axis=0).tolist()),
+                                           "top_z_m": float(np.median(tops)) if tops else None})
+        supports = [u.support_z_m for u in self.updates if u.support_z_m is not None]
+        if supports:
+            best = best.model_copy(update={"support_z_m": float(np.percentile(supports, 20))})
+        return grasp_geometry(best, height, open_margin_m)

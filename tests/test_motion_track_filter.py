@@ -1,0 +1,91 @@
+"""The grasp's track filter on synthetic track updates: what counts as a fresh view, the jump gate,
+lost and found, and the estimate from the most confident of the newest views."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.robot.kinematics import T_base_arm
+from common.schemas import FrameRef, TrackUpdate
+from services.motion.track_filter import TrackFilter
+
+MARGIN_M = 0.02
+
+
+def update(x: float = 0.3, y: float = 0.0, z: float = -0.1, *, track: str = "t", confidence: float = 0.9, age_ms: float = 0.0,
+           lost: bool = False, extent=(0.06, 0.04, 0.05), top: float | None = None, support: float | None = None, seq: int = 1) -> TrackUpdate:
+    return TrackUpdate(stamp_ns=seq, track_id=track, frame_ref=FrameRef(sequence=seq, stamp_ns=seq), point_base_m=(x, y, z), extent_m=extent,
+                       major_axis_base=(1.0, 0.0, 0.0), top_z_m=top, support_z_m=support, confidence=confidence, age_ms=age_ms, lost=lost)
+
+
+def tcp_x_in_arm(geometry) -> float:
+    """The grasp point back in the arm's frame (the filter's inputs are there; the grasp is in base_link)."""
+    return float((np.linalg.inv(T_base_arm()) @ np.append(geometry.grasp_m, 1.0))[0])
+
+
+@pytest.fixture
+def track() -> TrackFilter:
+    return TrackFilter("t", min_confidence=0.5, max_jump_m=0.05)
+
+
+def test_only_fresh_confident_views_of_this_track_count(track):
+    assert not track.offer(update(track="other"), 1.0)
+    assert not track.offer(update(age_ms=40.0), 1.0)  # a miss: the last estimate, aged
+    assert not track.offer(update(confidence=0.3), 1.0)
+    assert not track.offer(update().model_copy(update={"point_base_m": None}), 1.0)
+    assert track.accepted == 0 and track.fresh_at == -math.inf
+    assert track.offer(update(), 2.5)
+    assert track.accepted == 1 and track.fresh_at == 2.5
+
+
+def test_a_jump_is_set_aside_twice_and_taken_the_third_time(track):
+    assert track.offer(update(x=0.30), 1.0)
+    assert not track.offer(update(x=0.40), 1.1)
+    assert not track.offer(update(x=0.40), 1.2)
+    assert track.offer(update(x=0.40), 1.3)  # three in a row: the object moved
+    assert track.updates[-1].point_base_m[0] == pytest.approx(0.40)
+    assert not track.offer(update(x=0.50), 1.4)  # a new jump counts from one again
+    assert track.offer(update(x=0.41), 1.5)  # a view near the last accepted resets the count
+    assert not track.offer(update(x=0.60), 1.6) and not track.offer(update(x=0.60), 1.7)
+
+
+def test_lost_until_the_next_fresh_view(track):
+    track.offer(update(), 1.0)
+    track.offer(update(lost=True), 1.1)
+    assert track.lost == "the tracker lost t"
+    track.offer(update(age_ms=30.0), 1.2)
+    assert track.lost  # an aged repeat does not find it again
+    track.offer(update(), 1.3)
+    assert track.lost == ""
+
+
+def test_the_estimate_is_the_median_of_the_most_confident_newest_views(track):
+    with pytest.raises(ValueError, match="no fresh view of track t"):
+        track.estimate(MARGIN_M)
+    xs = [0.300, 0.302, 0.301, 0.330, 0.299, 0.303]
+    confidences = [0.9, 0.9, 0.9, 0.6, 0.9, 0.9]  # the outlier is the doubtful view
+    for i, (x, c) in enumerate(zip(xs, confidences)):
+        assert track.offer(update(x=x, confidence=c, seq=i), float(i))
+    three = track.estimate(MARGIN_M, last=3)  # the 3 most confident of the newest 9: all but the outlier ranked above it
+    assert tcp_x_in_arm(three) == pytest.approx(float(np.median([0.301, 0.299, 0.303])), abs=1e-6)
+    one = track.estimate(MARGIN_M)  # the best of the newest 3 (newer first among equal confidence)
+    assert tcp_x_in_arm(one) == pytest.approx(0.303, abs=1e-6)
+    assert one.open_width_m == pytest.approx(max(0.04 + MARGIN_M, 0.05))
+
+
+def test_the_support_is_a_low_percentile_of_the_surfaces_seen(track):
+    for i, support in enumerate([-0.15, -0.15, -0.15, -0.15, -0.11]):  # the last view's ring lay on the object itself
+        track.offer(update(top=-0.10, support=support, seq=i), float(i))
+    geometry = track.estimate(MARGIN_M)
+    table = float((T_base_arm() @ np.array([0.3, 0.0, -0.15, 1.0]))[2])
+    assert geometry.bottom_z_m == pytest.approx(table, abs=1e-6)
+
+
+def test_clear_forgets_the_views_before_a_drive(track):
+    track.offer(update(x=0.30), 1.0)
+    track.clear()
+    assert not track.updates
+    assert track.offer(update(x=0.60), 2.0)  # from a new base pose: no jump against the old frame
