@@ -12,7 +12,7 @@ eggs and cups fragile, balls and blocks normal, cans and cubes firm.
 
 Baseline, in the same run: the same stack with one squeeze for everything (the firm profile's
 1.5 A, what a gripper without force classes would use): ``crushed_ratio`` compares. Last line:
-one JSON object. Usage: ``.venv/bin/python bench/gripper.py``.
+one JSON object. Usage: ``.venv/bin/python bench/gripper.py [--cases N]`` (the first N objects only).
 """
 
 from __future__ import annotations
@@ -69,12 +69,12 @@ async def trial(n: int, kind: str, overrides: dict, profile: str | None) -> dict
                 "faults_seen": sorted({f for s in g.states[since:] for f in s.faults})}
 
 
-async def main() -> int:
+async def main(cases: list) -> int:
     ours, baseline = [], []
-    for n, (kind, overrides) in enumerate(CASES):
+    for n, (kind, overrides) in enumerate(cases):
         ours.append(await trial(n, kind, overrides, PROFILE[kind]))
         print(json.dumps(ours[-1]), flush=True)
-    for n, (kind, overrides) in enumerate(CASES):
+    for n, (kind, overrides) in enumerate(cases):
         baseline.append(await trial(100 + n, kind, overrides, None))
         print(json.dumps(baseline[-1]), flush=True)
 
@@ -102,4 +102,8 @@ async def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(asyncio.run(main()))
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", type=int, default=len(CASES), help=f"the first N of the {len(CASES)} objects (a smoke run)")
+    sys.exit(asyncio.run(main(CASES[:parser.parse_args().cases])))

@@ -39,7 +39,7 @@ from services.motion.trajectory import JointStreamer  # noqa: E402
 from services.sim.truth import reachable_grasp_targets, top_down_pose  # noqa: E402
 
 
-async def grasp_trials(seeds) -> list[dict]:
+async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
     from bench.gripper import PROFILE  # the same profile by kind as the gripper's own benchmark
     from bench.judge import graspable
     from bench.stack import router_and
@@ -64,6 +64,8 @@ async def grasp_trials(seeds) -> list[dict]:
                 for obj in twin.spec.objects:
                     if obj.name not in clicks or not graspable(twin, obj, ik):
                         continue
+                    if max_grasps is not None and len(trials) >= max_grasps:
+                        break
                     await bus.query(keys.SIM_RESET, SimReset(seed=seed))
                     await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
                     z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name).position_m[2]
@@ -87,6 +89,7 @@ def main() -> int:
     parser.add_argument("--targets", type=int, default=200)
     parser.add_argument("--seeds", default="0-9", help="scenes for the grasp trials, A-B")
     parser.add_argument("--no-grasp", action="store_true", help="skip the grasp trials (the stack in the twin)")
+    parser.add_argument("--max-grasps", type=int, default=None, help="stop the grasp trials after this many (a smoke run)")
     args = parser.parse_args()
     ik = ArmIK()
     T = T_base_arm()
@@ -148,7 +151,7 @@ def main() -> int:
     }
     if not args.no_grasp:
         a, _, b = args.seeds.partition("-")
-        trials = asyncio.run(grasp_trials(range(int(a), int(b or a) + 1)))
+        trials = asyncio.run(grasp_trials(range(int(a), int(b or a) + 1), args.max_grasps))
         report["grasp_trials"] = trials
         report["grasp_success_rate"] = round(sum(t["success"] for t in trials) / len(trials), 3) if trials else None
         report["targets_met"] = {}
