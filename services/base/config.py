@@ -33,6 +33,8 @@ class BaseSettings(ServiceSettings):
 
     # driving
     control_hz: float = Field(default=20.0, ge=5.0, le=100.0, description="navigation and velocity command rate, Hz")
+    stall_stop_s: float = Field(default=0.5, gt=0.0, description="this process's own control loop stalled this long (frozen, starved): "
+                                "the goal ends and teleop must send zero again; nothing carries on after a freeze, s")
     teleop_timeout_ms: float = Field(default=250.0, gt=0.0, le=2000.0, description="a cmd_vel older than this stops the base (the command watchdog), ms: 2.5 periods of a 10 Hz joystick")
     scan_timeout_s: float = Field(default=0.3, gt=0.0, le=2.0, description="no scan for this long stops the base (the collision monitor is blind), s: 12 scans of the UTM-30LX")
     max_linear_m_s: float = Field(default=0.5, gt=0.0, le=2.0, description="navigation speed limit, m/s (below the base's own)")

@@ -20,6 +20,7 @@ import asyncio
 import bisect
 import contextlib
 import logging
+import time
 from collections import deque
 
 import numpy as np
@@ -370,8 +371,13 @@ class BaseService(Service[BaseSettings]):
     async def _control(self) -> None:
         s = self.settings
         period = 1.0 / s.control_hz
+        last = time.monotonic()
         while True:
             await asyncio.sleep(period)
+            now = time.monotonic()
+            gap, last = now - last, now
+            if gap > s.stall_stop_s:
+                self._stalled(gap)
             self.safety.check()  # a latch gone quiet closes the gate here (and zeroes the tracks through _safety_stop)
             self._check_commander()
             v, w, source = 0.0, 0.0, "idle"
@@ -406,6 +412,15 @@ class BaseService(Service[BaseSettings]):
                 log.info("collision monitor: %s (%s)", gate.action, gate.reason)
                 self.gate_action = gate.action
             self._send(v, w, source)
+
+    def _stalled(self, gap: float) -> None:
+        """This process's control loop did not run for ``gap`` s (frozen, starved): what it was
+        doing stops. A navigation goal ends, teleop must send zero again; nothing carries on after
+        a freeze on commands from before it (a cancel sent meanwhile may not have been read yet)."""
+        log.error("control loop stalled %.2f s: stopped", gap)
+        if self._run_done is not None and not self._run_done.done():
+            self._run_done.set_result(("failed", f"the base's control loop stalled {gap:.2f} s (frozen or starved): nothing carries on after a freeze"))
+        self.teleop, self.teleop_armed = None, False
 
     def _send(self, v: float, w: float, source: str) -> None:
         try:
