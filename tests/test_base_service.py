@@ -31,7 +31,7 @@ from tests.support.stack import ROOT, drain, recv_until, wait_alive
 
 pytestmark = pytest.mark.slow
 BASE = ("-m", "services.base", "--set", "use_sim_time=true")
-HOKUYO_IN_THE_TWIN = ("--set", "lidar_driver=hokuyo", "--set", "lidar_emulated=true")
+HOKUYO_IN_THE_TWIN = ("--set", "lidar_driver=hokuyo-emulated")
 
 
 async def _up(bus, procs, *base_args: str, seed: int = 0) -> None:
@@ -170,7 +170,7 @@ async def test_a_stale_scan_stops_the_base_and_it_goes_on_when_scans_return(bus,
     rng = np.random.default_rng(0)  # open space all around, with a real sensor's range noise (bit-identical scans are a frozen lidar)
     emulator = ScipEmulator(lambda: 4.0 + rng.normal(0.0, 0.01, 1081), listen="tcp://127.0.0.1:0").start()
     try:
-        await _up(bus, procs, "--set", "lidar_driver=hokuyo", "--set", f"lidar_port={emulator.port}")
+        await _up(bus, procs, "--set", "lidar_driver=hokuyo", "--set", f"hokuyo.port={emulator.port}")
         driving = asyncio.create_task(_teleop(bus, -0.15, 12.0))  # backwards: the work table is just ahead
         await asyncio.sleep(2.0)
         assert await _speed(bus) > 0.08

@@ -114,13 +114,13 @@ async def test_two_services_talk_through_the_deployed_router(child_env, tmp_path
 
 
 def test_split_deployment_robot_and_gpu_node(child_env, tmp_path):
-    """deploy/robot and deploy/gpu-node on one machine: vision runs twice, in its two roles."""
+    """deploy/robot --sim (the robot computer's set in the twin) and deploy/gpu-node on one machine: vision runs twice, in its two roles."""
     port = free_port()
     env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
     robot_env = {**env, "MOBIGRASP_RUN_DIR": str(tmp_path / "robot")}
     gpu_env = {k: v for k, v in env.items() if k != "MOBIGRASP_ZENOH_CONNECT"} | {"MOBIGRASP_RUN_DIR": str(tmp_path / "gpu")}
     try:
-        subprocess.run(["deploy/robot"], cwd=ROOT, env=robot_env, check=True, capture_output=True, timeout=120)
+        subprocess.run(["deploy/robot", "--sim"], cwd=ROOT, env=robot_env, check=True, capture_output=True, timeout=120)
         subprocess.run(["deploy/gpu-node", "--router", f"tcp/127.0.0.1:{port}"], cwd=ROOT, env=gpu_env, check=True,
                        capture_output=True, timeout=120)
         rows = _status_until(env, lambda rows: sum(r["service"] == "vision" and r["state"] != "unknown" for r in rows) >= 2)

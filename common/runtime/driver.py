@@ -5,17 +5,67 @@ what was actually applied after clamping, which the service publishes (LeRobot's
 ``send_action``). Each service lists its drivers per hardware kind as ``{"sim": "module:Class",
 ...}`` and imports the chosen one lazily (python-can's ``BACKENDS``), so a robot without a
 simulator and a laptop without a camera SDK both run.
+
+One way to choose, for every hardware kind: a ``<kind>_driver`` setting typed by a
+``DriverChoice``, checked against the registry when the settings load (a misspelt driver is a
+settings error naming the choices, exit 2). ``sim`` is the twin's model on the bus; ``<real>``
+is the hardware driver; ``<real>-emulated`` is that same driver talking byte for byte to an
+emulator the twin feeds. A real driver's own settings are a nested model (``DriverSettings``:
+``hokuyo.port``, ``can.channel``, ``dynamixel.ids``), set as ``--set hokuyo.port=...``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import importlib
+from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic_core import core_schema
 
 from common.errors import ConfigError, MobigraspError
 
 D = TypeVar("D", bound="Driver")
+
+
+EMULATED = "-emulated"
+
+
+class DriverChoice:
+    """What a ``<kind>_driver`` setting may name: a driver of ``backends``, or ``<name>-emulated``
+    for each name in ``emulated`` (see the module). Used as ``Annotated[str, CHOICE]``: pydantic
+    checks the name when the settings load, and the JSON schema lists the choices."""
+
+    def __init__(self, kind: str, backends: Mapping[str, str], emulated: Iterable[str] = ()) -> None:
+        self.kind, self.backends = kind, dict(backends)
+        self.names = (*sorted(backends), *(f"{name}{EMULATED}" for name in emulated))
+
+    def check(self, value: str) -> str:
+        if value not in self.names:
+            raise ValueError(f"unknown {self.kind} driver {value!r}; one of: {', '.join(self.names)}")
+        return value
+
+    @staticmethod
+    def real(name: str) -> tuple[str, bool]:
+        """(the registry's driver, whether it runs against the twin's emulator) for a choice."""
+        return name.removesuffix(EMULATED), name.endswith(EMULATED)
+
+    def load(self, name: str, *args: Any, **kwargs: Any) -> Any:
+        """The registry's driver for ``name`` (``-emulated`` taken off), constructed."""
+        return load_driver(self.backends, self.real(name)[0], *args, **kwargs)
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        return core_schema.no_info_after_validator_function(self.check, handler(source))
+
+    def __get_pydantic_json_schema__(self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> dict[str, Any]:
+        return {"type": "string", "enum": list(self.names)}
+
+
+class DriverSettings(BaseModel):
+    """The settings of one real driver, nested in its service's (``--set hokuyo.port=...``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class DriverError(MobigraspError, ConnectionError):

@@ -68,21 +68,37 @@ def load_settings(
     if env.get("MOBIGRASP_USE_SIM_TIME", "").lower() in ("1", "true", "yes") and "use_sim_time" in cls.model_fields:
         values.setdefault("use_sim_time", True)
     prefix = f"MOBIGRASP_{service.upper()}_"
-    def parsed(name: str, text: str) -> Any:
-        info = cls.model_fields.get(name)
+
+    def parsed(path: list[str], text: str) -> Any:
+        info = _field(cls, path)
         value = _parse_value(text)
         if info is not None and info.annotation in (str, str | None) and not isinstance(value, str) and value is not None:
             return text  # a text setting that happens to look like a number: keep the text
         return value
 
-    for name in cls.model_fields:
+    def put(path: list[str], text: str) -> None:
+        """``a`` or ``a.b`` (a nested driver setting) = the parsed text, merged into what is there."""
+        target = values
+        for part in path[:-1]:
+            nested = target.get(part)
+            if not isinstance(nested, dict):
+                nested = dict(nested.model_dump()) if isinstance(nested, BaseModel) else {}
+                target[part] = nested
+            target = nested
+        target[path[-1]] = parsed(path, text)
+
+    for name, info in cls.model_fields.items():
         if (text := env.get(prefix + name.upper())) is not None:
-            values[name] = parsed(name, text)
+            put([name], text)
+        model = info.annotation if isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel) else None
+        for sub_name in model.model_fields if model is not None else ():
+            if (text := env.get(f"{prefix}{name.upper()}__{sub_name.upper()}")) is not None:
+                put([name, sub_name], text)
     for item in overrides:
         name, sep, text = item.partition("=")
-        if not sep or not name:
-            raise ConfigError(f"--set {item!r}: expected field=value")
-        values[name.strip()] = parsed(name.strip(), text)
+        if not sep or not name.strip():
+            raise ConfigError(f"--set {item!r}: expected field=value (or driver.field=value)")
+        put([part.strip() for part in name.strip().split(".")], text)
     unknown = sorted(set(values) - set(cls.model_fields))
     if unknown:
         raise ConfigError(f"{service}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(cls.model_fields)}")
@@ -94,10 +110,30 @@ def load_settings(
         raise ConfigError(f"{service}: setting {field}: {first['msg']}") from exc
 
 
+def _field(cls: type[BaseModel], path: list[str]) -> Any:
+    """The field info at ``path`` (``["hokuyo", "port"]``), or None if there is none."""
+    info = cls.model_fields.get(path[0])
+    if info is None or len(path) == 1:
+        return info
+    model = info.annotation
+    return _field(model, path[1:]) if isinstance(model, type) and issubclass(model, BaseModel) else None
+
+
 def describe_settings(cls: type[ServiceSettings]) -> str:
     """One line per setting: name, type, default, description (for --print-settings)."""
+    return "\n".join(_describe(cls, ""))
+
+
+def _describe(cls: type[BaseModel], prefix: str) -> list[str]:
     lines = []
     for name, info in cls.model_fields.items():
-        annotation = info.annotation.__name__ if isinstance(info.annotation, type) else str(info.annotation).replace("typing.", "")
-        lines.append(f"{name}: {annotation} = {info.default!r}  # {info.description or ''}")
-    return "\n".join(lines)
+        model = info.annotation
+        if isinstance(model, type) and issubclass(model, BaseModel):  # a driver's own settings: one line each
+            lines.extend(_describe(model, f"{prefix}{name}."))
+            continue
+        annotation = model.__name__ if isinstance(model, type) else str(model).replace("typing.", "")
+        for meta in info.metadata:  # a driver choice: its names
+            if isinstance(getattr(meta, "names", None), tuple):
+                annotation = " | ".join(meta.names)
+        lines.append(f"{prefix}{name}: {annotation} = {info.get_default(call_default_factory=True)!r}  # {info.description or ''}")
+    return lines

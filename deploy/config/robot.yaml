@@ -1,20 +1,28 @@
-# Supervisor settings for the robot computer: everything except segmentation, which the GPU box
-# serves (deploy/gpu-node). Units in the names; see `mobigrasp run <service> --print-settings`.
+# Supervisor settings for the robot computer, on the robot's hardware: every service but
+# segmentation (the GPU box serves it: deploy/gpu-node), each with its hardware driver, no twin.
+# Units in the names; see `mobigrasp run <service> --print-settings` (nested driver settings as
+# `hokuyo.port`, `can.channel`, `dynamixel.ids`). The same set in the twin: robot-sim.yaml.
 # The safety service starts engaged: work starts with `mobigrasp estop --release` (refused while
 # anything moves). It is the software layer; the hard-wired e-stop circuit stays hardware.
-services: [safety, vision, motion, base, gripper, voice, console]
+#
+# The base service is not in this set yet: the crawler's own driver is not written (only the
+# twin's tracks, base_driver=sim), and a base that waits for a twin would never drive. Its lidar
+# settings for when it is: ["--set", "lidar_driver=hokuyo", "--set", "hokuyo.port=/dev/ttyACM0"]
+# (the -EW model: hokuyo.port=tcp://192.168.0.10:10940), and to localize on a saved map
+# (`mobigrasp map save run/maps/lab`): "--set", "map_mode=localization", "--set", "map_file=run/maps/lab.yaml".
+services: [safety, vision, motion, gripper, voice, console]
 service_args:
-  vision: ["--set", "role=capture"]
+  # the wrist D415 through pyrealsense2; frames stamped with the arm's joint state at capture
+  vision: ["--set", "role=capture", "--set", "camera_driver=d415"]
+  # the Dynamixel X-series arm on a U2D2: ids, zero counts and directions are your arm's
+  motion: ["--set", "arm_driver=dynamixel", "--set", "dynamixel.port=/dev/ttyUSB0"]
+  # the ODrive on SocketCAN (bring the interface up first: ip link set can0 up type can bitrate 1000000)
+  gripper: ["--set", "gripper_driver=odrive", "--set", "can.interface=socketcan", "--set", "can.channel=can0"]
+  # voice listens to the console's push-to-talk on the bus; add a microphone with
+  #   ["--set", "audio_sources=[\"bus\", \"microphone\"]"]
+  # The console listens on 127.0.0.1:8080; for laptops and tablets on the robot's network (and
+  # https, which a browser needs to give the page its microphone):
+  #   console: ["--set", "http_host=0.0.0.0", "--set", "tls_cert=/etc/mobigrasp/console.pem", "--set", "tls_key=/etc/mobigrasp/console.key"]
 log_dir: run/logs
 backoff_initial_s: 0.5
 backoff_max_s: 10.0
-# The operator console listens on 127.0.0.1:8080; for laptops and tablets on the robot's network
-# (and https, which a browser needs to give the page its microphone):
-#   console: ["--set", "http_host=0.0.0.0", "--set", "tls_cert=/etc/mobigrasp/console.pem", "--set", "tls_key=/etc/mobigrasp/console.key"]
-# On the robot, with the ODrive on SocketCAN (bring the interface up first:
-#   ip link set can0 up type can bitrate 1000000):
-#   gripper: ["--set", "emulate=false", "--set", "can_interface=socketcan", "--set", "can_channel=can0"]
-# The base with the UTM-30LX on USB (or the -EW model: lidar_port=tcp://192.168.0.10:10940):
-#   base: ["--set", "lidar_driver=hokuyo", "--set", "lidar_port=/dev/ttyACM0"]
-# and, to localize on a map saved with `mobigrasp map save run/maps/lab`:
-#   base: [..., "--set", "map_mode=localization", "--set", "map_file=run/maps/lab.yaml"]

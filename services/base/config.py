@@ -3,22 +3,31 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 
+from common.runtime.driver import DriverSettings
 from common.runtime.settings import ServiceSettings
+from services.base.drivers import BASE_DRIVERS, LIDAR_DRIVERS
+
+
+class HokuyoSettings(DriverSettings):
+    """The ``hokuyo`` lidar driver (SCIP 2.0)."""
+
+    port: str = Field(default="/dev/ttyACM0", description="the UTM-30LX's USB serial device, or tcp://HOST:10940 for the -EW model")
+    intensities: bool = Field(default=False, description="scan with ME (ranges and intensities) instead of MD")
+    reconnect_s: float = Field(default=1.0, gt=0.0, description="wait between reconnection attempts, s")
 
 
 class BaseSettings(ServiceSettings):
     """Mobile base: lidar, SLAM, navigation, target approach."""
 
-    base_driver: str = Field(default="sim", description="base driver: sim (the twin's tracks)")
-    lidar_driver: str = Field(default="sim", description="lidar driver: sim (the twin), or hokuyo (SCIP 2.0 on lidar_port)")
-    lidar_port: str = Field(default="/dev/ttyACM0", description="hokuyo: the UTM-30LX's USB serial device, or tcp://HOST:10940 for the -EW model")
-    lidar_emulated: bool = Field(default=False, description="hokuyo in the twin: serve the twin's scans through a SCIP 2.0 emulator on a pseudo-terminal, so the real driver reads them")
-    lidar_intensities: bool = Field(default=False, description="hokuyo: scan with ME (ranges and intensities) instead of MD")
-    lidar_reconnect_s: float = Field(default=1.0, gt=0.0, description="hokuyo: wait between reconnection attempts, s")
+    base_driver: Annotated[str, BASE_DRIVERS] = Field(default="sim", description="base driver: sim (the twin's tracks)")
+    lidar_driver: Annotated[str, LIDAR_DRIVERS] = Field(
+        default="sim", description="lidar driver: sim (the twin), hokuyo (SCIP 2.0 on hokuyo.port), or hokuyo-emulated (the hokuyo "
+        "driver reading the twin's scans through a SCIP 2.0 emulator on a pseudo-terminal)")
+    hokuyo: HokuyoSettings = Field(default_factory=HokuyoSettings, description="the hokuyo driver's settings")
     sensor_timeout_s: float = Field(default=0.5, gt=0.0, description="no odometry or scan for this long: reported quiet, s")
     # A repeated scan is never used (the collision monitor's scan_timeout_s stops the base first);
     # this only says when to report it: 20 scans of the UTM-30LX, whose range noise never repeats.

@@ -31,7 +31,7 @@ from common.errors import ConfigError, MobigraspError
 from common.frozen import fresh_only
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
-from common.runtime.driver import DriverError, load_driver, relay_stream
+from common.runtime.driver import DriverError, relay_stream
 from common.runtime.freshness import stamp_problem
 from common.runtime.liveness import HeartbeatWatch
 from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
@@ -53,7 +53,7 @@ from common.schemas import (
 from services.base.collision import CollisionMonitor, CollisionMonitorParams
 from services.base.config import BaseSettings
 from services.base.drive import VelocityLimiter
-from services.base.drivers import BASE_BACKENDS, LIDAR_BACKENDS, scan_signature
+from services.base.drivers import BASE_DRIVERS, LIDAR_DRIVERS, scan_signature
 from services.base.frames import compose, inverse, transform_points, wrap
 from services.base.grid import OccupancyMap
 from services.base.navigation import NavigationEnded, NavigationParams, NavigationRun, Tick
@@ -76,7 +76,7 @@ class BaseService(Service[BaseSettings]):
 
     async def run(self) -> None:
         s = self.settings
-        self.base = load_driver(BASE_BACKENDS, s.base_driver, self.bus)
+        self.base = BASE_DRIVERS.load(s.base_driver, self.bus)
         await self.base.connect()
         self.resources.push_async_callback(self.base.close)
         self.lidar = await self._lidar()
@@ -141,11 +141,13 @@ class BaseService(Service[BaseSettings]):
 
     async def _lidar(self):
         s = self.settings
-        if s.lidar_driver == "hokuyo" and s.lidar_emulated:
+        driver, emulated = LIDAR_DRIVERS.real(s.lidar_driver)
+        hokuyo = {"clock": self.clock, "reconnect_s": s.hokuyo.reconnect_s, "intensities": s.hokuyo.intensities}
+        if emulated:
             # the twin's scans served through a SCIP 2.0 emulator: the real driver reads real bytes
             from services.base.emulator import ScipEmulator
 
-            sim = load_driver(LIDAR_BACKENDS, "sim", self.bus)
+            sim = LIDAR_DRIVERS.load("sim", self.bus)
             await sim.connect()
             self.resources.push_async_callback(sim.close)
             latest: list[np.ndarray] = []
@@ -159,13 +161,11 @@ class BaseService(Service[BaseSettings]):
             emulator = ScipEmulator(lambda: latest[0] if latest else np.full(ROBOT.lidar.beams, np.nan))
             emulator.start()
             self.resources.callback(emulator.stop)
-            lidar = load_driver(LIDAR_BACKENDS, "hokuyo", self.bus, port=emulator.port, clock=self.clock, reconnect_s=s.lidar_reconnect_s,
-                                intensities=s.lidar_intensities)
-        elif s.lidar_driver == "hokuyo":
-            lidar = load_driver(LIDAR_BACKENDS, "hokuyo", self.bus, port=s.lidar_port, clock=self.clock, reconnect_s=s.lidar_reconnect_s,
-                                intensities=s.lidar_intensities)
+            lidar = LIDAR_DRIVERS.load(driver, self.bus, port=emulator.port, **hokuyo)
+        elif driver == "hokuyo":
+            lidar = LIDAR_DRIVERS.load(driver, self.bus, port=s.hokuyo.port, **hokuyo)
         else:
-            lidar = load_driver(LIDAR_BACKENDS, s.lidar_driver, self.bus)
+            lidar = LIDAR_DRIVERS.load(driver, self.bus)
         await lidar.connect()
         self.resources.push_async_callback(lidar.close)
         return lidar

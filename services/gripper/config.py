@@ -2,20 +2,31 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import Field
 
+from common.runtime.driver import DriverSettings
 from common.runtime.settings import ServiceSettings
+from services.gripper.drivers import GRIPPER_DRIVERS
+
+
+class CanSettings(DriverSettings):
+    """The CAN bus of the ``odrive`` driver (python-can)."""
+
+    interface: str = Field(default="virtual", description="python-can interface: socketcan, slcan, pcan, virtual...")
+    channel: str = Field(default="mobigrasp-gripper", description="python-can channel: can0, /dev/ttyACM0, PCAN_USBBUS1...")
+    bitrate: int = Field(default=1_000_000, gt=0, description="CAN bit rate, bit/s (ignored by virtual)")
+    node_id: int = Field(default=0, ge=0, le=63, description="the ODrive axis' CAN node id")
 
 
 class GripperSettings(ServiceSettings):
     """Gripper over CAN with current-feedback PID."""
 
-    controller: str = Field(default="odrive", description="motor controller protocol: odrive (CAN Simple)")
-    can_interface: str = Field(default="virtual", description="python-can interface: socketcan, slcan, pcan, virtual...")
-    can_channel: str = Field(default="mobigrasp-gripper", description="python-can channel: can0, /dev/ttyACM0, PCAN_USBBUS1...")
-    can_bitrate: int = Field(default=1_000_000, gt=0, description="CAN bit rate, bit/s (ignored by virtual)")
-    node_id: int = Field(default=0, ge=0, le=63, description="the ODrive axis' CAN node id")
-    emulate: bool = Field(default=True, description="run an emulated ODrive on the virtual bus, driving the twin's gripper motor (sim)")
+    gripper_driver: Annotated[str, GRIPPER_DRIVERS] = Field(
+        default="odrive-emulated", description="motor controller: odrive (ODrive's CAN Simple on can), or odrive-emulated (the same "
+        "driver, an emulated ODrive on a python-can virtual bus driving the twin's gripper motor)")
+    can: CanSettings = Field(default_factory=CanSettings, description="the odrive driver's CAN bus")
     heartbeat_timeout_s: float = Field(default=0.35, gt=0.0, description="no heartbeat for this long (3 missed at 100 ms): fault, s")
     feedback_timeout_s: float = Field(default=0.1, gt=0.0, description="no encoder estimates for this long (10 missed at 10 ms; counted from the end of a stall of this process): fault, s")
     control_hz: float = Field(default=200.0, ge=50.0, le=1000.0, description="current PID rate, Hz")

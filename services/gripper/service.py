@@ -2,9 +2,9 @@
 at ``state_hz``), the grip logic (``control.py``, ``loop.py``) at ``control_hz`` on the motor
 controller's feedback (``drivers/``).
 
-In sim deployments (``emulate``) an emulated ODrive runs here on a python-can virtual bus, with
-the twin's gripper motor behind it; on the robot the same ``odrive`` driver talks to the real
-drive on ``can_interface``/``can_channel``. Safety: commands older than ``command_max_age_s`` or
+In sim deployments (``gripper_driver=odrive-emulated``) an emulated ODrive runs here on a
+python-can virtual bus, with the twin's gripper motor behind it; on the robot the same ``odrive``
+driver talks to the real drive on ``can.interface``/``can.channel``. Safety: commands older than ``command_max_age_s`` or
 arriving during a fault are refused (logged, counted in the heartbeat); any controller fault puts
 the grip in ``fault`` (hold where it is, no squeeze) and the service's health in ``fault`` with
 the faults named; the axis is re-armed only by a new command, never by itself. The safety latch
@@ -22,7 +22,7 @@ from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
 from common.runtime.service import Service
 from common.schemas import GripperState
 from services.gripper.config import GripperSettings
-from services.gripper.drivers import CONTROLLER_BACKENDS, MOTOR_BACKENDS
+from services.gripper.drivers import GRIPPER_DRIVERS, MOTOR_BACKENDS
 from services.gripper.loop import GripperLoop
 
 
@@ -34,18 +34,18 @@ class GripperService(Service[GripperSettings]):
 
     async def run(self) -> None:
         s = self.settings
-        if s.emulate:
+        can = s.can
+        if GRIPPER_DRIVERS.real(s.gripper_driver)[1]:
             from services.gripper.emulator import OdriveEmulator
 
             motor = load_driver(MOTOR_BACKENDS, "sim", self.bus)
             await motor.connect()
             self.resources.push_async_callback(motor.close)
-            self.emulator = OdriveEmulator(motor, s.can_channel, s.node_id, s.can_interface, now_ns=self.clock.now_ns)
+            self.emulator = OdriveEmulator(motor, can.channel, can.node_id, can.interface, now_ns=self.clock.now_ns)
             await self.emulator.start()
             self.resources.push_async_callback(self.emulator.stop)
-        controller = load_driver(CONTROLLER_BACKENDS, s.controller, interface=s.can_interface, channel=s.can_channel,
-                                 bitrate=s.can_bitrate, node_id=s.node_id, heartbeat_timeout_s=s.heartbeat_timeout_s,
-                                 feedback_timeout_s=s.feedback_timeout_s)
+        controller = GRIPPER_DRIVERS.load(s.gripper_driver, interface=can.interface, channel=can.channel, bitrate=can.bitrate,
+                                          node_id=can.node_id, heartbeat_timeout_s=s.heartbeat_timeout_s, feedback_timeout_s=s.feedback_timeout_s)
         await controller.connect()
         self.resources.push_async_callback(controller.close)
         self.loop = GripperLoop(controller, s, self.clock.now_ns)

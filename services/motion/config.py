@@ -2,20 +2,33 @@
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 from pydantic import Field
 
+from common.runtime.driver import DriverSettings
 from common.runtime.settings import ServiceSettings
+from services.motion.drivers import ARM_DRIVERS
+
+Joints5 = tuple[int, int, int, int, int]
+
+
+class DynamixelSettings(DriverSettings):
+    """The ``dynamixel`` arm driver (X-series servos, Protocol 2.0)."""
+
+    port: str = Field(default="/dev/ttyUSB0", description="the serial port of the servo bus")
+    baudrate: int = Field(default=1_000_000, gt=0, description="the bus baud rate")
+    ids: Joints5 = Field(default=(1, 2, 3, 4, 5), description="servo id of joint0..joint4")
+    zero_counts: Joints5 = Field(default=(2048,) * 5, description="servo position (counts) at each joint's zero")
+    directions: tuple[Literal[1, -1], Literal[1, -1], Literal[1, -1], Literal[1, -1], Literal[1, -1]] = Field(
+        default=(1,) * 5, description="1 or -1, servo direction against each joint's")
 
 
 class MotionSettings(ServiceSettings):
     """Motion control: IK, reachability, streamed jerk-limited motion, the grasp action."""
 
-    arm_driver: str = Field(default="sim", description="arm driver: sim (the twin) or dynamixel (X-series servos, Protocol 2.0)")
-    arm_port: str = Field(default="/dev/ttyUSB0", description="dynamixel: the serial port of the servo bus")
-    arm_baudrate: int = Field(default=1_000_000, description="dynamixel: the bus baud rate")
-    arm_ids: tuple[int, int, int, int, int] = Field(default=(1, 2, 3, 4, 5), description="dynamixel: servo id of joint0..joint4")
-    arm_zero_counts: tuple[int, int, int, int, int] = Field(default=(2048,) * 5, description="dynamixel: servo position (counts) at each joint's zero")
-    arm_directions: tuple[int, int, int, int, int] = Field(default=(1,) * 5, description="dynamixel: 1 or -1, servo direction against each joint's")
+    arm_driver: Annotated[str, ARM_DRIVERS] = Field(default="sim", description="arm driver: sim (the twin) or dynamixel (X-series servos, Protocol 2.0)")
+    dynamixel: DynamixelSettings = Field(default_factory=DynamixelSettings, description="the dynamixel driver's settings")
     state_timeout_s: float = Field(default=0.5, gt=0.0, description="no joint state for this long: the arm is reported quiet, s")
     control_hz: float = Field(default=100.0, ge=50.0, le=1000.0, description="ruckig streaming rate, Hz")
     stale_state_s: float = Field(default=0.2, gt=0.0, description="joint state older than this while moving: controlled stop, s")

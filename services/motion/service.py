@@ -31,7 +31,7 @@ from common.bus import keys
 from common.bus.action import ActionServer
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
-from common.runtime.driver import DriverError, load_driver
+from common.runtime.driver import DriverError
 from common.runtime.freshness import DuplicateCommand, RecentIds, stamp_problem
 from common.runtime.liveness import HeartbeatWatch
 from common.runtime.safety import FIRST_SAFETY_STATE_S, start_gate
@@ -39,7 +39,7 @@ from common.runtime.service import Service
 from common.schemas import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from services.motion.check import PlanRejected, check_motion, plan_motion
 from services.motion.config import MotionSettings
-from services.motion.drivers import BACKENDS
+from services.motion.drivers import ARM_DRIVERS
 from services.motion.grasp import GraspRun
 from services.motion.ik import ArmIK, IKError
 from services.motion.trajectory import JointStreamer, TrajectoryError
@@ -55,7 +55,7 @@ class MotionService(Service[MotionSettings]):
 
     async def run(self) -> None:
         s = self.settings
-        self.arm = load_driver(BACKENDS, s.arm_driver, self.bus, s)
+        self.arm = ARM_DRIVERS.load(s.arm_driver, self.bus, s, **(s.dynamixel.model_dump() if s.arm_driver == "dynamixel" else {}))
         await self.arm.connect()
         self.resources.push_async_callback(self.arm.close)
         self.ik = ArmIK()

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 
 from common.runtime.settings import ServiceSettings
+from services.vision.drivers import CAMERA_DRIVERS
 
 
 class VisionSettings(ServiceSettings):
@@ -18,7 +19,7 @@ class VisionSettings(ServiceSettings):
         description="capture runs on the robot computer, segment on the GPU box; all does both",
     )
 
-    camera_driver: str = Field(default="sim", description="camera driver: sim (the twin) or d415 (RealSense through pyrealsense2)")
+    camera_driver: Annotated[str, CAMERA_DRIVERS] = Field(default="sim", description="camera driver: sim (the twin) or d415 (RealSense through pyrealsense2)")
     frame_timeout_s: float = Field(default=1.0, gt=0.0, description="no frame for this long: the camera is reported quiet, s")
     # 15 frames at 30 Hz: a live sensor's noise never repeats that long, and the track is reported
     # lost well before motion's track_stale_s (1 s) would stop a grasp anyway.

@@ -25,7 +25,7 @@ from common.runtime.service import Service
 from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest, TrackUpdate
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
-from services.vision.drivers import BACKENDS
+from services.vision.drivers import CAMERA_DRIVERS
 from services.vision.frame_signature import encoded_frame_signature, frame_signature
 from services.vision.grounding import GROUNDERS
 from services.vision.segmentation import BACKENDS as SEGMENTERS
@@ -159,7 +159,7 @@ class VisionService(Service[VisionSettings]):
                 history = JointStateHistory()
                 self.tasks.create_task(history.follow(self.bus.subscribe(keys.JOINT_STATE, policy="fifo", depth=256)))
                 extra["joint_state_at"] = history.at
-            self.camera = load_driver(BACKENDS, s.camera_driver, self.bus, **extra)
+            self.camera = CAMERA_DRIVERS.load(s.camera_driver, self.bus, **extra)
             await self.camera.connect()
             self.resources.push_async_callback(self.camera.close)
             frames = self.bus.publisher(keys.CAMERA_RGBD, camera="wrist")

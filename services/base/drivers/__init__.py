@@ -9,11 +9,13 @@ import numpy as np
 
 from common.frozen import Signature, digest
 from common.robot import ROBOT
-from common.runtime.driver import Driver
+from common.runtime.driver import Driver, DriverChoice
 from common.schemas import LidarScan, Odometry, VelocityCommand
 
 BASE_BACKENDS = {"sim": "services.base.drivers.sim:SimBase"}
 LIDAR_BACKENDS = {"sim": "services.base.drivers.sim:SimLidar", "hokuyo": "services.base.drivers.hokuyo:HokuyoLidar"}
+BASE_DRIVERS = DriverChoice("base", BASE_BACKENDS)
+LIDAR_DRIVERS = DriverChoice("lidar", LIDAR_BACKENDS, emulated=("hokuyo",))
 
 
 class BaseDriver(Driver):

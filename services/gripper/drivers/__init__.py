@@ -15,11 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common.robot import ROBOT
-from common.runtime.driver import Driver
+from common.runtime.driver import Driver, DriverChoice
 from common.schemas import GripperMotorCommand, GripperMotorState
 
 MOTOR_BACKENDS = {"sim": "services.gripper.drivers.sim:SimGripperMotor"}
 CONTROLLER_BACKENDS = {"odrive": "services.gripper.drivers.odrive:OdriveCan"}
+GRIPPER_DRIVERS = DriverChoice("gripper", CONTROLLER_BACKENDS, emulated=("odrive",))
+"""``odrive`` (the drive on ``can``) or ``odrive-emulated`` (the same driver, an emulated ODrive on
+a virtual CAN bus driving the twin's gripper motor)."""
 
 
 @dataclass

@@ -6,11 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from common.robot import ROBOT
-from common.runtime.driver import Driver
+from common.runtime.driver import Driver, DriverChoice
 from common.schemas import JointSetpoint, JointState
 
 BACKENDS = {"sim": "services.motion.drivers.sim:SimArm", "dynamixel": "services.motion.drivers.dynamixel:DynamixelArm"}
-"""Driver name -> ``module:Class`` (constructed with the bus and the motion settings)."""
+"""Driver name -> ``module:Class`` (constructed with the bus and the motion settings; dynamixel
+also with its own settings, ``MotionSettings.dynamixel``)."""
+ARM_DRIVERS = DriverChoice("arm", BACKENDS)
 
 
 class ArmDriver(Driver):

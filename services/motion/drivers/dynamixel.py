@@ -1,5 +1,5 @@
 """The arm's real servos: Dynamixel X-series (XM430/XM540) on one Protocol 2.0 bus, through
-ROBOTIS's ``dynamixel-sdk`` (on a U2D2 or any USB-RS485 adapter: ``arm_port=/dev/ttyUSB0``).
+ROBOTIS's ``dynamixel-sdk`` (on a U2D2 or any USB-RS485 adapter: ``dynamixel.port=/dev/ttyUSB0``).
 
 One thread owns the port (the SDK is blocking and not thread-safe). Each cycle, at ``state_hz``,
 it sync-writes the newest setpoint's goal positions (if there is one), then sync-reads present
@@ -49,11 +49,11 @@ class DynamixelArm(ArmDriver):
                  state_hz: float = 100.0, watchdog_s: float = 0.1) -> None:
         super().__init__()
         n = len(ROBOT.joints)
-        self.port = port or getattr(settings, "arm_port", "/dev/ttyUSB0")
-        self.baudrate = baudrate or getattr(settings, "arm_baudrate", 1_000_000)
-        self.ids = tuple(ids) if ids else tuple(getattr(settings, "arm_ids", range(1, n + 1)))
-        self.zero_counts = tuple(zero_counts) if zero_counts else tuple(getattr(settings, "arm_zero_counts", (X.CENTER,) * n))
-        self.directions = tuple(directions) if directions else tuple(getattr(settings, "arm_directions", (1,) * n))
+        self.port = port or "/dev/ttyUSB0"
+        self.baudrate = baudrate or 1_000_000
+        self.ids = tuple(ids) if ids else tuple(range(1, n + 1))
+        self.zero_counts = tuple(zero_counts) if zero_counts else (X.CENTER,) * n
+        self.directions = tuple(directions) if directions else (1,) * n
         for name, values in (("ids", self.ids), ("zero_counts", self.zero_counts), ("directions", self.directions)):
             if len(values) != n:
                 raise DriverError(f"dynamixel arm: {name} needs {n} values (joint0..joint{n - 1}), got {len(values)}")

@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable
 
 from common.bus import RawSample
-from common.runtime.driver import Driver
+from common.runtime.driver import Driver, DriverChoice
 from common.schemas import RGBDFrame
 
 BACKENDS = {"sim": "services.vision.drivers.sim:SimCamera", "d415": "services.vision.drivers.d415:D415Camera"}
 """Driver name -> ``module:Class``."""
+CAMERA_DRIVERS = DriverChoice("camera", BACKENDS)
 
 
 class CameraDriver(Driver):
