@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from services.voice.audio import audio_chunks, send_paced  # noqa: E402
+from common.audio import audio_chunks  # noqa: E402
+from services.voice.audio import send_paced  # noqa: E402
 from services.voice.config import VoiceSettings  # noqa: E402
 from services.voice.grammar import command_grammar, parse, words_of  # noqa: E402
 from services.voice.recognizer import PocketSphinxRecognizer  # noqa: E402

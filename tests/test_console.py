@@ -15,7 +15,8 @@ from common.bus import keys, now_ns
 from common.bus.action import ActionServer
 from common.schemas import GraspFeedback, GraspResult, PixelBox, SegmentationResult, SegmentMask
 from common.testing import sample_rgbd_frame
-from services.console.bridge import ViewerError, outline, prompt_of
+from services.console.bridge import ViewerError, prompt_of
+from services.console.render import outline
 from tests.support.stack import free_port, wait_alive
 
 
@@ -31,10 +32,10 @@ def test_outline_is_the_largest_contour():
 
 
 @pytest.mark.parametrize("message, match", [
-    ({"points": [{"x": 1, "y": 2}]}, "frame"),
+    ({"points": [{"x": 1, "y": 2}]}, "bad prompt message: Field required \\(frame\\)"),
     ({"frame": {"camera_id": "wrist", "sequence": 1, "stamp_ns": 2}}, "a prompt needs"),
-    ({"frame": {"camera_id": "wrist", "sequence": "x", "stamp_ns": 2}, "text": "cup"}, "ValueError"),
-    ({"frame": {"camera_id": "wrist", "sequence": 1, "stamp_ns": 2}, "box": [1, 2]}, "IndexError"),
+    ({"frame": {"camera_id": "wrist", "sequence": "x", "stamp_ns": 2}, "text": "cup"}, "valid integer.*\\(frame.sequence\\)"),
+    ({"frame": {"camera_id": "wrist", "sequence": 1, "stamp_ns": 2}, "box": [1, 2]}, "\\(box"),
 ])
 def test_bad_prompts_are_named(message, match):
     with pytest.raises(ViewerError, match=match):
@@ -188,14 +189,15 @@ def test_the_map_message_is_a_png_with_row_zero_at_the_bottom():
     import base64
 
     from common.schemas import OccupancyGridMap, Pose2D
-    from services.console.bridge import map_message
+    from services.console.protocol import wire
+    from services.console.render import map_message
 
     cells = np.full((4, 6), -1, np.int8)
     cells[0, :] = 0  # the bottom row (smallest y) is free
     cells[3, 5] = 100  # the top right cell is occupied
     grid = OccupancyGridMap(stamp_ns=1, resolution_m=0.05, origin_x_m=-1.0, origin_y_m=-0.5, cells=cells,
                             path_xy_m=np.array([0.0, 0.0, 0.1, 0.05], np.float32))
-    message = map_message(grid, Pose2D(x_m=0.1, y_m=0.05, yaw_rad=0.3), (0.5, 0.2, 0.1))
+    message = wire(map_message(grid, Pose2D(x_m=0.1, y_m=0.05, yaw_rad=0.3), (0.5, 0.2, 0.1)))
     png = base64.b64decode(message["png"].split(",", 1)[1])
     image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert image.shape == (4, 6)

@@ -13,10 +13,11 @@ import wave
 import numpy as np
 import pytest
 
+from common.audio import audio_chunks
 from common.bus import keys, now_ns
 from common.bus.action import ActionServer
 from common.schemas import GraspResult
-from services.voice.audio import audio_chunks, send_paced
+from services.voice.audio import send_paced
 from services.voice.config import VoiceSettings
 from services.voice.grammar import command_grammar, parse
 from services.voice.recognizer import PocketSphinxRecognizer

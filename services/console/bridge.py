@@ -1,6 +1,9 @@
 """The console's bridge between the bus and the viewers' pages: what a page is sent, what it may
 ask, and who may ask it.
 
+The messages are ``protocol.py``'s models (the JSON Schema ``console.js`` reads is exported from
+them); the drawing (outline, JPEG, map PNG) is ``render.py``'s.
+
 To each viewer (JSON text messages, and binary JPEG frames each after a ``frame`` message):
 ``hello`` (its id, who holds control), ``frame`` (sequence, stamp, age at send), ``outline`` (a
 prompt's segmentation: polygon, score, click-to-outline time), ``track`` (the tracked target's
@@ -24,17 +27,19 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 from pydantic import ValidationError
 
+from common.audio import audio_chunks
 from common.bus import Bus, keys
 from common.bus.action import ActionClient, GoalHandle
 from common.bus.errors import BusError, RemoteError
 from common.errors import MobigraspError
 from common.robot.kinematics import odom_point
-from common.schemas import AudioChunk, EStop, FrameRef, GraspGoal, OperatorPrompt, PixelBox, PromptPoint, PromptStroke, RGBDFrame, SegmentationPrompt, SegmentationRequest
+from common.schemas import EStop, FrameRef, GraspGoal, OperatorPrompt, PixelBox, PromptPoint, PromptStroke, RGBDFrame, SegmentationPrompt, SegmentationRequest
+from services.console import protocol as p
 from services.console.config import ConsoleSettings
+from services.console.render import jpeg, map_message, outline
 
 log = logging.getLogger("mobigrasp.console")
 
@@ -45,40 +50,29 @@ class ViewerError(MobigraspError, ValueError):
     """A viewer's message that cannot be carried out; the text goes back to it as ``error``."""
 
 
-def outline(mask: np.ndarray, max_points: int = 200) -> list[list[float]]:
-    """The mask's largest outer contour as ``[[x, y], ...]`` pixels, simplified to at most
-    ``max_points`` points (empty for an empty mask)."""
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
-        return []
-    contour = max(contours, key=cv2.contourArea)
-    epsilon = 1.0
-    while len(contour) > max_points:
-        contour = cv2.approxPolyDP(contour, epsilon, True)
-        epsilon *= 1.5
-    return [[float(x), float(y)] for x, y in contour.reshape(-1, 2)]
-
-
-def prompt_of(message: dict) -> tuple[SegmentationPrompt, FrameRef]:
+def prompt_of(message: p.Prompt | dict) -> tuple[SegmentationPrompt, FrameRef]:
     """The segmentation prompt and the frame of a viewer's ``prompt`` message; ViewerError naming
     what is wrong."""
     try:
-        frame = message["frame"]
-        ref = FrameRef(camera_id=frame["camera_id"], sequence=int(frame["sequence"]), stamp_ns=int(frame["stamp_ns"]))
-        points = tuple(PromptPoint(x_px=float(p["x"]), y_px=float(p["y"]), positive=bool(p.get("positive", True)))
-                       for p in message.get("points", ()))
-        box = message.get("box")
-        strokes = tuple(PromptStroke(kind=s.get("kind", "scribble"), points_px=tuple((float(x), float(y)) for x, y in s["points"]),
-                                     positive=bool(s.get("positive", True))) for s in message.get("strokes", ()))
-        text = (message.get("text") or "").strip() or None
-        prompt = SegmentationPrompt(points=points, strokes=strokes, text=text,
-                                    box=PixelBox(x0_px=float(box[0]), y0_px=float(box[1]), x1_px=float(box[2]), y1_px=float(box[3])) if box else None)
+        if isinstance(message, dict):
+            parsed = p.parse_viewer_message({"type": "prompt", **message})
+            if not isinstance(parsed, p.Prompt):
+                raise ViewerError(f"not a prompt message: {parsed.type}")
+            message = parsed
+        f = message.frame
+        ref = FrameRef(camera_id=f.camera_id, sequence=f.sequence, stamp_ns=f.stamp_ns)
+        box = message.box
+        prompt = SegmentationPrompt(
+            points=tuple(PromptPoint(x_px=q.x, y_px=q.y, positive=q.positive) for q in message.points),
+            strokes=tuple(PromptStroke(kind=k.kind, points_px=tuple(k.points), positive=k.positive) for k in message.strokes),
+            text=(message.text or "").strip() or None,
+            box=PixelBox(x0_px=box[0], y0_px=box[1], x1_px=box[2], y1_px=box[3]) if box else None)
+    except p.ProtocolError as exc:
+        raise ViewerError(str(exc)) from None
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
+        where = ".".join(str(q) for q in first["loc"])
         raise ViewerError(f"bad prompt: {first['msg']}{f' ({where})' if where else ''}") from None
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
-        raise ViewerError(f"bad prompt: {exc.__class__.__name__}: {exc}".splitlines()[0]) from None
     return prompt, ref
 
 
@@ -97,15 +91,16 @@ class Viewer:
     talking: bool = False
     dropped: int = 0
 
-    def put(self, message: dict) -> None:
+    def put(self, message: p.ConsoleModel) -> None:
+        """Queue one of ``protocol``'s console messages (the oldest goes when 64 wait)."""
         if self.queue.full():
             self.queue.get_nowait()
             self.dropped += 1
-        self.queue.put_nowait(message)
+        self.queue.put_nowait(p.wire(message))
         self.wake.set()
 
-    def put_frame(self, meta: dict, jpeg: bytes) -> None:
-        self.frame = (meta, jpeg)  # a slow viewer skips frames, never falls behind
+    def put_frame(self, meta: p.Frame, jpeg: bytes) -> None:
+        self.frame = (p.wire(meta), jpeg)  # a slow viewer skips frames, never falls behind
         self.wake.set()
 
     async def pump(self) -> None:
@@ -128,7 +123,7 @@ class Console:
         self.bus, self.s, self.now_ns, self.tasks = bus, settings, now_ns, tasks
         self.viewers: dict[str, Viewer] = {}
         self.operator: str | None = None
-        self.health: dict[str, dict] = {}
+        self.health: dict[str, p.ServiceHealth] = {}
         self.grasp: GoalHandle | None = None
         self.last_prompt: SegmentationPrompt | None = None
         self.asking: dict | None = None
@@ -142,58 +137,59 @@ class Console:
     # ------------------------------------------------------------------------------- viewers
     def join(self, viewer: Viewer) -> None:
         self.viewers[viewer.id] = viewer
-        viewer.put({"type": "hello", "viewer": viewer.id, "operator": self.operator, "camera": self.s.camera})
-        viewer.put({"type": "health", "services": self.health})
+        viewer.put(p.Hello(viewer=viewer.id, operator=self.operator, camera=self.s.camera))
+        viewer.put(p.Health(services=self.health))
         if self.asking:
-            viewer.put({"type": "ask", **self.asking})
+            viewer.put(p.Ask(**self.asking))
 
     def leave(self, viewer_id: str) -> None:
         viewer = self.viewers.pop(viewer_id, None)
         if viewer is not None and viewer.talking:
-            self._audio(viewer, np.zeros(0, np.int16), push_to_talk=False)
+            self._audio(viewer, np.zeros(0, np.int16), release=True)
         if viewer is not None and viewer.audio_pub is not None:
             viewer.audio_pub.close()
         if self.operator == viewer_id:
             self.operator = None
-            self.broadcast({"type": "control", "operator": None})
+            self.broadcast(p.Control(operator=None))
 
-    def broadcast(self, message: dict) -> None:
+    def broadcast(self, message: p.ConsoleModel) -> None:
         for viewer in self.viewers.values():
             viewer.put(message)
 
-    async def handle(self, viewer: Viewer, message: dict) -> None:
-        """One text message from a viewer; ViewerError goes back to it as ``error``."""
-        kind = message.get("type")
-        if kind == "stop":  # anyone, at once, before anything else
+    async def handle(self, viewer: Viewer, data: Any) -> None:
+        """One text message from a viewer (decoded JSON); ViewerError goes back to it as ``error``."""
+        if isinstance(data, dict) and data.get("type") == "stop":  # anyone, at once, before anything else (even a malformed stop)
             self._estop.put(EStop(stamp_ns=self.now_ns(), engaged=True, source=f"console:{viewer.id}", reason="STOP pressed"))
             log.warning("e-stop from the console", extra={"viewer": viewer.id})
-            self.broadcast({"type": "estop", "engaged": True, "by": viewer.id})
+            self.broadcast(p.EStopNotice(engaged=True, by=viewer.id))
             return
-        if kind == "ping":
-            viewer.put({"type": "pong", "t": message.get("t")})
+        try:
+            message = p.parse_viewer_message(data)
+        except p.ProtocolError as exc:
+            raise ViewerError(str(exc)) from None
+        if isinstance(message, p.Ping):
+            viewer.put(p.Pong(t=message.t))
             return
-        if kind == "take_control":
+        if isinstance(message, p.TakeControl):
             if self.operator not in (None, viewer.id):
                 raise ViewerError(f"viewer {self.operator} holds control")
             self.operator = viewer.id
-            self.broadcast({"type": "control", "operator": viewer.id})
+            self.broadcast(p.Control(operator=viewer.id))
             return
-        if kind == "release_control":
+        if isinstance(message, p.ReleaseControl):
             if self.operator == viewer.id:
                 self.operator = None
-                self.broadcast({"type": "control", "operator": None})
+                self.broadcast(p.Control(operator=None))
             return
         if self.operator != viewer.id:
-            raise ViewerError("take control first: another viewer operates, or nobody does" if kind in OPERATOR_ONLY
-                              else f"unknown message type {kind!r}")
-        if kind in SLOW:  # a query or a goal to wait for: never in the way of this viewer's next message (a STOP)
-            self.tasks.create_task(self._reported(viewer, SLOW[kind](self, viewer, message)), name=f"{kind}-{viewer.id}")
-        elif kind == "ptt":
-            viewer.talking = bool(message.get("down"))
+            raise ViewerError("take control first: another viewer operates, or nobody does")
+        if isinstance(message, p.Prompt | p.Confirm | p.Cancel):  # a query or a goal to wait for: never in the way of this viewer's next message (a STOP)
+            request = self._prompt(message) if isinstance(message, p.Prompt) else self._confirm(message) if isinstance(message, p.Confirm) else self._cancel()
+            self.tasks.create_task(self._reported(viewer, request), name=f"{message.type}-{viewer.id}")
+        elif isinstance(message, p.PushToTalk):
+            viewer.talking = message.down
             if not viewer.talking:
-                self._audio(viewer, np.zeros(0, np.int16), push_to_talk=False)
-        else:
-            raise ViewerError(f"unknown message type {kind!r}")
+                self._audio(viewer, np.zeros(0, np.int16), release=True)
 
     def audio(self, viewer: Viewer, data: bytes) -> None:
         """Binary audio from the operator's page while its talk button is down (16 kHz int16)."""
@@ -201,27 +197,29 @@ class Console:
             return
         if len(data) % 2:
             raise ViewerError("audio must be 16-bit samples (an even number of bytes)")
-        samples = np.frombuffer(data, dtype="<i2").astype(np.int16)
-        for i in range(0, len(samples), AUDIO_RATE_HZ // 2):  # at most half a second a chunk
-            self._audio(viewer, samples[i:i + AUDIO_RATE_HZ // 2], push_to_talk=True)
+        self._audio(viewer, np.frombuffer(data, dtype="<i2").astype(np.int16), release=False)
 
-    def _audio(self, viewer: Viewer, samples: np.ndarray, push_to_talk: bool) -> None:
+    def _audio(self, viewer: Viewer, samples: np.ndarray, release: bool) -> None:
+        """Samples of the held talk button as voice's chunks (at most half a second each), on the
+        viewer's stream; ``release``: the button went up (the utterance ends)."""
         stream = f"console-{viewer.id}"
         if viewer.audio_pub is None:
             viewer.audio_pub = self.bus.publisher(keys.VOICE_AUDIO, stream=stream)
-        viewer.audio_pub.put(AudioChunk(
-            stamp_ns=self.now_ns(), stream_id=stream, sequence=viewer.audio_sequence, sample_rate_hz=AUDIO_RATE_HZ,
-            samples=samples, push_to_talk=push_to_talk))
-        viewer.audio_sequence = 0 if not push_to_talk else viewer.audio_sequence + 1
+        for chunk in audio_chunks(samples, stream, AUDIO_RATE_HZ, chunk_ms=500.0, push_to_talk=True, release=release,
+                                  first_sequence=viewer.audio_sequence, now_ns=self.now_ns):
+            viewer.audio_pub.put(chunk)
+            viewer.audio_sequence = chunk.sequence + 1
+        if release:
+            viewer.audio_sequence = 0
 
     # ------------------------------------------------------------------------------- requests
     async def _reported(self, viewer: Viewer, request) -> None:
         try:
             await request
         except ViewerError as exc:
-            viewer.put({"type": "error", "message": str(exc)})
+            viewer.put(p.Error(message=str(exc)))
 
-    async def _prompt(self, viewer: Viewer, message: dict) -> None:
+    async def _prompt(self, message: p.Prompt) -> None:
         prompt, ref = prompt_of(message)
         t0 = time.monotonic()
         request = SegmentationRequest(request_id=uuid.uuid4().hex[:12], frame_ref=ref, prompt=prompt)
@@ -233,54 +231,52 @@ class Console:
             raise ViewerError("vision found nothing there")
         best = result.masks[0]
         self.last_prompt = prompt
-        self.broadcast({"type": "outline", "polygon": outline(best.mask), "score": round(float(best.score), 3),
-                        "area_px": int(best.area_px), "frame": ref.model_dump(), "backend": result.backend,
-                        "click_to_outline_ms": round(1000 * (time.monotonic() - t0), 1)})
+        self.broadcast(p.Outline(polygon=outline(best.mask), score=round(float(best.score), 3), area_px=int(best.area_px),
+                                 frame=p.FrameRefOut(**ref.model_dump()), backend=result.backend,
+                                 click_to_outline_ms=round(1000 * (time.monotonic() - t0), 1)))
 
-    async def _confirm(self, viewer: Viewer, message: dict) -> None:
-        if self.asking is not None and message.get("prompt_id") == self.asking["prompt_id"]:  # voice's question
+    async def _confirm(self, message: p.Confirm) -> None:
+        if self.asking is not None and message.prompt_id == self.asking["prompt_id"]:  # voice's question
             await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.asking["prompt_id"],
                                                                         source="click", intent="confirm"))
             self.asking = None
-            self.broadcast({"type": "ask", "prompt_id": None})
+            self.broadcast(p.Ask(prompt_id=None))
             return
         prompt = self.last_prompt
         if prompt is None:
             raise ViewerError("nothing to confirm: point out an object first")
         if self.grasp is not None:
             raise ViewerError("a grasp is running: cancel it first")
-        profile = message.get("profile", "normal")
         try:
-            goal = GraspGoal(prompt=prompt, profile=profile)
+            goal = GraspGoal(prompt=prompt, profile=message.profile)
         except ValidationError as exc:
             raise ViewerError(f"bad grasp: {exc.errors()[0]['msg']}") from None
         try:
             self.grasp = await self._grasps.send_goal(goal)
         except (MobigraspError, TimeoutError) as exc:
             raise ViewerError(f"motion did not take the grasp: {exc or type(exc).__name__}") from None
-        self.broadcast({"type": "phase", "phase": "sent", "detail": prompt.text or "", "goal_id": self.grasp.goal_id})
+        self.broadcast(p.Phase(phase="sent", detail=prompt.text or "", goal_id=self.grasp.goal_id))
         self.tasks.create_task(self._follow(self.grasp), name=f"grasp-{self.grasp.goal_id}")
 
     async def _follow(self, handle: GoalHandle) -> None:
         async def feedback() -> None:
             async for f in handle.feedback():
-                self.broadcast({"type": "phase", "phase": f.phase, "detail": f.detail, "goal_id": handle.goal_id,
-                                "distance_mm": round(1000 * f.distance_to_target_m) if f.distance_to_target_m is not None else None})
+                self.broadcast(p.Phase(phase=f.phase, detail=f.detail, goal_id=handle.goal_id,
+                                       distance_mm=round(1000 * f.distance_to_target_m) if f.distance_to_target_m is not None else None))
 
         follower = asyncio.create_task(feedback())
         try:
             result = await handle.result()
-            self.broadcast({"type": "result", "goal_id": handle.goal_id, "outcome": result.outcome, "held": result.held,
-                            "phase": result.phase, "reason": result.reason})
+            self.broadcast(p.Result(goal_id=handle.goal_id, outcome=result.outcome, held=result.held, phase=result.phase, reason=result.reason))
         except (MobigraspError, TimeoutError) as exc:
-            self.broadcast({"type": "result", "goal_id": handle.goal_id, "outcome": "failed", "held": False, "reason": str(exc)})
+            self.broadcast(p.Result(goal_id=handle.goal_id, outcome="failed", held=False, reason=str(exc)))
         finally:
             await asyncio.sleep(0.1)
             follower.cancel()
             if self.grasp is handle:
                 self.grasp = None
 
-    async def _cancel(self, viewer: Viewer, message: dict) -> None:
+    async def _cancel(self) -> None:
         await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=uuid.uuid4().hex[:12],
                                                                     source="click", intent="cancel"))
         if self.grasp is not None:
@@ -289,7 +285,7 @@ class Console:
             except (BusError, TimeoutError) as exc:
                 raise ViewerError(f"the cancel was not answered: {exc}") from None
         self.last_prompt = None
-        self.broadcast({"type": "outline", "polygon": [], "score": None})
+        self.broadcast(p.Outline(polygon=[], score=None))
 
     # ------------------------------------------------------------------------------- streams
     async def video(self) -> None:
@@ -304,9 +300,9 @@ class Console:
                 viewer.put_frame(meta, jpeg)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
 
-    def encode(self, frame: RGBDFrame) -> tuple[dict, bytes]:
-        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.s.jpeg_quality])
-        if not ok:
+    def encode(self, frame: RGBDFrame) -> tuple[p.Frame, bytes]:
+        data = jpeg(frame.color, self.s.jpeg_quality)
+        if data is None:
             raise ViewerError("JPEG encoding failed")
         h, w = frame.color.shape[:2]
         age = round((self.now_ns() - frame.stamp_ns) / 1e6, 1)
@@ -316,27 +312,25 @@ class Console:
                 log.warning("frame stamps are on another clock than the console's (use_sim_time?)", extra={"age_ms": age_ms})
                 self._clock_warned = True
             age_ms = None
-        meta = {"type": "frame", "camera_id": frame.camera_id, "sequence": frame.sequence, "stamp_ns": frame.stamp_ns,
-                "age_ms": age_ms, "width": w, "height": h}
-        return meta, jpeg.tobytes()
+        return p.Frame(camera_id=frame.camera_id, sequence=frame.sequence, stamp_ns=frame.stamp_ns, age_ms=age_ms, width=w, height=h), data
 
     async def tracks(self) -> None:
         async for update in self.bus.subscribe(keys.TRACK, policy="latest"):
             self.target_base_m = None if update.lost else update.point_base_m
             if self.viewers:
-                self.broadcast({"type": "track", "track_id": update.track_id, "lost": update.lost,
-                                "polygon": outline(update.mask) if update.mask is not None else [],
-                                "point_base_m": update.point_base_m, "frame_sequence": update.frame_ref.sequence})
+                self.broadcast(p.Track(track_id=update.track_id, lost=update.lost, polygon=outline(update.mask) if update.mask is not None else [],
+                                       point_base_m=update.point_base_m, frame_sequence=update.frame_ref.sequence))
 
     async def heartbeats(self) -> None:
         beats = self.bus.subscribe(keys.HEARTBEAT, service="*", instance="*", policy="fifo")
         last_sent = 0.0
         async for beat in beats:
-            changed = self.health.get(beat.service, {}).get("state") != beat.state
-            self.health[beat.service] = {"state": beat.state, "detail": beat.detail, "instance": beat.instance, "t": time.time()}
+            before = self.health.get(beat.service)
+            changed = before is None or before.state != beat.state
+            self.health[beat.service] = p.ServiceHealth(state=beat.state, detail=beat.detail, instance=beat.instance, t=time.time())
             if changed or time.monotonic() - last_sent > 1.0:  # a state change at once, details once a second
                 last_sent = time.monotonic()
-                self.broadcast({"type": "health", "services": self.health})
+                self.broadcast(p.Health(services=self.health))
 
     async def voice(self) -> None:
         transcripts = self.bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
@@ -344,19 +338,19 @@ class Console:
 
         async def heard() -> None:
             async for t in transcripts:
-                self.broadcast({"type": "transcript", "text": t.text, "confidence": round(t.confidence, 2),
-                                "intent": t.intent.model_dump(mode="json", exclude_none=True) if t.intent else None,
-                                "needs_confirmation": t.needs_confirmation})
+                self.broadcast(p.Transcript(text=t.text, confidence=round(t.confidence, 2),
+                                            intent=t.intent.model_dump(mode="json", exclude_none=True) if t.intent else None,
+                                            needs_confirmation=t.needs_confirmation))
 
         self.tasks.create_task(heard(), name="transcripts")
         async for prompt in prompts:
             if prompt.source == "voice" and prompt.needs_confirmation:
                 self.asking = {"prompt_id": prompt.prompt_id, "intent": prompt.intent,
                                "text": prompt.prompt.text if prompt.prompt else None}
-                self.broadcast({"type": "ask", **self.asking})
+                self.broadcast(p.Ask(**self.asking))
             elif self.asking is not None and prompt.prompt_id == self.asking["prompt_id"] and prompt.intent in ("cancel", "grasp", "goto", "release"):
                 self.asking = None
-                self.broadcast({"type": "ask", "prompt_id": None})
+                self.broadcast(p.Ask(prompt_id=None))
 
     async def maps(self) -> None:
         from common.schemas import MapRequest
@@ -380,28 +374,6 @@ class Console:
             pose = newest[0] if newest else None
             target = odom_point(pose, self.target_base_m) if pose is not None and self.target_base_m is not None else None
             self.broadcast(map_message(grid, pose.pose if pose is not None else None, target))
-
-
-OPERATOR_ONLY = ("prompt", "confirm", "cancel", "ptt")
-SLOW = {"prompt": Console._prompt, "confirm": Console._confirm, "cancel": Console._cancel}
-"""Requests that wait on the bus (a segmentation, a goal): each runs as its own task."""
-
-
-def map_message(grid, pose=None, target_xy_m=None) -> dict:
-    """The base's map as a PNG (data URL; unknown grey, free white, occupied black, row 0 at the
-    bottom) with what the page needs to draw the pose and path on it."""
-    import base64
-
-    cells = grid.cells
-    image = np.full(cells.shape, 128, np.uint8)
-    image[cells == 0] = 255
-    image[cells >= 50] = 0
-    ok, png = cv2.imencode(".png", np.flipud(image))
-    path = grid.path_xy_m.reshape(-1, 2).tolist() if grid.path_xy_m is not None else []
-    return {"type": "map", "png": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode() if ok else None,
-            "resolution_m": grid.resolution_m, "origin": [grid.origin_x_m, grid.origin_y_m], "height": int(cells.shape[0]),
-            "pose": pose.model_dump() if pose is not None else None, "path": path,
-            "target": list(target_xy_m[:2]) if target_xy_m is not None else None}
 
 
 def dumps(message: dict) -> str:

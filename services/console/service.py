@@ -21,6 +21,7 @@ from common.errors import ConfigError
 from common.runtime.service import Service
 from services.console.bridge import Console, Viewer, ViewerError, dumps
 from services.console.config import ConsoleSettings
+from services.console.protocol import Error
 
 log = logging.getLogger("mobigrasp.console")
 
@@ -94,7 +95,7 @@ class ConsoleService(Service[ConsoleSettings]):
                     elif msg.type == WSMsgType.BINARY:
                         self.console.audio(viewer, msg.data)
                 except ViewerError as exc:
-                    viewer.put({"type": "error", "message": str(exc)})
+                    viewer.put(Error(message=str(exc)))
         except ConnectionResetError:
             pass
         finally:

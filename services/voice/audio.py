@@ -414,19 +414,6 @@ class BusAudioSource:
             yield AudioBlock(samples, chunk.sample_rate_hz, chunk.stamp_ns, chunk.push_to_talk, chunk.stream_id)
 
 
-def audio_chunks(samples: np.ndarray, stream_id: str, sample_rate_hz: int = 16000, chunk_ms: float = 40.0,
-                 push_to_talk: bool | None = True, now_ns: Callable[[], int] = time.time_ns) -> Iterator[AudioChunk]:
-    """``samples`` as consecutive :class:`AudioChunk` of ``chunk_ms``, for ``keys.VOICE_AUDIO``.
-    ``push_to_talk`` True: the button is held on every chunk and released on the last one
-    (False); None: no button, voice activity decides. Each chunk is stamped when it is made."""
-    step = max(1, int(sample_rate_hz * chunk_ms / 1000))
-    starts = range(0, len(samples), step)
-    for n, i in enumerate(starts):
-        ptt = None if push_to_talk is None else (push_to_talk and n < len(starts) - 1)
-        yield AudioChunk(stamp_ns=now_ns(), stream_id=stream_id, sequence=n, sample_rate_hz=sample_rate_hz,
-                         samples=samples[i:i + step], push_to_talk=ptt)
-
-
 async def send_paced(publisher: Any, chunks: Iterator[AudioChunk]) -> int:
     """Put each chunk on ``publisher`` at the audio's own pace (as a microphone would); returns
     how many went out."""

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from common.audio import audio_chunks
 from common.bus import Bus, BusConfig, keys
 from common.bus.errors import BusError
 from common.bus.options import bus_config, bus_options
 from common.errors import MobigraspError
-from services.voice.audio import audio_chunks, read_wav, resample, send_paced
+from services.voice.audio import read_wav, resample, send_paced
 from services.voice.config import VoiceSettings
 from services.voice.grammar import parse
 from services.voice.service import make_recognizer, vad_settings
