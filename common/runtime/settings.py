@@ -12,7 +12,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, Self, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -37,6 +37,31 @@ class ServiceSettings(BaseModel):
     log_format: Literal["json", "text"] = Field(default="json", description="json lines (machines) or text (humans)")
     instance: str | None = Field(default=None, description="instance id in keys; default <host>-<pid>")
     use_sim_time: bool = Field(default=False, description="take time from the twin's clock (sim deployments; env MOBIGRASP_USE_SIM_TIME=1)")
+
+
+Positive = Annotated[float, Field(gt=0.0)]
+NonNegative = Annotated[float, Field(ge=0.0)]
+
+
+class Params(BaseModel):
+    """The parameters of an algorithm (a controller, a detector), not a service's settings:
+    frozen, checked when made (ranges as field constraints, relations as a model validator),
+    a bad value a ``ConfigError`` naming the class and the field. ``replace`` makes a checked
+    copy with some values changed. Attribute docstrings are the fields' descriptions."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, use_attribute_docstrings=True)
+
+    def __init__(self, **values: Any) -> None:
+        try:
+            super().__init__(**values)
+        except ValidationError as exc:
+            first = exc.errors(include_url=False)[0]
+            where = ".".join(str(part) for part in first["loc"])
+            got = f" (got {first['input']!r})" if where and "input" in first else ""
+            raise ConfigError(f"{type(self).__name__}{'.' + where if where else ''}: {first['msg']}{got}") from None
+
+    def replace(self, **changes: Any) -> Self:
+        return type(self)(**{**dict(self), **changes})
 
 
 def _parse_value(text: str) -> Any:

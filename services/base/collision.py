@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from common.errors import ConfigError
 from common.robot import ROBOT
+from common.runtime.settings import NonNegative, Params, Positive
 from services.base.controller import simulate_collision
 from services.base.footprint import circumscribed_radius_m, points_in_footprint
 
@@ -28,41 +29,35 @@ _STILL_LINEAR_M_S = 1e-3
 _STILL_ANGULAR_RAD_S = 1e-3
 
 
-@dataclass(frozen=True)
-class CollisionMonitorParams:
+class CollisionMonitorParams(Params):
     """Zones and limits of the collision monitor; units in the names."""
 
-    stop_margin_m: float = 0.03
+    stop_margin_m: NonNegative = 0.03
     """Stop zone: the footprint grown by this, ahead in the direction of travel."""
-    slow_margin_m: float = 0.3
+    slow_margin_m: NonNegative = 0.3
     """Slow-down zone: the footprint grown by this, ahead in the direction of travel."""
-    slow_ratio: float = 0.4
+    slow_ratio: Annotated[float, Field(gt=0.0, le=1.0)] = 0.4
     """Speeds are scaled by this while a point is in the slow-down zone."""
-    rotation_margin_m: float = 0.03
+    rotation_margin_m: NonNegative = 0.03
     """A rotation in place stops when a point is within the circumscribed radius plus this."""
-    time_before_collision_s: float = 1.0
+    time_before_collision_s: Positive = 1.0
     """Approach check: the command is simulated this far ahead; speed is cut so contact stays at
     least this far off (Nav2 approach), and to zero when the base could not brake in time."""
-    reaction_time_s: float = 0.1
+    reaction_time_s: NonNegative = 0.1
     """Scan to motors obeying (one scan period, one control period, the drive): distance covered
     at full speed before braking starts, added to the braking distance."""
-    max_linear_decel_m_s2: float = ROBOT.base.max_linear_accel_m_s2
-    scan_timeout_s: float = 0.3
+    max_linear_decel_m_s2: Positive = ROBOT.base.max_linear_accel_m_s2
+    scan_timeout_s: Positive = 0.3
     """A scan older than this stops the base. 12 periods of the 40 Hz lidar, so a few lost scans
     pass, but no more blind travel (0.18 m at 0.6 m/s) than the slow-down margin."""
-    max_reverse_linear_m_s: float = 0.2
+    max_reverse_linear_m_s: Positive = 0.2
     """Reversing is capped: the lidar's 90-degree blind cone points backwards, the rear is unseen."""
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.stop_margin_m <= self.slow_margin_m:
-            raise ConfigError(f"need 0 <= stop_margin_m ({self.stop_margin_m}) <= slow_margin_m ({self.slow_margin_m})")
-        if not 0.0 < self.slow_ratio <= 1.0:
-            raise ConfigError(f"slow_ratio={self.slow_ratio} must be in (0, 1]")
-        for name in ("time_before_collision_s", "max_linear_decel_m_s2", "scan_timeout_s", "max_reverse_linear_m_s"):
-            if not getattr(self, name) > 0.0:
-                raise ConfigError(f"CollisionMonitorParams.{name}={getattr(self, name)} must be > 0")
-        if not (self.reaction_time_s >= 0.0 and self.rotation_margin_m >= 0.0):
-            raise ConfigError("reaction_time_s and rotation_margin_m must be >= 0")
+    @model_validator(mode="after")
+    def _zones(self) -> CollisionMonitorParams:
+        if self.stop_margin_m > self.slow_margin_m:
+            raise ValueError(f"need stop_margin_m ({self.stop_margin_m}) <= slow_margin_m ({self.slow_margin_m})")
+        return self
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from pydantic import model_validator
 
-from common.errors import ConfigError, MobigraspError
+from common.errors import MobigraspError
 from common.robot import ROBOT
+from common.runtime.settings import Params, Positive
 from services.base.footprint import HALF_LENGTH_M, HALF_WIDTH_M, circumscribed_radius_m, inscribed_radius_m
 from services.base.frames import wrap
 from services.base.planner import Costmap, Path
@@ -29,52 +31,46 @@ class CollisionAheadError(MobigraspError, RuntimeError):
     message gives the pose (m, rad) and the time to contact (s). The caller should stop and replan."""
 
 
-@dataclass(frozen=True)
-class PurePursuitParams:
+class PurePursuitParams(Params):
     """Regulated Pure Pursuit settings (Nav2 names in the comments); units in the names."""
 
-    desired_linear_m_s: float = 0.5
-    max_linear_m_s: float = ROBOT.base.max_linear_m_s
-    max_angular_rad_s: float = ROBOT.base.max_angular_rad_s
-    max_linear_accel_m_s2: float = ROBOT.base.max_linear_accel_m_s2
-    max_angular_accel_rad_s2: float = ROBOT.base.max_angular_accel_rad_s2
+    desired_linear_m_s: Positive = 0.5
+    max_linear_m_s: Positive = ROBOT.base.max_linear_m_s
+    max_angular_rad_s: Positive = ROBOT.base.max_angular_rad_s
+    max_linear_accel_m_s2: Positive = ROBOT.base.max_linear_accel_m_s2
+    max_angular_accel_rad_s2: Positive = ROBOT.base.max_angular_accel_rad_s2
     lookahead_time_s: float = 1.5
     """Lookahead = |v| * this, clamped to [min, max] (lookahead_time, use_velocity_scaled_lookahead_dist)."""
-    min_lookahead_m: float = 0.3
+    min_lookahead_m: Positive = 0.3
     max_lookahead_m: float = 0.9
-    regulated_min_radius_m: float = 0.9
+    regulated_min_radius_m: Positive = 0.9
     """Turns tighter than this radius slow down in proportion (regulated_linear_scaling_min_radius)."""
     min_regulated_linear_m_s: float = 0.1
     """Floor of the curvature and proximity regulation (regulated_linear_scaling_min_speed)."""
-    proximity_slowdown_distance_m: float = 0.3
+    proximity_slowdown_distance_m: Positive = 0.3
     """Footprint clearance below which the speed scales down with the clearance (cost_scaling_dist)."""
-    approach_distance_m: float = 0.6
+    approach_distance_m: Positive = 0.6
     """Path left below which the speed scales down to the goal (approach_velocity_scaling_dist)."""
     min_approach_linear_m_s: float = 0.05
     rotate_to_heading_min_angle_rad: float = math.radians(45.0)
     """Heading error to the carrot above which the base turns in place first."""
     rotate_to_heading_exit_angle_rad: float = math.radians(15.0)
     """...and turns until the error is below this (hysteresis, so it does not chatter at 45°)."""
-    rotate_to_heading_angular_rad_s: float = 1.0
-    rotation_gain_per_s: float = 3.0
+    rotate_to_heading_angular_rad_s: Positive = 1.0
+    rotation_gain_per_s: Positive = 3.0
     """Turn rate per radian of error near the target heading, 1/s: lands on the angle, no overshoot."""
-    goal_position_tolerance_m: float = 0.05
-    goal_yaw_tolerance_rad: float = 0.05
+    goal_position_tolerance_m: Positive = 0.05
+    goal_yaw_tolerance_rad: Positive = 0.05
     collision_horizon_s: float = 1.0
     """How far ahead a command is simulated for collisions (0: no check); capped at the carrot."""
 
-    def __post_init__(self) -> None:
-        positive = ("max_linear_m_s", "max_angular_rad_s", "max_linear_accel_m_s2", "max_angular_accel_rad_s2",
-                    "min_lookahead_m", "regulated_min_radius_m", "proximity_slowdown_distance_m",
-                    "approach_distance_m", "rotate_to_heading_angular_rad_s", "rotation_gain_per_s",
-                    "goal_position_tolerance_m", "goal_yaw_tolerance_rad")
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ConfigError(f"PurePursuitParams.{name}={getattr(self, name)} must be > 0")
-        if not 0.0 < self.desired_linear_m_s <= self.max_linear_m_s:
-            raise ConfigError(f"desired_linear_m_s={self.desired_linear_m_s} must be in (0, max_linear_m_s]")
+    @model_validator(mode="after")
+    def _ranges(self) -> PurePursuitParams:
+        if not self.desired_linear_m_s <= self.max_linear_m_s:
+            raise ValueError(f"desired_linear_m_s={self.desired_linear_m_s} must be in (0, max_linear_m_s]")
         if not self.min_lookahead_m <= self.max_lookahead_m:
-            raise ConfigError("min_lookahead_m must not exceed max_lookahead_m")
+            raise ValueError("min_lookahead_m must not exceed max_lookahead_m")
+        return self
 
 
 @dataclass(frozen=True)

@@ -5,28 +5,24 @@ limited here (the controllers brake at their own limit): a stop is obeyed at onc
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
-from common.errors import ConfigError
+from pydantic import ConfigDict
+
 from common.robot import ROBOT
+from common.runtime.settings import Params, Positive
 
 
-@dataclass
-class VelocityLimiter:
+class VelocityLimiter(Params):
     """``limit(v, w, dt)``: (m/s, rad/s) within the speed limits, and a speed-up of at most
     ``*_accel`` x ``dt`` over the last command it let through; slowing down passes at once."""
 
-    max_linear_m_s: float = ROBOT.base.max_linear_m_s
-    max_angular_rad_s: float = ROBOT.base.max_angular_rad_s
-    linear_accel_m_s2: float = ROBOT.base.max_linear_accel_m_s2
-    angular_accel_rad_s2: float = ROBOT.base.max_angular_accel_rad_s2
-    last: tuple[float, float] = (0.0, 0.0)
+    model_config = ConfigDict(frozen=False, extra="forbid", allow_inf_nan=False, use_attribute_docstrings=True)  # ``last`` changes with every command
 
-    def __post_init__(self) -> None:
-        for name in ("max_linear_m_s", "max_angular_rad_s", "linear_accel_m_s2", "angular_accel_rad_s2"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"VelocityLimiter.{name}={value} must be > 0")
+    max_linear_m_s: Positive = ROBOT.base.max_linear_m_s
+    max_angular_rad_s: Positive = ROBOT.base.max_angular_rad_s
+    linear_accel_m_s2: Positive = ROBOT.base.max_linear_accel_m_s2
+    angular_accel_rad_s2: Positive = ROBOT.base.max_angular_accel_rad_s2
+    last: tuple[float, float] = (0.0, 0.0)
 
     def limit(self, linear_m_s: float, angular_rad_s: float, dt: float) -> tuple[float, float]:
         v = _ramp(_clamp(linear_m_s, self.max_linear_m_s), self.last[0], self.linear_accel_m_s2 * dt)

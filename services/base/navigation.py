@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -90,8 +90,8 @@ class NavigationRun:
         speed = min(params.max_linear_m_s, goal.max_speed_m_s or math.inf)
         if goal.mode == "approach":
             speed = min(speed, params.approach_speed_m_s)
-        self.controller = RegulatedPurePursuit(replace(
-            PurePursuitParams(), desired_linear_m_s=speed, max_linear_m_s=speed, max_angular_rad_s=params.max_angular_rad_s,
+        self.controller = RegulatedPurePursuit(PurePursuitParams().replace(
+            desired_linear_m_s=speed, max_linear_m_s=speed, max_angular_rad_s=params.max_angular_rad_s,
             goal_position_tolerance_m=goal.position_tolerance_m, goal_yaw_tolerance_rad=goal.yaw_tolerance_rad))
         self.path: Path | None = None
         self._planned_at = -math.inf

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from common.errors import ConfigError, MobigraspError
+from common.runtime.settings import NonNegative, Params
 from services.base.footprint import HALF_LENGTH_M, HALF_WIDTH_M, circumscribed_radius_m, inscribed_radius_m
 from services.base.grid import GridGeometry, OccupancyMap
 from services.base.path import Path, PathError  # noqa: F401  (re-exported: the planner's output)
@@ -45,25 +47,19 @@ class CostmapError(MobigraspError, ValueError):
     """The arrays a costmap is built from do not fit its grid."""
 
 
-@dataclass(frozen=True)
-class CostmapParams:
+class CostmapParams(Params):
     """How obstacles are inflated (Nav2 ``inflation_layer`` terms, metres and 1/m)."""
 
-    safety_margin_m: float = 0.03
+    safety_margin_m: NonNegative = 0.03
     """Added to the footprint's inscribed radius: the centre's lethal distance to an obstacle."""
-    inflation_radius_m: float = 0.8
+    inflation_radius_m: NonNegative = 0.8
     """Beyond this distance from obstacles the cost is 0."""
-    cost_decay_per_m: float = 5.0
+    cost_decay_per_m: NonNegative = 5.0
     """Exponential decay of the cost with distance past the lethal radius (cost_scaling_factor)."""
-    unknown_cost: float = 0.25
+    unknown_cost: Annotated[float, Field(ge=0.0, le=LETHAL)] = 0.25
     """Cost of unknown cells: below 1 they are traversable (Nav2 allow_unknown) but known free
     space is preferred; 1.0 makes them obstacles (inflated like the occupied cells)."""
 
-    def __post_init__(self) -> None:
-        if not (self.safety_margin_m >= 0.0 and self.inflation_radius_m >= 0.0 and self.cost_decay_per_m >= 0.0):
-            raise ConfigError(f"{self}: safety_margin_m, inflation_radius_m and cost_decay_per_m must be >= 0")
-        if not 0.0 <= self.unknown_cost <= LETHAL:
-            raise ConfigError(f"unknown_cost={self.unknown_cost} must be in [0, 1]")
 
 
 class Costmap:

@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, fields
-from typing import Literal, NamedTuple
+from dataclasses import dataclass, field
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from common.errors import ConfigError
+from common.runtime.settings import Params, Positive
 from services.voice.audio import AudioBlock
 
 UtteranceReason = Literal["vad", "push_to_talk", "max_length", "end_of_stream"]
@@ -43,42 +44,37 @@ class Utterance:
         return self.samples.shape[0] / self.sample_rate_hz
 
 
-@dataclass(frozen=True)
-class VadSettings:
+class VadSettings(Params):
     """Settings of :class:`UtteranceSegmenter`; every duration is rounded to whole frames."""
 
-    frame_ms: float = 20.0
-    threshold_db: float = 9.0
+    frame_ms: Positive = 20.0
+    threshold_db: Positive = 9.0
     """A frame is voiced when its speech-band energy is this far above the noise floor."""
-    min_speech_ms: float = 120.0
+    min_speech_ms: Positive = 120.0
     """Onset: this much voiced time within a window of twice as long."""
-    hangover_ms: float = 400.0
+    hangover_ms: Positive = 400.0
     """This much unvoiced time ends an utterance (pauses between words are shorter)."""
-    pre_roll_ms: float = 250.0
+    pre_roll_ms: Positive = 250.0
     """Audio kept before the first voiced frame (soft onsets the energy misses)."""
-    post_roll_ms: float = 150.0
+    post_roll_ms: Positive = 150.0
     """Audio kept after the last voiced frame (soft endings)."""
-    max_utterance_s: float = 8.0
+    max_utterance_s: Positive = 8.0
     """Longer utterances are cut (reason ``max_length``): a recognizer's window, and a stuck VAD."""
     min_level_dbfs: float = -55.0
     """Frames quieter than this are never speech (digital silence, a muted microphone)."""
-    noise_adapt: float = 0.05
+    noise_adapt: Annotated[float, Field(gt=0.0, le=1.0)] = 0.05
     """Fraction a non-speech frame moves the noise floor towards its energy (about 20 frames)."""
-    floor_window_s: float = 1.5
+    floor_window_s: Positive = 1.5
     """The floor rises to the quietest frame of this window when that is above it, speech or not
     (minimum statistics): speech dips to the noise between its words well within it, so noise that
     got louder for good (a motor started) ends an utterance within about this, not at its
     maximum length."""
 
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name != "min_level_dbfs" and value <= 0:
-                raise ConfigError(f"VadSettings.{f.name} must be > 0, got {value}")
-        if self.noise_adapt > 1:
-            raise ConfigError(f"VadSettings.noise_adapt must be in (0, 1], got {self.noise_adapt}")
+    @model_validator(mode="after")
+    def _fits(self) -> VadSettings:
         if self.max_utterance_s * 1000 < self.pre_roll_ms + 2 * self.min_speech_ms:
-            raise ConfigError("VadSettings.max_utterance_s must exceed pre_roll_ms + 2 * min_speech_ms")
+            raise ValueError("max_utterance_s must exceed pre_roll_ms + 2 * min_speech_ms")
+        return self
 
 
 class _Frame(NamedTuple):
