@@ -43,6 +43,7 @@ from services.base.footprint import circumscribed_radius_m  # noqa: E402
 from services.base.planner import Costmap, CostmapParams, PlanningError, plan_path  # noqa: E402
 from services.sim.scene import make_scene  # noqa: E402
 from tests.support.rooms import room_obstacles  # noqa: E402
+from tests.support.stack import wait_alive  # noqa: E402
 
 STANDOFF_M = 0.49
 
@@ -221,7 +222,7 @@ async def far_grasp_trial(bus, seed: int, start, obj, click) -> dict:
 
 async def run(seeds, n_goals: int, grasp: bool) -> dict:
     from bench.stack import router_and
-    from common.bus import Bus, BusConfig, keys
+    from common.bus import Bus, BusConfig
 
     names = ["sim", "base"] + (["vision", "gripper", "motion"] if grasp else [])
     services = [["services.sim", "--set", f"seed={seeds[0]}"] + ([] if grasp else ["--set", "camera_hz=0"]), ["services.base"]]
@@ -230,8 +231,7 @@ async def run(seeds, n_goals: int, grasp: bool) -> dict:
     with router_and(*services) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in names:
-                with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service=name)) as watch:
-                    await watch.next_raw(60)
+                await wait_alive(bus, name, timeout_s=60)
             nav, loc = await navigation_trials(bus, seeds, n_goals)
             ratios = [t["driven_m"] / t["shortest_m"] for t in nav if t["success"] and t["shortest_m"] > 0]
             report.update({

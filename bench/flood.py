@@ -38,6 +38,7 @@ from bench import stack  # noqa: E402
 from common.bus import Bus, BusConfig, keys, now_ns  # noqa: E402
 from common.schemas import ArmCommand  # noqa: E402
 from tests.support.flood import MOTION_KEYS, flood, rss_mb  # noqa: E402
+from tests.support.stack import wait_alive  # noqa: E402
 
 ROBOT = "bench"
 TARGETS = ((0.3, 0.5, 0.9, 1.3, -0.4), (-0.6, 0.2, 1.2, 1.4, 0.8))  # both pass motion's pre-execution check
@@ -112,8 +113,7 @@ async def measure(port: int, motion_pid: int, args: argparse.Namespace) -> dict:
     targets = [MOTION_KEYS[name] for name in args.keys.split(",")]
     async with await Bus.open(bus_config(port), retry_until_s=10) as bus:
         for name in ("sim", "motion"):
-            with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service=name)) as watch:
-                await watch.next_raw(60)
+            await wait_alive(bus, name, timeout_s=60)
         await bus.subscribe(keys.JOINT_STATE, policy="latest").recv(timeout_s=20)
         progress("stack up")
         applied = bus.subscribe(keys.ARM_APPLIED, policy="latest")

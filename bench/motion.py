@@ -37,6 +37,7 @@ from common.robot.kinematics import T_base_arm, fk  # noqa: E402
 from services.motion.ik import ArmIK, IKError  # noqa: E402
 from services.motion.trajectory import JointStreamer  # noqa: E402
 from services.sim.truth import reachable_grasp_targets, top_down_pose  # noqa: E402
+from tests.support.stack import wait_alive  # noqa: E402
 
 
 async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
@@ -54,8 +55,7 @@ async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
     with router_and(*services) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "vision", "gripper", "motion"):
-                with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service=name)) as watch:
-                    await watch.next_raw(60)
+                await wait_alive(bus, name, timeout_s=60)
             client, ik = ActionClient(bus, keys.GRASP), ArmIK()
             truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
             for seed in seeds:

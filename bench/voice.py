@@ -43,6 +43,7 @@ from services.voice.recognizer import PocketSphinxRecognizer  # noqa: E402
 from services.voice.service import vad_settings  # noqa: E402
 from services.voice.synth import NOISES, VOICES, synthesize, with_noise  # noqa: E402
 from services.voice.vad import split  # noqa: E402
+from tests.support.stack import wait_alive  # noqa: E402
 
 COMMANDS = [
     "pick up the red cup", "grab the blue ball", "take the yellow cube", "pick up the black block", "grab the orange can",
@@ -156,8 +157,7 @@ async def latency(items: list[dict], push_to_talk: bool, missed: list[str], extr
     places = json.dumps({p: [0.0, 0.0, 0.0] for p in PLACES})
     with router_and(["services.voice", "--set", f"places={places}", *extra]) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
-            with bus.watch_liveliness(keys.ALIVE.wildcard(bus.robot, service="voice")) as watch:
-                await watch.next_raw(60)
+            await wait_alive(bus, "voice", timeout_s=60)
             beats = bus.subscribe(keys.HEARTBEAT, service="voice", instance="*", policy="fifo")
             while (await beats.recv(timeout_s=30)).state != "ready":
                 pass
