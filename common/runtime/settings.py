@@ -18,6 +18,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common.errors import ConfigError
+from common.runtime.driver import DriverChoice
 
 S = TypeVar("S", bound="ServiceSettings")
 
@@ -158,7 +159,7 @@ def _describe(cls: type[BaseModel], prefix: str) -> list[str]:
             continue
         annotation = model.__name__ if isinstance(model, type) else str(model).replace("typing.", "")
         for meta in info.metadata:  # a driver choice: its names
-            if isinstance(getattr(meta, "names", None), tuple):
+            if isinstance(meta, DriverChoice):
                 annotation = " | ".join(meta.names)
         lines.append(f"{prefix}{name}: {annotation} = {info.get_default(call_default_factory=True)!r}  # {info.description or ''}")
     return lines

@@ -232,7 +232,7 @@ class Console:
         best = result.masks[0]
         self.last_prompt = prompt
         self.broadcast(p.Outline(polygon=outline(best.mask), score=round(float(best.score), 3), area_px=int(best.area_px),
-                                 frame=p.FrameRefOut(**ref.model_dump()), backend=result.backend,
+                                 frame=p.FrameShown(**ref.model_dump()), backend=result.backend,
                                  click_to_outline_ms=round(1000 * (time.monotonic() - t0), 1)))
 
     async def _confirm(self, message: p.Confirm) -> None:

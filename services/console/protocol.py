@@ -38,7 +38,8 @@ class _Message(BaseModel):
 
 # --------------------------------------------------------------------------------- page -> console
 class FrameShown(_Message):
-    """The frame a page shows (from the ``frame`` message before its JPEG)."""
+    """A frame by camera, sequence and stamp: the one a page shows (from the ``frame`` message
+    before its JPEG), and the one an outline was made on."""
 
     camera_id: str = Field(min_length=1, max_length=64)
     sequence: int = Field(ge=0)
@@ -174,12 +175,6 @@ class Error(_Message):
     message: str
 
 
-class FrameRefOut(_Message):
-    camera_id: str
-    sequence: int
-    stamp_ns: int
-
-
 class Outline(_Message):
     """A prompt's segmentation (an empty polygon clears it)."""
 
@@ -187,7 +182,7 @@ class Outline(_Message):
     polygon: list[list[float]]
     score: float | None
     area_px: int | None = None
-    frame: FrameRefOut | None = None
+    frame: FrameShown | None = None
     backend: str | None = None
     click_to_outline_ms: float | None = None
 
