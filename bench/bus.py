@@ -22,6 +22,12 @@ Variants run in interleaved blocks (order rotated each round) after a warm-up. T
 own cost (encode + decode) is measured in this process with no traffic. Usage:
 ``.venv/bin/python bench/bus.py [--n 2000] [--frames 200] [--mode client|peer]``; the last line is
 one JSON object.
+
+``--tls``: the same measurement on a router that speaks TLS only, with client certificates
+(mutual TLS, certificates from ``mobigrasp security init`` in a temporary folder), against plain
+TCP in the same run (TCP, TLS, TCP, TLS: the ratios average the two of each).
+``tls_small_rtt_ratio`` and ``tls_frame_ratio`` compare our layer's round trips; the router's ACL
+is left off there, so the ratios are TLS's own cost.
 """
 
 from __future__ import annotations
@@ -63,8 +69,13 @@ def small_probe(seq: int, pad: int | None = None) -> Probe:
     return Probe(stamp_ns=1 << 62, sequence=0x100 + seq % 0xFE00, origin="", payload=b"\0" * pad)
 
 
-def bus_config(port: int, mode: str) -> BusConfig:
-    return BusConfig(robot=ROBOT, mode=mode, connect=(f"tcp/127.0.0.1:{port}",))
+def bus_config(port: int, mode: str, tls_dir: str | None = None) -> BusConfig:
+    if tls_dir is None:
+        return BusConfig(robot=ROBOT, mode=mode, connect=(f"tcp/127.0.0.1:{port}",))
+    from common import security
+
+    return BusConfig(robot=ROBOT, mode=mode, connect=(f"tls/127.0.0.1:{port}",),
+                     zenoh_overrides={"transport/link/tls": security.client_tls(Path(tls_dir), "tools")})
 
 
 def event_loop_factory():
@@ -78,18 +89,24 @@ def event_loop_factory():
 # ------------------------------------------------------------------------------- child processes
 
 
-def run_router(port: int, stop) -> None:
+def run_router(port: int, stop, tls_dir: str | None = None) -> None:
+    from common import security
     from common.bus.router import open_router
 
-    session = open_router(BusConfig(robot=ROBOT, mode="router", listen=(f"tcp/127.0.0.1:{port}",)))
+    if tls_dir is None:
+        config = BusConfig(robot=ROBOT, mode="router", listen=(f"tcp/127.0.0.1:{port}",))
+    else:
+        config = BusConfig(robot=ROBOT, mode="router", listen=(f"tls/127.0.0.1:{port}",),
+                           zenoh_overrides={"transport/link/tls": security.router_tls(Path(tls_dir))})
+    session = open_router(config)
     stop.wait(300)
     session.close()
 
 
-def run_pong(port: int, mode: str, ready, stop) -> None:
+def run_pong(port: int, mode: str, ready, stop, tls_dir: str | None = None) -> None:
     import zenoh
 
-    config = bus_config(port, mode)
+    config = bus_config(port, mode, tls_dir)
     raw = zenoh.open(config.to_zenoh())
     raw_subs = []
     for ping_key, pong_key, topic in (
@@ -157,10 +174,11 @@ def percentiles(samples_ns: list[int]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-async def measure(port: int, mode: str, n_small: int, n_frames: int, rounds: int, frame_bytes: bytes, frame: RGBDFrame) -> dict:
+async def measure(port: int, mode: str, n_small: int, n_frames: int, rounds: int, frame_bytes: bytes, frame: RGBDFrame,
+                  tls_dir: str | None = None) -> dict:
     import zenoh
 
-    config = bus_config(port, mode)
+    config = bus_config(port, mode, tls_dir)
     async with await Bus.open(config) as bus:
         raw = zenoh.open(config.to_zenoh())
         raw_small = RawPinger(raw, keys.PROBE_PING.key(ROBOT, service="bench-raw"), keys.PROBE_PONG.key(ROBOT, service="bench-raw"), keys.PROBE_PING)
@@ -239,22 +257,12 @@ def codec_cost(frame: RGBDFrame, repeats: int = 30) -> tuple[float, float, int]:
     return t_enc / repeats * 1e3, t_dec / repeats * 1e3, len(data)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=2000, help="small round trips per variant")
-    parser.add_argument("--frames", type=int, default=200, help="frame round trips per variant")
-    parser.add_argument("--rounds", type=int, default=10, help="interleaved blocks per variant")
-    parser.add_argument("--mode", choices=("client", "peer"), default="client")
-    args = parser.parse_args()
-
-    frame = sample_rgbd_frame(640, 480, seed=7)
-    encode_ms, decode_ms, frame_len = codec_cost(frame)
-    frame_bytes = encode(frame)
-
+def one_run(args, frame: RGBDFrame, frame_bytes: bytes, tls_dir: str | None) -> dict:
+    """A router, a pong process and the measurement, on a free port (TLS with ``tls_dir``)."""
     ctx = mp.get_context("spawn")
     port = free_port()
     stop, ready = ctx.Event(), ctx.Event()
-    router = ctx.Process(target=run_router, args=(port, stop), daemon=True)
+    router = ctx.Process(target=run_router, args=(port, stop, tls_dir), daemon=True)
     router.start()
     deadline = time.monotonic() + 20
     while True:
@@ -265,19 +273,51 @@ def main() -> int:
             if time.monotonic() > deadline:
                 raise TimeoutError("router did not start") from None
             time.sleep(0.05)
-    pong = ctx.Process(target=run_pong, args=(port, args.mode, ready, stop), daemon=True)
+    pong = ctx.Process(target=run_pong, args=(port, args.mode, ready, stop, tls_dir), daemon=True)
     pong.start()
     try:
         if not ready.wait(30):
             raise TimeoutError("pong did not start")
         with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
-            res = runner.run(measure(port, args.mode, args.n, args.frames, args.rounds, frame_bytes, frame))
+            return runner.run(measure(port, args.mode, args.n, args.frames, args.rounds, frame_bytes, frame, tls_dir))
     finally:
         stop.set()
         for proc in (pong, router):
             proc.join(5)
             if proc.is_alive():
                 proc.kill()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=2000, help="small round trips per variant")
+    parser.add_argument("--frames", type=int, default=200, help="frame round trips per variant")
+    parser.add_argument("--rounds", type=int, default=10, help="interleaved blocks per variant")
+    parser.add_argument("--mode", choices=("client", "peer"), default="client")
+    parser.add_argument("--tls", action="store_true", help="also over mutual TLS, against TCP in the same run")
+    args = parser.parse_args()
+
+    frame = sample_rgbd_frame(640, 480, seed=7)
+    encode_ms, decode_ms, frame_len = codec_cost(frame)
+    frame_bytes = encode(frame)
+
+    parser_tls = args.tls
+    if parser_tls and args.mode != "client":
+        parser.error("--tls measures client mode (as deployed)")
+    runs: list[tuple[str | None, dict]] = []
+    tls_dir = None
+    if parser_tls:
+        import tempfile
+
+        from common import security
+
+        tls_dir = tempfile.mkdtemp(prefix="mg-bench-tls-")
+        security.init(Path(tls_dir) / "s", ROBOT)
+        tls_dir = str(Path(tls_dir) / "s")
+    for which in ([None, tls_dir, None, tls_dir] if parser_tls else [None]):
+        print(f"bench/bus: {'TLS' if which else 'TCP'} run", file=sys.stderr)
+        runs.append((which, one_run(args, frame, frame_bytes, which)))
+    res = runs[0][1]
 
     (small50, small99), (raw50, raw99) = res["small"], res["raw_small"]
     (frame50, frame99), (rawf50, rawf99) = res["frame"], res["raw_frame"]
@@ -295,6 +335,20 @@ def main() -> int:
         "targets_met": {"small_overhead_us<=100": small50 - raw50 <= 100e3, "frame_ratio<=1.10": frame50 / rawf50 <= 1.10,
                         "frame_codec_ms<=10": encode_ms + decode_ms <= 10},
     }
+    if args.tls:
+        def mean_p50(variant: str, tls: bool) -> float:
+            values = [r[variant][0] for which, r in runs if (which is not None) == tls]
+            return sum(values) / len(values)
+
+        report.update({
+            "tls_small_rtt_us": round(mean_p50("small", True) / 1e3, 1), "tcp_small_rtt_us": round(mean_p50("small", False) / 1e3, 1),
+            "tls_frame_rtt_ms": round(mean_p50("frame", True) / 1e6, 3), "tcp_frame_rtt_ms": round(mean_p50("frame", False) / 1e6, 3),
+            "tls_small_rtt_ratio": round(mean_p50("small", True) / mean_p50("small", False), 3),
+            "tls_frame_ratio": round(mean_p50("frame", True) / mean_p50("frame", False), 3),
+            "tls_raw_small_ratio": round(mean_p50("raw_small", True) / mean_p50("raw_small", False), 3),
+            "tls_raw_frame_ratio": round(mean_p50("raw_frame", True) / mean_p50("raw_frame", False), 3),
+        })
+        report["targets_met"]["tls_frame_ratio<=1.15"] = report["tls_frame_ratio"] <= 1.15
     print(json.dumps(report))
     return 0
 

@@ -18,6 +18,7 @@ Each service adds its own subcommands (``segment``, ``grasp``, ``map``...) throu
   mobigrasp calibrate hand-eye --twin [--write]   camera-to-flange transform from ChArUco views
   mobigrasp voice transcribe FILE.wav | say "..."   speech to a command (JSON) / speak to the robot
   mobigrasp estop [--release]             engage the e-stop, or ask the safety service to release it
+  mobigrasp security init|check|export    the bus's CA and certificates (mutual TLS, the ACL's identities)
   mobigrasp keys                          every declared key and its schema
   mobigrasp schema export|check           the JSON Schema contract in common/schemas/contract/
   mobigrasp robot generate                the URDF and MJCF from common/robot/description.py
@@ -32,6 +33,7 @@ from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 
 from common.bus import BusConnectError
+from common.bus.access import OPERATOR, SUPERVISOR, TOOLS
 from common.bus.options import bus_config, bus_options
 from common.errors import ConfigError
 from common.runtime.supervisor import SERVICES
@@ -55,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         from common.bus.router import main as router_main
 
         return router_main(argv[1:])
+    if argv[:1] == ["security"]:
+        from common.security import main as security_main
+
+        return security_main(argv[1:])
     commands = registered(COMMANDS_GROUP)
     if argv[:1] and argv[0] in commands:  # a service's own tool, in that service's package
         return commands[argv[0]].load()(argv[1:])
@@ -63,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("run", help="run one service (mobigrasp run NAME --help)")
     sub.add_parser("router", help="run the zenoh router")
     sub.add_parser("estop", help="engage the e-stop, or --release it")
+    sub.add_parser("security", help="the bus's certificates: init, check, export")
     for name, ep in sorted(commands.items()):
         sub.add_parser(name, help=f"{ep.module.split('.')[1]}'s tool (mobigrasp {name} --help)")
 
@@ -102,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     robot = sub.add_parser("robot", help="the robot description")
     robot.add_argument("action", choices=("generate",), help="rewrite the URDF and MJCF in common/robot/generated/")
 
-    sub.add_parser("keys", help="every declared key")
+    keys_cmd = sub.add_parser("keys", help="every declared key")
+    keys_cmd.add_argument("--markdown", action="store_true", help="docs/architecture.md's table: keys, messages, who may use them")
     schema = sub.add_parser("schema", help="the message contract")
     schema.add_argument("action", choices=("export", "check"))
 
@@ -120,7 +128,12 @@ def _dispatch(args: argparse.Namespace) -> int:
     from common import introspect
 
     if args.command == "keys":
-        introspect.print_keys()
+        if args.markdown:
+            from common.bus.access import markdown_table
+
+            print(markdown_table())
+        else:
+            introspect.print_keys()
         return 0
     if args.command == "robot":
         from common.robot import write_generated
@@ -172,7 +185,7 @@ def _up(args: argparse.Namespace) -> int:
         overrides.append(f"services={json.dumps(names)}")
     settings = load_settings(SupervisorSettings, "supervisor", config_file=args.config, overrides=overrides)
     configure_logging("supervisor", settings.log_level, settings.log_format)
-    config = bus_config(args)
+    config = bus_config(args, identity=SUPERVISOR)
     return run_async(run_up(settings, config, with_router=not args.no_router, listen=tuple(args.listen or ())))
 
 
@@ -210,7 +223,7 @@ def _estop(argv: list[str]) -> int:
     who = clip(f"cli:{getpass.getuser()}", SHORT_TEXT_MAX)
 
     async def send() -> dict:
-        async with await Bus.open(bus_config(args), retry_until_s=10.0) as bus:
+        async with await Bus.open(bus_config(args, identity=OPERATOR if args.release else TOOLS), retry_until_s=10.0) as bus:
             if args.release:
                 answer = await request_release(bus, who, clip(args.reason or "released from the command line"), args.wait)
                 return {"estop": "released" if answer.released else "engaged", "released": answer.released, "reason": answer.reason,

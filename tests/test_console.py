@@ -19,6 +19,9 @@ from services.console.bridge import ViewerError, prompt_of
 from services.console.render import outline
 from tests.support.stack import free_port, wait_alive
 
+OPERATOR_CODE = "operator-code-1"
+VIEWER_CODE = "viewer-code-22"
+
 
 def test_outline_is_the_largest_contour():
     mask = np.zeros((100, 120), bool)
@@ -72,7 +75,8 @@ class Socket:
 @pytest.mark.slow
 async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
     port = free_port()
-    procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "video_fps=10", name="console")
+    procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "video_fps=10",
+                "--set", f"operator_code={OPERATOR_CODE}", "--set", f"viewer_code={VIEWER_CODE}", name="console")
     await wait_alive(bus, "console", timeout_s=30)
 
     # the rest of the robot, played here: wrist frames, a segmenter, the grasp action
@@ -109,14 +113,37 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
             await asyncio.sleep(0.05)
 
     streamer = asyncio.create_task(stream_frames())
-    async with aiohttp.ClientSession() as http:
-        page = await http.get(f"http://127.0.0.1:{port}/")
+    base = f"http://127.0.0.1:{port}"
+    async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http, \
+            aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http_b, \
+            aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http_c:
+        # no session: the page sends you to the login, the socket is refused
+        page = await http.get(f"{base}/")
+        assert page.url.path == "/login" and 'name="code"' in await page.text()
+        with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+            await http.ws_connect(f"{base}/ws")
+        assert refused.value.status == 401
+        wrong = await http.post(f"{base}/login", data={"code": "notthecode"})
+        assert wrong.status == 401 and "Wrong code" in await wrong.text()
+        for session, code in ((http, OPERATOR_CODE), (http_b, OPERATOR_CODE), (http_c, VIEWER_CODE)):
+            login = await session.post(f"{base}/login", data={"code": code}, allow_redirects=False)
+            assert login.status == 303 and login.headers["Location"] == "/"
+            cookie = login.headers["Set-Cookie"]
+            assert cookie.startswith("mg_console_session=") and "HttpOnly" in cookie and "SameSite=Strict" in cookie
+        # a page of another origin in the same browser: refused, even with the session
+        with pytest.raises(aiohttp.WSServerHandshakeError) as foreign:
+            await http.ws_connect(f"{base}/ws", headers={"Origin": "http://evil.example:8080"})
+        assert foreign.value.status == 403
+        page = await http.get(f"{base}/")
         assert page.status == 200 and "STOP" in await page.text()
-        assert (await http.get(f"http://127.0.0.1:{port}/static/console.js")).status == 200
-        a = Socket(await http.ws_connect(f"http://127.0.0.1:{port}/ws"))
-        b = Socket(await http.ws_connect(f"http://127.0.0.1:{port}/ws"))
+        assert (await http.get(f"{base}/static/console.js")).status == 200
+        a = Socket(await http.ws_connect(f"{base}/ws", headers={"Origin": base}))
+        b = Socket(await http_b.ws_connect(f"{base}/ws"))
+        c = Socket(await http_c.ws_connect(f"{base}/ws"))
         hello_a, hello_b = await a.until(lambda m: m["type"] == "hello"), await b.until(lambda m: m["type"] == "hello")
+        hello_c = await c.until(lambda m: m["type"] == "hello")
         assert hello_a["viewer"] != hello_b["viewer"] and hello_a["operator"] is None
+        assert hello_a["role"] == "operator" and hello_c["role"] == "viewer"
 
         # frames: a meta message, then the JPEG
         meta = await a.until(lambda m: m["type"] == "frame")
@@ -133,6 +160,14 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
         assert (await b.until(lambda m: m["type"] == "control"))["operator"] == hello_a["viewer"]
         await b.send(type="take_control")
         assert "holds control" in (await b.until(lambda m: m["type"] == "error"))["message"]
+        await c.send(type="take_control", force=True)  # a viewer never takes control
+        assert "a viewer watches" in (await c.until(lambda m: m["type"] == "error"))["message"]
+        await c.send(type="prompt", frame=ref, points=[{"x": 200, "y": 150}])
+        assert "take control first" in (await c.until(lambda m: m["type"] == "error"))["message"]
+        await b.send(type="take_control", force=True)  # another operator takes over, and gives it back
+        await a.until(lambda m: m["type"] == "control" and m["operator"] == hello_b["viewer"])
+        await a.send(type="take_control", force=True)
+        await b.until(lambda m: m["type"] == "control" and m["operator"] == hello_a["viewer"])
 
         # a click: vision segments that frame, every viewer sees the outline
         await a.send(type="prompt", frame=ref, points=[{"x": 200, "y": 150, "positive": True}])
@@ -170,14 +205,30 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
         estop = await estops.recv(timeout_s=1.0)
         assert estop.engaged and estop.source == f"console:{hello_a['viewer']}"
 
-        # STOP from the watcher: the e-stop, at once
+        # STOP from the watcher, and from a viewer: the e-stop, at once
         await b.send(type="stop")
         estop = await estops.recv(timeout_s=5)
         assert estop.engaged and estop.source == f"console:{hello_b['viewer']}"
+        await c.send(type="stop")
+        estop = await estops.recv(timeout_s=5)
+        assert estop.engaged and estop.source == f"console:{hello_c['viewer']}"
+
+        # 100 prompts in a second start a handful of segmentations; the rest are refused, named
+        await asyncio.sleep(3.5)  # the bucket refills (the slow prompt above is answered meanwhile)
+        before = len(requests)
+        for i in range(100):
+            await a.send(type="prompt", frame=ref, points=[{"x": 100 + i, "y": 150}])
+        assert "too many prompts" in (await a.until(lambda m: m["type"] == "error" and "too many" in m["message"]))["message"]
+        async with asyncio.timeout(10):
+            while len(requests) == before:
+                await asyncio.sleep(0.05)
+        await asyncio.sleep(1.0)  # and no more come
+        assert len(requests) - before <= 5
+        await c.ws.close()
 
         # the operator leaves: control is free again
         await a.ws.close()
-        assert (await b.until(lambda m: m["type"] == "control"))["operator"] is None
+        await b.until(lambda m: m["type"] == "control" and m["operator"] is None)
         health = await b.until(lambda m: m["type"] == "health" and "console" in m["services"], timeout_s=10)
         assert health["services"]["console"]["state"] == "ready"
         await b.ws.close()

@@ -20,6 +20,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
                  "--disable-component-update", "--disable-sync"]
 
 
+OPERATOR_CODE = "browser-operator-1"
+VIEWER_CODE = "browser-viewer-22"
+
+
 async def _robot_with_console(bus, procs, seed: int) -> str:
     from tests.support.stack import grasp_stack
 
@@ -27,7 +31,8 @@ async def _robot_with_console(bus, procs, seed: int) -> str:
     port = free_port()
     # every service on the twin's clock, as in a sim deployment: the console's frame age and the
     # deadlines of the goals it sends are on that clock
-    procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "use_sim_time=true", name="console")
+    procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "use_sim_time=true",
+                "--set", f"operator_code={OPERATOR_CODE}", "--set", f"viewer_code={VIEWER_CODE}", name="console")
     await wait_alive(bus, "console", timeout_s=30)
     await recv_until(bus.subscribe(keys.HEARTBEAT, service="console", instance="*", policy="fifo"), lambda b: b.state == "ready", timeout_s=20)
     return f"http://127.0.0.1:{port}/"
@@ -41,11 +46,21 @@ def _click_of(seed: int, name: str) -> tuple[float, float]:
     return next(click for obj, _, click in visible_objects(twin, geoms) if obj.name == name)
 
 
+async def _login(page, url: str, code: str) -> None:
+    """To the login page first, as a person would: the pairing code, then the console's live video."""
+    await page.goto(url)
+    await page.wait_for_selector("#code", timeout=20_000)
+    await page.fill("#code", code)
+    await page.click("#enter")
+    await page.wait_for_url("**/", timeout=20_000)
+    await page.wait_for_load_state("load")
+    await page.wait_for_function("state.frame !== null", timeout=20_000)  # live video on the canvas
+
+
 async def _open(playwright, url: str):
     browser = await playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_ARGS)
     page = await browser.new_page(viewport={"width": 1280, "height": 900})
-    await page.goto(url)
-    await page.wait_for_function("state.frame !== null", timeout=20_000)  # live video on the canvas
+    await _login(page, url, OPERATOR_CODE)
     await page.click("#take")
     await page.wait_for_function("state.operator !== null && state.operator === state.me", timeout=5_000)
     return browser, page
@@ -87,8 +102,9 @@ async def test_click_confirm_and_the_object_is_picked_up(bus, procs):
     before = await object_truth(bus, "obj1_block")
     async with async_playwright() as p:
         browser, page = await _open(p, url)
-        watcher = await browser.new_page()  # a second viewer watches
-        await watcher.goto(url)
+        watcher = await browser.new_page()  # a second viewer watches, logged in with the viewer code
+        await _login(watcher, url, VIEWER_CODE)
+        assert await watcher.is_hidden("#take")  # a viewer never takes control
         await _click_and_see_the_outline(page, x, y, ARTIFACTS / "01_outline.png")
         await watcher.wait_for_function("state.outline.length > 8", timeout=10_000)  # every viewer sees it
         assert "you watch" in await watcher.inner_text("#control")
@@ -146,7 +162,7 @@ async def test_push_to_talk_from_the_page_reaches_voice(bus, procs, tmp_path):
         w.setnchannels(1), w.setsampwidth(2), w.setframerate(16000)
         w.writeframes(samples.tobytes())
     port = free_port()
-    procs.start("-m", "services.console", "--set", f"http_port={port}", name="console")
+    procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", f"operator_code={OPERATOR_CODE}", name="console")
     procs.start("-m", "services.voice", name="voice")
     for name in ("console", "voice"):
         await wait_alive(bus, name, timeout_s=30)
@@ -156,6 +172,10 @@ async def test_push_to_talk_from_the_page_reaches_voice(bus, procs, tmp_path):
             "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream", f"--use-file-for-fake-audio-capture={wav}"])
         page = await browser.new_page()
         await page.goto(f"http://127.0.0.1:{port}/")
+        await page.fill("#code", OPERATOR_CODE)
+        await page.click("#enter")
+        await page.wait_for_url("**/", timeout=20_000)
+        await page.wait_for_load_state("load")
         await page.wait_for_function("state.me !== null", timeout=10_000)
         await page.click("#take")
         await page.wait_for_function("state.operator === state.me", timeout=5_000)

@@ -23,3 +23,11 @@ def test_readme_shows_the_two_commands():
     assert "./deploy/demo" in text and "./deploy/test" in text
     ci = (ROOT / ".ci" / "run").read_text()
     assert "deploy/test" in ci
+
+
+def test_the_keys_table_is_the_access_table():
+    """docs/architecture.md's who-talks-to-whom per key is the bus's access table, as generated."""
+    from common.bus.access import markdown_table
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    assert markdown_table() in text, "regenerate it: .venv/bin/mobigrasp keys --markdown"

@@ -114,15 +114,25 @@ async def test_two_services_talk_through_the_deployed_router(child_env, tmp_path
 
 
 def test_split_deployment_robot_and_gpu_node(child_env, tmp_path):
-    """deploy/robot --sim (the robot computer's set in the twin) and deploy/gpu-node on one machine: vision runs twice, in its two roles."""
+    """deploy/robot --sim (the robot computer's set in the twin, on its secure bus) and deploy/gpu-node
+    on one machine, with the gpu-node certificate exported from the robot's: vision runs twice, in
+    its two roles, the GPU box's as the gpu-node identity."""
     port = free_port()
-    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tls/127.0.0.1:{port}"}
     robot_env = {**env, "MOBIGRASP_RUN_DIR": str(tmp_path / "robot")}
     gpu_env = {k: v for k, v in env.items() if k != "MOBIGRASP_ZENOH_CONNECT"} | {"MOBIGRASP_RUN_DIR": str(tmp_path / "gpu")}
+    robot = child_env["MOBIGRASP_ROBOT"]
     try:
-        subprocess.run(["deploy/robot", "--sim"], cwd=ROOT, env=robot_env, check=True, capture_output=True, timeout=120)
-        subprocess.run(["deploy/gpu-node", "--router", f"tcp/127.0.0.1:{port}"], cwd=ROOT, env=gpu_env, check=True,
-                       capture_output=True, timeout=120)
+        made = subprocess.run(["deploy/robot", "--sim"], cwd=ROOT, env=robot_env, capture_output=True, text=True, timeout=180)
+        assert made.returncode == 0, made.stdout[-2000:] + made.stderr[-2000:]
+        assert "log in: operator code" in made.stdout
+        certs = tmp_path / "gpu-node-certs"
+        subprocess.run([*MG, "security", "export", "gpu-node", "--robot", robot, "--dir", str(tmp_path / "robot" / "security" / robot),
+                        "--out", str(certs)], cwd=ROOT, env=robot_env, check=True, capture_output=True, timeout=60)
+        gpu = subprocess.run(["deploy/gpu-node", "--router", f"tls/127.0.0.1:{port}", "--security", str(certs)], cwd=ROOT, env=gpu_env,
+                             capture_output=True, text=True, timeout=120)
+        assert gpu.returncode == 0, gpu.stdout[-2000:] + gpu.stderr[-2000:]
+        env["MOBIGRASP_SECURITY_DIR"] = str(tmp_path / "robot" / "security" / robot)  # the tools, as tools
         rows = _status_until(env, lambda rows: sum(r["service"] == "vision" and r["state"] != "unknown" for r in rows) >= 2)
         roles = sorted(r["detail"].rsplit("(role ", 1)[1].rstrip(")") for r in rows if r["service"] == "vision")
         assert roles == ["capture", "segment"]
@@ -182,13 +192,19 @@ async def test_deployed_stack_status_echo_hz_ping(robot, tmp_path):
     assert "child stopped" in text
 
 
-def test_the_demo_picks_up_the_default_object(child_env, tmp_path):
+@pytest.mark.parametrize("flags", [(), ("--secure",)], ids=["plain", "secure"])
+def test_the_demo_picks_up_the_default_object(child_env, tmp_path, flags):
     """The README's first command, as a user runs it: setup (already done: idempotent), the whole
     stack in the twin, the main job on the default prompt, everything stopped after; exit 0 only
-    when held, with the outline and a wrist snapshot per phase."""
+    when held, with the outline and a wrist snapshot per phase. ``--secure``: the same over mutual
+    TLS with the router's ACL, every process as its own identity."""
     port = free_port()
-    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "MOBIGRASP_RUN_DIR": str(tmp_path / "run")}
-    done = subprocess.run(["deploy/demo"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    scheme = "tls" if flags else "tcp"
+    env = {**child_env, "MOBIGRASP_ZENOH_CONNECT": f"{scheme}/127.0.0.1:{port}", "MOBIGRASP_RUN_DIR": str(tmp_path / "run")}
+    try:
+        done = subprocess.run(["deploy/demo", *flags], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    finally:  # whatever happened, nothing of it stays running
+        subprocess.run(["deploy/down"], cwd=ROOT, env=env, capture_output=True, timeout=60)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     result = json.loads(next(line for line in reversed(done.stdout.splitlines()) if line.startswith("{")))
     assert result["outcome"] == "succeeded" and result["held"]
@@ -197,3 +213,7 @@ def test_the_demo_picks_up_the_default_object(child_env, tmp_path):
     snapshots = tmp_path / "run" / "demo"
     assert (snapshots / "00_selected.png").stat().st_size > 1000 and (snapshots / "11_done.png").exists()
     assert "mobigrasp stopped" in done.stdout and not (tmp_path / "run" / "supervisor.pid").exists()
+    if flags:
+        assert "mutual TLS" in done.stdout and (tmp_path / "run" / "security" / child_env["MOBIGRASP_ROBOT"] / "ca.pem").exists()
+        router_log = (tmp_path / "run" / "logs" / "router.log").read_text()
+        assert '"secure": true' in router_log and "access denied" not in router_log

@@ -11,6 +11,11 @@ Environment (each overrides the file):
   MOBIGRASP_ZENOH_MODE      ``client`` (default) or ``peer``; ``router`` for the router itself
   MOBIGRASP_ZENOH_CONNECT   comma-separated endpoints to connect to (default tcp/127.0.0.1:7447)
   MOBIGRASP_ZENOH_LISTEN    comma-separated endpoints to listen on (router; default tcp/127.0.0.1:7447)
+  MOBIGRASP_IDENTITY        who this process is on the bus (``common/bus/access.py``): its
+                            declarations are checked against the access table
+  MOBIGRASP_SECURITY_DIR    a folder of ``mobigrasp security init``: mutual TLS with this identity's
+                            certificate (default endpoint tls/127.0.0.1:7447); the router adds its
+                            deny-by-default ACL
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -27,6 +32,7 @@ from common.bus.keys import check_part
 from common.errors import ConfigError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+SECURE_ENDPOINT = "tls/127.0.0.1:7447"
 ENV_PREFIX = "MOBIGRASP_"
 
 
@@ -41,6 +47,23 @@ class BusConfig(BaseModel):
     listen: tuple[str, ...] = Field(default=(), description="endpoints to listen on")
     zenoh_config: Path | None = Field(default=None, description="zenoh JSON5 file applied first")
     connect_timeout_s: float = Field(default=2.0, gt=0, description="per attempt to reach the router, s")
+    identity: str | None = Field(default=None, description="who this process is on the bus (common/bus/access.py)")
+    security_dir: Path | None = Field(default=None, description="certificates (mobigrasp security init): mutual TLS")
+    zenoh_overrides: dict[str, Any] = Field(default_factory=dict, description="zenoh config paths and values applied last "
+                                            "(e.g. {'transport/link/tls': {...}}): for measurements and tools")
+
+    @field_validator("identity")
+    @classmethod
+    def _identity(cls, value: str | None) -> str | None:
+        from common.bus.access import IDENTITIES
+
+        if value is not None and value not in IDENTITIES:
+            raise ValueError(f"identity {value!r} is not one of {', '.join(IDENTITIES)}")
+        return value
+
+    @property
+    def secure(self) -> bool:
+        return self.security_dir is not None
 
     @field_validator("robot")
     @classmethod
@@ -72,11 +95,39 @@ class BusConfig(BaseModel):
             values["listen"] = tuple(e.strip() for e in v.split(",") if e.strip())
         if v := env.get(f"{ENV_PREFIX}ZENOH_CONFIG"):
             values["zenoh_config"] = Path(v)
+        if v := env.get(f"{ENV_PREFIX}IDENTITY"):
+            values["identity"] = v
+        if v := env.get(f"{ENV_PREFIX}SECURITY_DIR"):
+            values["security_dir"] = Path(v)
         values.update({k: v for k, v in overrides.items() if v is not None})
+        if values.get("security_dir") is not None:
+            if "connect" not in values:
+                values["connect"] = (SECURE_ENDPOINT,)
+            if "listen" not in values and values.get("mode") == "router":
+                values["listen"] = (SECURE_ENDPOINT,)
         try:
-            return cls.model_validate(values)
+            config = cls.model_validate(values)
         except ValueError as exc:
             raise ConfigError(f"bus configuration: {exc}") from exc
+        config.check_secure()
+        return config
+
+    def check_secure(self) -> None:
+        """A secure bus speaks TLS only, and a client on it has an identity with a certificate."""
+        if self.security_dir is None:
+            return
+        from common import security
+
+        plain = [e for e in (*self.connect, *self.listen) if not e.startswith("tls/")]
+        if plain:
+            raise ConfigError(f"a secure bus ({self.security_dir}) speaks TLS only: {', '.join(plain)} is not a tls/ endpoint")
+        if not security.ca_path(self.security_dir).is_file():
+            raise ConfigError(f"{self.security_dir} has no ca.pem: run mobigrasp security init")
+        who = security.ROUTER if self.mode == "router" else self.identity
+        if who is None:
+            raise ConfigError("a secure bus needs this process's identity (MOBIGRASP_IDENTITY or --identity)")
+        if not security.key_path(self.security_dir, who).is_file():
+            raise ConfigError(f"{self.security_dir} has no certificate and key for {who!r} (identities/{who}/)")
 
     def to_zenoh(self):  # -> zenoh.Config; zenoh imported lazily (nothing heavy at import time)
         """The zenoh configuration. With ``zenoh_config`` the file is the base and only settings
@@ -102,11 +153,23 @@ class BusConfig(BaseModel):
 
         if "mode" in explicit:
             put("mode", self.mode)
+        if self.security_dir is not None:  # mutual TLS with this process's own certificate
+            from common import security
+
+            self.check_secure()
+            tls = security.router_tls(self.security_dir) if self.mode == "router" else security.client_tls(self.security_dir, self.identity or "")
+            put("transport/link/tls", tls)
+            if self.mode == "router":
+                from common.bus.access import router_acl
+
+                put("access_control", router_acl(self.robot))
         if self.mode == "router":
             if "listen" in explicit or self.zenoh_config is None:
                 put("listen/endpoints", list(self.listen or (DEFAULT_ENDPOINT,)))
             if "connect" in self.model_fields_set:
                 put("connect/endpoints", list(self.connect))
+            for path, value in self.zenoh_overrides.items():
+                put(path, value)
             return conf
         if "connect" in explicit:
             put("connect/endpoints", list(self.connect))
@@ -116,4 +179,6 @@ class BusConfig(BaseModel):
             put("listen/endpoints", list(self.listen))
         elif self.mode == "peer" and self.zenoh_config is None:
             put("listen/endpoints", ["tcp/127.0.0.1:0"])
+        for path, value in self.zenoh_overrides.items():
+            put(path, value)
         return conf

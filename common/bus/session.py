@@ -15,6 +15,8 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Generic, Literal, TypeVar
 
+from common.bus.access import AccessDenied, Op
+from common.bus.access import check as access_check
 from common.bus.channel import Channel, ChannelClosed, RawSample
 from common.bus.config import BusConfig
 from common.bus.errors import BusConnectError, QueryTimeout, RemoteError
@@ -63,6 +65,7 @@ class Publisher(Generic[M]):
         self._bus = bus
         self._options = options
         self._encoding = zenoh.Encoding(encoding_of(topic.message))
+        bus.check_access("put", key)
         self._publisher = bus.session.declare_publisher(key, encoding=self._encoding, **qos(topic))
         self.sent = 0
 
@@ -93,6 +96,7 @@ class _Subscriber:
     def __init__(self, bus: "Bus", keyexpr: str, policy: Literal["latest", "fifo"], depth: int, liveliness: bool = False) -> None:
         import zenoh
 
+        bus.check_access("watch" if liveliness else "subscribe", keyexpr)
         self.keyexpr = keyexpr
         self._channel: Channel[RawSample] = Channel(bus.loop, policy, depth)
         push = self._channel.push_threadsafe
@@ -203,6 +207,7 @@ class Queryable:
                  max_pending: int = MAX_PENDING_QUERIES) -> None:
         import zenoh
 
+        bus.check_access("serve", key)
         self.key = key
         self._bus = bus
         self._spec = spec
@@ -311,7 +316,12 @@ class Bus:
                 return cls(session, config, asyncio.get_running_loop())
             except zenoh.ZError as exc:
                 if time.monotonic() + delay > deadline:
-                    raise BusConnectError(f"cannot reach the bus at {', '.join(config.connect)}: {exc}") from exc
+                    who = ""
+                    if config.secure:  # a refused certificate looks like an absent router from here
+                        who = (f" as identity {config.identity!r} with {config.security_dir}'s certificate: the router is not "
+                               "there, or it refused the certificate (another CA, expired, revoked; its log names the reason)")
+                    log.error("cannot join the bus", extra={"endpoints": ",".join(config.connect), "identity": config.identity})
+                    raise BusConnectError(f"cannot reach the bus at {', '.join(config.connect)}{who}: {exc}") from exc
                 log.info("bus not reachable yet, retrying", extra={"endpoints": ",".join(config.connect), "retry_s": delay})
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 2.0)
@@ -332,6 +342,21 @@ class Bus:
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
+
+    # ------------------------------------------------------------------ access
+    @property
+    def identity(self) -> str | None:
+        """Who this process is on the bus (``MOBIGRASP_IDENTITY``); None: not checked here."""
+        return self.config.identity
+
+    def check_access(self, op: Op, keyexpr: str) -> None:
+        """Raise :class:`AccessDenied` (and log it) when the access table does not give this
+        process's identity ``op`` on ``keyexpr``: refused here, before the router would drop it."""
+        try:
+            access_check(self.config.identity, op, keyexpr, self.robot)
+        except AccessDenied as exc:
+            log.error("access denied", extra={"identity": exc.identity, "op": op, "key": keyexpr})
+            raise
 
     # ------------------------------------------------------------------ publish / subscribe
     def publisher(self, topic: Topic[M], *, options: CodecOptions = DEFAULT_OPTIONS, **parts: str) -> Publisher[M]:
@@ -387,6 +412,7 @@ class Bus:
     async def _get(self, key: str, payload: bytes, encoding: str, timeout_s: float) -> bytes:
         import zenoh
 
+        self.check_access("ask", key)
         loop = self.loop
         answer: asyncio.Future[tuple[bool, bytes]] = loop.create_future()
 
@@ -442,6 +468,7 @@ class Bus:
     # ------------------------------------------------------------------ liveliness
     def declare_token(self, key: str) -> Any:
         """Declare a liveliness token; it vanishes when this session closes or the process dies."""
+        self.check_access("token", key)
         token = self.session.liveliness().declare_token(key)
         self._tokens.append(token)
         return token
@@ -456,6 +483,7 @@ class Bus:
         import zenoh
 
         loop = self.loop
+        self.check_access("watch", keyexpr)
         found: list[str] = []
         done: asyncio.Future[None] = loop.create_future()
 

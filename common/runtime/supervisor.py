@@ -22,6 +22,7 @@ from typing import TypedDict, Unpack
 from pydantic import Field
 
 from common.bus import keys, now_ns
+from common.bus.access import IDENTITIES
 from common.errors import ConfigError
 from common.runtime.service import EXIT_BAD_SETTINGS, Service
 from common.runtime.settings import ServiceSettings
@@ -57,6 +58,8 @@ class SupervisorSettings(ServiceSettings):
     niceness: dict[str, int] = Field(default_factory=lambda: dict(NICENESS),
                                      description="nice value per service: the twin and perception yield the CPU to the safety "
                                      "and actuator loops (safety, motion, base, gripper), which must not starve on a busy machine")
+    identities: dict[str, str] = Field(default_factory=dict, description="the bus identity of a service, where it is not the "
+                                       "service's own name (the GPU box's vision is gpu-node); common/bus/access.py")
     log_dir: Path = Field(default=Path("run/logs"), description="one <name>.log per child (stdout and stderr)")
     backoff_initial_s: float = Field(default=0.5, gt=0.0, description="first restart delay, s; doubles per quick crash")
     backoff_max_s: float = Field(default=10.0, gt=0.0, description="longest restart delay, s")
@@ -65,11 +68,16 @@ class SupervisorSettings(ServiceSettings):
     stop_grace_s: float = Field(default=5.0, gt=0.0, description="SIGTERM to SIGKILL, s")
 
 
-def service_child(name: str, module: str | None = None, extra: list[str] | None = None, niceness: int = 0) -> ChildSpec:
+def service_child(name: str, module: str | None = None, extra: list[str] | None = None, niceness: int = 0,
+                  identity: str | None = None) -> ChildSpec:
     """The child's command line; a positive ``niceness`` runs it through ``nice`` (which execs it:
     the pid stays the service's)."""
     prefix = ["nice", "-n", str(niceness)] if niceness > 0 else []
-    return ChildSpec(name, [*prefix, sys.executable, "-m", module or f"services.{name}", *(extra or [])])
+    # each service joins the bus as itself: its declarations are checked against the access table,
+    # and on a secure bus it presents its own certificate
+    identity = identity or (name if name in IDENTITIES else None)
+    env = {"MOBIGRASP_IDENTITY": identity} if identity else {}
+    return ChildSpec(name, [*prefix, sys.executable, "-m", module or f"services.{name}", *(extra or [])], env)
 
 
 async def start_process(spec: ChildSpec, log_dir: Path) -> asyncio.subprocess.Process:
@@ -119,7 +127,8 @@ class SupervisorService(Service[SupervisorSettings]):
         self._restarts: dict[str, int] = {}
         sim_deployment = "sim" in self.settings.services
         for name in self.settings.services:
-            spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name), self.settings.niceness.get(name, 0))
+            spec = service_child(name, self.settings.modules.get(name), self.settings.service_args.get(name), self.settings.niceness.get(name, 0),
+                                 self.settings.identities.get(name))
             if sim_deployment and name != "sim":  # the twin plays the hardware: everyone runs on its clock
                 spec.env["MOBIGRASP_USE_SIM_TIME"] = "1"
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")

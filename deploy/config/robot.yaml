@@ -20,9 +20,12 @@ service_args:
   gripper: ["--set", "gripper_driver=odrive", "--set", "can.interface=socketcan", "--set", "can.channel=can0"]
   # voice listens to the console's push-to-talk on the bus; add a microphone with
   #   ["--set", "audio_sources=[\"bus\", \"microphone\"]"]
-  # The console listens on 127.0.0.1:8080; for laptops and tablets on the robot's network (and
-  # https, which a browser needs to give the page its microphone):
-  #   console: ["--set", "http_host=0.0.0.0", "--set", "tls_cert=/etc/mobigrasp/console.pem", "--set", "tls_key=/etc/mobigrasp/console.key"]
+  # The console listens on 127.0.0.1:8080 (log in with the pairing codes deploy/robot prints);
+  # for laptops and tablets on the robot's network (and https, which a browser needs to give the
+  # page its microphone), with the certificate `mobigrasp security init` made from the bus's CA
+  # (import run/security/mg1/ca.pem into the browsers):
+  #   console: ["--set", "http_host=0.0.0.0", "--set", "tls_cert=run/security/mg1/identities/console-web/cert.pem",
+  #             "--set", "tls_key=run/security/mg1/identities/console-web/key.pem", "--set", "allowed_origins=[\"https://robot.local:8080\"]"]
 log_dir: run/logs
 backoff_initial_s: 0.5
 backoff_max_s: 10.0

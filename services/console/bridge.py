@@ -25,7 +25,7 @@ import logging
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
@@ -90,6 +90,11 @@ class Viewer:
     audio_pub: Any = None
     talking: bool = False
     dropped: int = 0
+    role: Literal["viewer", "operator"] = "operator"
+    """What its login allows (``auth.py``): a viewer watches and may press STOP."""
+    login: str = "local"
+    prompts: Any = None
+    """Its prompt rate limit (a token bucket); None: none."""
 
     def put(self, message: p.ConsoleModel) -> None:
         """Queue one of ``protocol``'s console messages (the oldest goes when 64 wait)."""
@@ -137,7 +142,7 @@ class Console:
     # ------------------------------------------------------------------------------- viewers
     def join(self, viewer: Viewer) -> None:
         self.viewers[viewer.id] = viewer
-        viewer.put(p.Hello(viewer=viewer.id, operator=self.operator, camera=self.s.camera))
+        viewer.put(p.Hello(viewer=viewer.id, operator=self.operator, camera=self.s.camera, role=viewer.role))
         viewer.put(p.Health(services=self.health))
         if self.asking:
             viewer.put(p.Ask(**self.asking))
@@ -171,8 +176,14 @@ class Console:
             viewer.put(p.Pong(t=message.t))
             return
         if isinstance(message, p.TakeControl):
+            if viewer.role != "operator":
+                raise ViewerError("a viewer watches (and may press STOP): log in with the operator code to take control")
             if self.operator not in (None, viewer.id):
-                raise ViewerError(f"viewer {self.operator} holds control")
+                if not message.force:
+                    raise ViewerError(f"viewer {self.operator} holds control (take it over with force)")
+                held = self.viewers.get(self.operator)
+                log.warning("control taken over", extra={"by": viewer.id, "by_login": viewer.login, "from": self.operator,
+                                                         "from_login": held.login if held else None})
             self.operator = viewer.id
             self.broadcast(p.Control(operator=viewer.id))
             return
@@ -183,6 +194,8 @@ class Console:
             return
         if self.operator != viewer.id:
             raise ViewerError("take control first: another viewer operates, or nobody does")
+        if isinstance(message, p.Prompt) and viewer.prompts is not None and not viewer.prompts.take():
+            raise ViewerError(f"too many prompts: at most {self.s.prompt_burst} at once and {self.s.prompt_rate_hz:g} a second")
         if isinstance(message, p.Prompt | p.Confirm | p.Cancel):  # a query or a goal to wait for: never in the way of this viewer's next message (a STOP)
             request = self._prompt(message) if isinstance(message, p.Prompt) else self._confirm(message) if isinstance(message, p.Confirm) else self._cancel()
             self.tasks.create_task(self._reported(viewer, request), name=f"{message.type}-{viewer.id}")

@@ -70,7 +70,11 @@ class Ping(_Message):
 
 
 class TakeControl(_Message):
+    """Take control when nobody holds it; ``force``: take it over from the operator who does
+    (operators only; logged with both names)."""
+
     type: Literal["take_control"]
+    force: bool = False
 
 
 class ReleaseControl(_Message):
@@ -131,6 +135,8 @@ class Hello(_Message):
     viewer: str
     operator: str | None
     camera: str
+    role: Literal["viewer", "operator"] = "operator"
+    """What this page's login allows: a viewer watches and may press STOP, an operator commands."""
 
 
 class ServiceHealth(_Message):

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from common.bus import Bus, BusConfig, keys
+from common.bus.access import OPERATOR
 from common.bus.router import READY
 from common.runtime.supervisor import NICENESS, SERVICES, ChildSpec, service_child
 
@@ -36,7 +37,7 @@ class Stack:
     """A router and service processes for one test or benchmark run (see the module)."""
 
     def __init__(self, log_dir: Path, robot: str, env: Mapping[str, str] | None = None, stop_grace_s: float = 5.0,
-                 auto_safety: bool = True, requester: str = "test") -> None:
+                 auto_safety: bool = True, requester: str = "test", security: Path | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.auto_safety, self.requester = auto_safety, requester
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -45,6 +46,10 @@ class Stack:
         base = {k: v for k, v in (os.environ if env is None else env).items() if not k.startswith("MOBIGRASP_")}
         # a console a test's deployment starts listens on a free port
         self.env: dict[str, str] = {**base, "MOBIGRASP_ROBOT": robot, "PYTHONUNBUFFERED": "1", "MOBIGRASP_CONSOLE_HTTP_PORT": "0"}
+        self.security = security
+        """A folder of ``mobigrasp security init``: mutual TLS and the router's ACL; the test itself is the operator."""
+        if security is not None:
+            self.env["MOBIGRASP_SECURITY_DIR"] = str(security)
         self._procs: list[subprocess.Popen] = []
         self.router: subprocess.Popen | None = None
         self.port = 0
@@ -53,8 +58,10 @@ class Stack:
     # ----------------------------------------------------------------------------- the router
     def start_router(self, timeout_s: float = 20.0) -> int:
         """The router on a port it binds itself; returns the port, once it listens there."""
+        if self.router is not None:
+            raise RuntimeError("the stack's router is started already (entering the stack starts it)")
         log = open(self.log_dir / "router.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", "tcp/127.0.0.1:0"], cwd=ROOT, env=self.env,
+        proc = subprocess.Popen([sys.executable, "-m", "common.bus.router", "--listen", f"{self.scheme}/127.0.0.1:0"], cwd=ROOT, env=self.env,
                                 stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True, text=True)
         log.close()
         self.router = proc
@@ -73,14 +80,24 @@ class Stack:
         return self.port
 
     @property
+    def scheme(self) -> str:
+        return "tcp" if self.security is None else "tls"
+
+    @property
     def endpoint(self) -> str:
         if not self.port:
             raise RuntimeError("the stack's router is not started")
-        return f"tcp/127.0.0.1:{self.port}"
+        return f"{self.scheme}/127.0.0.1:{self.port}"
 
     @property
     def bus_config(self) -> BusConfig:
+        if self.security is not None:
+            return self.config_as(OPERATOR)
         return BusConfig(robot=self.robot, connect=(self.endpoint,))
+
+    def config_as(self, identity: str) -> BusConfig:
+        """The bus as ``identity`` (its certificate, on a secure stack)."""
+        return BusConfig(robot=self.robot, connect=(self.endpoint,), identity=identity, security_dir=self.security)
 
     # ----------------------------------------------------------------------------- services
     def start_safety(self, release: bool = True, *extra: str) -> subprocess.Popen:

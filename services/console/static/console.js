@@ -6,7 +6,7 @@ const $ = (id) => document.getElementById(id);
 const video = $("video"), overlay = $("overlay"), vctx = video.getContext("2d"), octx = overlay.getContext("2d");
 const state = { ws: null, me: null, operator: null, frame: null, pendingMeta: null, outline: [], track: [],
                 stroke: null, dragFrom: null, clickAt: 0, frames: 0, fpsAt: performance.now(), rttMs: 0,
-                phases: [], audio: null, askId: null };
+                phases: [], audio: null, askId: null, role: "operator" };
 
 function send(msg) { if (state.ws && state.ws.readyState === 1) state.ws.send(JSON.stringify(msg)); }
 function showError(text) { $("error").textContent = text || ""; }
@@ -16,7 +16,12 @@ function connect() {
   ws.binaryType = "arraybuffer";
   state.ws = ws;
   ws.onopen = () => { $("link").textContent = "connected"; $("link").className = "good"; };
-  ws.onclose = () => { $("link").textContent = "disconnected: retrying"; $("link").className = "bad"; setTimeout(connect, 1000); };
+  ws.onclose = (ev) => {
+    $("link").textContent = "disconnected: retrying"; $("link").className = "bad";
+    // a refused upgrade (no session: 401) closes at once; the login page gives a new session
+    fetch("/", { redirect: "manual" }).then((r) => { if (r.type === "opaqueredirect" || r.status === 303) location.href = "/login"; })
+      .catch(() => {}).finally(() => setTimeout(connect, 1000));
+  };
   ws.onmessage = (ev) => {
     if (typeof ev.data !== "string") { drawFrame(ev.data); return; }
     const m = JSON.parse(ev.data);
@@ -25,7 +30,7 @@ function connect() {
 }
 
 const handlers = {
-  hello: (m) => { state.me = m.viewer; setOperator(m.operator); },
+  hello: (m) => { state.me = m.viewer; state.role = m.role || "operator"; setOperator(m.operator); },
   control: (m) => setOperator(m.operator),
   frame: (m) => { state.pendingMeta = m; },
   outline: (m) => {
@@ -56,7 +61,8 @@ function setOperator(op) {
   state.operator = op;
   const mine = op && op === state.me;
   $("control").textContent = mine ? "you operate" : op ? `viewer ${op} operates: you watch` : "nobody operates";
-  $("take").textContent = mine ? "Release control" : "Take control";
+  $("take").textContent = mine ? "Release control" : op ? "Take over" : "Take control";
+  $("take").hidden = state.role !== "operator";  // a viewer watches, and may press STOP
   for (const id of ["cancel", "ptt"]) $(id).disabled = !mine;
   $("confirm").disabled = !(mine && state.outline.length);
 }
@@ -127,7 +133,11 @@ $("confirm").onclick = () => send({ type: "confirm", profile: $("profile").value
 $("cancel").onclick = () => send({ type: "cancel" });
 $("stop").onclick = () => send({ type: "stop" });
 $("askyes").onclick = () => send({ type: "confirm", prompt_id: state.askId });
-$("take").onclick = () => send({ type: state.operator === state.me ? "release_control" : "take_control" });
+$("take").onclick = () => {
+  if (state.operator === state.me) { send({ type: "release_control" }); return; }
+  if (state.operator && !confirm(`Take control over from viewer ${state.operator}?`)) return;
+  send({ type: "take_control", force: Boolean(state.operator) });
+};
 
 function renderPhases() {
   $("phases").innerHTML = "";
