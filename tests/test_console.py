@@ -76,7 +76,7 @@ class Socket:
 async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
     port = free_port()
     procs.start("-m", "services.console", "--set", f"http_port={port}", "--set", "video_fps=10",
-                "--set", f"operator_code={OPERATOR_CODE}", "--set", f"viewer_code={VIEWER_CODE}", name="console")
+                "--set", f"operator_code={OPERATOR_CODE}", "--set", f"viewer_code={VIEWER_CODE}", "--set", "max_viewers=3", name="console")
     await wait_alive(bus, "console", timeout_s=30)
 
     # the rest of the robot, played here: wrist frames, a segmenter, the grasp action
@@ -142,6 +142,9 @@ async def test_the_console_bridges_viewers_and_the_bus(bus, procs):
         c = Socket(await http_c.ws_connect(f"{base}/ws"))
         hello_a, hello_b = await a.until(lambda m: m["type"] == "hello"), await b.until(lambda m: m["type"] == "hello")
         hello_c = await c.until(lambda m: m["type"] == "hello")
+        with pytest.raises(aiohttp.WSServerHandshakeError) as full:  # max_viewers=3: a fourth page waits
+            await http_c.ws_connect(f"{base}/ws")
+        assert full.value.status == 503
         assert hello_a["viewer"] != hello_b["viewer"] and hello_a["operator"] is None
         assert hello_a["role"] == "operator" and hello_c["role"] == "viewer"
 

@@ -113,6 +113,16 @@ async def test_two_services_talk_through_the_deployed_router(child_env, tmp_path
         assert up.wait(30) == 0
 
 
+def test_the_robot_refuses_a_plain_listen_off_loopback(child_env, tmp_path):
+    """deploy/robot --listen tcp/<LAN address> would carry commands in the clear: refused before
+    anything starts (nothing is sent anywhere), unless --insecure says it is a lab bench."""
+    env = {**child_env, "MOBIGRASP_RUN_DIR": str(tmp_path / "run")}
+    done = subprocess.run(["deploy/robot", "--sim", "--listen", "tcp/10.20.30.40:7447"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and "use tls/10.20.30.40:<port>, or --insecure" in done.stderr
+    assert not (tmp_path / "run" / "supervisor.pid").exists() and not (tmp_path / "run" / "security").exists()
+
+
 def test_split_deployment_robot_and_gpu_node(child_env, tmp_path):
     """deploy/robot --sim (the robot computer's set in the twin, on its secure bus) and deploy/gpu-node
     on one machine, with the gpu-node certificate exported from the robot's: vision runs twice, in

@@ -53,9 +53,9 @@ class TokenBucket:
 
     def take(self, now: float | None = None) -> bool:
         now = time.monotonic() if now is None else now
-        if self.tokens < 0:
-            self.tokens = self.burst
-        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate_hz)
+        if self.tokens < 0:  # the first take: full
+            self.tokens, self.at = self.burst, now
+        self.tokens = min(self.burst, self.tokens + max(0.0, now - self.at) * self.rate_hz)
         self.at = now
         if self.tokens >= 1.0:
             self.tokens -= 1.0
