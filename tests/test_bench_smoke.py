@@ -18,7 +18,8 @@ CLEAN_ENV = {"PATH": "/usr/local/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C
 
 SMOKE = {
     "sim": ["--seconds", "2"],
-    "bus": ["--n", "20", "--frames", "4", "--rounds", "1"],
+    "bus": ["--n", "20", "--frames", "4", "--rounds", "1", "--tls"],
+    "router": ["--seconds", "0.5", "--rounds", "1", "--hz", "50"],
     "motion": ["--targets", "5", "--seeds", "3-3", "--max-grasps", "1"],  # renders the scene in this process, grasps once
     "gripper": ["--cases", "1"],
     "flood": ["--seconds", "1"],

@@ -128,7 +128,7 @@ class ZenohLogReader:
         return True
 
 
-def capture_zenoh_log(reader: ZenohLogReader) -> None:
+def capture_zenoh_log(reader: ZenohLogReader, acl_verdicts: bool = True) -> None:
     """Point file descriptor 1 (where zenoh's Rust log goes) into a pipe that ``reader`` reads on
     a thread; Python's own stdout (the ready line) keeps the original descriptor. Call before
     anything is printed."""
@@ -149,7 +149,7 @@ def capture_zenoh_log(reader: ZenohLogReader) -> None:
                     pass
 
     threading.Thread(target=pump, name="zenoh-log", daemon=True).start()
-    zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
+    zenoh.init_log_from_env_or(ZENOH_LOG_FILTER if acl_verdicts else "warn")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"mobigrasp router: {exc}", file=sys.stderr)
         return 2
-    if config.secure:
-        capture_zenoh_log(ZenohLogReader())
+    if config.secure:  # MOBIGRASP_ROUTER_ACL_LOG=0: refused connections only (zenoh's verdict per message costs CPU)
+        capture_zenoh_log(ZenohLogReader(), acl_verdicts=os.environ.get("MOBIGRASP_ROUTER_ACL_LOG", "1") != "0")
     configure_logging("router", fmt=args.log_format)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
