@@ -320,6 +320,12 @@ class Bus:
                     if config.secure:  # a refused certificate looks like an absent router from here
                         who = (f" as identity {config.identity!r} with {config.security_dir}'s certificate: the router is not "
                                "there, or it refused the certificate (another CA, expired, revoked; its log names the reason)")
+                    else:
+                        from common.security import default_dir
+
+                        if (default_dir(config.robot) / "security.json").exists():
+                            who = (f" (this machine has certificates in {default_dir(config.robot)}: if the bus is secure, "
+                                   f"export MOBIGRASP_SECURITY_DIR={default_dir(config.robot)})")
                     log.error("cannot join the bus", extra={"endpoints": ",".join(config.connect), "identity": config.identity})
                     raise BusConnectError(f"cannot reach the bus at {', '.join(config.connect)}{who}: {exc}") from exc
                 log.info("bus not reachable yet, retrying", extra={"endpoints": ",".join(config.connect), "retry_s": delay})
