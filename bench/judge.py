@@ -3,10 +3,17 @@
 ``graspable`` asks the motion service's own planner whether it can plan a grasp of an object seen
 perfectly (its true centre, top, support and narrow side): a planner-based judge, so an object
 the planner cannot handle leaves the benchmark's denominator. It stays here, apart from the twin
-(``services/sim/truth.py``, ground truth only) and from the services, until an independent
-geometric judge replaces it."""
+(``services/sim/truth.py``, ground truth only) and from the services.
+
+``pickable`` is the independent judge: from the scene's ground truth and the robot description
+only (no planner, no IK of ours), it says whether this gripper could pick an object from any
+base pose in its room, and if not, why: too wide for the fingers, too flat for them, out of the
+arm's reach in height, or no free base pose within the arm's reach (walls, furniture)."""
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,3 +46,78 @@ def graspable(twin: Twin, obj: ObjectSpec, ik=None) -> bool:
         return True
     except GraspStop:
         return False
+
+
+# ------------------------------------------------------------------------------ the geometric judge
+FINGER_CLEARANCE_M = 0.01
+"""The fingers must open this much wider than the object's narrow side (both pads clear it)."""
+MIN_HEIGHT_M = 0.015
+"""An object lower than this leaves the finger tips nothing to close on above the support."""
+REACH_MARGIN_M = 0.06
+"""The arm is not asked to reach fully stretched: the band's far end, less this (as the motion
+service's standoff does, without using it)."""
+BASE_CLEARANCE_M = 0.03
+"""The base's footprint must keep this far from every obstacle of the room."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    pickable: bool
+    reason: str
+    base_pose: tuple[float, float, float] | None = None
+    """A base pose (x, y, yaw; world) it could be picked from."""
+
+
+def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0, radius_step_m: float = 0.02) -> Verdict:
+    """Whether this gripper could pick ``obj`` top-down from some base pose in the room of
+    ``seed``: its narrow side fits the open fingers, it is tall enough for them, the arm reaches
+    its top, and a base pose facing it with the object within the arm's reach leaves the base's
+    footprint free of the room's obstacles (``tests.support.rooms.room_obstacles``: walls,
+    furniture, table tops). Ground truth and the robot description only."""
+    from common.robot.description import ROBOT
+    from tests.support.rooms import room_obstacles
+
+    hx, hy, hz = obj.half_size_m
+    narrow = 2 * min(hx, hy)
+    opening = ROBOT.gripper.max_width_m
+    if narrow > opening - FINGER_CLEARANCE_M:
+        return Verdict(False, f"too wide: its narrow side is {narrow * 1000:.0f} mm, the fingers open {opening * 1000:.0f} mm")
+    if 2 * hz < MIN_HEIGHT_M:
+        return Verdict(False, f"too flat: {2 * hz * 1000:.0f} mm tall")
+    base = ROBOT.base
+    shoulder_z = base.arm_mount_xyz_m[2] + ROBOT.joints[0].d_m
+    top_z = obj.position_m[2] + hz
+    # top-down: the tool above the object's top, the flange a tool length above that
+    dz = top_z + ROBOT.gripper.tcp_from_flange_m - shoulder_z
+    reach = ROBOT.reach_m - ROBOT.gripper.tcp_from_flange_m - REACH_MARGIN_M
+    if abs(dz) >= reach:
+        return Verdict(False, f"out of the arm's reach in height: its top at {top_z:.2f} m")
+    far = math.sqrt(reach * reach - dz * dz)  # from the arm's axis, horizontally
+    near = base.length_m / 2 - base.arm_mount_xyz_m[0] + max(hx, hy)  # the object in front of the base, not under it
+    if far <= near:
+        return Verdict(False, f"out of the arm's reach: its top at {top_z:.2f} m leaves no reach beyond the base's front")
+    g, occupied = room if room is not None else room_obstacles(seed)
+    for r in np.arange(near, far, radius_step_m):
+        for a in np.radians(np.arange(0.0, 360.0, angle_step_deg)):
+            arm_x = obj.position_m[0] - r * math.cos(a)
+            arm_y = obj.position_m[1] - r * math.sin(a)
+            x = arm_x - base.arm_mount_xyz_m[0] * math.cos(a)
+            y = arm_y - base.arm_mount_xyz_m[0] * math.sin(a)
+            if _footprint_free(g, occupied, x, y, a, base.length_m / 2 + BASE_CLEARANCE_M, base.width_m / 2 + BASE_CLEARANCE_M):
+                return Verdict(True, "pickable", (float(x), float(y), float(a)))
+    return Verdict(False, "no free base pose within the arm's reach (walls, furniture)")
+
+
+def _footprint_free(g, occupied, x: float, y: float, yaw: float, half_length: float, half_width: float) -> bool:
+    step = g.resolution_m / 2
+    c, s = math.cos(yaw), math.sin(yaw)
+    u = np.arange(-half_length, half_length + 1e-9, step)
+    v = np.arange(-half_width, half_width + 1e-9, step)
+    uu, vv = np.meshgrid(u, v)
+    wx, wy = x + c * uu - s * vv, y + s * uu + c * vv
+    r, col = g.fractional(wx.ravel(), wy.ravel())
+    r, col = np.floor(r).astype(int), np.floor(col).astype(int)
+    inside = (r >= 0) & (r < occupied.shape[0]) & (col >= 0) & (col < occupied.shape[1])
+    if not inside.all():
+        return False  # off the room's grid: outside
+    return not occupied[r, col].any()
