@@ -25,7 +25,7 @@ SMOKE = {
     "flood": ["--seconds", "1"],
     "safety": ["--trials", "1", "--estop-reps", "1"],  # one chaos trial on a deployed stack, judged by the twin
 }
-OPTIONS_ONLY = ["base", "vision", "voice"]  # their smallest runs take a minute or more
+OPTIONS_ONLY = ["base", "vision", "voice", "pick"]  # their smallest runs take a minute or more
 
 
 def run(argv: list[str], timeout_s: float, program: str = ".venv/bin/python") -> subprocess.CompletedProcess:

@@ -1,0 +1,155 @@
+"""Pick up whatever is pointed at: every object of every scene of ``--seeds``, one at a time.
+
+For each object the twin's world is rebuilt (the robot at its start pose) and the object is
+pointed out as a person would: a click on its most interior pixel in the wrist view where it is
+visible (the twin's truth), else by text (its colour and kind: "the orange cube"). One grasp goal,
+base motion allowed, the force profile by kind (``bench/gripper.py``'s). The twin's ground truth
+decides: held, 5 cm up or more after the lift, not crushed, not dropped.
+
+What counts: every object, unless the independent judge (``bench/judge.py::pickable``: ground
+truth and the robot description, not the code under test) shows this gripper cannot pick it from
+any base pose in its room; those are listed in ``excluded`` with the reason.
+
+Last line, one JSON object: ``pick_success_rate`` over the counted objects (target >= 0.9), and by
+category: ``in_reach_success_rate`` (in the arm's reach band from the start pose, by the judge's
+geometry; target >= 0.97), ``needs_base``, ``dark`` (black), ``small`` (narrow side under 45 mm),
+``fragile`` (the fragile profile), ``clicked`` and ``text`` (how it was pointed out); ``excluded``
+with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, and every trial.
+Not yet here (issue 18): ``--moving``, ``--clutter``, ``--far`` (starts farther back), attempts.
+Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--max-picks N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from tests.support.stack import wait_alive  # noqa: E402
+
+SMALL_M = 0.045
+DARK = {"black"}
+
+
+def in_reach_at_start(obj) -> bool:
+    """The object within the arm's top-down reach band from the start pose (the origin, facing
+    +x), by the judge's geometry: no base motion needed."""
+    from bench.judge import REACH_MARGIN_M
+    from common.robot.description import ROBOT
+
+    base = ROBOT.base
+    hx, hy, hz = obj.half_size_m
+    dz = obj.position_m[2] + hz + ROBOT.gripper.tcp_from_flange_m - (base.arm_mount_xyz_m[2] + ROBOT.joints[0].d_m)
+    reach = ROBOT.reach_m - ROBOT.gripper.tcp_from_flange_m - REACH_MARGIN_M
+    if abs(dz) >= reach:
+        return False
+    far = math.sqrt(reach * reach - dz * dz)
+    r = math.dist((base.arm_mount_xyz_m[0], 0.0), obj.position_m[:2])
+    return r <= far
+
+
+def parse_seeds(text: str) -> list[int]:
+    a, _, b = text.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], list[dict]]:
+    from bench.gripper import PROFILE
+    from bench.judge import pickable
+    from bench.stack import router_and
+    from common.bus import Bus, BusConfig, keys
+    from common.bus.action import ActionClient
+    from common.schemas import GraspGoal, PromptPoint, SegmentationPrompt, SimReset
+    from services.sim.truth import view, visible_objects
+    from tests.support.rooms import room_obstacles
+
+    trials: list[dict] = []
+    excluded: list[dict] = []
+    services = [["services.sim", "--set", f"seed={seeds[0]}"], ["services.base"], ["services.vision"], ["services.gripper"], ["services.motion"]]
+    with router_and(*services) as (port, _):
+        async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
+            for name in ("sim", "base", "vision", "gripper", "motion"):
+                await wait_alive(bus, name, timeout_s=60)
+            client = ActionClient(bus, keys.GRASP)
+            truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
+            for seed in seeds:
+                _, _, geoms, twin = view(seed)
+                clicks = {obj.name: click for obj, _, click in visible_objects(twin, geoms)}
+                room = room_obstacles(seed)
+                for obj in twin.spec.objects:
+                    verdict = pickable(seed, obj, room)
+                    if not verdict.pickable:
+                        excluded.append({"seed": seed, "object": obj.name, "reason": verdict.reason})
+                        print(f"bench/pick: excluded {seed} {obj.name}: {verdict.reason}", file=sys.stderr, flush=True)
+                        continue
+                    if max_picks is not None and len(trials) >= max_picks:
+                        break
+                    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
+                    await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
+                    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name).position_m[2]
+                    if obj.name in clicks:
+                        x, y = clicks[obj.name]
+                        prompt, how = SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), "clicked"
+                    else:
+                        prompt, how = SegmentationPrompt(text=f"the {obj.color} {obj.kind}"), "text"
+                    t0 = time.monotonic()
+                    try:
+                        result = await (await client.send_goal(GraspGoal(prompt=prompt, profile=PROFILE[obj.kind]))).result(timeout_s=180)
+                        outcome, phase, reason, held = result.outcome, result.phase, result.reason, result.held
+                    except Exception as exc:  # a refused or lost goal is a failed pick, recorded
+                        outcome, phase, reason, held = "error", "", f"{type(exc).__name__}: {exc}", False
+                    seconds = time.monotonic() - t0
+                    await asyncio.sleep(0.5)
+                    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name)
+                    lifted = after.position_m[2] - z0
+                    success = outcome == "succeeded" and held and lifted > 0.05 and not after.crushed
+                    hx, hy, _ = obj.half_size_m
+                    trials.append({
+                        "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "success": bool(success), "how": how,
+                        "in_reach": in_reach_at_start(obj), "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
+                        "fragile": PROFILE[obj.kind] == "fragile", "outcome": str(outcome), "phase": str(phase), "reason": str(reason)[:160],
+                        "lifted_m": round(lifted, 3), "crushed": bool(after.crushed), "dropped": bool(held and lifted < 0.02),
+                        "seconds": round(seconds, 1)})
+                    print(f"bench/pick: {json.dumps(trials[-1])}", file=sys.stderr, flush=True)
+    return trials, excluded
+
+
+def rate(trials: list[dict], key: str | None = None, value: object = True) -> float | None:
+    chosen = [t for t in trials if key is None or t[key] == value]
+    return round(sum(t["success"] for t in chosen) / len(chosen), 3) if chosen else None
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", default="0-9", help="scenes, A-B")
+    parser.add_argument("--max-picks", type=int, default=None, help="stop after this many picks (a smoke run)")
+    args = parser.parse_args()
+    seeds = parse_seeds(args.seeds)
+    trials, excluded = asyncio.run(picks(seeds, args.max_picks))
+    counted = len(trials) + len(excluded)
+    report = {
+        "pick_success_rate": rate(trials), "picks": len(trials),
+        "in_reach_success_rate": rate(trials, "in_reach"), "needs_base_success_rate": rate(trials, "in_reach", False),
+        "dark_success_rate": rate(trials, "dark"), "small_success_rate": rate(trials, "small"), "fragile_success_rate": rate(trials, "fragile"),
+        "clicked_success_rate": rate(trials, "how", "clicked"), "text_success_rate": rate(trials, "how", "text"),
+        "excluded": excluded, "excluded_count": len(excluded), "excluded_fraction": round(len(excluded) / counted, 3) if counted else None,
+        "crushed": sum(t["crushed"] for t in trials), "dropped": sum(t["dropped"] for t in trials),
+        "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
+        "seeds": args.seeds, "trials": trials,
+        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "crushed": 0, "dropped": 0, "excluded_fraction": 0.1},
+    }
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
