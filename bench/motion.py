@@ -43,10 +43,10 @@ from tests.support.stack import wait_alive  # noqa: E402
 async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
     from bench.gripper import PROFILE  # the same profile by kind as the gripper's own benchmark
     from bench.judge import graspable
-    from bench.stack import router_and
+    from bench.stack import pick_once, router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
-    from common.schemas import GraspGoal, PromptPoint, SegmentationPrompt, SimReset
+    from common.schemas import PromptPoint, SegmentationPrompt
     from services.sim.truth import view, visible_objects
 
     seeds = list(seeds)
@@ -66,20 +66,10 @@ async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
                         continue
                     if max_grasps is not None and len(trials) >= max_grasps:
                         break
-                    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
-                    await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
-                    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name).position_m[2]
                     x, y = clicks[obj.name]
-                    t0 = time.monotonic()
-                    goal = GraspGoal(prompt=SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), profile=PROFILE[obj.kind])
-                    result = await (await client.send_goal(goal)).result(timeout_s=120)
-                    seconds = time.monotonic() - t0
-                    await asyncio.sleep(0.5)
-                    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name)
-                    success = result.outcome == "succeeded" and result.held and after.position_m[2] - z0 > 0.05 and not after.crushed
-                    trials.append({"seed": seed, "object": f"{obj.color} {obj.kind}", "success": bool(success), "outcome": result.outcome,
-                                   "phase": result.phase, "reason": result.reason[:160], "lifted_m": round(after.position_m[2] - z0, 3),
-                                   "crushed": after.crushed, "seconds": round(seconds, 1)})
+                    prompt = SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))
+                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], timeout_s=120)
+                    trials.append({"seed": seed, "object": f"{obj.color} {obj.kind}", **{k: v for k, v in pick.items() if k != "held"}})
                     print(json.dumps(trials[-1]), file=sys.stderr, flush=True)
     return trials
 

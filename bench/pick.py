@@ -26,7 +26,6 @@ import asyncio
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,10 +64,10 @@ def parse_seeds(text: str) -> list[int]:
 async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], list[dict]]:
     from bench.gripper import PROFILE
     from bench.judge import pickable
-    from bench.stack import router_and
+    from bench.stack import pick_once, router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
-    from common.schemas import GraspGoal, PromptPoint, SegmentationPrompt, SimReset
+    from common.schemas import PromptPoint, SegmentationPrompt
     from services.sim.truth import view, visible_objects
     from tests.support.rooms import room_obstacles
 
@@ -93,32 +92,17 @@ async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], li
                         continue
                     if max_picks is not None and len(trials) >= max_picks:
                         break
-                    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
-                    await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
-                    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name).position_m[2]
                     if obj.name in clicks:
                         x, y = clicks[obj.name]
                         prompt, how = SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), "clicked"
                     else:
                         prompt, how = SegmentationPrompt(text=f"the {obj.color} {obj.kind}"), "text"
-                    t0 = time.monotonic()
-                    try:
-                        result = await (await client.send_goal(GraspGoal(prompt=prompt, profile=PROFILE[obj.kind]))).result(timeout_s=180)
-                        outcome, phase, reason, held = result.outcome, result.phase, result.reason, result.held
-                    except Exception as exc:  # a refused or lost goal is a failed pick, recorded
-                        outcome, phase, reason, held = "error", "", f"{type(exc).__name__}: {exc}", False
-                    seconds = time.monotonic() - t0
-                    await asyncio.sleep(0.5)
-                    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == obj.name)
-                    lifted = after.position_m[2] - z0
-                    success = outcome == "succeeded" and held and lifted > 0.05 and not after.crushed
+                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind])
                     hx, hy, _ = obj.half_size_m
                     trials.append({
-                        "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "success": bool(success), "how": how,
+                        "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
                         "in_reach": in_reach_at_start(obj), "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
-                        "fragile": PROFILE[obj.kind] == "fragile", "outcome": str(outcome), "phase": str(phase), "reason": str(reason)[:160],
-                        "lifted_m": round(lifted, 3), "crushed": bool(after.crushed), "dropped": bool(held and lifted < 0.02),
-                        "seconds": round(seconds, 1)})
+                        "fragile": PROFILE[obj.kind] == "fragile", **pick, "dropped": pick["held"] and pick["lifted_m"] < 0.02})
                     print(f"bench/pick: {json.dumps(trials[-1])}", file=sys.stderr, flush=True)
     return trials, excluded
 

@@ -25,3 +25,32 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
     with Stack(folder, robot, auto_safety=safety, requester="bench") as stack:
         procs = [stack.start("-m", *argv, name=argv[0].rsplit(".", 1)[-1]) for argv in services]
         yield stack.port, procs
+
+
+async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0) -> dict:
+    """One grasp goal on a freshly rebuilt world of ``seed``, judged by the twin's truth: the goal's
+    ``succeeded`` with ``held``, ``name`` 5 cm up or more after the lift, not crushed. ``client``
+    is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``. A goal that is
+    refused or lost is a failed pick, recorded with its error."""
+    import asyncio
+    import time
+
+    from common.bus import keys
+    from common.schemas import GraspGoal, SimReset
+
+    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
+    await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
+    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == name).position_m[2]
+    t0 = time.monotonic()
+    try:
+        result = await (await client.send_goal(GraspGoal(prompt=prompt, profile=profile))).result(timeout_s=timeout_s)
+        outcome, phase, reason, held = str(result.outcome), str(result.phase), result.reason, result.held
+    except Exception as exc:
+        outcome, phase, reason, held = "error", "", f"{type(exc).__name__}: {exc}", False
+    seconds = time.monotonic() - t0
+    await asyncio.sleep(0.5)
+    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == name)
+    lifted = after.position_m[2] - z0
+    return {"success": bool(outcome == "succeeded" and held and lifted > 0.05 and not after.crushed), "outcome": outcome,
+            "phase": phase, "reason": reason[:160], "held": bool(held), "lifted_m": round(lifted, 3), "crushed": bool(after.crushed),
+            "seconds": round(seconds, 1)}

@@ -117,9 +117,9 @@ def test_the_robot_refuses_a_plain_listen_off_loopback(child_env, tmp_path):
     """deploy/robot --listen tcp/<LAN address> would carry commands in the clear: refused before
     anything starts (nothing is sent anywhere), unless --insecure says it is a lab bench."""
     env = {**child_env, "MOBIGRASP_RUN_DIR": str(tmp_path / "run")}
-    done = subprocess.run(["deploy/robot", "--sim", "--listen", "tcp/10.20.30.40:7447"], cwd=ROOT, env=env, capture_output=True,
+    done = subprocess.run(["deploy/robot", "--sim", "--listen", "tcp/robot.example:7447"], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=120)
-    assert done.returncode == 2 and "use tls/10.20.30.40:<port>, or --insecure" in done.stderr
+    assert done.returncode == 2 and "use tls/robot.example:<port>, or --insecure" in done.stderr
     assert not (tmp_path / "run" / "supervisor.pid").exists() and not (tmp_path / "run" / "security").exists()
 
 
