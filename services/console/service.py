@@ -114,7 +114,8 @@ class ConsoleService(Service[ConsoleSettings]):
     async def _login(self, request: web.Request) -> web.StreamResponse:
         if request.headers.get("Origin") is not None and not auth.origin_ok(request.headers.get("Origin"), self.origins):
             log.warning("login refused: foreign origin", extra={"origin": request.headers.get("Origin"), "remote": request.remote})
-            raise web.HTTPForbidden(text="this page's origin may not log in here")
+            raise web.HTTPForbidden(text=f"a page from {request.headers.get('Origin')} may not log in here; if that is this console "
+                                         "under another name, add it to the console's allowed_origins setting")
         form = await request.post()
         code = form.get("code")
         try:
@@ -144,7 +145,7 @@ class ConsoleService(Service[ConsoleSettings]):
         origin = request.headers.get("Origin")
         if not auth.origin_ok(origin, self.origins):
             log.warning("viewer refused: foreign origin", extra={"origin": origin, "remote": request.remote})
-            raise web.HTTPForbidden(text=f"origin {origin} may not open the console's socket")
+            raise web.HTTPForbidden(text=f"origin {origin} may not open the console's socket (the console's allowed_origins setting)")
         session = self._session(request)
         if session is None:
             raise web.HTTPUnauthorized(text="log in first (/login)")
