@@ -16,7 +16,7 @@ The table is used three ways, so they cannot drift apart:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
 from typing import Literal
@@ -257,14 +257,6 @@ def router_acl(robot: str) -> dict:
         policies.append({"id": f"{identity}", "rules": ids, "subjects": [f"cn:{identity}"]})
     subjects = [{"id": f"cn:{identity}", "cert_common_names": [identity]} for identity in IDENTITIES]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
-
-
-def rows_for(identity: str) -> Iterable[tuple[Op, str]]:
-    """(operation, key pattern) pairs an identity's rows give it (for docs and tests)."""
-    for row in TABLE:
-        for op, who, pattern in _row_ops(row):
-            if identity in _expand(who):
-                yield op, pattern
 
 
 def _names(who: Who) -> str:
