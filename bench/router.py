@@ -3,8 +3,9 @@ and the ACL), and the secure bus with its denial log on (zenoh's verdict per mes
 router: the default), in the same run, alternating.
 
 One client publishes a 200 B sample on ``arm/joint_state`` at ``--hz`` (as motion), another
-subscribes (as vision); the router's CPU time comes from ``/proc/<pid>/stat``. Every sample must
-arrive, or the run says so. Usage: ``.venv/bin/python bench/router.py [--seconds 8] [--hz 500]
+subscribes (as vision); the router's CPU time comes from ``/proc/<pid>/stat``, in clock ticks, so a
+ratio is null where the baseline read fewer than 20 of them. Every sample must arrive, or the run
+says so. Usage: ``.venv/bin/python bench/router.py [--seconds 8] [--hz 500]
 [--rounds 2]``; the last line is one JSON object.
 """
 
@@ -26,6 +27,7 @@ from common.bus import keys  # noqa: E402
 from tests.support.stack import Stack  # noqa: E402
 
 ROBOT = "benchr"
+MEASURABLE_TICKS = 20
 VARIANTS = {"tcp": (False, "1"), "tls_acl": (True, "0"), "tls_acl_log": (True, "1")}
 
 
@@ -61,7 +63,21 @@ def one(variant: str, seconds: float, hz: float, pki: Path) -> dict:
         time.sleep(0.5)
         publisher_session.close()
         subscriber_session.close()
-    return {"variant": variant, "sent": sent, "received": received[0], "rate_hz": sent / elapsed, "router_cores": used / elapsed}
+    return {"variant": variant, "sent": sent, "received": received[0], "rate_hz": sent / elapsed,
+            "router_cores": used / elapsed, "router_cpu_s": used}
+
+
+def ratio(runs: list[dict], variant: str) -> float | None:
+    """The variant's router CPU over plain TCP's, or None where TCP's was too small to read.
+
+    /proc counts CPU in clock ticks (10 ms); a short run can leave the baseline at 0 or 1 tick, and a
+    ratio over that is noise, not a measure."""
+    def total(v: str) -> float:
+        return sum(r["router_cpu_s"] for r in runs if r["variant"] == v)
+    base = total("tcp")
+    if base < MEASURABLE_TICKS / os.sysconf("SC_CLK_TCK"):
+        return None
+    return round(total(variant) / base, 2)
 
 
 def main() -> int:
@@ -84,8 +100,8 @@ def main() -> int:
         "rate_hz": round(sum(r["rate_hz"] for r in runs) / len(runs), 1),
         "router_cores": {v: round(c, 4) for v, c in cores.items()},
         "router_us_per_sample": {v: round(c / args.hz * 1e6, 1) for v, c in cores.items()},
-        "tls_acl_cpu_ratio": round(cores["tls_acl"] / cores["tcp"], 2),
-        "tls_acl_log_cpu_ratio": round(cores["tls_acl_log"] / cores["tcp"], 2),
+        "tls_acl_cpu_ratio": ratio(runs, "tls_acl"),
+        "tls_acl_log_cpu_ratio": ratio(runs, "tls_acl_log"),
         "lost": lost, "rounds": args.rounds, "seconds": args.seconds,
     }
     print(json.dumps(report))
