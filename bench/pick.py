@@ -14,9 +14,13 @@ Last line, one JSON object: ``pick_success_rate`` over the counted objects (targ
 category: ``in_reach_success_rate`` (in the arm's reach band from the start pose, by the judge's
 geometry; target >= 0.97), ``needs_base``, ``dark`` (black), ``small`` (narrow side under 45 mm),
 ``fragile`` (the fragile profile), ``clicked`` and ``text`` (how it was pointed out); ``excluded``
-with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, and every trial.
-Not yet here (issue 18): ``--moving``, ``--clutter``, ``--far`` (starts farther back), attempts.
-Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--max-picks N]``.
+with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, ``attempts_mean``
+(a miss is retried by the motion service), ``neighbours_moved`` (the share of picks that moved
+another object more than 2 cm), ``peak_press_n_max`` (the hardest the robot pressed on a target),
+and every trial. ``--moving``: each object is pushed 3-10 cm at 2-5 cm/s in a random direction,
+starting at a random phase between locate and approach (``push_for``: reproducible per object);
+then ``moving_success_rate`` (target >= 0.85). Not yet here (issue 18): ``--clutter``, ``--far``.
+Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--max-picks N]``.
 """
 
 from __future__ import annotations
@@ -61,13 +65,26 @@ def parse_seeds(text: str) -> list[int]:
     return list(range(int(a), int(b or a) + 1))
 
 
-async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], list[dict]]:
+PUSH_PHASES = ("ik", "execute", "pregrasp")
+"""A moving target starts moving when the goal reports one of these (between locate and approach)."""
+
+
+def push_for(seed: int, index: int) -> dict:
+    """The push of object ``index`` of scene ``seed`` in a ``--moving`` run, drawn reproducibly:
+    3-10 cm at 2-5 cm/s in any direction, starting at a random phase and delay."""
+    rng = np.random.default_rng(1000 * seed + index)
+    distance, speed, angle = rng.uniform(0.03, 0.10), rng.uniform(0.02, 0.05), rng.uniform(-math.pi, math.pi)
+    return {"phase": str(rng.choice(PUSH_PHASES)), "delay_s": float(rng.uniform(0.0, 0.8)), "distance_m": float(distance),
+            "velocity_m_s": (float(speed * math.cos(angle)), float(speed * math.sin(angle))), "duration_s": float(distance / speed)}
+
+
+async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -> tuple[list[dict], list[dict]]:
     from bench.gripper import PROFILE
     from bench.judge import pickable
     from bench.stack import pick_once, router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
-    from common.schemas import PromptPoint, SegmentationPrompt
+    from common.schemas import PromptPoint, SegmentationPrompt, SimObjectMotion
     from services.sim.truth import view, visible_objects
     from tests.support.rooms import room_obstacles
 
@@ -84,7 +101,7 @@ async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], li
                 _, _, geoms, twin = view(seed)
                 clicks = {obj.name: click for obj, _, click in visible_objects(twin, geoms)}
                 room = room_obstacles(seed)
-                for obj in twin.spec.objects:
+                for index, obj in enumerate(twin.spec.objects):
                     verdict = pickable(seed, obj, room)
                     if not verdict.pickable:
                         excluded.append({"seed": seed, "object": obj.name, "reason": verdict.reason})
@@ -97,12 +114,24 @@ async def picks(seeds: list[int], max_picks: int | None) -> tuple[list[dict], li
                         prompt, how = SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), "clicked"
                     else:
                         prompt, how = SegmentationPrompt(text=f"the {obj.color} {obj.kind}"), "text"
-                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind])
+                    push, on_feedback = None, None
+                    if moving:
+                        push = push_for(seed, index)
+                        started: list[bool] = []
+
+                        async def on_feedback(feedback, push=push, name=obj.name, started=started) -> None:
+                            if feedback.phase == push["phase"] and not started:
+                                started.append(True)
+                                await asyncio.sleep(push["delay_s"])
+                                await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(
+                                    name=name, velocity_m_s=push["velocity_m_s"], duration_s=push["duration_s"]))
+                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback)
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
                         "in_reach": in_reach_at_start(obj), "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
-                        "fragile": PROFILE[obj.kind] == "fragile", **pick, "dropped": pick["held"] and pick["lifted_m"] < 0.02})
+                        "fragile": PROFILE[obj.kind] == "fragile", **pick, "dropped": pick["held"] and pick["lifted_m"] < 0.02,
+                        "push": push})
                     print(f"bench/pick: {json.dumps(trials[-1])}", file=sys.stderr, flush=True)
     return trials, excluded
 
@@ -116,9 +145,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0-9", help="scenes, A-B")
     parser.add_argument("--max-picks", type=int, default=None, help="stop after this many picks (a smoke run)")
+    parser.add_argument("--moving", action="store_true", help="every object is pushed 3-10 cm at 2-5 cm/s during its grasp")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds)
-    trials, excluded = asyncio.run(picks(seeds, args.max_picks))
+    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving))
     counted = len(trials) + len(excluded)
     report = {
         "pick_success_rate": rate(trials), "picks": len(trials),
@@ -126,10 +156,16 @@ def main() -> int:
         "dark_success_rate": rate(trials, "dark"), "small_success_rate": rate(trials, "small"), "fragile_success_rate": rate(trials, "fragile"),
         "clicked_success_rate": rate(trials, "how", "clicked"), "text_success_rate": rate(trials, "how", "text"),
         "excluded": excluded, "excluded_count": len(excluded), "excluded_fraction": round(len(excluded) / counted, 3) if counted else None,
+        "moving_success_rate": rate(trials) if args.moving else None,
         "crushed": sum(t["crushed"] for t in trials), "dropped": sum(t["dropped"] for t in trials),
+        "attempts_mean": round(float(np.mean([t["attempts"] for t in trials])), 2) if trials else None,
+        "retried_successes": sum(t["success"] and t["attempts"] > 1 for t in trials),
+        "neighbours_moved": round(sum(t["neighbours_moved_m"] > 0.02 for t in trials) / len(trials), 3) if trials else None,
+        "peak_press_n_max": max((t["peak_press_n"] for t in trials), default=None),
         "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
         "seeds": args.seeds, "trials": trials,
-        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "crushed": 0, "dropped": 0, "excluded_fraction": 0.1},
+        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "crushed": 0, "dropped": 0,
+                    "excluded_fraction": 0.1, "neighbours_moved": 0.05},
     }
     print(json.dumps(report))
     return 0

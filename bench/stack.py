@@ -27,12 +27,16 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
         yield stack.port, procs
 
 
-async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0) -> dict:
+async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0, on_feedback=None) -> dict:
     """One grasp goal on a freshly rebuilt world of ``seed``, judged by the twin's truth: the goal's
     ``succeeded`` with ``held``, ``name`` 5 cm up or more after the lift, not crushed. ``client``
-    is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``. A goal that is
-    refused or lost is a failed pick, recorded with its error."""
+    is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``;
+    ``on_feedback(feedback)``, a coroutine function, sees each feedback (a benchmark moving the
+    object at some phase). A goal that is refused or lost is a failed pick, recorded with its
+    error. The trial also reports the attempts, the peak press on the object and how far every
+    other object moved (``neighbours_moved_m``, the largest)."""
     import asyncio
+    import math
     import time
 
     from common.bus import keys
@@ -40,17 +44,34 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
 
     await bus.query(keys.SIM_RESET, SimReset(seed=seed))
     await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
-    z0 = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == name).position_m[2]
+    start = {o.name: o for o in (await truth.recv(timeout_s=5)).objects}
+    z0 = start[name].position_m[2]
     t0 = time.monotonic()
+    attempts: list = []
+    follower = None
     try:
-        result = await (await client.send_goal(GraspGoal(prompt=prompt, profile=profile))).result(timeout_s=timeout_s)
+        handle = await client.send_goal(GraspGoal(prompt=prompt, profile=profile))
+        if on_feedback is not None:
+            async def follow() -> None:
+                async for feedback in handle.feedback():
+                    await on_feedback(feedback)
+            follower = asyncio.ensure_future(follow())
+        result = await handle.result(timeout_s=timeout_s)
         outcome, phase, reason, held = str(result.outcome), str(result.phase), result.reason, result.held
+        attempts = [f"{a.phase}: {a.reason}" for a in result.attempts]
     except Exception as exc:
         outcome, phase, reason, held = "error", "", f"{type(exc).__name__}: {exc}", False
+    finally:
+        if follower is not None:
+            follower.cancel()
     seconds = time.monotonic() - t0
     await asyncio.sleep(0.5)
-    after = next(o for o in (await truth.recv(timeout_s=5)).objects if o.name == name)
+    now = {o.name: o for o in (await truth.recv(timeout_s=5)).objects}
+    after = now[name]
     lifted = after.position_m[2] - z0
+    neighbours = [math.dist(now[n].position_m[:2], o.position_m[:2]) for n, o in start.items() if n != name and n in now]
     return {"success": bool(outcome == "succeeded" and held and lifted > 0.05 and not after.crushed), "outcome": outcome,
             "phase": phase, "reason": reason[:160], "held": bool(held), "lifted_m": round(lifted, 3), "crushed": bool(after.crushed),
-            "seconds": round(seconds, 1)}
+            "seconds": round(seconds, 1), "attempts": len(attempts) or 1, "attempt_ends": [a[:120] for a in attempts],
+            "peak_press_n": round(after.peak_press_n, 1), "moved_m": round(after.moved_m, 3),
+            "neighbours_moved_m": round(max(neighbours, default=0.0), 3)}

@@ -31,6 +31,7 @@ from common.schemas import (
     CancelResponse,
     EStop,
     GoalResponse,
+    GraspAttempt,
     GraspFeedback,
     GraspGoal,
     GraspResult,
@@ -65,6 +66,7 @@ from common.schemas import (
     SimClock,
     SimGroundTruth,
     SimObject,
+    SimObjectMotion,
     SimProp,
     SimReset,
     SimResetDone,
@@ -244,7 +246,9 @@ def sample_messages() -> dict[str, Message]:
         GraspFeedback(stamp_ns=t, phase="approach", detail="closing in", target_base_m=(0.41, 0.09, 0.03),
                       distance_to_target_m=0.062),
         GraspResult(stamp_ns=t, outcome=GraspOutcome.OUT_OF_REACH, phase="ik", reason="0.9 m beyond reach",
-                    held=False, standoff=pose),
+                    held=False, standoff=pose,
+                    attempts=(GraspAttempt(phase="verify", outcome=GraspOutcome.FAILED, reason="the fingers closed to 2 mm: nothing between them"),
+                              GraspAttempt(phase="ik", outcome=GraspOutcome.OUT_OF_REACH, reason="0.9 m beyond reach"))),
         GripperCommand(stamp_ns=t, command_id="grip-3", mode="grip", width_m=0.04, speed_m_s=0.02,
                        profile="firm", current_target_a=1.8),
         GripperState(stamp_ns=t, width_m=0.0412, velocity_m_s=-0.003, current_a=1.62, current_setpoint_a=1.8,
@@ -296,6 +300,7 @@ def sample_messages() -> dict[str, Message]:
         SimReset(seed=7, variant="outdoor", base_pose=Pose2D(x_m=-0.5, y_m=0.2, yaw_rad=0.3)),
         SimResetDone(stamp_ns=t, seed=7, variant="outdoor", objects=("obj0_cube", "obj1_egg")),
         SimProp(position_m=(0.5, 1.6)),
+        SimObjectMotion(name="obj1_egg", velocity_m_s=(0.0, 0.05), yaw_rate_rad_s=0.2, center_m=(0.6, 0.0), duration_s=1.5),
     ]
     return {m.schema_id(): m for m in samples}
 

@@ -20,7 +20,7 @@ from common.runtime.driver import DriverError
 from common.schemas import JointSetpoint
 from services.motion.drivers import dxl_protocol as p
 from services.motion.drivers.dxl_protocol import XSeries as X
-from services.motion.drivers.dynamixel import RAD_PER_COUNT, DynamixelArm
+from services.motion.drivers.dynamixel import RAD_PER_COUNT, TORQUE_PER_AMP_NM_A, DynamixelArm
 from services.motion.emulator import DynamixelEmulator
 
 ZERO = (2048, 2000, 2100, 2048, 2048)
@@ -93,7 +93,9 @@ async def test_connect_configures_without_moving_and_setpoints_arrive_in_counts(
     state = await _until(lambda: arm.read_state(1.0), lambda s: np.abs(np.array(s.position) - q).max() < 2 * RAD_PER_COUNT)
     for k, servo in enumerate(emulator.servos.values()):
         assert servo.get(X.GOAL_POSITION) == round(ZERO[k] + DIRECTIONS[k] * q[k] / RAD_PER_COUNT)
-    assert len(state.effort) == 5 and all(abs(e) < 1.0 for e in state.effort)  # motor currents, A
+    # effort in N*m: the present current (the emulator's 0.12 A at rest, a little more moving) times the torque constant
+    assert len(state.effort) == 5
+    assert np.all((np.abs(state.effort) >= 0.11 * TORQUE_PER_AMP_NM_A) & (np.abs(state.effort) < 0.2 * TORQUE_PER_AMP_NM_A)), state.effort
 
     wild = (0.0, 5.0, 0.0, 0.0, -9.0)  # beyond joint1's and joint4's ranges
     applied = arm.send(_setpoint(wild, 2))

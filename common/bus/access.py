@@ -139,6 +139,7 @@ TABLE: tuple[Row, ...] = (
     Row(keys.SIM_GRIPPER_COMMAND, pub=(G,), sub=(S,)),
     Row(keys.SIM_TRUTH, pub=(S,), sub=PEOPLE),
     Row(keys.SIM_PROP, ask=PEOPLE, serve=(S,)),
+    Row(keys.SIM_OBJECT_MOTION, ask=PEOPLE, serve=(S,)),
     Row(keys.SIM_RESET, ask=(C, *PEOPLE), serve=(S,)),
     # diagnostics: every process answers probes about itself; the tools send them
     Row(keys.PROBE_PING, pub=PEOPLE, sub=(EVERYONE,), own="service", own_ops=("subscribe",)),

@@ -53,6 +53,7 @@ from common.schemas import (
     ServiceEvent,
     SimClock,
     SimGroundTruth,
+    SimObjectMotion,
     SimProp,
     SimReset,
     SimResetDone,
@@ -227,6 +228,8 @@ SIM_GRIPPER_STATE = Topic(f"{ROOT}/{{robot}}/sim/gripper/state", "simulated grip
 SIM_GRIPPER_COMMAND = Topic(f"{ROOT}/{{robot}}/sim/gripper/command", "commands to the simulated gripper motor", GripperMotorCommand, priority="realtime", express=True)
 SIM_TRUTH = Topic(f"{ROOT}/{{robot}}/sim/truth", "ground truth: object poses, crushed flags (tests only)", SimGroundTruth, priority="background")
 SIM_PROP = Query(f"{ROOT}/{{robot}}/sim/prop", "put the twin's crate in the robot's way, or take it away (tests only)", SimProp, SimProp)
+SIM_OBJECT_MOTION = Query(f"{ROOT}/{{robot}}/sim/object_motion", "push an object of the twin, or turn or carry it (tests and benchmarks only)",
+                          SimObjectMotion, SimObjectMotion)
 SIM_RESET = Query(f"{ROOT}/{{robot}}/sim/reset", "rebuild the twin's world from a seed", SimReset, SimResetDone, timeout_s=30.0)
 
 PROBE_PING = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/ping", "round-trip probe to a service (diagnostics, tests, bench)", Probe, policy="fifo", depth=1024)

@@ -6,7 +6,7 @@ Importing this package registers all message types (``REGISTRY``, by ``mg.<Name>
 from common.schemas.action import ActionStatus, CancelRequest, CancelResponse, GoalResponse
 from common.schemas.arm import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef, RGBDFrame
-from common.schemas.grasp import GraspFeedback, GraspGoal, GraspOutcome, GraspResult
+from common.schemas.grasp import GraspAttempt, GraspFeedback, GraspGoal, GraspOutcome, GraspResult
 from common.schemas.gripper import GripperCommand, GripperState
 from common.schemas.health import Heartbeat, Probe, ServiceEvent
 from common.schemas.message import REGISTRY, Message, Struct, message_type
@@ -30,6 +30,7 @@ from common.schemas.sim import (
     SimClock,
     SimGroundTruth,
     SimObject,
+    SimObjectMotion,
     SimProp,
     SimReset,
     SimResetDone,
@@ -50,14 +51,14 @@ __all__ = [
     "ActionStatus", "CancelRequest", "CancelResponse", "GoalResponse",
     "ArmCommand", "JointSetpoint", "JointState", "JointTrajectory", "TrajectoryPoint",
     "CameraIntrinsics", "FrameRef", "RGBDFrame",
-    "GraspFeedback", "GraspGoal", "GraspOutcome", "GraspResult",
+    "GraspAttempt", "GraspFeedback", "GraspGoal", "GraspOutcome", "GraspResult",
     "GripperCommand", "GripperState",
     "Heartbeat", "Probe", "ServiceEvent",
     "LidarScan", "LocalizeRequest", "LocalizeResponse", "MapRequest", "NavigationFeedback", "NavigationGoal",
     "NavigationResult", "OccupancyGridMap", "Odometry", "VelocityCommand",
     "AudioChunk", "EStop", "ObjectDescription", "OperatorPrompt", "VoiceIntent", "VoiceTranscript",
     "SafetyReleaseRequest", "SafetyReleaseResponse", "SafetyState",
-    "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimProp", "SimReset", "SimResetDone",
+    "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimObjectMotion", "SimProp", "SimReset", "SimResetDone",
     "PixelBox", "Pose2D", "Pose3D",
     "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",
     "SegmentMask", "TrackUpdate",

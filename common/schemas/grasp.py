@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BeforeValidator, Field, model_validator
 
-from common.schemas.message import Message
+from common.schemas.message import Message, Struct
 from common.schemas.types import Fraction, GripProfile, Identifier, Pose2D, Stamp, Text, Vec3
 from common.schemas.vision import SegmentationPrompt
 
@@ -64,13 +64,23 @@ class GraspFeedback(Message):
     distance_to_target_m: float | None = Field(default=None, ge=0.0)
 
 
+class GraspAttempt(Struct):
+    """How one attempt of a grasp ended: the phase, the outcome, why."""
+
+    phase: GraspPhase
+    outcome: Annotated[GraspOutcome, BeforeValidator(GraspOutcome)]
+    reason: Text = ""
+
+
 class GraspResult(Message):
     """How a grasp ended. ``out_of_reach`` comes with the ``standoff`` pose where the base should
     stand (in ``base_link`` as it stood when the goal ran); ``held`` is verified from the
-    gripper's state (holding at the target current, the fingers apart)."""
+    gripper's state (holding at the target current, the fingers apart). ``attempts``: how each
+    attempt ended, the last one included (a miss is retried from a fresh view, up to the motion
+    service's ``max_attempts``). Version 2 added ``attempts``."""
 
     SCHEMA = "GraspResult"
-    VERSION = 1
+    VERSION = 2
 
     stamp_ns: Stamp
     outcome: Annotated[GraspOutcome, BeforeValidator(GraspOutcome)]  # the wire's string, also under strict decoding
@@ -78,3 +88,4 @@ class GraspResult(Message):
     reason: Text = ""
     held: bool = False
     standoff: Pose2D | None = None
+    attempts: tuple[GraspAttempt, ...] = Field(default=(), max_length=10)

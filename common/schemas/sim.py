@@ -4,9 +4,10 @@ tests and benchmarks only: no service may read it."""
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from common.schemas.message import Message, Struct
 from common.schemas.types import Identifier, Pose2D, Quaternion, Sequence, ShortText, Stamp, Vec3
@@ -69,14 +70,20 @@ class SimObject(Struct):
     crushed: bool = False
     peak_squeeze_n: float = Field(default=0.0, ge=0.0)
     crush_force_n: float = Field(gt=0.0)
+    peak_press_n: float = Field(default=0.0, ge=0.0)
+    """The highest downward force the robot put on it (a finger landing on it), N; past the crush
+    force it is crushed too."""
+    moved_m: float = Field(default=0.0, ge=0.0)
+    """How far it has moved on the table (horizontally) since the reset, m."""
 
 
 class SimGroundTruth(Message):
     """The true state of the world: the robot base pose (world frame), every object, and how
-    often the robot has hit something. Version 2 added ``collisions``."""
+    often the robot has hit something. Version 2 added ``collisions``; version 3 each object's
+    ``peak_press_n`` and ``moved_m``."""
 
     SCHEMA = "SimGroundTruth"
-    VERSION = 2
+    VERSION = 3
 
     stamp_ns: Stamp
     sim_time_ns: Stamp
@@ -112,6 +119,29 @@ class SimResetDone(Message):
     seed: int
     variant: ShortText
     objects: tuple[ShortText, ...] = Field(max_length=256)
+
+
+class SimObjectMotion(Message):
+    """Move one of the twin's objects on its support, as a person or a machine would (tests and
+    benchmarks only): at ``velocity_m_s`` (world x, y) and turning at ``yaw_rate_rad_s`` about
+    ``center_m`` (world x, y; None: about itself), for ``duration_s``. A push of 5 cm at 5 cm/s is
+    ``velocity_m_s=(0.05, 0), duration_s=1``; a turntable is a yaw rate about its axis. The motion
+    ends early when the gripper's pads close on the object. The answer echoes the request."""
+
+    SCHEMA = "SimObjectMotion"
+    VERSION = 1
+
+    name: Identifier
+    velocity_m_s: tuple[float, float] = (0.0, 0.0)
+    yaw_rate_rad_s: float = Field(default=0.0, ge=-1.0, le=1.0)
+    center_m: tuple[float, float] | None = None
+    duration_s: float = Field(gt=0.0, le=600.0)
+
+    @model_validator(mode="after")
+    def _speed(self) -> "SimObjectMotion":
+        if math.hypot(*self.velocity_m_s) > 0.5:
+            raise ValueError(f"velocity_m_s {self.velocity_m_s} is over 0.5 m/s")
+        return self
 
 
 class SimProp(Message):

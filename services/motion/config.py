@@ -22,6 +22,9 @@ class DynamixelSettings(DriverSettings):
     zero_counts: Joints5 = Field(default=(2048,) * 5, description="servo position (counts) at each joint's zero")
     directions: tuple[Literal[1, -1], Literal[1, -1], Literal[1, -1], Literal[1, -1], Literal[1, -1]] = Field(
         default=(1,) * 5, description="1 or -1, servo direction against each joint's")
+    torque_per_amp_nm_a: tuple[float, float, float, float, float] = Field(
+        default=(1.78,) * 5, description="each servo's output torque per ampere of present current (XM430-W350: 1.78), N*m/A: the joint "
+        "state's effort in N*m, for contact sensing")
 
 
 class MotionSettings(ServiceSettings):
@@ -57,4 +60,8 @@ class MotionSettings(ServiceSettings):
     min_held_width_m: float = Field(default=0.004, ge=0.0, description="fingers closer than this mean nothing is held, m")
     base_approach_timeout_s: float = Field(default=60.0, gt=0.0, description="an out-of-reach target: the base's approach must end within this, s")
     max_base_approaches: int = Field(default=2, ge=0, le=5, description="approaches by the base per grasp before out_of_reach stands (0: the base never moves)")
+    max_attempts: int = Field(default=3, ge=1, le=10, description="a grasp that misses (an empty grip, a slip in the lift, a contact on the way "
+                              "down, the track lost while reaching) backs off and tries again from a fresh view, this many attempts in all")
+    contact_force_n: float = Field(default=6.0, gt=0.0, le=50.0, description="on the way down, a change of the tool force the joint torques "
+                                   "give (beyond gravity) over this is a contact: the arm holds where it is measured, backs off and tries again, N")
     base_approach_speed_m_s: float = Field(default=0.2, gt=0.0, le=1.0, description="the base's speed limit while it brings a target into reach, m/s")

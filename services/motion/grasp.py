@@ -26,9 +26,17 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   of the ``settle_updates`` most confident of the newest fresh views is the final estimate, the
   pose is corrected to it, and the gripper is open to the object's width plus ``open_margin_m``.
 * ``approach``: the straight line down to the grasp pose at ``approach_speed_scale`` (too close
-  for the camera: the estimate is final). ``grasp``: ``grip`` with the goal's force profile.
-  ``verify``: the gripper reports ``holding`` with the fingers apart (not closed on nothing).
-  ``lift``: up ``lift_height_m``, and the hold verified again.
+  for the camera: the estimate is final), watching the tool force the joint torques give beyond
+  gravity and inertia (``contact.py``): a contact on the way down (a finger on the object, the
+  table) holds the arm where it is measured, so the servos stop pressing. ``grasp``: ``grip``
+  with the goal's force profile. ``verify``: the gripper reports ``holding`` with the fingers
+  apart (not closed on nothing). ``lift``: up ``lift_height_m``, and the hold verified again.
+
+Retry: a miss (an empty grip, a slip in the lift, a contact on the way down, the track lost or
+stale while reaching, the final estimate out of reach) ends the attempt, not the goal: the
+gripper opens, the arm goes straight up and back to the pose it first looked from, the remembered
+track is waited for afresh (else the prompt is segmented again), and the next attempt starts at
+``ik``, up to ``max_attempts``. The result lists how each attempt ended.
 
 Safety, checked every control period while a goal runs: a cancel, the e-stop, a vision or
 gripper process vanishing (liveliness) or frozen (its heartbeat silent), in every phase, the
@@ -58,11 +66,12 @@ from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected, RemoteError
 from common.robot import ROBOT
 from common.runtime.liveness import HeartbeatWatch, instance_of
-from common.schemas import GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
+from common.schemas import GraspAttempt, GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, JointState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
 from common.schemas.grasp import GraspPhase
 from common.schemas.types import Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.config import MotionSettings
+from services.motion.contact import ContactSensor, ContactWatch
 from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, plan_grasp
 from services.motion.ik import ArmIK, IKError, Standoff
 from services.motion.track_filter import TrackFilter
@@ -73,6 +82,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("mobigrasp.motion.grasp")
 
+REST_RAD_S = 0.02  # the arm is at rest below this joint speed (the reference for contact sensing)
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
 FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, GraspOutcome.OUT_OF_REACH
 T = TypeVar("T")
@@ -83,6 +93,9 @@ class Arm(Protocol):
     is the one implementation; a test may pass another)."""
 
     ik: ArmIK
+    contact: ContactSensor
+    state: JointState | None
+    """The newest measured joint state (efforts for contact sensing)."""
     controlled_stop: str
     """Why the arm stopped on its own (stale joint state, a stalled loop); empty while it did not."""
 
@@ -115,6 +128,9 @@ class Arm(Protocol):
 
     def halt(self, why: str) -> None: ...
 
+    def hold_measured(self, why: str) -> None:
+        """Stop at once where the arm is measured to be (the servos stop pushing: a contact)."""
+
 
 class GraspRun:
     """One grasp goal on ``arm``: its phases, its watchdogs (the goal's cancel, the safety layer,
@@ -136,6 +152,8 @@ class GraspRun:
         self.base_at_start: set[str] = set()
         """The base processes alive when the goal started: the platform under the arm (its
         odometry places the track), watched in every phase, not only while it drives."""
+        self.look_q: np.ndarray | None = None
+        self.target_before: GraspGeometry | None = None
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -180,10 +198,10 @@ class GraspRun:
             raise GraspStop(FAILED, self.arm.controlled_stop)
         if self.tracking_required and self.phase == "execute":
             if self.track.lost:
-                raise GraspStop(LOST, self.track.lost)
+                raise GraspStop(LOST, self.track.lost, retry=True)
             age = time.monotonic() - self.track.fresh_at
             if age > self.s.track_stale_s:
-                raise GraspStop(LOST, f"no fresh track update for {age:.2f} s (limit {self.s.track_stale_s:g} s)")
+                raise GraspStop(LOST, f"no fresh track update for {age:.2f} s (limit {self.s.track_stale_s:g} s)", retry=True)
 
     async def wait(self, condition: Callable[[], T | None], timeout_s: float, what: str) -> T:
         """Watch every control period until ``condition()`` is truthy; its value."""
@@ -330,6 +348,10 @@ class GraspRun:
         return self.target
 
     @property
+    def contact_force_n(self) -> float:
+        return self.s.contact_force_n
+
+    @property
     def scale(self) -> float:
         return self.arm.speed_scale(self.goal.speed_scale)
 
@@ -367,9 +389,12 @@ class GraspRun:
             await self.move(target[0], self.scale, "reaching the pre-grasp pose")
 
     async def run(self) -> GraspResult:
+        """The goal: attempts until one holds the object, one ends the goal (a stop that is not a
+        miss: a cancel, the e-stop, a service gone, out of reach), or ``max_attempts`` are spent."""
         arm = self.arm
         tracker = asyncio.create_task(self.follow_track(), name=f"track-{self.track_id}")
         gripper = asyncio.create_task(self.follow_gripper(), name="gripper-state")
+        attempts: list[GraspAttempt] = []
         try:
             self.vision_at_start = set(self.alive["vision"])
             self.base_at_start = set(self.alive["base"])
@@ -377,72 +402,155 @@ class GraspRun:
                 raise GraspStop(FAILED, "no vision service is alive")
             if not self.alive["gripper"]:
                 raise GraspStop(FAILED, "no gripper service is alive")
+            self.look_q = arm.current_q()  # where the camera first saw the target: a retry looks again from here
             await self.feedback("locate", f"track {self.track_id}" if self.goal.track_id else "segmenting the prompt")
             await self.locate()
-            await self.feedback("ik")
-            self.target = self.estimate()
-            pregrasp, line = await self.solve_or_approach(self.target)
-            await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm")
-            await self.feedback("precheck")
-            self.precheck(pregrasp, line)
-            self.grip("position", width_m=self.target.open_width_m)
-            await self.feedback("execute", "tracking the target while reaching the pre-grasp pose")
-            await self.execute(pregrasp)
-            self.tracking_required = False
-            await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
-            self.target = self.estimate(self.s.settle_updates)
-            pregrasp, line = self.solve(self.target, seed=arm.current_q())
-            self.precheck(pregrasp, line)
-            await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
-            self.grip("position", width_m=self.target.open_width_m)
-            width = self.target.open_width_m
-            await self.wait(lambda: self.gripper is not None and self.gripper.phase == "idle" and self.gripper.width_m >= width - 0.004,
-                            self.s.grip_timeout_s, "opening the gripper")
-            await self.feedback("approach", f"open to {self.target.open_width_m * 1000:.0f} mm, down {self.pregrasp_distance_m * 1000:.0f} mm")
-            for q in line:
-                await self.move(q, self.scale * self.s.approach_speed_scale, "the approach")
-            await self.feedback("grasp", f"{self.goal.profile} profile")
-            self.grip("grip", profile=self.goal.profile)
-            await self.wait(lambda: self.gripper is not None and self.gripper.phase in ("closing", "contact", "holding"), 1.0,
-                            "the gripper starting to close")
-            grip = await self.wait(lambda: self.gripper if self.gripper is not None and (self.gripper.holding or self.gripper.phase in ("idle", "fault"))
-                                   else None, self.s.grip_timeout_s, "the grip")
-            await self.feedback("verify")
-            self.verify(grip)
-            await self.feedback("lift")
-            lift = arm.tcp_m() + (0.0, 0.0, self.goal.lift_height_m)
-            try:
-                q_lift = arm.ik.solve(lift, "auto", self.target.closing_yaw_rad, seed=arm.current_q()).q
-            except IKError as exc:
-                raise GraspStop(FAILED, f"cannot lift: {exc}") from None
-            self.target = None
-            await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
-            await asyncio.sleep(self.s.settle_s)
-            self.verify(self.gripper)
-            await self.feedback("done", "held")
-            return GraspResult(stamp_ns=self.now_ns(), outcome=GraspOutcome.SUCCEEDED, phase="done", held=True,
-                               reason=clip("held at " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items())))
+            while True:
+                try:
+                    await self.attempt()
+                except GraspStop as stop:
+                    attempts.append(GraspAttempt(phase=self.phase, outcome=stop.outcome, reason=clip(stop.reason)))
+                    if not stop.retry or len(attempts) >= self.s.max_attempts:
+                        raise
+                    log.warning("grasp %s: attempt %d ended in %s: %s; trying again", self.ctx.goal_id, len(attempts), self.phase, stop.reason)
+                    await self.recover(f"attempt {len(attempts)} of {self.s.max_attempts} ended in {self.phase}: {stop.reason}")
+                    continue
+                attempts.append(GraspAttempt(phase="done", outcome=GraspOutcome.SUCCEEDED, reason="held"))
+                await self.feedback("done", "held")
+                return GraspResult(stamp_ns=self.now_ns(), outcome=GraspOutcome.SUCCEEDED, phase="done", held=True,
+                                   reason=clip("held at " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items())),
+                                   attempts=tuple(attempts))
         except GraspStop as stop:
             if arm.moving:
                 arm.halt(f"grasp {self.ctx.goal_id}: {stop.reason}")
             log.warning("grasp %s ended in %s: %s", self.ctx.goal_id, self.phase, stop.reason)
+            if not attempts or attempts[-1].reason != clip(stop.reason):  # a stop before or between attempts
+                attempts.append(GraspAttempt(phase=self.phase, outcome=stop.outcome, reason=clip(stop.reason)))
             standoff = None
             if stop.standoff is not None:
                 standoff = Pose2D(x_m=stop.standoff.x_m, y_m=stop.standoff.y_m, yaw_rad=stop.standoff.yaw_rad)
             held = bool(self.gripper is not None and self.gripper.holding)
             return GraspResult(stamp_ns=self.now_ns(), outcome=stop.outcome, phase=self.phase, reason=clip(stop.reason),
-                               held=held, standoff=standoff)
+                               held=held, standoff=standoff, attempts=tuple(attempts[-self.s.max_attempts:]))
         finally:
             tracker.cancel()
             gripper.cancel()
 
-    def verify(self, state: GripperState | None) -> None:
+    async def attempt(self) -> None:
+        """One attempt, from a located target to the object held and lifted (``GraspStop`` else)."""
+        arm = self.arm
+        await self.feedback("ik")
+        self.target = self.estimate()
+        pregrasp, line = await self.solve_or_approach(self.target)
+        await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm")
+        await self.feedback("precheck")
+        self.precheck(pregrasp, line)
+        self.grip("position", width_m=self.target.open_width_m)
+        await self.feedback("execute", "tracking the target while reaching the pre-grasp pose")
+        await self.execute(pregrasp)
+        self.tracking_required = False
+        await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
+        self.target = self.estimate(self.s.settle_updates)
+        try:
+            pregrasp, line = self.solve(self.target, seed=arm.current_q())
+        except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
+            raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
+        self.precheck(pregrasp, line)
+        await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
+        self.grip("position", width_m=self.target.open_width_m)
+        width = self.target.open_width_m
+        await self.wait(lambda: self.gripper is not None and self.gripper.phase == "idle" and self.gripper.width_m >= width - 0.004,
+                        self.s.grip_timeout_s, "opening the gripper")
+        await self.feedback("approach", f"open to {self.target.open_width_m * 1000:.0f} mm, down {self.pregrasp_distance_m * 1000:.0f} mm")
+        await self.approach(line)
+        await self.feedback("grasp", f"{self.goal.profile} profile")
+        self.grip("grip", profile=self.goal.profile)
+        await self.wait(lambda: self.gripper is not None and self.gripper.phase in ("closing", "contact", "holding"), 1.0,
+                        "the gripper starting to close")
+        grip = await self.wait(lambda: self.gripper if self.gripper is not None and (self.gripper.holding or self.gripper.phase in ("idle", "fault"))
+                               else None, self.s.grip_timeout_s, "the grip")
+        await self.feedback("verify")
+        self.verify(grip)
+        await self.feedback("lift")
+        lift = arm.tcp_m() + (0.0, 0.0, self.goal.lift_height_m)
+        try:
+            q_lift = arm.ik.solve(lift, "auto", self.target.closing_yaw_rad, seed=arm.current_q()).q
+        except IKError as exc:
+            raise GraspStop(FAILED, f"cannot lift: {exc}") from None
+        self.target = None  # the object goes up with the fingers: no support surface under them now
+        await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
+        await asyncio.sleep(self.s.settle_s)
+        self.verify(self.gripper, "after the lift: it slipped")
+
+    async def approach(self, line: list[np.ndarray]) -> None:
+        """Down the approach line, watching the tool force the joint torques give: a contact on the
+        way (a finger on the object, the table) holds the arm where it is measured (the servos stop
+        pressing at once) and ends the attempt, to be retried from a fresh view."""
+        watch = ContactWatch(self.arm.contact, self.contact_force_n)
+        seen: list[int] = [-1]
+        n = len(ROBOT.joints)
+
+        def at_rest() -> JointState | None:
+            state = self.arm.state
+            return state if state is not None and (not state.velocity or max(map(abs, state.velocity[:n])) < REST_RAD_S) else None
+
+        def feel() -> None:
+            state = self.arm.state
+            if state is None or not state.effort or id(state) == seen[0]:
+                return
+            seen[0] = id(state)
+            contact = watch.check(state.position[:n], state.effort[:n], state.velocity[:n] or None, state.stamp_ns * 1e-9)
+            if contact is not None:
+                self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
+                                       f"(the last states: {', '.join(f'{f:.1f}' for f in watch.history)} N)")
+                above = float(self.arm.tcp_m()[2] - self.aim.grasp_m[2])
+                raise GraspStop(FAILED, f"contact on the way down, {above * 1000:.0f} mm above the grasp pose: {contact.magnitude_n:.1f} N "
+                                        f"(limit {self.contact_force_n:g} N); the arm stopped where it was", retry=True)
+        await self.wait(at_rest, 1.0, "the arm coming to rest before the approach")
+        while watch.reference is None:  # the reference from states at rest
+            feel()
+            await asyncio.sleep(1.0 / self.s.control_hz)
+        for q in line:
+            await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+        log.info("grasp %s: approach done, peak tool force change %.1f N (%.1f N steady; the limit %g N)", self.ctx.goal_id,
+                 watch.peak_n, watch.peak_steady_n, self.contact_force_n)
+
+    async def recover(self, why: str) -> None:
+        """After a miss: the gripper opened, the arm up off the object and back to the look pose,
+        the target seen afresh (the remembered track, else the prompt segmented again)."""
+        arm = self.arm
+        self.target_before, self.target = self.target, None
+        if arm.moving:
+            arm.halt(why)
+            await self.wait(lambda: not arm.moving, 2.0, "the arm stopping")
+        self.grip("position", width_m=ROBOT.gripper.max_width_m)
+        await self.feedback("locate", f"{why}; backing off for another look")
+        with contextlib.suppress(IKError):  # straight up first: the fingers may be around or on the object
+            up = arm.tcp_m() + (0.0, 0.0, self.s.pregrasp_distance_m)
+            q_up = arm.ik.solve(up, "top", None, seed=arm.current_q(), tolerance_m=WAYPOINT_TOL_M).q
+            await self.move(q_up, self.scale * self.s.approach_speed_scale, "backing off")
+        if self.look_q is not None:
+            await self.move(self.look_q, self.scale, "back to the look pose")
+        self.tracking_required = True
+        self.track.clear()
+        try:
+            await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s, "fresh views of the target")
+        except GraspStop:
+            if self.goal.prompt is None:
+                raise
+            await self.feedback("locate", "the track did not come back: segmenting the prompt again")
+            await self.locate()
+
+    def verify(self, state: GripperState | None, when: str = "") -> None:
+        """``GraspStop`` (a miss, to retry) unless the gripper holds something between its fingers."""
         g = ROBOT.gripper
+        prefix = f"{when}: " if when else ""
         if state is None or not state.holding:
             phase = state.phase if state is not None else "no state"
-            raise GraspStop(FAILED, f"the gripper is not holding ({phase}{', faults ' + ', '.join(state.faults) if state and state.faults else ''})")
+            raise GraspStop(FAILED, f"{prefix}the gripper is not holding ({phase}{', faults ' + ', '.join(state.faults) if state and state.faults else ''})",
+                            retry=True)
         if state.width_m <= g.min_width_m + self.s.min_held_width_m:
-            raise GraspStop(FAILED, f"the fingers closed to {state.width_m * 1000:.0f} mm: nothing between them")
+            raise GraspStop(FAILED, f"{prefix}the fingers closed to {state.width_m * 1000:.0f} mm: nothing between them", retry=True)
 
     # ----------------------------------------------------------------------------- gripper
     def grip(self, mode: Literal["position", "grip"], **fields: Any) -> None:

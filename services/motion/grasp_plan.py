@@ -27,12 +27,14 @@ RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less th
 
 
 class GraspStop(MobigraspError):
-    """The goal ends here: ``outcome`` and ``reason`` go into the result; ``standoff`` (an
-    ``ik.standoff`` pose) where the base should stand, for ``out_of_reach``."""
+    """The attempt ends here: ``outcome`` and ``reason`` go into the result; ``standoff`` (an
+    ``ik.standoff`` pose) where the base should stand, for ``out_of_reach``; ``retry``: a miss that
+    another attempt from a fresh view may overcome (an empty grip, a slip, a contact on the way
+    down, the track lost while reaching), where without it the goal ends."""
 
-    def __init__(self, outcome: GraspOutcome, reason: str, standoff: Standoff | None = None) -> None:
+    def __init__(self, outcome: GraspOutcome, reason: str, standoff: Standoff | None = None, retry: bool = False) -> None:
         super().__init__(reason)
-        self.outcome, self.reason, self.standoff = GraspOutcome(outcome), reason, standoff
+        self.outcome, self.reason, self.standoff, self.retry = GraspOutcome(outcome), reason, standoff, retry
 
 
 @dataclass(frozen=True)

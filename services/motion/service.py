@@ -39,6 +39,7 @@ from common.runtime.service import Service
 from common.schemas import ArmCommand, JointSetpoint, JointState, JointTrajectory, TrajectoryPoint
 from services.motion.check import PlanRejected, check_motion, plan_motion
 from services.motion.config import MotionSettings
+from services.motion.contact import ContactSensor
 from services.motion.drivers import ARM_DRIVERS
 from services.motion.grasp import GraspRun
 from services.motion.ik import ArmIK, IKError
@@ -59,6 +60,7 @@ class MotionService(Service[MotionSettings]):
         await self.arm.connect()
         self.resources.push_async_callback(self.arm.close)
         self.ik = ArmIK()
+        self.contact = ContactSensor()
         self.streamer = JointStreamer(1.0 / s.control_hz, s.collaborative_speed_scale if s.collaborative else 1.0)
         self.state: JointState | None = None
         self._state_at = 0.0
@@ -198,6 +200,11 @@ class MotionService(Service[MotionSettings]):
         self.streamer.halt()
         self.last = f"halt: {why}"
 
+    def hold_measured(self, why: str) -> None:
+        """Stop now where the arm is measured (a contact: the setpoint that presses goes away)."""
+        self.last = f"held where measured: {why}"
+        self._hold_measured(why)
+
     async def _states(self) -> None:
         healthy: bool | None = None
         reported: tuple[str, ...] = ()
@@ -316,7 +323,7 @@ class MotionService(Service[MotionSettings]):
             next_t = max(next_t + period, time.monotonic() - period)  # after a stall: on with the rate, no burst of catch-up steps
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
 
-    def _hold_measured(self) -> None:
+    def _hold_measured(self, why: str = "joint state back after a stale-state stop") -> None:
         """After a stop on a stale joint state, or on this process's own stall, a fresh state is in:
         hold where the arm is measured to be. The trajectory's own state ran on (a ramp, or still
         at speed); a servo cut off from it (a link or bus outage, this process frozen) stayed at the
@@ -325,7 +332,7 @@ class MotionService(Service[MotionSettings]):
         if self.state is None:
             return  # called on a fresh state only
         measured = np.array(self.state.position[: len(ROBOT.joints)])
-        log.warning("joint state back after a stale-state stop: holding the measured pose")
+        log.warning("%s: holding the measured pose", why)
         self.streamer.reset(measured)
         self.moving = False
         zero = np.zeros_like(measured)

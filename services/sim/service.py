@@ -33,6 +33,7 @@ from common.schemas import (
     SimClock,
     SimGroundTruth,
     SimObject,
+    SimObjectMotion,
     SimProp,
     SimReset,
     SimResetDone,
@@ -85,6 +86,7 @@ class SimService(Service[SimSettings]):
         gripper = bus.subscribe(keys.SIM_GRIPPER_COMMAND, policy="fifo")
         bus.serve(keys.SIM_RESET, self._reset)
         bus.serve(keys.SIM_PROP, self._prop)
+        bus.serve(keys.SIM_OBJECT_MOTION, self._move_object)
         self.tasks.create_task(self._commands(arm, self._on_arm), name="arm-commands")
         self.tasks.create_task(self._commands(base, self._on_base), name="base-commands")
         self.tasks.create_task(self._commands(gripper, self._on_gripper), name="gripper-commands")
@@ -145,6 +147,12 @@ class SimService(Service[SimSettings]):
     async def _prop(self, request: SimProp) -> SimProp:
         self.twin.place_prop(request.position_m)
         log.info("prop placed", extra={"position": str(request.position_m)})
+        return request
+
+    async def _move_object(self, request: SimObjectMotion) -> SimObjectMotion:
+        self.twin.move_object(request.name, request.velocity_m_s, request.yaw_rate_rad_s, request.center_m, request.duration_s)
+        log.info("object moving", extra={"object": request.name, "velocity": str(request.velocity_m_s),
+                                         "yaw_rate": request.yaw_rate_rad_s, "duration_s": request.duration_s})
         return request
 
     async def _reset(self, request: SimReset) -> SimResetDone:
@@ -247,7 +255,8 @@ class SimService(Service[SimSettings]):
             objects.append(SimObject(
                 name=spec.name, kind=spec.kind, position_m=tuple(pos.tolist()), orientation_wxyz=tuple(quat.tolist()),
                 segmentation_id=int(twin.model.geom(spec.name).id), crushed=twin.crushed[i],
-                peak_squeeze_n=twin.peak_squeeze_n[i], crush_force_n=spec.crush_force_n))
+                peak_squeeze_n=twin.peak_squeeze_n[i], crush_force_n=spec.crush_force_n, peak_press_n=twin.peak_press_n[i],
+                moved_m=twin.moved_m(i)))
         x, y, yaw = twin.base_pose()
         return SimGroundTruth(stamp_ns=twin.time_ns, sim_time_ns=twin.time_ns, seed=self._seed, base_position_m=(x, y, 0.0),
                               base_yaw_rad=yaw, objects=tuple(objects), collisions=twin.collisions)

@@ -20,11 +20,31 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from common.errors import MobigraspError
 from common.robot import ROBOT
 from services.sim.scene import PROP_HALF_M, PROP_PARKED_M, ROBOT_GROUP, SceneSpec, build_mjcf
 
+
+class UnknownObject(MobigraspError, KeyError):
+    """A request names an object this scene does not have."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
 GRIPPER_COMMAND_TIMEOUT_S = 0.5  # the gripper controller's watchdog: no command -> hold where it is, no squeeze
+
+
+@dataclass
+class ObjectMotion:
+    """An object moved on its support (``Twin.move_object``): a push, a conveyor, a turntable."""
+
+    index: int
+    velocity_m_s: tuple[float, float]
+    yaw_rate_rad_s: float
+    center_m: tuple[float, float] | None
+    until_s: float
 
 
 @dataclass
@@ -72,6 +92,11 @@ class Twin:
         self.crushed = [False] * len(spec.objects)
         self.peak_squeeze_n = [0.0] * len(spec.objects)
         self.squeeze_n = [0.0] * len(spec.objects)
+        self.peak_press_n = [0.0] * len(spec.objects)
+        """The highest downward force of the robot on each object (a finger landing on it), N."""
+        self._object_joint = [(m.joint(o.name).qposadr[0], m.joint(o.name).dofadr[0]) for o in spec.objects]
+        self._start_xy = [tuple(self.data.qpos[a:a + 2]) for a, _ in self._object_joint]
+        self.motions: list[ObjectMotion] = []
         self.arm_target = np.zeros(len(self.arm_names))
         self.gripper = GripperCommand()
         self.applied_force_n = 0.0
@@ -132,6 +157,24 @@ class Twin:
         self._base_cmd, self._base_cmd_time = cmd, self.time_s
         return cmd
 
+    def move_object(self, name: str, velocity_m_s: tuple[float, float] = (0.0, 0.0), yaw_rate_rad_s: float = 0.0,
+                    center_m: tuple[float, float] | None = None, duration_s: float = 1.0) -> None:
+        """Move ``name`` on its support for ``duration_s``: at ``velocity_m_s`` (world x, y) and
+        turning at ``yaw_rate_rad_s`` about ``center_m`` (world; None: about itself). Its velocity
+        and position are set every physics step (friction does not slow it: a hand or a belt
+        drives it; it still pushes, and is pushed by, what it touches); the
+        motion ends when the gripper's pads close on it. ``UnknownObject`` for a name not in the scene."""
+        if name not in self.object_names:
+            raise UnknownObject(f"no object {name!r} in this scene (objects: {', '.join(self.object_names)})")
+        index = self.object_names.index(name)
+        self.motions = [m for m in self.motions if m.index != index]
+        self.motions.append(ObjectMotion(index, velocity_m_s, yaw_rate_rad_s, center_m, self.time_s + duration_s))
+
+    def moved_m(self, index: int) -> float:
+        """How far object ``index`` is from where the world was built, horizontally, m."""
+        a, _ = self._object_joint[index]
+        return math.dist(self.data.qpos[a:a + 2], self._start_xy[index])
+
     def set_gripper(self, command: GripperCommand) -> None:
         self.gripper = command
         self._gripper_cmd_time = self.time_s
@@ -142,7 +185,10 @@ class Twin:
             self._apply_arm()
             self._apply_base()
             self._apply_gripper()
+            carried = self._apply_object_motions()
             mujoco.mj_step(self.model, self.data)
+            for qpos, xy in carried:  # where the hand or the belt puts it, whatever friction did in the step
+                self.data.qpos[qpos:qpos + 2] = xy
             self._integrate_odometry()
             self._check_contacts()
 
@@ -185,6 +231,30 @@ class Twin:
         self.applied_force_n = float(np.clip(force, -limit, limit))
         self.data.ctrl[self._gripper_act] = self.applied_force_n
 
+    def _apply_object_motions(self) -> list[tuple[int, np.ndarray]]:
+        """Set each moving object's velocity for the step; (qpos address, x-y after the step) each."""
+        if not self.motions:
+            return []
+        active, carried = [], []
+        for m in self.motions:
+            if self.time_s >= m.until_s or self.squeeze_n[m.index] > 0.0:
+                continue  # over, or the gripper has it: it stops where it is
+            qpos, dof = self._object_joint[m.index]
+            vx, vy = m.velocity_m_s
+            w = m.yaw_rate_rad_s
+            if m.center_m is not None:  # a turntable: the point turns about the centre
+                px, py = self.data.qpos[qpos] - m.center_m[0], self.data.qpos[qpos + 1] - m.center_m[1]
+                vx, vy = vx - w * py, vy + w * px
+            self.data.qvel[dof:dof + 2] = (vx, vy)
+            carried.append((qpos, self.data.qpos[qpos:qpos + 2] + (vx * self.dt, vy * self.dt)))
+            # a free joint's angular velocity is in the body's frame: the world's z turned into it
+            rotation = np.zeros(9)
+            mujoco.mju_quat2Mat(rotation, self.data.qpos[qpos + 3:qpos + 7])
+            self.data.qvel[dof + 3:dof + 6] = rotation.reshape(3, 3).T @ np.array([0.0, 0.0, w])
+            active.append(m)
+        self.motions = active
+        return carried
+
     def _integrate_odometry(self) -> None:
         b = ROBOT.base
         v, w = self._base_vel  # what the wheels turn: the slip is not seen by the encoders
@@ -196,6 +266,7 @@ class Twin:
     def _check_contacts(self) -> None:
         d = self.data
         squeeze = [0.0] * len(self.crushed)
+        press = [0.0] * len(self.crushed)
         touching = set()
         for i in range(d.ncon):
             c = d.contact[i]
@@ -203,26 +274,38 @@ class Twin:
             if g1 in self._robot_geoms and g2 in self._world_geoms or g2 in self._robot_geoms and g1 in self._world_geoms:
                 touching.add((min(g1, g2), max(g1, g2)))
                 continue
-            if g1 in self._pads and g2 in self._object_geom:
+            if g1 in self._robot_geoms and g2 in self._object_geom:
                 obj = self._object_geom[g2]
-            elif g2 in self._pads and g1 in self._object_geom:
+            elif g2 in self._robot_geoms and g1 in self._object_geom:
                 obj = self._object_geom[g1]
             else:
                 continue
             mujoco.mj_contactForce(self.model, d, i, self._contact_force)
-            squeeze[obj] += abs(self._contact_force[0])
+            # the normal force, in the world: its downward part is a press (a finger on the object)
+            normal = c.frame[:3] * self._contact_force[0]
+            press[obj] += abs(float(normal[2]))
+            if g1 in self._pads or g2 in self._pads:
+                squeeze[obj] += abs(float(math.hypot(normal[0], normal[1])))
         self.collisions += len(touching - self._touching)
         self._touching = touching
         self.squeeze_n = [force / 2 for force in squeeze]  # per side, now
+        for obj, force in enumerate(press):
+            self.peak_press_n[obj] = max(self.peak_press_n[obj], force)
+            if force > self.spec.objects[obj].crush_force_n:
+                self._crush(obj)
         for obj, force in enumerate(squeeze):
             if force <= 0.0:
                 continue
             # both pads press: the squeeze is what one side applies
             per_side = force / 2
             self.peak_squeeze_n[obj] = max(self.peak_squeeze_n[obj], per_side)
-            if per_side > self.spec.objects[obj].crush_force_n and not self.crushed[obj]:
-                self.crushed[obj] = True
-                self.model.geom_rgba[self.model.geom(self.object_names[obj]).id] = (0.25, 0.2, 0.15, 1.0)
+            if per_side > self.spec.objects[obj].crush_force_n:
+                self._crush(obj)
+
+    def _crush(self, obj: int) -> None:
+        if not self.crushed[obj]:
+            self.crushed[obj] = True
+            self.model.geom_rgba[self.model.geom(self.object_names[obj]).id] = (0.25, 0.2, 0.15, 1.0)
 
     # ---------------------------------------------------------------- measurements
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -43,10 +43,15 @@ LOST_AFTER = 5  # failed sync reads in a row: the bus is down
 REBOOT_S = 0.3  # a rebooted servo answers again after this
 
 
+TORQUE_PER_AMP_NM_A = 1.78
+"""An XM430-W350's output torque per ampere of present current (4.1 N*m stall at 2.3 A, 12 V):
+``JointState.effort`` in N*m, as the contact sensing reads it (near enough linear; what it
+compares is a change)."""
+
 class DynamixelArm(ArmDriver):
     def __init__(self, bus: Any = None, settings: Any = None, *, port: str | None = None, baudrate: int | None = None,
                  ids: tuple[int, ...] | None = None, zero_counts: tuple[int, ...] | None = None, directions: tuple[int, ...] | None = None,
-                 state_hz: float = 100.0, watchdog_s: float = 0.1) -> None:
+                 torque_per_amp_nm_a: tuple[float, ...] | None = None, state_hz: float = 100.0, watchdog_s: float = 0.1) -> None:
         super().__init__()
         n = len(ROBOT.joints)
         self.port = port or "/dev/ttyUSB0"
@@ -54,7 +59,9 @@ class DynamixelArm(ArmDriver):
         self.ids = tuple(ids) if ids else tuple(range(1, n + 1))
         self.zero_counts = tuple(zero_counts) if zero_counts else (X.CENTER,) * n
         self.directions = tuple(directions) if directions else (1,) * n
-        for name, values in (("ids", self.ids), ("zero_counts", self.zero_counts), ("directions", self.directions)):
+        self.torque_per_amp = tuple(torque_per_amp_nm_a) if torque_per_amp_nm_a else (TORQUE_PER_AMP_NM_A,) * n
+        for name, values in (("ids", self.ids), ("zero_counts", self.zero_counts), ("directions", self.directions),
+                             ("torque_per_amp_nm_a", self.torque_per_amp)):
             if len(values) != n:
                 raise DriverError(f"dynamixel arm: {name} needs {n} values (joint0..joint{n - 1}), got {len(values)}")
         if any(d not in (1, -1) for d in self.directions):
@@ -250,7 +257,7 @@ class DynamixelArm(ArmDriver):
             current.append(_signed(group.getData(dxl_id, X.PRESENT_CURRENT.address, 2), 16) * X.CURRENT_UNIT_A)
         msg = JointState(stamp_ns=time.time_ns(), names=ROBOT.arm_joint_names, position=tuple(self.to_rad(counts)),
                          velocity=tuple(d * v for d, v in zip(self.directions, velocity)),
-                         effort=tuple(d * c for d, c in zip(self.directions, current)))  # effort: motor current, A
+                         effort=tuple(d * c * k for d, c, k in zip(self.directions, current, self.torque_per_amp)))  # N*m from the current
         assert self._loop is not None
         self._loop.call_soon_threadsafe(self._deliver, msg)
 

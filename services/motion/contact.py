@@ -1,0 +1,100 @@
+"""Contact sensing from the arm's own joint torques: the force at the tool that the measured
+efforts say the world pushes on it, beyond what gravity explains.
+
+The arm's servos report the torque they apply (``JointState.effort``, N*m: the twin's actuator
+torque; a real servo's present current times its torque constant). Standing or moving slowly,
+that torque is the gravity of the links (``g(q)``, from the URDF's masses, the same description
+the twin is built from) plus what an outside force at the tool adds: ``tau - g(q) = J(q)^T F``.
+``ContactSensor.force`` solves that for ``F`` (least squares on the TCP's linear Jacobian), and
+``ContactWatch`` compares it with its value when the watch started (the model's bias and a servo's
+offset cancel): a change over the threshold is a contact. No force sensor needed; a finger landing
+on an object at the approach speed reads several newtons within one joint-state period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.motion.ik import ARM_JOINTS, URDF
+
+ROTOR_INERTIA_KG_M2 = 0.01
+"""Each servo's reflected rotor inertia (the twin's joint armature)."""
+
+
+class ContactSensor:
+    """The external force at the TCP (base frame, N) from joint positions and efforts."""
+
+    def __init__(self) -> None:
+        import placo  # the URDF's dynamics; imported here so the module loads without it
+
+        self.robot = placo.RobotWrapper(str(URDF), placo.Flags.ignore_collisions)
+        names = list(self.robot.joint_names())
+        self._dofs = [6 + names.index(n) for n in ARM_JOINTS]  # after the floating base's six
+
+    def force(self, q, effort, acceleration=None) -> np.ndarray:
+        """``acceleration`` (rad/s^2, joint space), where known, takes the links' inertia out too."""
+        effort = np.asarray(effort, dtype=float)
+        if effort.shape != (len(ARM_JOINTS),) or not np.isfinite(effort).all():
+            raise ValueError(f"efforts of {len(ARM_JOINTS)} joints expected, got {np.asarray(effort).tolist()}")
+        for name, value in zip(ARM_JOINTS, q):
+            self.robot.set_joint(name, float(value))
+        self.robot.update_kinematics()
+        residual = effort - np.asarray(self.robot.generalized_gravity())[self._dofs]
+        if acceleration is not None:
+            mass = np.asarray(self.robot.mass_matrix())[np.ix_(self._dofs, self._dofs)]
+            residual = residual - (mass + ROTOR_INERTIA_KG_M2 * np.eye(len(self._dofs))) @ np.asarray(acceleration, dtype=float)
+        jacobian = np.asarray(self.robot.frame_jacobian("tcp", "local_world_aligned"))[:3, self._dofs]
+        force, *_ = np.linalg.lstsq(jacobian.T, residual, rcond=None)
+        return force
+
+
+@dataclass
+class Contact:
+    force_n: np.ndarray  # the change in the estimated tool force since the watch began, base frame
+    magnitude_n: float
+
+
+class ContactWatch:
+    """Contact along one motion: ``check`` each new joint state; a ``Contact`` once the tool force
+    has changed by more than ``threshold_n`` (the median of the last three states) from the
+    reference: the mean of the first
+    ``reference_states`` states it was given (the arm at rest: a servo still settling from the
+    last move reads its own inertia and tracking error, not a contact)."""
+
+    def __init__(self, sensor: ContactSensor, threshold_n: float, reference_states: int = 3) -> None:
+        self.sensor, self.threshold_n = sensor, threshold_n
+        self.reference_states = reference_states
+        self._first: list[np.ndarray] = []
+        self.reference: np.ndarray | None = None
+        self.peak_n = 0.0
+        self.peak_steady_n = 0.0
+        self._last: tuple[np.ndarray, float] | None = None
+        self.history: list[float] = []
+        """The last magnitudes (N), newest last: what a contact report shows."""
+
+    def check(self, q, effort, velocity=None, stamp_s: float | None = None) -> Contact | None:
+        """One joint state: positions, efforts, and (where measured) velocities with the state's
+        time, from which the acceleration since the last state is taken out as inertia."""
+        acceleration = None
+        if velocity is not None and stamp_s is not None:
+            if self._last is not None and 1e-4 < stamp_s - self._last[1] < 0.1:
+                acceleration = (np.asarray(velocity, dtype=float) - self._last[0]) / (stamp_s - self._last[1])
+            self._last = (np.asarray(velocity, dtype=float), stamp_s)
+        force = self.sensor.force(q, effort, acceleration)
+        if self.reference is None:
+            self._first.append(force)
+            if len(self._first) >= self.reference_states:
+                self.reference = np.mean(self._first, axis=0)
+            return None
+        change = force - self.reference
+        magnitude = float(np.linalg.norm(change))
+        self.peak_n = max(self.peak_n, magnitude)
+        self.history.append(magnitude)
+        del self.history[:-20]
+        # the median of the last three: one state's spike (a servo's step as a waypoint starts, a
+        # setpoint late on a loaded machine) is not a contact; a contact grows from state to state
+        steady = float(np.median(self.history[-3:]))
+        self.peak_steady_n = max(self.peak_steady_n, steady)
+        return Contact(change, steady) if len(self.history) >= 3 and steady > self.threshold_n else None
