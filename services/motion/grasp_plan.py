@@ -100,11 +100,15 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
                seed: np.ndarray | None = None) -> GraspPlan:
     """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
     approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
-    (``out_of_reach``, with the standoff pose where the base should stand) if there is none."""
+    (``out_of_reach``, with the standoff pose where the base should stand) if there is none: a
+    standoff for the grasp pose, or, where the grasp pose reaches and the line does not, for the
+    shortest line's start (higher up, so nearer)."""
     mode: Approach = "top" if approach == "auto" else approach  # auto: top-down (see the module's ik)
+    hardest = geometry.grasp_m  # where the base must bring into reach: the grasp, or the line's start
     try:
         grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
         axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
+        hardest = geometry.grasp_m - axis * MIN_PREGRASP_M  # the grasp reaches: the line's start is what does not
         why = ""
         for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
             line: list[np.ndarray] = []
@@ -121,7 +125,7 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
     except IKError as exc:
         why = str(exc)
     try:
-        stand = ik.standoff(geometry.grasp_m, mode)
+        stand = ik.standoff(hardest, mode)
     except IKError:
         stand = None
     raise GraspStop(GraspOutcome.OUT_OF_REACH, why, stand)
