@@ -125,7 +125,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -
                                 await asyncio.sleep(push["delay_s"])
                                 await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(
                                     name=name, velocity_m_s=push["velocity_m_s"], duration_s=push["duration_s"]))
-                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback)
+                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback, base=True)
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,

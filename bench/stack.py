@@ -27,12 +27,15 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
         yield stack.port, procs
 
 
-async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0, on_feedback=None) -> dict:
+async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0, on_feedback=None,
+                    base: bool = False) -> dict:
     """One grasp goal on a freshly rebuilt world of ``seed``, judged by the twin's truth: the goal's
     ``succeeded`` with ``held``, ``name`` 5 cm up or more after the lift, not crushed. ``client``
     is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``;
     ``on_feedback(feedback)``, a coroutine function, sees each feedback (a benchmark moving the
-    object at some phase). A goal that is refused or lost is a failed pick, recorded with its
+    object at some phase). With ``base`` (a base service runs), its map and pose start over at
+    the origin after each rebuild, as the robot does (a real robot is not teleported: without this,
+    its odometry would jump back, and the tracked target with it). A goal that is refused or lost is a failed pick, recorded with its
     error. The trial also reports the attempts, the peak press on the object and how far every
     other object moved (``neighbours_moved_m``, the largest)."""
     import asyncio
@@ -40,9 +43,13 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     import time
 
     from common.bus import keys
-    from common.schemas import GraspGoal, SimReset
+    from common.schemas import GraspGoal, LocalizeRequest, Pose2D, SimReset
 
     await bus.query(keys.SIM_RESET, SimReset(seed=seed))
+    if base:  # the twin put the robot back at the origin: the base's map and pose start over there
+        reply = await bus.query(keys.BASE_LOCALIZE, LocalizeRequest(pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), reset_map=True))
+        if not reply.accepted:
+            raise RuntimeError(f"the base refused to start over at the origin: {reply.reason}")
     await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
     start = {o.name: o for o in (await truth.recv(timeout_s=5)).objects}
     z0 = start[name].position_m[2]

@@ -21,7 +21,7 @@ from common.schemas import JointSetpoint
 from services.motion.drivers import dxl_protocol as p
 from services.motion.drivers.dxl_protocol import XSeries as X
 from services.motion.drivers.dynamixel import RAD_PER_COUNT, TORQUE_PER_AMP_NM_A, DynamixelArm
-from services.motion.emulator import DynamixelEmulator
+from services.motion.emulator import XM430_CURRENT_LIMIT, DynamixelEmulator
 
 ZERO = (2048, 2000, 2100, 2048, 2048)
 DIRECTIONS = (1, -1, 1, 1, -1)
@@ -79,7 +79,7 @@ async def arm(emulator):
 async def test_connect_configures_without_moving_and_setpoints_arrive_in_counts(emulator, arm):
     assert set(arm.models.values()) == {"XM430-W350"}
     for k, (joint, servo) in enumerate(zip(ROBOT.joints, emulator.servos.values())):
-        assert servo.get(X.OPERATING_MODE) == X.POSITION_MODE and servo.torque
+        assert servo.get(X.OPERATING_MODE) == X.CURRENT_POSITION_MODE and servo.torque
         assert servo.get(X.BUS_WATCHDOG) == 5  # 100 ms
         assert servo.get(X.GOAL_POSITION) == ZERO[k] + 40  # the goal where it stood: no jump
         limits = sorted(ZERO[k] + DIRECTIONS[k] * q / RAD_PER_COUNT for q in (joint.lower_rad, joint.upper_rad))
@@ -105,6 +105,32 @@ async def test_connect_configures_without_moving_and_setpoints_arrive_in_counts(
     with pytest.raises(DriverError, match="non-finite"):  # the message refuses NaN; the driver too, for what skips validation
         arm.send(JointSetpoint.model_construct(stamp_ns=1, sequence=3, names=ROBOT.arm_joint_names, position=(0.0, math.nan, 0.0, 0.0, 0.0),
                                                velocity=(), acceleration=(), clamped=False))
+
+
+async def test_a_setpoints_torque_caps_become_goal_currents_and_a_capped_servo_stalls_against_a_load(emulator, arm):
+    """A compliant move: ``effort_limit`` (N*m) over the torque constant is each servo's goal
+    current in current-based position mode; a load the cap cannot push through holds the joint
+    where it is (the finger on the object presses no harder), and no caps restore the limits."""
+    here = (await arm.read_state(1.0)).position
+    caps = (0.5, 1.0, 2.0, 0.8, 100.0)  # the last is above what the servo can give: its current limit
+    arm.send(_setpoint(here, 1).model_copy(update={"effort_limit": caps}))
+    want = [min(XM430_CURRENT_LIMIT, round(c / TORQUE_PER_AMP_NM_A / X.CURRENT_UNIT_A)) for c in caps]
+    await _until(lambda: arm.read_state(1.0), lambda s: [servo.get(X.GOAL_CURRENT) for servo in emulator.servos.values()] == want)
+    assert want[-1] == XM430_CURRENT_LIMIT
+
+    servo = emulator.servos[2]
+    servo.load_a = 1.0  # pushed against: more than joint1's cap (1 N*m / 1.78 N*m/A = 0.56 A)
+    start = servo.position
+    target = list(here)
+    target[1] += 0.2
+    arm.send(_setpoint(target, 2).model_copy(update={"effort_limit": caps}))
+    state = await _until(lambda: arm.read_state(1.0), lambda s: abs(s.effort[1]) > 0.9 * caps[1])
+    assert abs(servo.position - start) < 2  # stalled where it met the load
+    assert abs(state.effort[1]) <= caps[1] * 1.01  # pressing no harder than the cap
+
+    arm.send(_setpoint(target, 3))  # no caps: the current limits again, and the load is pushed through
+    await _until(lambda: arm.read_state(1.0), lambda s: abs(s.position[1] - target[1]) < 2 * RAD_PER_COUNT)
+    assert all(servo.get(X.GOAL_CURRENT) == XM430_CURRENT_LIMIT for servo in emulator.servos.values())
 
 
 async def test_a_quiet_host_trips_the_servo_watchdog_and_only_a_new_command_re_arms(emulator, arm):

@@ -90,8 +90,13 @@ def test_non_finite_setpoints_never_reach_a_driver():
 
     with pytest.raises(ValueError, match="finite"):
         JointSetpoint(stamp_ns=1, sequence=0, names=ROBOT.arm_joint_names, position=(0.0, float("nan"), 0.0, 0.0, 0.0))
-    payload = msgpack.packb(["mg.JointSetpoint.v1", {"stamp_ns": 1, "sequence": 0, "names": list(ROBOT.arm_joint_names),
+    payload = msgpack.packb(["mg.JointSetpoint.v2", {"stamp_ns": 1, "sequence": 0, "names": list(ROBOT.arm_joint_names),
                                                       "position": [0.0, float("nan"), 0.0, 0.0, 0.0]}])
     with pytest.raises(DecodeError) as info:
         decode(payload, JointSetpoint, key="mg/x/sim/arm/command")
     assert info.value.field == "position.1"
+    payload = msgpack.packb(["mg.JointSetpoint.v2", {"stamp_ns": 1, "sequence": 0, "names": list(ROBOT.arm_joint_names),
+                                                      "position": [0.0] * 5, "effort_limit": [1.0, float("inf"), 1.0, 1.0, 1.0]}])
+    with pytest.raises(DecodeError) as info:  # a torque cap must be finite too: the servos' limit is the empty tuple
+        decode(payload, JointSetpoint, key="mg/x/sim/arm/command")
+    assert info.value.field == "effort_limit.1"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
@@ -40,10 +40,13 @@ class JointState(Message):
 
 class JointSetpoint(Message):
     """One joint-space setpoint, as streamed to the arm driver (and the applied one, after
-    clamping, that the driver reports). Units as in :class:`JointState`."""
+    clamping, that the driver reports). Units as in :class:`JointState`. ``effort_limit``: the
+    most torque each joint may apply for it (N*m; a compliant move: a finger that meets something
+    presses no harder than that allows), empty for the servos' own limits. Version 2 added
+    ``effort_limit``."""
 
     SCHEMA = "JointSetpoint"
-    VERSION = 1
+    VERSION = 2
 
     stamp_ns: Stamp
     sequence: Sequence
@@ -51,6 +54,7 @@ class JointSetpoint(Message):
     position: tuple[float, ...]
     velocity: tuple[float, ...] = ()
     acceleration: tuple[float, ...] = ()
+    effort_limit: tuple[Annotated[float, Field(gt=0.0)], ...] = ()
     clamped: bool = False
     """True when the driver changed the requested values to respect the limits."""
 
@@ -58,7 +62,7 @@ class JointSetpoint(Message):
     def _lengths(self) -> "JointSetpoint":
         if len(self.position) != len(self.names):
             raise ValueError(f"position has {len(self.position)} values for {len(self.names)} joint names")
-        _same_length(self.names, velocity=self.velocity, acceleration=self.acceleration)
+        _same_length(self.names, velocity=self.velocity, acceleration=self.acceleration, effort_limit=self.effort_limit)
         return self
 
 

@@ -9,6 +9,12 @@ the twin is built from) plus what an outside force at the tool adds: ``tau - g(q
 ``ContactWatch`` compares it with its value when the watch started (the model's bias and a servo's
 offset cancel): a change over the threshold is a contact. No force sensor needed; a finger landing
 on an object at the approach speed reads several newtons within one joint-state period.
+
+Sensing alone does not bound the force: a stiff position servo presses tens of newtons within
+the first 10 ms. ``compliant_limits`` gives per-joint torque caps (the weight held, plus what a
+chosen tool force needs, plus a little) that the approach streams with its setpoints
+(``JointSetpoint.effort_limit``: a current limit on the real servos), so a finger that lands on
+something presses about that hard and no harder while the contact is sensed and the arm backs off.
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ import numpy as np
 
 from services.motion.ik import ARM_JOINTS, URDF
 
+COMPLIANT_FLOOR_NM = 0.5
+"""What a compliant move leaves each joint beyond gravity and the allowed tool force (friction,
+the slow approach's acceleration)."""
 ROTOR_INERTIA_KG_M2 = 0.01
 """Each servo's reflected rotor inertia (the twin's joint armature)."""
 
@@ -33,15 +42,30 @@ class ContactSensor:
         names = list(self.robot.joint_names())
         self._dofs = [6 + names.index(n) for n in ARM_JOINTS]  # after the floating base's six
 
+    def _at(self, q) -> None:
+        for name, value in zip(ARM_JOINTS, q):
+            self.robot.set_joint(name, float(value))
+        self.robot.update_kinematics()
+
+    def gravity(self, q) -> np.ndarray:
+        """The torque each joint holds against the links' weight at ``q``, N*m."""
+        self._at(q)
+        return np.asarray(self.robot.generalized_gravity())[self._dofs]
+
+    def compliant_limits(self, q, force_n: float, floor_nm: float = COMPLIANT_FLOOR_NM) -> np.ndarray:
+        """Per-joint torque caps at ``q`` that let the tool push with about ``force_n`` beyond the
+        arm's own weight, no more (the weight, plus the torque ``force_n`` at the tool makes on the
+        joint at most, plus ``floor_nm`` for the joints' own friction and inertia)."""
+        gravity = self.gravity(q)
+        jacobian = np.asarray(self.robot.frame_jacobian("tcp", "local_world_aligned"))[:3, self._dofs]
+        return np.abs(gravity) + force_n * np.linalg.norm(jacobian, axis=0) + floor_nm
+
     def force(self, q, effort, acceleration=None) -> np.ndarray:
         """``acceleration`` (rad/s^2, joint space), where known, takes the links' inertia out too."""
         effort = np.asarray(effort, dtype=float)
         if effort.shape != (len(ARM_JOINTS),) or not np.isfinite(effort).all():
             raise ValueError(f"efforts of {len(ARM_JOINTS)} joints expected, got {np.asarray(effort).tolist()}")
-        for name, value in zip(ARM_JOINTS, q):
-            self.robot.set_joint(name, float(value))
-        self.robot.update_kinematics()
-        residual = effort - np.asarray(self.robot.generalized_gravity())[self._dofs]
+        residual = effort - self.gravity(q)
         if acceleration is not None:
             mass = np.asarray(self.robot.mass_matrix())[np.ix_(self._dofs, self._dofs)]
             residual = residual - (mass + ROTOR_INERTIA_KG_M2 * np.eye(len(self._dofs))) @ np.asarray(acceleration, dtype=float)

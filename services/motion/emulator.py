@@ -28,6 +28,7 @@ from services.motion.drivers import dxl_protocol as p
 from services.motion.drivers.dxl_protocol import XSeries as X
 
 RAD_PER_COUNT = 2 * math.pi / X.COUNTS_PER_REV
+XM430_CURRENT_LIMIT = 1193  # the factory current limit, x CURRENT_UNIT_A (3.2 A)
 READ_ONLY = tuple(f for f in vars(X).values() if isinstance(f, p.Field) and not f.writable)
 
 
@@ -41,6 +42,11 @@ class EmulatedServo:
         self._put(X.BAUD_RATE, 3)  # 1 Mbps
         self._put(X.RETURN_DELAY_TIME, 0)
         self._put(X.OPERATING_MODE, X.POSITION_MODE)
+        self._put(X.CURRENT_LIMIT, XM430_CURRENT_LIMIT)
+        self._put(X.GOAL_CURRENT, XM430_CURRENT_LIMIT)
+        self.load_a = 0.0
+        """The current holding the goal would take beyond the servo's own (an outside force on the
+        joint, set by a test): past the goal current, in current-based position mode, it stalls."""
         self._put(X.MAX_POSITION_LIMIT, X.COUNTS_PER_REV - 1)
         self._put(X.MIN_POSITION_LIMIT, 0)
         self._put(X.PRESENT_INPUT_VOLTAGE, 120)
@@ -79,6 +85,9 @@ class EmulatedServo:
         if address == X.BUS_WATCHDOG.address and tripped and data[:1] not in (b"\x00",):
             return p.ERR_DATA_RANGE
         self.table[address:end] = data
+        cap = X.GOAL_CURRENT
+        if address < cap.address + cap.size and cap.address < end:  # the firmware keeps it within the current limit
+            self._put(cap, min(self.get(cap), self.get(X.CURRENT_LIMIT)))
         if address <= goal.address < end or address < goal.address + goal.size <= end:
             lo, hi = self.get(X.MIN_POSITION_LIMIT), self.get(X.MAX_POSITION_LIMIT)
             self._put(goal, min(max(self.get(goal, signed=True), lo), hi))
@@ -90,14 +99,17 @@ class EmulatedServo:
             self.table[X.BUS_WATCHDOG.address] = 0xFF  # tripped: stop where it is
             self._put(X.GOAL_POSITION, int(round(self.position)))
         velocity = 0.0
-        if self.torque and not self.stuck:
+        cap_a = self.get(X.GOAL_CURRENT) * X.CURRENT_UNIT_A if self.get(X.OPERATING_MODE) == X.CURRENT_POSITION_MODE else math.inf
+        stalled = self.load_a > cap_a  # the position loop cannot push through what holds it
+        if self.torque and not self.stuck and not stalled:
             error = self.get(X.GOAL_POSITION, signed=True) - self.position
             move = max(-speed_counts_s * dt, min(error, speed_counts_s * dt))
             self.position += move
             velocity = move / dt if dt > 0 else 0.0
         self._put(X.PRESENT_POSITION, int(round(self.position)))
         self._put(X.PRESENT_VELOCITY, int(round(velocity * 60.0 / X.COUNTS_PER_REV / X.VELOCITY_UNIT_RPM)))
-        self._put(X.PRESENT_CURRENT, int(round((0.12 + 0.02 * abs(velocity) / max(speed_counts_s, 1.0)) / X.CURRENT_UNIT_A)))
+        current = min(0.12 + self.load_a + 0.02 * abs(velocity) / max(speed_counts_s, 1.0), cap_a)
+        self._put(X.PRESENT_CURRENT, int(round(current / X.CURRENT_UNIT_A)))
         self._put(X.MOVING, int(abs(velocity) > 1.0))
 
 

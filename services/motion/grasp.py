@@ -82,7 +82,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("mobigrasp.motion.grasp")
 
-REST_RAD_S = 0.02  # the arm is at rest below this joint speed (the reference for contact sensing)
+COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the contact threshold at the tool
+REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
+REST_WAIT_S = 2.0  # how long the approach waits for rest before it takes the reference anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
 FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, GraspOutcome.OUT_OF_REACH
 T = TypeVar("T")
@@ -127,6 +129,9 @@ class Arm(Protocol):
         """Move the streaming target to ``q`` without a stop."""
 
     def halt(self, why: str) -> None: ...
+
+    def limit_effort(self, limits: tuple[float, ...] | None) -> None:
+        """Cap each joint's torque for the setpoints from now on (a compliant move); None: the servos' own limits."""
 
     def hold_measured(self, why: str) -> None:
         """Stop at once where the arm is measured to be (the servos stop pushing: a contact)."""
@@ -485,7 +490,9 @@ class GraspRun:
     async def approach(self, line: list[np.ndarray]) -> None:
         """Down the approach line, watching the tool force the joint torques give: a contact on the
         way (a finger on the object, the table) holds the arm where it is measured (the servos stop
-        pressing at once) and ends the attempt, to be retried from a fresh view."""
+        pressing at once) and ends the attempt, to be retried from a fresh view. The setpoints go
+        out with torque caps (``compliant_limits``): until the contact is sensed, a finger that
+        lands on something presses about ``COMPLIANT_FACTOR`` times the threshold, no harder."""
         watch = ContactWatch(self.arm.contact, self.contact_force_n)
         seen: list[int] = [-1]
         n = len(ROBOT.joints)
@@ -499,6 +506,7 @@ class GraspRun:
             if state is None or not state.effort or id(state) == seen[0]:
                 return
             seen[0] = id(state)
+            self.arm.limit_effort(tuple(self.arm.contact.compliant_limits(state.position[:n], COMPLIANT_FACTOR * self.contact_force_n)))
             contact = watch.check(state.position[:n], state.effort[:n], state.velocity[:n] or None, state.stamp_ns * 1e-9)
             if contact is not None:
                 self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
@@ -506,12 +514,22 @@ class GraspRun:
                 above = float(self.arm.tcp_m()[2] - self.aim.grasp_m[2])
                 raise GraspStop(FAILED, f"contact on the way down, {above * 1000:.0f} mm above the grasp pose: {contact.magnitude_n:.1f} N "
                                         f"(limit {self.contact_force_n:g} N); the arm stopped where it was", retry=True)
-        await self.wait(at_rest, 1.0, "the arm coming to rest before the approach")
+        deadline = time.monotonic() + REST_WAIT_S
+        while not at_rest():  # watched like any wait; not at rest in time, the reference is taken as it is
+            self.watch()
+            if time.monotonic() > deadline:
+                log.info("grasp %s: the arm not at rest after %g s: the contact reference from the states as they are", self.ctx.goal_id, REST_WAIT_S)
+                break
+            await asyncio.sleep(1.0 / self.s.control_hz)
         while watch.reference is None:  # the reference from states at rest
+            self.watch()
             feel()
             await asyncio.sleep(1.0 / self.s.control_hz)
-        for q in line:
-            await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+        try:
+            for q in line:
+                await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+        finally:
+            self.arm.limit_effort(None)
         log.info("grasp %s: approach done, peak tool force change %.1f N (%.1f N steady; the limit %g N)", self.ctx.goal_id,
                  watch.peak_n, watch.peak_steady_n, self.contact_force_n)
 

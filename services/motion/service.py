@@ -61,6 +61,7 @@ class MotionService(Service[MotionSettings]):
         self.resources.push_async_callback(self.arm.close)
         self.ik = ArmIK()
         self.contact = ContactSensor()
+        self.effort_limit: tuple[float, ...] = ()  # torque caps streamed with the setpoints (a compliant approach)
         self.streamer = JointStreamer(1.0 / s.control_hz, s.collaborative_speed_scale if s.collaborative else 1.0)
         self.state: JointState | None = None
         self._state_at = 0.0
@@ -199,6 +200,9 @@ class MotionService(Service[MotionSettings]):
     def halt(self, why: str) -> None:
         self.streamer.halt()
         self.last = f"halt: {why}"
+
+    def limit_effort(self, limits: tuple[float, ...] | None) -> None:
+        self.effort_limit = tuple(float(x) for x in limits) if limits is not None else ()
 
     def hold_measured(self, why: str) -> None:
         """Stop now where the arm is measured (a contact: the setpoint that presses goes away)."""
@@ -346,7 +350,8 @@ class MotionService(Service[MotionSettings]):
         self._seq += 1
         self._applied.put(self.arm.send(JointSetpoint(
             stamp_ns=self.clock.now_ns(), sequence=self._seq, names=ROBOT.arm_joint_names, position=tuple(np.asarray(position).tolist()),
-            velocity=tuple(np.asarray(velocity).tolist()), acceleration=tuple(np.asarray(acceleration).tolist()))))
+            velocity=tuple(np.asarray(velocity).tolist()), acceleration=tuple(np.asarray(acceleration).tolist()),
+            effort_limit=self.effort_limit)))
 
     def _step(self) -> None:
         """One streaming cycle: ruckig's next setpoint to the driver, what it applied on the bus."""

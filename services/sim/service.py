@@ -134,7 +134,7 @@ class SimService(Service[SimSettings]):
             return
         if self._late("arm", sp.stamp_ns):
             return
-        self.twin.set_arm_target(list(sp.position))
+        self.twin.set_arm_target(list(sp.position), sp.effort_limit)
 
     def _on_base(self, cmd: VelocityCommand) -> None:
         if self._late("base", cmd.stamp_ns):

@@ -39,7 +39,9 @@ def visible_objects(twin: Twin, geoms: np.ndarray, min_px: int = 200) -> Iterato
     for obj in twin.spec.objects:
         truth = geoms == twin.model.geom(obj.name).id
         if truth.sum() >= min_px:
-            dist = cv2.distanceTransform(truth.astype(np.uint8), cv2.DIST_L2, 5)
+            # padded: the image's edge is not inside the object (cut off there, its most interior
+            # pixel is inside the visible part, not on the border)
+            dist = cv2.distanceTransform(np.pad(truth, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
             y, x = np.unravel_index(np.argmax(dist), dist.shape)
             yield obj, truth, (float(x), float(y))
 

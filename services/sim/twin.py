@@ -33,7 +33,8 @@ class UnknownObject(MobigraspError, KeyError):
 
 
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
-GRIPPER_COMMAND_TIMEOUT_S = 0.5  # the gripper controller's watchdog: no command -> hold where it is, no squeeze
+GRIPPER_COMMAND_TIMEOUT_S = 0.5
+PRESS_WINDOW_S = 0.01  # a press is the robot's downward force on an object averaged over this  # the gripper controller's watchdog: no command -> hold where it is, no squeeze
 
 
 @dataclass
@@ -72,6 +73,8 @@ class Twin:
         self._arm_qvel = np.array([m.joint(n).dofadr[0] for n in self.arm_names])
         self._arm_act = np.array([m.actuator(n).id for n in self.arm_names])
         self._arm_speed = np.array([j.velocity_rad_s for j in ROBOT.joints])
+        self._arm_forcerange = m.actuator_forcerange[self._arm_act].copy()
+        self._arm_effort_cap: np.ndarray | None = None
         self._base_qpos = [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_yaw")]
         self._base_qvel = [m.joint(n).dofadr[0] for n in ("base_x", "base_y", "base_yaw")]
         self._base_act = [m.actuator(n).id for n in ("base_x", "base_y", "base_yaw")]
@@ -93,7 +96,10 @@ class Twin:
         self.peak_squeeze_n = [0.0] * len(spec.objects)
         self.squeeze_n = [0.0] * len(spec.objects)
         self.peak_press_n = [0.0] * len(spec.objects)
-        """The highest downward force of the robot on each object (a finger landing on it), N."""
+        """The highest downward force of the robot on each object (a finger landing on it), N, as
+        the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
+        is not a press; what a finger holds for 10 ms is)."""
+        self._press = np.zeros((len(spec.objects), max(1, round(PRESS_WINDOW_S / self.dt))))
         self._object_joint = [(m.joint(o.name).qposadr[0], m.joint(o.name).dofadr[0]) for o in spec.objects]
         self._start_xy = [tuple(self.data.qpos[a:a + 2]) for a, _ in self._object_joint]
         self.motions: list[ObjectMotion] = []
@@ -120,15 +126,22 @@ class Twin:
         return int(round(self.data.time * 1e9))
 
     # ---------------------------------------------------------------- commands
-    def set_arm_target(self, positions_rad: np.ndarray | list[float]) -> np.ndarray:
+    def set_arm_target(self, positions_rad: np.ndarray | list[float], effort_limit_nm=None) -> np.ndarray:
         """Clamp to the joint limits; returns the target that will be applied. A target that is not
-        finite is refused (``ValueError``): MuJoCo would take a NaN control and reset the world."""
+        finite is refused (``ValueError``): MuJoCo would take a NaN control and reset the world.
+        ``effort_limit_nm`` (per joint, N*m) caps each servo's torque from now on (a compliant
+        move; never above the joint's own effort); empty or None: the joints' own limits again."""
         lower = [j.lower_rad for j in ROBOT.joints]
         upper = [j.upper_rad for j in ROBOT.joints]
         target = np.asarray(positions_rad, dtype=float)
         if target.shape != (len(ROBOT.joints),) or not np.isfinite(target).all():
             raise ValueError(f"arm target must be {len(ROBOT.joints)} finite joint positions, got {target.tolist()}")
-        self.arm_target = np.clip(target, lower, upper)
+        cap = None
+        if effort_limit_nm is not None and len(effort_limit_nm):
+            cap = np.asarray(effort_limit_nm, dtype=float)
+            if cap.shape != target.shape or not np.isfinite(cap).all() or (cap <= 0).any():
+                raise ValueError(f"arm effort limits must be {len(target)} positive torques, got {cap.tolist()}")
+        self.arm_target, self._arm_effort_cap = np.clip(target, lower, upper), cap
         return self.arm_target.copy()
 
     def place_arm(self, positions_rad) -> None:
@@ -193,6 +206,14 @@ class Twin:
             self._check_contacts()
 
     def _apply_arm(self) -> None:
+        limits = self._arm_forcerange[:, 1]
+        if self._arm_effort_cap is not None:
+            # a servo's current limit caps its whole torque, the part that holds the arm's weight
+            # included (here the joint's gravity compensation): the position loop gets the rest
+            gravity = np.abs(self.data.qfrc_gravcomp[self._arm_qvel])
+            limits = np.minimum(limits, np.maximum(self._arm_effort_cap - gravity, 0.05))
+        self.model.actuator_forcerange[self._arm_act, 0] = -limits
+        self.model.actuator_forcerange[self._arm_act, 1] = limits
         ctrl = self.data.ctrl[self._arm_act]
         step = self._arm_speed * self.dt
         self.data.ctrl[self._arm_act] = ctrl + np.clip(self.arm_target - ctrl, -step, step)
@@ -289,8 +310,10 @@ class Twin:
         self.collisions += len(touching - self._touching)
         self._touching = touching
         self.squeeze_n = [force / 2 for force in squeeze]  # per side, now
-        for obj, force in enumerate(press):
-            self.peak_press_n[obj] = max(self.peak_press_n[obj], force)
+        self._press = np.roll(self._press, 1, axis=1)
+        self._press[:, 0] = press
+        for obj, force in enumerate(self._press.mean(axis=1)):
+            self.peak_press_n[obj] = max(self.peak_press_n[obj], float(force))
             if force > self.spec.objects[obj].crush_force_n:
                 self._crush(obj)
         for obj, force in enumerate(squeeze):

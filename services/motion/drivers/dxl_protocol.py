@@ -42,12 +42,14 @@ class XSeries:
     ID = Field(7, 1)
     BAUD_RATE = Field(8, 1)
     RETURN_DELAY_TIME = Field(9, 1)
-    OPERATING_MODE = Field(11, 1)  # 3: position control
+    OPERATING_MODE = Field(11, 1)  # 3: position control; 5: current-based position control
+    CURRENT_LIMIT = Field(38, 2)  # the most goal current may be (EEPROM), x CURRENT_UNIT_A
     MAX_POSITION_LIMIT = Field(48, 4)
     MIN_POSITION_LIMIT = Field(52, 4)
     TORQUE_ENABLE = Field(64, 1)
     HARDWARE_ERROR_STATUS = Field(70, 1, False)
     BUS_WATCHDOG = Field(98, 1)  # x 20 ms; 0: off; the servo sets -1 (255) when it trips
+    GOAL_CURRENT = Field(102, 2)  # current-based position mode: the position loop's current cap
     GOAL_POSITION = Field(116, 4)
     PROFILE_ACCELERATION = Field(108, 4)
     PROFILE_VELOCITY = Field(112, 4)
@@ -62,6 +64,7 @@ class XSeries:
     EEPROM_END = 64
     TABLE_SIZE = 256
     POSITION_MODE = 3
+    CURRENT_POSITION_MODE = 5
     COUNTS_PER_REV = 4096
     CENTER = 2048
     VELOCITY_UNIT_RPM = 0.229

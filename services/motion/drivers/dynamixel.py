@@ -7,7 +7,9 @@ current, velocity and position (addresses 126-135) of every joint; every tenth c
 hardware error status and the bus watchdog field. States reach asyncio through a one-slot queue.
 
 At connect: every id must answer a ping with an X-series model; the operating mode is set to
-position control, the position limits to the description's joint range (torque off: EEPROM), the
+current-based position control (position control whose current, so torque, is capped by the goal
+current: a setpoint's ``effort_limit`` becomes each servo's goal current, else its current
+limit), the position limits to the description's joint range (torque off: EEPROM), the
 profile to none (ruckig shapes the motion), the goal to where the servo is, the servo's own bus
 watchdog to ``watchdog_s``, and the torque on. So no joint moves at connect, and a servo whose
 host goes quiet (this process hung, the cable pulled) stops by itself.
@@ -43,6 +45,8 @@ LOST_AFTER = 5  # failed sync reads in a row: the bus is down
 REBOOT_S = 0.3  # a rebooted servo answers again after this
 
 
+CONFIG_TRIES = 3
+"""A configuration read or write whose status packet does not come is sent again this many times in all."""
 TORQUE_PER_AMP_NM_A = 1.78
 """An XM430-W350's output torque per ampere of present current (4.1 N*m stall at 2.3 A, 12 V):
 ``JointState.effort`` in N*m, as the contact sensing reads it (near enough linear; what it
@@ -80,6 +84,9 @@ class DynamixelArm(ArmDriver):
         self.models: dict[int, str] = {}
         self._lock = threading.Lock()
         self._pending: list[int] | None = None
+        self.current_limit: dict[int, int] = {}  # each servo's CURRENT_LIMIT (counts), read at connect
+        self._goal_currents: tuple[int, ...] | None = None  # what the next cycle writes, when it changed
+        self._sent_currents: tuple[int, ...] | None = None
         self._rearm = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -145,7 +152,10 @@ class DynamixelArm(ArmDriver):
     def _write(self, dxl_id: int, field, value: int, what: str) -> None:
         port, packet, dxl = self._sdk
         call = {1: packet.write1ByteTxRx, 2: packet.write2ByteTxRx, 4: packet.write4ByteTxRx}[field.size]
-        result, error = call(port, dxl_id, field.address, value & ((1 << (8 * field.size)) - 1))
+        for _ in range(CONFIG_TRIES):  # a status packet lost on the wire (noise, a busy host) is tried again
+            result, error = call(port, dxl_id, field.address, value & ((1 << (8 * field.size)) - 1))
+            if result == dxl.COMM_SUCCESS:
+                break
         if result != dxl.COMM_SUCCESS or error & 0x7F:
             why = packet.getTxRxResult(result) if result != dxl.COMM_SUCCESS else packet.getRxPacketError(error)
             raise DriverError(f"dynamixel arm: id {dxl_id}: setting {what} failed: {why}")
@@ -153,14 +163,18 @@ class DynamixelArm(ArmDriver):
     def _read(self, dxl_id: int, field) -> int:
         port, packet, dxl = self._sdk
         call = {1: packet.read1ByteTxRx, 2: packet.read2ByteTxRx, 4: packet.read4ByteTxRx}[field.size]
-        value, result, error = call(port, dxl_id, field.address)
+        for _ in range(CONFIG_TRIES):
+            value, result, error = call(port, dxl_id, field.address)
+            if result == dxl.COMM_SUCCESS:
+                break
         if result != dxl.COMM_SUCCESS:
             raise DriverError(f"dynamixel arm: id {dxl_id}: reading address {field.address} failed: {packet.getTxRxResult(result)}")
         return value
 
     def _configure(self, joint, dxl_id: int) -> None:
         self._write(dxl_id, X.TORQUE_ENABLE, 0, "torque off (to configure)")
-        self._write(dxl_id, X.OPERATING_MODE, X.POSITION_MODE, "position control mode")
+        self._write(dxl_id, X.OPERATING_MODE, X.CURRENT_POSITION_MODE, "current-based position control mode")
+        self.current_limit[dxl_id] = self._read(dxl_id, X.CURRENT_LIMIT)
         i = self.ids.index(dxl_id)
         lo, hi = sorted((self.to_counts_one(i, joint.lower_rad), self.to_counts_one(i, joint.upper_rad)))
         self._write(dxl_id, X.MIN_POSITION_LIMIT, lo, f"the minimum position ({joint.lower_rad:.3f} rad)")
@@ -183,9 +197,20 @@ class DynamixelArm(ArmDriver):
         if self.faults:
             raise DriverError(f"dynamixel arm: {', '.join(self.faults)}: setpoint refused (the arm holds; a new command re-arms)")
         applied = clamp_setpoint(setpoint)
+        currents = self.goal_currents(applied.effort_limit)
         with self._lock:
             self._pending = self.to_counts(applied.position)
+            self._goal_currents = currents
         return applied
+
+    def goal_currents(self, effort_limit: tuple[float, ...]) -> tuple[int, ...]:
+        """Each servo's goal current (counts) for a setpoint's torque caps: the cap over the torque
+        constant, never above the servo's current limit; no caps: the current limits."""
+        limits = [self.current_limit.get(i, 0) for i in self.ids]
+        if not effort_limit:
+            return tuple(limits)
+        return tuple(min(limit, max(1, round(abs(torque) / k / X.CURRENT_UNIT_A)))
+                     for limit, torque, k in zip(limits, effort_limit, self.torque_per_amp))
 
     def enable(self) -> None:
         """Re-arm after a fault (done by the bus thread before its next cycle)."""
@@ -205,6 +230,7 @@ class DynamixelArm(ArmDriver):
         state = dxl.GroupSyncRead(port, packet, X.STATE_ADDRESS, X.STATE_LENGTH)
         health = dxl.GroupSyncRead(port, packet, X.HARDWARE_ERROR_STATUS.address, X.BUS_WATCHDOG.address - X.HARDWARE_ERROR_STATUS.address + 1)
         goals = dxl.GroupSyncWrite(port, packet, X.GOAL_POSITION.address, X.GOAL_POSITION.size)
+        caps = dxl.GroupSyncWrite(port, packet, X.GOAL_CURRENT.address, X.GOAL_CURRENT.size)
         for dxl_id in self.ids:
             state.addParam(dxl_id)
             health.addParam(dxl_id)
@@ -212,10 +238,19 @@ class DynamixelArm(ArmDriver):
         while not self._stop.is_set():
             with self._lock:
                 pending, self._pending = self._pending, None
+                currents = self._goal_currents
                 rearm, self._rearm = self._rearm, False
             try:
                 if rearm:
                     self._recover()
+                if pending is not None and not self.faults and currents is not None and currents != self._sent_currents:
+                    caps.clearParam()  # the caps before the goal they are for
+                    for dxl_id, counts in zip(self.ids, currents):
+                        caps.addParam(dxl_id, int(counts).to_bytes(2, "little"))
+                    if caps.txPacket() == dxl.COMM_SUCCESS:
+                        self._sent_currents = currents
+                    else:
+                        self.comm_errors += 1
                 if pending is not None and not self.faults:
                     goals.clearParam()
                     for dxl_id, counts in zip(self.ids, pending):
