@@ -27,6 +27,7 @@ import numpy as np
 
 from common.schemas import NavigationGoal
 from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit
+from services.base.footprint import footprint_collides
 from services.base.frames import wrap
 from services.base.path import Path
 from services.base.planner import Costmap, PlanningError, plan_path
@@ -62,6 +63,10 @@ class NavigationParams:
     """A new plan replaces a path still free only if it is this much shorter, m."""
     settle_s: float = 0.3
     """Arrived: the base must have stood still this long (the views after it are sharp), s."""
+    approach_clearance_m: float = 0.06
+    """Approach: the stand pose keeps the footprint this far from every obstacle (the table the
+    target stands on): where the standoff asked for is closer, the base stands back along its line
+    of approach, as near as that allows, and the arm reaches from there, m."""
 
 
 @dataclass
@@ -106,6 +111,7 @@ class NavigationRun:
         self._started = clock()
         self._deadline: float | None = None
         self._targets: deque[np.ndarray] = deque(maxlen=5)
+        self._cleared: tuple[tuple[int, int, int], np.ndarray] | None = None
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray) -> np.ndarray:
@@ -138,6 +144,36 @@ class NavigationRun:
         self.stand = stand
         return stand
 
+    def _clear(self, stand: np.ndarray, pose: np.ndarray, costmap: Callable[[], Costmap]) -> np.ndarray:
+        """``stand``, or the nearest pose back along the line from it towards ``pose`` whose
+        footprint keeps ``approach_clearance_m`` from the costmap's obstacles (computed again only
+        when the stand pose moves)."""
+        key = (round(float(stand[0]) / 0.02), round(float(stand[1]) / 0.02), round(float(stand[2]) / 0.05))
+        if self._cleared is not None and self._cleared[0] == key:
+            return self._cleared[1]
+        cm = costmap()
+        near = np.argwhere(cm.obstacles)
+        clear = stand
+        if len(near):
+            xs, ys = cm.geometry.cell_to_world(near[:, 0], near[:, 1])
+            points = np.stack([xs, ys], axis=1)
+            points = points[np.hypot(points[:, 0] - stand[0], points[:, 1] - stand[1]) < 1.5]
+            back = np.array([pose[0] - stand[0], pose[1] - stand[1]])
+            length = float(np.hypot(*back))
+            step = back / length if length > 1e-6 else np.zeros(2)
+            for d in np.arange(0.0, length + 1e-9, 0.01):
+                candidate = np.array([stand[0] + step[0] * d, stand[1] + step[1] * d, stand[2]])
+                if not footprint_collides(points, tuple(candidate), self.p.approach_clearance_m):
+                    clear = candidate
+                    break
+            else:
+                clear = np.array([pose[0], pose[1], stand[2]])  # no room nearer: turn to face it where it stands
+            if clear is not stand:
+                log.info("approach: the stand pose %.2f m back from where the standoff asked, to keep %.2f m from obstacles",
+                         math.hypot(clear[0] - stand[0], clear[1] - stand[1]), self.p.approach_clearance_m)
+        self._cleared = (key, clear)
+        return clear
+
     @staticmethod
     def _distance(pose, goal) -> float:
         return math.hypot(goal[0] - pose[0], goal[1] - pose[1])
@@ -148,9 +184,11 @@ class NavigationRun:
         pose = np.asarray(pose, dtype=float)
         now = self.clock()
         goal = self.goal_pose(pose)
-        remaining = self._distance(pose, goal)
         if self.goal.mode == "approach" and not self._targets:
             return Tick(0.0, 0.0, "planning", 0.0)  # waiting for the first view of the target
+        if self.goal.mode == "approach":
+            goal = self._clear(goal, pose, costmap)
+        remaining = self._distance(pose, goal)
         if self._deadline is None:  # from the first goal pose known
             self._deadline = now + self.p.time_budget_s + self.p.time_per_m_s * remaining
         elif now > self._deadline:
