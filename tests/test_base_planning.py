@@ -418,10 +418,9 @@ def test_an_approach_stand_pose_inside_the_tables_clearance_stands_back_along_th
     run = NavigationRun(NavigationGoal(mode="approach", track_id="t", standoff_m=0.3), params, target=lambda: (target, 0.0, False))
     pose = np.array([1.0, 2.0, 0.0])
     stand = run.goal_pose(pose)
-    assert footprint_collides(np.array([[2.5, 2.0]]), tuple(stand), params.approach_clearance_m)  # as asked: too near
+    assert costmap.pose_collides(*stand, params.approach_clearance_m)  # as asked: too near
     clear = run._clear(stand, pose, lambda: costmap)
     assert clear[1] == pytest.approx(2.0) and clear[2] == pytest.approx(stand[2])  # on the same line, facing the same way
-    xs, ys = g.cell_to_world(*np.nonzero(occupied))
-    table = np.stack([xs, ys], axis=1)
-    assert not footprint_collides(table, tuple(clear), params.approach_clearance_m)
-    assert footprint_collides(table, (clear[0] + 0.02, clear[1], clear[2]), params.approach_clearance_m)  # as near as it can
+    assert not costmap.pose_collides(*clear, params.approach_clearance_m)
+    assert costmap.pose_collides(clear[0] + 0.01, clear[1], clear[2], params.approach_clearance_m)  # as near as it can
+    assert clear[0] > stand[0] - 0.3  # and not much farther back than the table asks

@@ -207,3 +207,10 @@ ROBOT = Robot(
     lidar=Lidar(),
     base=Base(),
 )
+
+LOOK_NEAR_RAD = (0.0, -0.2, 0.9, 1.6, 0.0)
+"""An arm pose from which the wrist camera sees the work table in front of the base (0.3 to 0.8 m
+ahead): where the twin's arm starts, and where a grasp looks again after a miss."""
+LOOK_FAR_RAD = (0.0, -0.2, 0.9, 1.2, 0.0)
+"""The wrist raised: the camera sees a table 0.6 to 1.5 m ahead (a search pose; a target found
+from here is driven to with this view, then looked at from ``LOOK_NEAR_RAD``)."""

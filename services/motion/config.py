@@ -59,9 +59,16 @@ class MotionSettings(ServiceSettings):
     grip_timeout_s: float = Field(default=6.0, gt=0.0, description="the gripper must open, or hold, within this, s")
     min_held_width_m: float = Field(default=0.004, ge=0.0, description="fingers closer than this mean nothing is held, m")
     base_approach_timeout_s: float = Field(default=60.0, gt=0.0, description="an out-of-reach target: the base's approach must end within this, s")
-    max_base_approaches: int = Field(default=2, ge=0, le=5, description="approaches by the base per grasp before out_of_reach stands (0: the base never moves)")
+    max_base_approaches: int = Field(default=3, ge=0, le=5, description="approaches by the base per grasp before out_of_reach stands (0: the base never moves)")
     max_attempts: int = Field(default=3, ge=1, le=10, description="a grasp that misses (an empty grip, a slip in the lift, a contact on the way "
                               "down, the track lost while reaching) backs off and tries again from a fresh view, this many attempts in all")
     contact_force_n: float = Field(default=6.0, gt=0.0, le=50.0, description="on the way down, a change of the tool force the joint torques "
                                    "give (beyond gravity) over this is a contact: the arm holds where it is measured, backs off and tries again, N")
+    search: bool = Field(default=False, description="a text prompt that matches nothing in view is searched for (look poses, then base turns), "
+                         "the base turning to it and driving to it in two stages; experimental, off by default: a far start does not yet "
+                         "end in a grasp reliably (the track is lost on the drive; see issue 18)")
+    search_pan_rad: tuple[float, ...] = Field(default=(0.7, 1.4), description="the search's arm turns to each side (base yaw joint), rad")
+    search_turn_rad: float = Field(default=1.5708, gt=0.3, le=3.2, description="the search's base turn between rounds of looks, rad")
+    search_settle_s: float = Field(default=0.4, ge=0.0, le=5.0, description="at each search pose, wait this long for a frame from there, s")
+    far_view_m: float = Field(default=0.75, gt=0.3, le=3.0, description="a target farther than this is first driven to this far, then looked at from the near look pose, m")
     base_approach_speed_m_s: float = Field(default=0.2, gt=0.0, le=1.0, description="the base's speed limit while it brings a target into reach, m/s")

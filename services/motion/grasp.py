@@ -65,8 +65,10 @@ from common.bus import keys
 from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected, RemoteError
 from common.robot import ROBOT
+from common.robot.description import LOOK_FAR_RAD, LOOK_NEAR_RAD
 from common.runtime.liveness import HeartbeatWatch, instance_of
 from common.schemas import GraspAttempt, GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, JointState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
+from common.schemas.camera import FrameRef
 from common.schemas.grasp import GraspPhase
 from common.schemas.types import Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
@@ -83,6 +85,9 @@ if TYPE_CHECKING:
 log = logging.getLogger("mobigrasp.motion.grasp")
 
 COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the contact threshold at the tool
+REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
+FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
+MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
 REST_WAIT_S = 2.0  # how long the approach waits for rest before it takes the reference anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -218,7 +223,7 @@ class GraspRun:
             if value:
                 return value
             if time.monotonic() > deadline:
-                raise GraspStop(FAILED, f"{what} did not happen within {timeout_s:g} s")
+                raise GraspStop(FAILED, f"{what} did not happen within {timeout_s:g} s (track {self.track_id}: {self.track.describe()})")
             await asyncio.sleep(period)
 
     async def move(self, q: np.ndarray, scale: float, what: str, on_tick: Callable[[], None] | None = None) -> None:
@@ -249,27 +254,137 @@ class GraspRun:
 
     # ----------------------------------------------------------------------------- phases
     async def locate(self) -> None:
+        """The target tracked: the prompt segmented on the newest wrist frame and confirmed (a
+        text prompt that matches nothing there is searched for: ``search``), or the goal's track."""
         goal = self.goal
         if goal.prompt is not None:
-            frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
-            try:
-                frame: RGBDFrame = await frames.recv(timeout_s=self.s.locate_timeout_s)
-            except TimeoutError:
-                raise GraspStop(LOST, f"no wrist camera frame within {self.s.locate_timeout_s:g} s") from None
-            finally:
-                frames.close()
-            ref = frame.ref()
-            request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=goal.prompt)
-            try:
-                result = await self.bus.query(keys.SEGMENT, request)
-            except (RemoteError, BusError) as exc:
-                raise GraspStop(LOST, f"vision could not segment the prompt: {exc}") from None
-            if not result.masks:
-                raise GraspStop(LOST, "vision found nothing for the prompt")
-            source: Literal["text", "box", "draw", "click"] = "text" if goal.prompt.text else "box" if goal.prompt.box else "draw" if goal.prompt.strokes else "click"
-            await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id, source=source,
-                                                                        intent="confirm", prompt=goal.prompt, frame_ref=ref, profile=goal.profile))
+            found = await self.segment_prompt()
+            if isinstance(found, str):
+                if not goal.prompt.text or not self.s.search:
+                    raise GraspStop(LOST, found)
+                found = await self.search(found)
+            await self.confirm(found)
         await self.wait(lambda: self.track.accepted, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
+        pan = float(self.arm.current_q()[0])
+        if abs(pan) > FACE_PAN_RAD and self.goal.allow_base_motion and self.alive["base"]:
+            await self.face_target(pan)
+
+    async def face_target(self, pan: float) -> None:
+        """Found with the arm turned ``pan`` to the side: the base turns that way (the track is
+        carried by its odometry meanwhile), the arm turns back to straight ahead, and the target
+        is seen again there, so that a drive to it keeps it in view."""
+        await self.turn_base(pan, f"found {math.degrees(pan):.0f} deg to the side")
+        ahead = self.arm.current_q()
+        ahead[0] = 0.0
+        await self.move(ahead, self.scale, "straight ahead again")
+        self.look_q = ahead
+        self.track.clear()
+        try:  # the track, carried through the turn by the base's odometry, seen again
+            await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, REACQUIRE_S, "the track seen again after the turn")
+            return
+        except GraspStop as stop:
+            if stop.outcome != GraspOutcome.FAILED or "seen again" not in stop.reason:
+                raise
+        # a crawler's turn slips (the odometry that carried the track is off by degrees): the
+        # prompt is segmented again on the view straight ahead, and the track starts over from it
+        if not await self.look_again():  # the turn was off: look around again from here (the base does not turn to it twice)
+            self.track.clear()
+            await self.confirm(await self.search("not in view after the base turned to it"))
+        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+                        "fresh views of the target after the base turned to it")
+
+    async def look_again(self) -> bool:
+        """A text prompt segmented again on a fresh view from here, and the track started over
+        from it (after a turn or a drive, the track's carried estimate may be off); whether it was
+        found (a prompt of another kind, or one not found, leaves the track as it is)."""
+        if self.goal.prompt is None or not self.goal.prompt.text:
+            return False
+        await asyncio.sleep(self.s.search_settle_s)
+        found = await self.segment_prompt()
+        if isinstance(found, str):
+            log.info("grasp %s: looking again: %s", self.ctx.goal_id, found)
+            return False
+        self.track.clear()
+        await self.confirm(found)
+        return True
+
+    async def confirm(self, ref: FrameRef) -> None:
+        """The goal's prompt confirmed on frame ``ref``: vision tracks it (again) as this goal's track."""
+        prompt = self.goal.prompt
+        assert prompt is not None
+        source: Literal["text", "box", "draw", "click"] = "text" if prompt.text else "box" if prompt.box else "draw" if prompt.strokes else "click"
+        await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id, source=source,
+                                                                    intent="confirm", prompt=prompt, frame_ref=ref, profile=self.goal.profile))
+
+    async def segment_prompt(self) -> FrameRef | str:
+        """The goal's prompt segmented on the newest wrist frame: that frame, or why nothing was found."""
+        assert self.goal.prompt is not None
+        frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
+        try:
+            frame: RGBDFrame = await frames.recv(timeout_s=self.s.locate_timeout_s)
+        except TimeoutError:
+            raise GraspStop(LOST, f"no wrist camera frame within {self.s.locate_timeout_s:g} s") from None
+        finally:
+            frames.close()
+        ref = frame.ref()
+        request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=self.goal.prompt)
+        try:
+            result = await self.bus.query(keys.SEGMENT, request)
+        except (RemoteError, BusError) as exc:
+            return f"vision could not segment the prompt: {exc}"
+        return ref if result.masks else "vision found nothing for the prompt"
+
+    def search_poses(self) -> list[np.ndarray]:
+        """Where the wrist camera looks for a target not in view: the far look pose straight
+        ahead, then the near and far ones turned to each side (``search_pan_rad``)."""
+        near, far = np.array(LOOK_NEAR_RAD), np.array(LOOK_FAR_RAD)
+        poses = [far]
+        for pan in self.s.search_pan_rad:
+            for side in (1.0, -1.0):
+                for pose in (near, far):
+                    q = pose.copy()
+                    q[0] = side * pan
+                    poses.append(q)
+        return poses
+
+    async def search(self, why: str) -> FrameRef:
+        """Look for the prompt from each search pose (the operator sees each look: the feedback
+        says which, the overlay shows the view); with base motion allowed, the base turns in place
+        by ``search_turn_rad`` and the looks are made again, up to a full turn. The frame it was
+        found on, or ``GraspStop`` (``lost_target``) with where it looked."""
+        poses = self.search_poses()
+        turns = max(0, round(2 * math.pi / self.s.search_turn_rad) - 1) if self.goal.allow_base_motion and self.alive["base"] else 0
+        looked = 0
+        for turn in range(turns + 1):
+            if turn:
+                await self.turn_base(self.s.search_turn_rad, f"not found in {looked} looks")
+            for i, q in enumerate(poses):
+                looked += 1
+                await self.feedback("locate", f"searching for the prompt: look {i + 1} of {len(poses)}"
+                                              + (f", the base turned {turn} x {math.degrees(self.s.search_turn_rad):.0f} deg" if turn else ""))
+                await self.move(q, self.scale, "a search pose")
+                await asyncio.sleep(self.s.search_settle_s)  # a frame from here, not from on the way
+                found = await self.segment_prompt()
+                if not isinstance(found, str):
+                    log.info("grasp %s: found on look %d (q %s)", self.ctx.goal_id, looked, np.round(q, 2).tolist())
+                    self.look_q = q  # a retry looks again from where it was found
+                    return found
+        raise GraspStop(LOST, f"{why}; not found in {looked} looks{' and a full turn of the base' if turns else ''}")
+
+    async def turn_base(self, angle_rad: float, why: str) -> None:
+        """Turn the base in place by ``angle_rad`` (the base's navigation, to its map pose turned)."""
+        poses = self.bus.subscribe(keys.BASE_POSE, policy="latest")
+        try:
+            pose = await poses.recv(timeout_s=2.0)
+        except TimeoutError:
+            raise GraspStop(LOST, f"{why}; the base gives no pose to turn from") from None
+        finally:
+            poses.close()
+        x, y, yaw = pose.pose.x_m, pose.pose.y_m, pose.pose.yaw_rad
+        goal = NavigationGoal(mode="pose", pose=Pose2D(x_m=x, y_m=y, yaw_rad=math.atan2(math.sin(yaw + angle_rad), math.cos(yaw + angle_rad))),
+                              position_tolerance_m=0.1, yaw_tolerance_rad=0.1, requester="motion")
+        await self.feedback("locate", f"{why}: the base turns {math.degrees(angle_rad):.0f} deg to look further")
+        await self.navigate(goal, "-turn", LOST)
 
     def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry``; GraspStop if out of reach."""
@@ -295,18 +410,48 @@ class GraspRun:
 
     async def approach_base(self, target: GraspGeometry, stand: Standoff) -> None:
         """Drive the base until the target is ``stand`` away (the standoff ``ik.standoff`` gave, in
-        the arm's base frame), guided by the track; then wait for fresh views from there."""
+        the arm's base frame), guided by the track, the target kept where the camera looks (the
+        arm's base yaw as the goal's bearing); then wait for fresh views from there. A target
+        farther than ``far_view_m`` is first driven to that far (the camera keeps it in view from
+        the pose it was found from), then looked at from the near look pose, and the grasp is
+        solved again from there (the next approach brings it into reach)."""
         grasp = target.grasp_m
         standoff_m = math.hypot(grasp[0] - stand.x_m, grasp[1] - stand.y_m) + ROBOT.base.arm_mount_xyz_m[0]
-        await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
-        goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m,
+        distance_m = math.hypot(grasp[0], grasp[1])
+        bearing = float(np.clip(self.arm.current_q()[0], -MAX_BEARING_RAD, MAX_BEARING_RAD))
+        far = distance_m > self.s.far_view_m + 0.1
+        if far:
+            standoff_m = self.s.far_view_m
+            await self.feedback("approach_base", f"the target is {distance_m:.2f} m away: the base drives to {standoff_m:.2f} m from it to look closer")
+        else:
+            await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
+        goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m, standoff_bearing_rad=bearing,
                               position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
+        await self.navigate(goal, "-base", OUT_OF_REACH)
+        # the points so far are in the arm's frame as it stood before the drive; the base reports
+        # success only after standing still, so the views from here on are from where it stopped
+        self.track.clear()
+        if far:  # near enough to look down at it: the near look pose, turned to where the camera looked
+            near = np.array(LOOK_NEAR_RAD)
+            near[0] = self.arm.current_q()[0]
+            await self.move(near, self.scale, "the near look pose")
+            self.look_q = near
+            await self.look_again()
+            self.track.clear()
+        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+                        "fresh views of the target after the base stopped")
+
+    async def navigate(self, goal: NavigationGoal, suffix: str, failed: GraspOutcome) -> None:
+        """Run a base navigation goal under the grasp's watch (a stop cancels it); a goal that ends
+        without a result is ``failed``; one that lost the target, ``lost_target``; one canceled by
+        someone else, ``failed``; one that stopped short (blocked, out of time) is logged, and
+        what the views say from where it stopped decides."""
         client = ActionClient(self.bus, keys.NAVIGATE, clock_ns=self.now_ns)
         try:
-            handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}-base")
+            handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}{suffix}")
         except (GoalRejected, BusError) as exc:
-            raise GraspStop(OUT_OF_REACH, f"the base did not take the approach: {exc}") from None
+            raise GraspStop(failed, f"the base did not take the goal: {exc}") from None
         result = asyncio.ensure_future(handle.result(timeout_s=self.s.base_approach_timeout_s))
         try:
             while not result.done():
@@ -320,21 +465,16 @@ class GraspRun:
             try:
                 outcome = result.result()
             except (GoalFailed, BusError, TimeoutError) as exc:
-                raise GraspStop(OUT_OF_REACH, f"the base's approach ended without a result: {exc}") from None
+                raise GraspStop(failed, f"the base's goal ended without a result: {exc}") from None
         finally:
             result.cancel()
             handle.close()
         if outcome.outcome == "lost_target":
             raise GraspStop(LOST, f"the base lost the target on the way: {outcome.reason}")
         if outcome.outcome == "canceled":  # by someone else: the operator's console, say
-            raise GraspStop(FAILED, f"the base's approach was canceled: {outcome.reason}")
-        if outcome.outcome != "succeeded":  # stopped short (blocked, out of time): it may be near enough; the views say
-            log.info("grasp %s: the base's approach %s (%s); solving from where it stopped", self.ctx.goal_id, outcome.outcome, outcome.reason)
-        # the points so far are in the arm's frame as it stood before the drive; the base reports
-        # success only after standing still, so the views from here on are from where it stopped
-        self.track.clear()
-        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
-                        "fresh views of the target after the base stopped")
+            raise GraspStop(FAILED, f"the base's goal was canceled: {outcome.reason}")
+        if outcome.outcome != "succeeded":
+            log.info("grasp %s: the base's goal %s (%s); going on from where it stopped", self.ctx.goal_id, outcome.outcome, outcome.reason)
 
     def precheck(self, pregrasp: np.ndarray, line: list[np.ndarray]) -> None:
         support = (self.target.support,) if self.target is not None else ()

@@ -45,6 +45,8 @@ class TrackFilter:
         self.lost = ""
         """Why the target is lost, until the next fresh update; empty while it is not."""
         self._jumps = 0
+        self.set_aside: dict[str, int] = {"lost": 0, "no point": 0, "aged": 0, "doubtful": 0, "jump": 0}
+        """Updates of this track not taken since the last ``clear``, by why: what a timeout reports."""
 
     def offer(self, update: TrackUpdate, now_s: float) -> bool:
         """Take one update of any track; whether it was accepted as a fresh view of this one."""
@@ -52,13 +54,19 @@ class TrackFilter:
             return False
         if update.lost:
             self.lost = f"the tracker lost {self.track_id}"
+            self.set_aside["lost"] += 1
             return False
-        if update.point_base_m is None or update.extent_m is None or update.age_ms > 0.0 or update.confidence < self.min_confidence:
-            return False  # a miss (the last estimate, aged) or a doubtful view: not fresh
+        why = ("no point" if update.point_base_m is None or update.extent_m is None else "aged" if update.age_ms > 0.0
+               else "doubtful" if update.confidence < self.min_confidence else "")
+        if why:  # a miss (the last estimate, aged) or a doubtful view: not fresh
+            self.set_aside[why] += 1
+            return False
         last = self.updates[-1].point_base_m if self.updates else None
+        assert update.point_base_m is not None
         if last is not None and float(np.linalg.norm(np.subtract(update.point_base_m, last))) > self.max_jump_m:
             self._jumps += 1
             if self._jumps < self.jumps_to_accept:
+                self.set_aside["jump"] += 1
                 return False
         self._jumps = 0
         self.lost = ""
@@ -67,10 +75,16 @@ class TrackFilter:
         self.fresh_at = now_s
         return True
 
+    def describe(self) -> str:
+        """How many updates were taken and which were set aside, since the last ``clear``."""
+        aside = ", ".join(f"{n} {why}" for why, n in self.set_aside.items() if n)
+        return f"{len(self.updates)} fresh" + (f"; set aside: {aside}" if aside else "")
+
     def clear(self) -> None:
         """Forget the views so far (the base moved: their points are in the frame it left)."""
         self.updates.clear()
         self._jumps = 0
+        self.set_aside = dict.fromkeys(self.set_aside, 0)
 
     def estimate(self, open_margin_m: float, last: int = 1) -> GraspGeometry:
         """The grasp from the median of the ``last`` best of the newest views (see the module)."""

@@ -7,9 +7,10 @@ from typing import Literal
 
 from pydantic import Field
 
+from common.robot.description import LOOK_NEAR_RAD
 from common.runtime.settings import ServiceSettings
 
-LOOK_POSE_RAD = (0.0, -0.2, 0.9, 1.6, 0.0)
+LOOK_POSE_RAD = LOOK_NEAR_RAD
 """An arm pose from which the wrist camera sees the work table in front of the robot."""
 
 

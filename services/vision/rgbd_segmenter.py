@@ -23,6 +23,9 @@ from services.vision.segmentation import Candidate, SegmentationError, check_pro
 MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
 EDGE_RATIO = 0.02  # a depth jump above 2% of the depth separates two surfaces
 MIN_AREA_PX = 40
+MAX_OBJECT_SPAN_M = 0.35  # an object on the support that spans more than this is not one to grasp
+MIN_SUPPORT_SHARE = 0.05  # a second support plane is looked for when this share of the points lies above the first
+MIN_TOP_SHARE = 0.05  # ... and this share of those is at one height (a table top), over the span below
 MIN_SUPPORT_SPAN_M = 0.2  # a second support plane (a table seen over the floor) spans more than this both ways
 
 
@@ -39,6 +42,27 @@ class RGBDEmbedding:
     rgb: np.ndarray
     labels: np.ndarray  # connected pieces above the plane (0 = none)
     areas: np.ndarray
+
+
+def _object_sized(emb, mask: np.ndarray) -> bool:
+    """Whether ``mask`` could be one graspable object: under a quarter of the image, and its
+    points (5th to 95th percentile) within ``MAX_OBJECT_SPAN_M`` every way."""
+    if mask.sum() > 0.25 * mask.size:
+        return False
+    points = emb.points[mask & emb.valid]
+    if len(points) < 10:
+        return True  # too few to say (a dark object's depth): the grounder decides
+    span = np.percentile(points, 95, axis=0) - np.percentile(points, 5, axis=0)
+    return bool(span.max() <= MAX_OBJECT_SPAN_M)
+
+
+def _plane_span(points: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """The 5-95 percentile extent of ``points`` along two axes in the plane of ``normal``, m."""
+    u = np.cross(normal, [0.0, 1.0, 0.0])
+    u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    v = np.cross(normal, u)
+    coords = np.stack([points @ u, points @ v], axis=1)
+    return np.percentile(coords, 95, axis=0) - np.percentile(coords, 5, axis=0)
 
 
 def _fit_plane(points: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.006) -> tuple[np.ndarray, float, float]:
@@ -94,17 +118,25 @@ class RGBDSegmenter:
         n, d, inliers = _fit_plane(sample, self._rng)
         height = np.where(valid, points @ n.astype(np.float32) + np.float32(d), np.nan)
         # seen from farther off, the floor can outweigh the table: a second plane parallel to the
-        # first and above it (a table top on the floor) is the support of what stands on it
+        # first and above it (a table top on the floor) is the support of what stands on it; from
+        # 1.5 m back the table is a small part of the view
         above_first = sample[sample @ n + d > 0.05]
-        if len(above_first) > 0.2 * len(sample):
-            n2, d2, frac2 = _fit_plane(above_first, self._rng)
-            on_it = above_first[np.abs(above_first @ n2 + d2) < 0.006]
-            # a table is wide; the top of an object seen from close by is not a support
-            wide = len(on_it) > 0 and bool((np.percentile(on_it, 95, axis=0) - np.percentile(on_it, 5, axis=0))[:2].min() > MIN_SUPPORT_SPAN_M)
-            if frac2 > 0.4 and abs(float(n2 @ n)) > 0.97 and wide:
-                upper = points @ n2.astype(np.float32) + np.float32(d2)
+        if len(above_first) > max(MIN_SUPPORT_SHARE * len(sample), 100):
+            # a plane parallel to the first: the densest height above it (walls and a table's
+            # sides spread over many heights; its top is one)
+            heights = above_first @ n + d
+            counts, bins = np.histogram(heights, bins=np.arange(0.05, max(float(heights.max()), 0.06) + 0.006, 0.006))
+            top = int(np.argmax(counts))
+            level = float(bins[top] + 0.003)
+            on_it = above_first[np.abs(heights - level) < 0.006]
+            # a table is wide (both ways in its own plane: seen at a slant, its depth axis is
+            # foreshortened in the image); the top of an object seen from close by is not a support
+            wide = len(on_it) > 0 and bool(_plane_span(on_it, n).min() > MIN_SUPPORT_SPAN_M)
+            share = len(on_it) / len(above_first)
+            if share > MIN_TOP_SHARE and len(on_it) >= 50 and wide:
+                upper = height - np.float32(level)
                 height = np.where(valid & (upper > -0.02), upper, height)
-                inliers = max(inliers, frac2 * len(above_first) / len(sample))
+                inliers = max(inliers, len(on_it) / len(sample))
         above = valid & (height > MIN_HEIGHT_M) & ~edges
         count, labels, stats, _ = cv2.connectedComponentsWithStats(above.astype(np.uint8), connectivity=4)
         lab = cv2.cvtColor(frame.color, cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -174,7 +206,10 @@ class RGBDSegmenter:
             area = int(piece.sum())
             if area < 4 * MIN_AREA_PX or (g in border and area > 0.05 * h * w):
                 continue
-            masks.append(self._close_holes(emb, piece))
+            mask = self._close_holes(emb, piece)
+            if not _object_sized(emb, mask):
+                continue  # a wall, a cabinet, the floor seen as "above" a wrong plane: nothing a hand picks up
+            masks.append(mask)
         return masks
 
     def _chosen_pieces(self, emb: RGBDEmbedding, prompt: SegmentationPrompt) -> set[int]:

@@ -10,11 +10,14 @@ tracker keeps searching a wider ring until the target is seen again.
 
 When the base drives, the arm base frame moves with it: given the base's odometry pose at each
 frame (``T_odom_arm``), the estimate is carried along (the target stays put in the odometry frame)
-before it is projected, so a target tracked while the base approaches it is not lost.
+before it is projected, so a target tracked while the base approaches it is not lost. Tracks slip
+(a crawler's turn most): the jump gate widens by ``ODOMETRY_SLIP`` of how far the estimate was
+carried since the target was last seen.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -25,6 +28,11 @@ from common.robot.kinematics import fk
 from common.schemas import PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
 from services.vision.localization import LocalizationError, localize
 from services.vision.segmentation import SegmentationError, Segmenter
+
+log = logging.getLogger("mobigrasp.vision.tracker")
+ODOMETRY_SLIP = 0.15
+"""What share of the motion odometry reports a crawler may not have made (its tracks slip, turning
+most): an estimate carried by odometry is that uncertain, and the jump gate widens by as much."""
 
 
 def _point(v: np.ndarray) -> tuple[float, float, float]:
@@ -56,6 +64,9 @@ class Track:
     support_z: float | None = None
     history: list[float] = field(default_factory=list)
     T_odom_arm: np.ndarray | None = None
+    carried_m: float = 0.0
+    """How far the estimate may be off from being carried by odometry since the target was last
+    seen (a crawler's tracks slip: ``ODOMETRY_SLIP`` of each motion): widens the jump gate."""
     """The arm base frame in the odometry frame when ``point_arm`` was last carried or seen."""
 
 
@@ -94,7 +105,9 @@ class Tracker:
         if T_odom_arm is not None:
             if track.T_odom_arm is not None:  # the base moved the arm's frame: the target stayed
                 moved = np.linalg.solve(T_odom_arm, track.T_odom_arm)
+                before = track.point_arm
                 track.point_arm = moved[:3, :3] @ track.point_arm + moved[:3, 3]
+                track.carried_m += ODOMETRY_SLIP * float(np.linalg.norm(track.point_arm - before))
             track.T_odom_arm = T_odom_arm
         T_arm_camera = fk(frame.joint_state.position, "camera")
         T_camera_arm = np.linalg.inv(T_arm_camera)
@@ -110,7 +123,7 @@ class Tracker:
             track.mask, track.extent, track.axis, track.top_z = mask, loc.extent_m, loc.major_axis, loc.top_z_m
             track.support_z = loc.support_z_m if loc.support_z_m is not None else track.support_z
             track.signature = 0.8 * track.signature + 0.2 * colour_signature(frame.color, mask)
-            track.last_seen_ns, track.misses, track.lost = frame.stamp_ns, 0, False
+            track.last_seen_ns, track.misses, track.lost, track.carried_m = frame.stamp_ns, 0, False, 0.0
             track.confidence = min(1.0, 0.5 + 0.5 * loc.quality)
             return self._update_message(frame, loc.point_camera_m, seen=True)
         track.misses += 1
@@ -122,6 +135,7 @@ class Tracker:
     def _search(self, frame: RGBDFrame, u: float, v: float, wide: bool):
         h, w = frame.depth.shape
         emb = self.segmenter.set_image(frame)
+        why: list[str] = []
         radii = (0, 12, 30, 60, 100) if wide else (0, 12, 24)
         for r in radii:
             for a in (0.0,) if r == 0 else np.linspace(0, 2 * math.pi, 8, endpoint=False):
@@ -131,20 +145,26 @@ class Tracker:
                 try:
                     mask = self.segmenter.predict(emb, SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)))[0].mask
                     loc = localize(frame, mask)
-                except (SegmentationError, LocalizationError):
+                except (SegmentationError, LocalizationError) as exc:
+                    why.append(f"({x:.0f}, {y:.0f}): {exc}")
                     continue
-                if self._consistent(frame, mask, np.array(loc.point_base_m), wide):
+                verdict = self._consistent(frame, mask, np.array(loc.point_base_m), wide)
+                if not verdict:
                     return mask, loc
+                why.append(f"({x:.0f}, {y:.0f}): {verdict}")
+        log.debug("track %s missed in frame %d: %s", self.track.track_id if self.track else "-", frame.sequence, "; ".join(why[:4]))
         return None
 
-    def _consistent(self, frame: RGBDFrame, mask: np.ndarray, point: np.ndarray, wide: bool) -> bool:
+    def _consistent(self, frame: RGBDFrame, mask: np.ndarray, point: np.ndarray, wide: bool) -> str:
+        """Why the view is not the target (empty: it is)."""
         track = self.track
         assert track is not None  # only called while tracking
         jump = float(np.linalg.norm(point - track.point_arm))
-        if jump > (3 * self.max_jump_m if wide else self.max_jump_m):
-            return False
+        limit = (3 * self.max_jump_m if wide else self.max_jump_m) + track.carried_m
+        if jump > limit:
+            return f"{jump * 1000:.0f} mm from the prediction (limit {limit * 1000:.0f})"
         similarity = float(cv2.compareHist(track.signature.astype(np.float32), colour_signature(frame.color, mask), cv2.HISTCMP_CORREL))
-        return similarity >= self.min_similarity
+        return "" if similarity >= self.min_similarity else f"colour similarity {similarity:.2f} (need {self.min_similarity:g})"
 
     def _update_message(self, frame: RGBDFrame, point_camera: tuple[float, float, float], seen: bool) -> TrackUpdate:
         track = self.track
