@@ -400,27 +400,3 @@ def test_the_velocity_limiter_ramps_speed_ups_and_obeys_a_stop_at_once():
     assert limiter.limit(float("nan"), float("inf"), 0.05) == (0.0, 0.0)  # not a number: nothing moves
     with pytest.raises(ConfigError, match="linear_accel_m_s2"):
         VelocityLimiter(linear_accel_m_s2=0.0)
-
-
-def test_an_approach_stand_pose_inside_the_tables_clearance_stands_back_along_the_line():
-    """The standoff asks for a base pose whose front would be in the table the target stands on:
-    the run stands back along its line of approach, as near as the clearance allows, instead of
-    crawling at the table until its recoveries back it off."""
-    from common.schemas import NavigationGoal
-    from services.base.navigation import NavigationParams, NavigationRun
-
-    g = grid(4.0)
-    occupied = np.zeros(g.shape, bool)
-    fill(occupied, g, 2.5, 3.0, 1.0, 3.0)  # a table whose near edge is at x = 2.5
-    costmap = Costmap(g, occupied)
-    target = np.array([2.7, 2.0])  # on the table, 0.2 m in
-    params = NavigationParams()
-    run = NavigationRun(NavigationGoal(mode="approach", track_id="t", standoff_m=0.3), params, target=lambda: (target, 0.0, False))
-    pose = np.array([1.0, 2.0, 0.0])
-    stand = run.goal_pose(pose)
-    assert costmap.pose_collides(*stand, params.approach_clearance_m)  # as asked: too near
-    clear = run._clear(stand, pose, lambda: costmap)
-    assert clear[1] == pytest.approx(2.0) and clear[2] == pytest.approx(stand[2])  # on the same line, facing the same way
-    assert not costmap.pose_collides(*clear, params.approach_clearance_m)
-    assert costmap.pose_collides(clear[0] + 0.01, clear[1], clear[2], params.approach_clearance_m)  # as near as it can
-    assert clear[0] > stand[0] - 0.3  # and not much farther back than the table asks

@@ -32,10 +32,6 @@ from services.base.path import Path
 from services.base.planner import Costmap, PlanningError, plan_path
 
 log = logging.getLogger("mobigrasp.base.navigation")
-CLEAR_FROM_M = 1.0  # an approach's stand pose is kept clear of obstacles once the base is this near it
-APPROACH_TURNS_RAD = (0.15, -0.15, 0.3, -0.3, 0.45, -0.45, 0.6, -0.6, 0.8, -0.8)
-"""... by turning the line of approach about the target by one of these, the smallest first, ..."""
-CLEAR_WALK_M = 0.6  # ... else by standing back along the line of approach up to this far
 
 RECOVERIES = ("back off", "turn in place")
 
@@ -66,11 +62,6 @@ class NavigationParams:
     """A new plan replaces a path still free only if it is this much shorter, m."""
     settle_s: float = 0.3
     """Arrived: the base must have stood still this long (the views after it are sharp), s."""
-    approach_clearance_m: float = 0.03
-    """Approach: the stand pose keeps the footprint this far from every obstacle (the collision
-    monitor's stop margin; the table the target stands on): where the standoff asked for is
-    closer, the base approaches along a turned line, or stands back, as near as that allows, and
-    the arm reaches from there, m."""
 
 
 @dataclass
@@ -115,7 +106,6 @@ class NavigationRun:
         self._started = clock()
         self._deadline: float | None = None
         self._targets: deque[np.ndarray] = deque(maxlen=5)
-        self._cleared: tuple[tuple[int, int, int], np.ndarray] | None = None
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray) -> np.ndarray:
@@ -148,40 +138,6 @@ class NavigationRun:
         self.stand = stand
         return stand
 
-    def _clear(self, stand: np.ndarray, pose: np.ndarray, costmap: Callable[[], Costmap]) -> np.ndarray:
-        """``stand``, or the nearest free pose to it: its footprint keeping ``approach_clearance_m``
-        from the costmap's obstacles. First the same standoff from the target along a line of
-        approach turned up to ``APPROACH_TURNS_RAD`` (a table corner in the way of a slanting
-        approach: square up to its edge), then straight back from the target. Computed
-        again only when the stand pose moves."""
-        key = (round(float(stand[0]) / 0.02), round(float(stand[1]) / 0.02), round(float(stand[2]) / 0.05))
-        if self._cleared is not None and self._cleared[0] == key:
-            return self._cleared[1]
-        cm = costmap()
-        pad = self.p.approach_clearance_m
-        clear = stand  # no room found: as asked (the planner and the collision monitor decide)
-        if cm.pose_collides(float(stand[0]), float(stand[1]), float(stand[2]), pad):
-            heading = float(stand[2]) + self.goal.standoff_bearing_rad
-            target = stand[:2] + self.goal.standoff_m * np.array([math.cos(heading), math.sin(heading)])
-            for turn in sorted(APPROACH_TURNS_RAD, key=abs):
-                h = heading + turn
-                x, y = target - self.goal.standoff_m * np.array([math.cos(h), math.sin(h)])
-                yaw = wrap(h - self.goal.standoff_bearing_rad)
-                if not cm.pose_collides(float(x), float(y), yaw, pad):
-                    clear = np.array([x, y, yaw])
-                    break
-            else:
-                step = -np.array([math.cos(heading), math.sin(heading)])  # straight back from the target
-                for d in np.arange(0.01, CLEAR_WALK_M + 1e-9, 0.01):
-                    x, y = float(stand[0] + step[0] * d), float(stand[1] + step[1] * d)
-                    if not cm.pose_collides(x, y, float(stand[2]), pad):
-                        clear = np.array([x, y, stand[2]])
-                        break
-            log.info("approach: the stand pose moved %.2f m and turned %.2f rad from where the standoff asked, to keep %.2f m "
-                     "from obstacles", math.hypot(clear[0] - stand[0], clear[1] - stand[1]), wrap(float(clear[2] - stand[2])), pad)
-        self._cleared = (key, clear)
-        return clear
-
     @staticmethod
     def _distance(pose, goal) -> float:
         return math.hypot(goal[0] - pose[0], goal[1] - pose[1])
@@ -192,11 +148,9 @@ class NavigationRun:
         pose = np.asarray(pose, dtype=float)
         now = self.clock()
         goal = self.goal_pose(pose)
+        remaining = self._distance(pose, goal)
         if self.goal.mode == "approach" and not self._targets:
             return Tick(0.0, 0.0, "planning", 0.0)  # waiting for the first view of the target
-        if self.goal.mode == "approach" and self._distance(pose, goal) < CLEAR_FROM_M:
-            goal = self._clear(goal, pose, costmap)
-        remaining = self._distance(pose, goal)
         if self._deadline is None:  # from the first goal pose known
             self._deadline = now + self.p.time_budget_s + self.p.time_per_m_s * remaining
         elif now > self._deadline:
