@@ -72,9 +72,7 @@ async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovere
 
     # 2. moved under a finger as the approach starts: the finger lands on it, the joint torques
     #    say so within a joint-state period or two, the arm holds where it is measured (it stops
-    #    pressing) and backs off. The peak press is not yet bounded: the position servos are stiff
-    #    enough that it reaches ~50 N within the first 10 ms (a torque-limited approach is what
-    #    would bound it; see docs/architecture.md, contact sensing)
+    #    pressing) and backs off
     async def under_a_finger(bus) -> None:
         axis = await _closing_axis_world(bus)
         axis = axis if axis[0] < 0 else -axis  # towards the robot
@@ -82,6 +80,9 @@ async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovere
     result, before, after, _ = await _grasp_with(bus, client, "pregrasp", under_a_finger)
     _held(result, before, after)
     assert any("contact on the way down" in a.reason for a in result.attempts[:-1]), result.attempts
+    # compliant (torque caps) while sensing: ~30 N at the impact (the 10 ms mean), against ~52 N
+    # from the stiff servos before; what is held after it is the caps' few newtons
+    assert after.peak_press_n < 40.0, after.peak_press_n
 
     # 3. pushed 4 cm at 4 cm/s while the arm reaches the pre-grasp pose: tracked, and held
     async def push(bus) -> None:
