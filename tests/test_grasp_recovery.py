@@ -75,7 +75,7 @@ async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovere
     #    pressing) and backs off
     async def under_a_finger(bus) -> None:
         axis = await _closing_axis_world(bus)
-        axis = axis if axis[0] < 0 else -axis  # towards the robot
+        axis = axis if axis[1] < 0 else -axis  # to the right: the black block stands 2.5 cm to its left
         await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(name=OBJECT, velocity_m_s=tuple((0.1 * axis[:2]).tolist()), duration_s=0.4))
     result, before, after, _ = await _grasp_with(bus, client, "pregrasp", under_a_finger)
     _held(result, before, after)

@@ -75,6 +75,7 @@ class Twin:
         self._arm_speed = np.array([j.velocity_rad_s for j in ROBOT.joints])
         self._arm_forcerange = m.actuator_forcerange[self._arm_act].copy()
         self._arm_effort_cap: np.ndarray | None = None
+        self._arm_capped = False
         self._base_qpos = [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_yaw")]
         self._base_qvel = [m.joint(n).dofadr[0] for n in ("base_x", "base_y", "base_yaw")]
         self._base_act = [m.actuator(n).id for n in ("base_x", "base_y", "base_yaw")]
@@ -100,6 +101,7 @@ class Twin:
         the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
         is not a press; what a finger holds for 10 ms is)."""
         self._press = np.zeros((len(spec.objects), max(1, round(PRESS_WINDOW_S / self.dt))))
+        self._press_at, self._pressing = 0, False
         self._object_joint = [(m.joint(o.name).qposadr[0], m.joint(o.name).dofadr[0]) for o in spec.objects]
         self._start_xy = [tuple(self.data.qpos[a:a + 2]) for a, _ in self._object_joint]
         self.motions: list[ObjectMotion] = []
@@ -206,14 +208,17 @@ class Twin:
             self._check_contacts()
 
     def _apply_arm(self) -> None:
-        limits = self._arm_forcerange[:, 1]
         if self._arm_effort_cap is not None:
             # a servo's current limit caps its whole torque, the part that holds the arm's weight
             # included (here the joint's gravity compensation): the position loop gets the rest
             gravity = np.abs(self.data.qfrc_gravcomp[self._arm_qvel])
-            limits = np.minimum(limits, np.maximum(self._arm_effort_cap - gravity, 0.05))
-        self.model.actuator_forcerange[self._arm_act, 0] = -limits
-        self.model.actuator_forcerange[self._arm_act, 1] = limits
+            limits = np.minimum(self._arm_forcerange[:, 1], np.maximum(self._arm_effort_cap - gravity, 0.05))
+            self.model.actuator_forcerange[self._arm_act, 0] = -limits
+            self.model.actuator_forcerange[self._arm_act, 1] = limits
+            self._arm_capped = True
+        elif self._arm_capped:  # the joints' own limits again
+            self.model.actuator_forcerange[self._arm_act] = self._arm_forcerange
+            self._arm_capped = False
         ctrl = self.data.ctrl[self._arm_act]
         step = self._arm_speed * self.dt
         self.data.ctrl[self._arm_act] = ctrl + np.clip(self.arm_target - ctrl, -step, step)
@@ -310,12 +315,15 @@ class Twin:
         self.collisions += len(touching - self._touching)
         self._touching = touching
         self.squeeze_n = [force / 2 for force in squeeze]  # per side, now
-        self._press = np.roll(self._press, 1, axis=1)
-        self._press[:, 0] = press
-        for obj, force in enumerate(self._press.mean(axis=1)):
-            self.peak_press_n[obj] = max(self.peak_press_n[obj], float(force))
-            if force > self.spec.objects[obj].crush_force_n:
-                self._crush(obj)
+        self._press[:, self._press_at] = press  # a ring of the last PRESS_WINDOW_S
+        self._press_at = (self._press_at + 1) % self._press.shape[1]
+        if any(press) or self._pressing:
+            means = self._press.mean(axis=1)
+            self._pressing = bool(means.any())
+            for obj, force in enumerate(means):
+                self.peak_press_n[obj] = max(self.peak_press_n[obj], float(force))
+                if force > self.spec.objects[obj].crush_force_n:
+                    self._crush(obj)
         for obj, force in enumerate(squeeze):
             if force <= 0.0:
                 continue
