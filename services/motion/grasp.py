@@ -88,6 +88,7 @@ COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the c
 REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
 FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
 MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
+ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
 REST_WAIT_S = 2.0  # how long the approach waits for rest before it takes the reference anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -641,12 +642,16 @@ class GraspRun:
             state = self.arm.state
             return state if state is not None and (not state.velocity or max(map(abs, state.velocity[:n])) < REST_RAD_S) else None
 
+        start_z = float(self.arm.tcp_m()[2])
+
         def feel() -> None:
             state = self.arm.state
             if state is None or not state.effort or id(state) == seen[0]:
                 return
             seen[0] = id(state)
             self.arm.limit_effort(tuple(self.arm.contact.compliant_limits(state.position[:n], COMPLIANT_FACTOR * self.contact_force_n)))
+            if watch.reference is not None and float(self.arm.tcp_m()[2]) > start_z - ONSET_M:
+                return  # the arm getting under way (its own acceleration, a loaded machine's late setpoints): nothing to touch up here
             contact = watch.check(state.position[:n], state.effort[:n], state.velocity[:n] or None, state.stamp_ns * 1e-9)
             if contact is not None:
                 self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
