@@ -41,11 +41,16 @@ class ContactSensor:
         self.robot = placo.RobotWrapper(str(URDF), placo.Flags.ignore_collisions)
         names = list(self.robot.joint_names())
         self._dofs = [6 + names.index(n) for n in ARM_JOINTS]  # after the floating base's six
+        self._q: tuple[float, ...] | None = None
 
     def _at(self, q) -> None:
+        q = tuple(float(v) for v in q)
+        if q == self._q:
+            return  # the same joint state (the torque caps and the force read the same one): kinematics as they are
         for name, value in zip(ARM_JOINTS, q):
-            self.robot.set_joint(name, float(value))
+            self.robot.set_joint(name, value)
         self.robot.update_kinematics()
+        self._q = q
 
     def gravity(self, q) -> np.ndarray:
         """The torque each joint holds against the links' weight at ``q``, N*m."""

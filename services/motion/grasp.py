@@ -164,7 +164,6 @@ class GraspRun:
         """The base processes alive when the goal started: the platform under the arm (its
         odometry places the track), watched in every phase, not only while it drives."""
         self.look_q: np.ndarray | None = None
-        self.target_before: GraspGeometry | None = None
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -682,7 +681,7 @@ class GraspRun:
         """After a miss: the gripper opened, the arm up off the object and back to the look pose,
         the target seen afresh (the remembered track, else the prompt segmented again)."""
         arm = self.arm
-        self.target_before, self.target = self.target, None
+        self.target = None
         if arm.moving:
             arm.halt(why)
             await self.wait(lambda: not arm.moving, 2.0, "the arm stopping")
