@@ -7,8 +7,9 @@ the planner cannot handle leaves the benchmark's denominator. It stays here, apa
 
 ``pickable`` is the independent judge: from the scene's ground truth and the robot description
 only (no planner, no IK of ours), it says whether this gripper could pick an object from any
-base pose in its room, and if not, why: too wide for the fingers, too flat for them, out of the
-arm's reach in height, or no free base pose within the arm's reach (walls, furniture)."""
+base pose in its room, and if not, why: too wide for the fingers, too flat for them, boxed in by
+its neighbours (no closing direction leaves room for both fingers beside it), out of the arm's
+reach in height, or no free base pose within the arm's reach (walls, furniture)."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from common.schemas import FrameRef, TrackUpdate
 from services.motion.config import MotionSettings
 from services.motion.grasp_plan import GraspStop, grasp_geometry, plan_grasp
 from services.motion.ik import ArmIK
-from services.sim.scene import ObjectSpec
+from services.sim.scene import ObjectSpec, footprint_polygon, separation_m
 from services.sim.truth import object_pose_yaw, world_to_arm
 from services.sim.twin import Twin
 
@@ -68,12 +69,43 @@ class Verdict:
     """A base pose (x, y, yaw; world) it could be picked from."""
 
 
-def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0, radius_step_m: float = 0.02) -> Verdict:
+def closing_directions(obj: ObjectSpec, neighbours: tuple[ObjectSpec, ...] = ()) -> list[float]:
+    """The world yaws along which this gripper's fingers, opened ``FINGER_CLEARANCE_M`` wider
+    than the object across that direction, fit beside ``obj`` without touching a neighbour (true
+    outlines; the fingers reach down beside the object, so every neighbour counts): a box's two
+    face normals where its side fits the opening, a round object's every 15 degrees."""
+    from common.robot.description import ROBOT
+
+    g = ROBOT.gripper
+    hx, hy, _ = obj.half_size_m
+    xy = obj.position_m[:2]
+    if obj.shape == "box":
+        candidates = [(obj.yaw_rad, 2 * hx), (obj.yaw_rad + math.pi / 2, 2 * hy)]
+    else:  # an ellipse's width across direction a (in its own frame)
+        candidates = [(obj.yaw_rad + a, 2 * math.hypot(hx * math.cos(a), hy * math.sin(a))) for a in np.radians(np.arange(0.0, 180.0, 15.0))]
+    outlines = [footprint_polygon(n.shape, n.half_size_m, n.position_m[:2], n.yaw_rad) for n in neighbours]
+    free = []
+    for yaw, across in candidates:
+        if across > g.max_width_m - FINGER_CLEARANCE_M:
+            continue
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        offset = across / 2 + FINGER_CLEARANCE_M / 2 + g.finger_thickness_m / 2
+        fingers = [footprint_polygon("box", (g.finger_thickness_m / 2, g.finger_depth_m / 2, 0.0), tuple(np.asarray(xy) + side * offset * u), yaw)
+                   for side in (1, -1)]
+        if all(separation_m(f, o) > 0.0 for f in fingers for o in outlines):
+            free.append(float(yaw))
+    return free
+
+
+def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0, radius_step_m: float = 0.02,
+             neighbours: tuple[ObjectSpec, ...] = ()) -> Verdict:
     """Whether this gripper could pick ``obj`` top-down from some base pose in the room of
-    ``seed``: its narrow side fits the open fingers, it is tall enough for them, the arm reaches
-    its top, and a base pose facing it with the object within the arm's reach leaves the base's
-    footprint free of the room's obstacles (``tests.support.rooms.room_obstacles``: walls,
-    furniture, table tops). Ground truth and the robot description only."""
+    ``seed``: its narrow side fits the open fingers, it is tall enough for them, some closing
+    direction leaves room for both fingers between it and its ``neighbours`` (the other objects
+    on the table), the arm reaches its top, and a base pose facing it with the object within the
+    arm's reach leaves the base's footprint free of the room's obstacles
+    (``tests.support.rooms.room_obstacles``: walls, furniture, table tops). Ground truth and the
+    robot description only."""
     from common.robot.description import ROBOT
     from tests.support.rooms import room_obstacles
 
@@ -84,6 +116,8 @@ def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0
         return Verdict(False, f"too wide: its narrow side is {narrow * 1000:.0f} mm, the fingers open {opening * 1000:.0f} mm")
     if 2 * hz < MIN_HEIGHT_M:
         return Verdict(False, f"too flat: {2 * hz * 1000:.0f} mm tall")
+    if neighbours and not closing_directions(obj, neighbours):
+        return Verdict(False, "boxed in: no closing direction leaves room for both fingers between it and its neighbours")
     base = ROBOT.base
     shoulder_z = base.arm_mount_xyz_m[2] + ROBOT.joints[0].d_m
     top_z = obj.position_m[2] + hz

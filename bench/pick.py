@@ -19,8 +19,13 @@ with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, ``a
 another object more than 2 cm), ``peak_press_n_max`` (the hardest the robot pressed on a target),
 and every trial. ``--moving``: each object is pushed 3-10 cm at 2-5 cm/s in a random direction,
 starting at a random phase between locate and approach (``push_for``: reproducible per object);
-then ``moving_success_rate`` (target >= 0.85). Not yet here (issue 18): ``--clutter``, ``--far``.
-Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--max-picks N]``.
+then ``moving_success_rate`` (target >= 0.85). ``--clutter``: the scenes' cluttered layout (6-10
+objects on the table's near part, about half set 0.5-4 mm beside another: ``make_scene``'s
+``layout="clutter"``); an object that no closing direction leaves both fingers room beside is
+excluded as boxed in (the judge's ``closing_directions``, true outlines); then
+``clutter_success_rate`` (target >= 0.85) with ``neighbours_moved`` (target <= 0.05). Not yet
+here (issue 18): ``--far``.
+Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--max-picks N]``.
 """
 
 from __future__ import annotations
@@ -78,7 +83,7 @@ def push_for(seed: int, index: int) -> dict:
             "velocity_m_s": (float(speed * math.cos(angle)), float(speed * math.sin(angle))), "duration_s": float(distance / speed)}
 
 
-async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -> tuple[list[dict], list[dict]]:
+async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, clutter: bool = False) -> tuple[list[dict], list[dict]]:
     from bench.gripper import PROFILE
     from bench.judge import pickable
     from bench.stack import pick_once, router_and
@@ -90,7 +95,8 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -
 
     trials: list[dict] = []
     excluded: list[dict] = []
-    services = [["services.sim", "--set", f"seed={seeds[0]}"], ["services.base"], ["services.vision"], ["services.gripper"], ["services.motion"]]
+    layout = "clutter" if clutter else "spread"
+    services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", f"layout={layout}"], ["services.base"], ["services.vision"], ["services.gripper"], ["services.motion"]]
     with router_and(*services) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "base", "vision", "gripper", "motion"):
@@ -98,11 +104,12 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -
             client = ActionClient(bus, keys.GRASP)
             truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
             for seed in seeds:
-                _, _, geoms, twin = view(seed)
+                _, _, geoms, twin = view(seed, layout=layout)
                 clicks = {obj.name: click for obj, _, click in visible_objects(twin, geoms)}
                 room = room_obstacles(seed)
                 for index, obj in enumerate(twin.spec.objects):
-                    verdict = pickable(seed, obj, room)
+                    neighbours = tuple(o for o in twin.spec.objects if o is not obj) if clutter else ()
+                    verdict = pickable(seed, obj, room, neighbours=neighbours)
                     if not verdict.pickable:
                         excluded.append({"seed": seed, "object": obj.name, "reason": verdict.reason})
                         print(f"bench/pick: excluded {seed} {obj.name}: {verdict.reason}", file=sys.stderr, flush=True)
@@ -125,7 +132,8 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False) -
                                 await asyncio.sleep(push["delay_s"])
                                 await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(
                                     name=name, velocity_m_s=push["velocity_m_s"], duration_s=push["duration_s"]))
-                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback, base=True)
+                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback, base=True,
+                                           layout=layout)
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
@@ -146,9 +154,10 @@ def main() -> int:
     parser.add_argument("--seeds", default="0-9", help="scenes, A-B")
     parser.add_argument("--max-picks", type=int, default=None, help="stop after this many picks (a smoke run)")
     parser.add_argument("--moving", action="store_true", help="every object is pushed 3-10 cm at 2-5 cm/s during its grasp")
+    parser.add_argument("--clutter", action="store_true", help="cluttered tables: 6-10 objects, some in contact")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds)
-    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving))
+    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving, args.clutter))
     counted = len(trials) + len(excluded)
     report = {
         "pick_success_rate": rate(trials), "picks": len(trials),
@@ -157,6 +166,7 @@ def main() -> int:
         "clicked_success_rate": rate(trials, "how", "clicked"), "text_success_rate": rate(trials, "how", "text"),
         "excluded": excluded, "excluded_count": len(excluded), "excluded_fraction": round(len(excluded) / counted, 3) if counted else None,
         "moving_success_rate": rate(trials) if args.moving else None,
+        "clutter_success_rate": rate(trials) if args.clutter else None,
         "crushed": sum(t["crushed"] for t in trials), "dropped": sum(t["dropped"] for t in trials),
         "attempts_mean": round(float(np.mean([t["attempts"] for t in trials])), 2) if trials else None,
         "retried_successes": sum(t["success"] and t["attempts"] > 1 for t in trials),
@@ -164,7 +174,7 @@ def main() -> int:
         "peak_press_n_max": max((t["peak_press_n"] for t in trials), default=None),
         "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
         "seeds": args.seeds, "trials": trials,
-        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "crushed": 0, "dropped": 0,
+        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "clutter_success_rate": 0.85, "crushed": 0, "dropped": 0,
                     "excluded_fraction": 0.1, "neighbours_moved": 0.05},
     }
     print(json.dumps(report))

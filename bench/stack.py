@@ -28,8 +28,8 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
 
 
 async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0, on_feedback=None,
-                    base: bool = False) -> dict:
-    """One grasp goal on a freshly rebuilt world of ``seed``, judged by the twin's truth: the goal's
+                    base: bool = False, layout: str = "spread") -> dict:
+    """One grasp goal on a freshly rebuilt world of ``seed`` (its ``layout``), judged by the twin's truth: the goal's
     ``succeeded`` with ``held``, ``name`` 5 cm up or more after the lift, not crushed. ``client``
     is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``;
     ``on_feedback(feedback)``, a coroutine function, sees each feedback (a benchmark moving the
@@ -45,7 +45,7 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     from common.bus import keys
     from common.schemas import GraspGoal, LocalizeRequest, Pose2D, SimReset
 
-    await bus.query(keys.SIM_RESET, SimReset(seed=seed))
+    await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout))
     if base:  # the twin put the robot back at the origin: the base's map and pose start over there
         reply = await bus.query(keys.BASE_LOCALIZE, LocalizeRequest(pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), reset_map=True))
         if not reply.accepted:

@@ -297,7 +297,7 @@ def sample_messages() -> dict[str, Message]:
                                 SimObject(name="obj1_egg", kind="egg", position_m=(0.7, -0.12, 0.42),
                                           orientation_wxyz=(1.0, 0.0, 0.0, 0.0), segmentation_id=32, crushed=True,
                                           peak_squeeze_n=9.1, crush_force_n=6.0)), collisions=2),
-        SimReset(seed=7, variant="outdoor", base_pose=Pose2D(x_m=-0.5, y_m=0.2, yaw_rad=0.3)),
+        SimReset(seed=7, variant="outdoor", layout="clutter", base_pose=Pose2D(x_m=-0.5, y_m=0.2, yaw_rad=0.3)),
         SimResetDone(stamp_ns=t, seed=7, variant="outdoor", objects=("obj0_cube", "obj1_egg")),
         SimProp(position_m=(0.5, 1.6)),
         SimObjectMotion(name="obj1_egg", velocity_m_s=(0.0, 0.05), yaw_rate_rad_s=0.2, center_m=(0.6, 0.0), duration_s=1.5),

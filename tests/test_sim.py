@@ -12,7 +12,7 @@ import pytest
 
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
-from services.sim.scene import build_mjcf, make_scene
+from services.sim.scene import build_mjcf, footprint_polygon, make_scene, separation_m
 from services.sim.sensors import LidarCaster, WristCamera
 from services.sim.twin import GripperCommand, Twin
 
@@ -91,9 +91,29 @@ def test_same_seed_same_scene_and_seeds_differ():
     assert {"cube", "cup", "egg", "ball", "can"} <= kinds  # varied shapes, each with its crush force
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_objects_settle_and_stay_put(seed):
-    twin = Twin(make_scene(seed))
+def test_a_cluttered_table_has_6_to_10_objects_some_in_contact_none_overlapping_and_leaves_the_spread_scene_alone():
+    for seed in range(10):
+        clutter = make_scene(seed, layout="clutter")
+        assert clutter.boxes == make_scene(seed).boxes  # the same room
+        assert 6 <= len(clutter.objects) <= 10, seed
+        outlines = [footprint_polygon(o.shape, o.half_size_m, o.position_m[:2], o.yaw_rad) for o in clutter.objects]
+        gaps = [min(separation_m(a, b) for j, b in enumerate(outlines) if j != i) for i, a in enumerate(outlines)]
+        assert min(gaps) >= 0.0, seed  # no two overlap
+        assert sum(g < 0.005 for g in gaps) >= 2, seed  # some in contact (under 5 mm: no finger fits between)
+    assert make_scene(3, layout="clutter") == make_scene(3, layout="clutter")
+    assert make_scene(3) == make_scene(3)
+
+
+def test_the_separation_of_two_outlines_is_their_gap():
+    a = footprint_polygon("box", (0.02, 0.02, 0.02), (0.0, 0.0), 0.0)
+    b = footprint_polygon("box", (0.02, 0.02, 0.02), (0.05, 0.0), 0.0)
+    assert separation_m(a, b) == pytest.approx(0.01)
+    assert separation_m(a, footprint_polygon("sphere", (0.02, 0.02, 0.02), (0.03, 0.0), 0.0)) < 0  # they overlap
+
+
+@pytest.mark.parametrize("seed,layout", [(0, "spread"), (1, "spread"), (2, "spread"), (3, "spread"), (1, "clutter"), (8, "clutter")])
+def test_objects_settle_and_stay_put(seed, layout):
+    twin = Twin(make_scene(seed, layout=layout))
     twin.step(250)  # they are placed 2 mm above the table
     settled = {name: twin.object_pose(name)[0] for name in twin.object_names}
     twin.step(1000)

@@ -97,15 +97,17 @@ class SimGroundTruth(Message):
 
 
 class SimReset(Message):
-    """Rebuild the world from ``seed`` (same seed, same scene); ``variant`` picks the room;
-    ``base_pose`` puts the robot there (world frame) instead of at the origin.
-    Version 2 added ``base_pose``."""
+    """Rebuild the world from ``seed`` (same seed, same scene); ``variant`` picks the room,
+    ``layout`` the objects on its work table (``spread`` apart, or ``clutter``: 6-10, some in
+    contact); ``base_pose`` puts the robot there (world frame) instead of at the origin.
+    Version 2 added ``base_pose``, version 3 ``layout``."""
 
     SCHEMA = "SimReset"
-    VERSION = 2
+    VERSION = 3
 
     seed: int = Field(ge=0)
     variant: Literal["indoor", "outdoor"] = "indoor"
+    layout: Literal["spread", "clutter"] = "spread"
     base_pose: Pose2D | None = None
 
 

@@ -19,6 +19,8 @@ class SimSettings(ServiceSettings):
 
     seed: int = Field(default=0, ge=0, description="scene seed: same seed, same scene")
     variant: Literal["indoor", "outdoor"] = Field(default="indoor", description="room, or an outdoor-like field")
+    layout: Literal["spread", "clutter"] = Field(default="spread", description="the work table's objects: spread apart, or a clutter "
+                                                 "of 6-10, some in contact")
     physics_hz: float = Field(default=500.0, ge=200.0, le=5000.0, description="physics step rate, Hz")
     realtime_factor: float = Field(default=1.0, ge=0.0, le=100.0, description="sim seconds per wall second to aim at; 0 = as fast as possible")
     camera_hz: float = Field(default=30.0, ge=0.0, le=90.0, description="wrist RGB-D rate, Hz (0 = off)")

@@ -97,11 +97,24 @@ def _table(name: str, x: float, y: float, yaw: float, length: float, width: floa
     return [top, *legs, *aprons]
 
 
-def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_objects: int | None = None) -> SceneSpec:
+Layout = Literal["spread", "clutter"]
+CLUTTER_COUNT = (6, 10)
+"""A cluttered table's number of objects (both included)."""
+TOUCH_GAP_M = (0.0005, 0.004)
+"""How far apart a cluttered object is put from the neighbour it is set beside (in contact, for
+the gripper's fingers: no finger goes between them)."""
+TOUCH_SHARE = 0.5
+"""The share of a cluttered table's objects (after the first) set beside another."""
+
+
+def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_objects: int | None = None,
+               layout: Layout = "spread") -> SceneSpec:
     """The scene for ``seed``: the robot at the origin facing +x, a work table in front of it with
     the objects on it (some within the arm's top-down reach from where the robot stands, the
     farther ones a short drive away: in seeds 0-19, 31 of 71), a second table out of reach, walls
-    or outdoor obstacles."""
+    or outdoor obstacles. ``layout="clutter"``: the same room with 6-10 objects on the table's
+    near part, about half of them set beside another (``TOUCH_GAP_M`` apart), the rest at least
+    1 cm from every other; the same seed's spread scene is not changed by it."""
     rng = np.random.default_rng(seed)
     boxes: list[BoxSpec] = []
     table_h = float(rng.uniform(0.28, 0.42))
@@ -133,23 +146,14 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
             boxes.append(BoxSpec(f"obstacle{i}", (r * math.cos(a), r * math.sin(a), float(size[2])), tuple(size.tolist()),
                                  float(rng.uniform(0, math.pi)), (0.45, 0.42, 0.35, 1)))
         diffuse, direction = float(rng.uniform(0.8, 1.0)), tuple(np.round(rng.uniform(-0.5, 0.5, 2), 3).tolist()) + (-1.0,)
+    if layout == "clutter":
+        objects = _clutter(rng, table_x, table_h, n_objects)
+        return SceneSpec(seed, variant, tuple(boxes), tuple(objects), table_h, diffuse, direction)
     objects: list[ObjectSpec] = []
     count = n_objects if n_objects is not None else int(rng.integers(3, 7))
-    kinds = list(OBJECT_KINDS)
-    names = list(COLORS)
     taken: list[tuple[float, float, float]] = []
     for i in range(count):
-        kind = kinds[0] if i == 0 else str(rng.choice(kinds))  # there is always a cube to grasp
-        shape, size_range, mass_range, crush, friction_range = OBJECT_KINDS[kind]
-        r = float(rng.uniform(*size_range))
-        if shape == "box":
-            half = (r, r * float(rng.uniform(0.8, 1.2)) if kind == "block" else r, r if kind == "cube" else r * 1.5)
-        elif shape == "cylinder":
-            half = (r, r, r * float(rng.uniform(1.4, 2.0)))
-        elif shape == "ellipsoid":
-            half = (r * 1.35, r, r)  # lying on its side
-        else:
-            half = (r, r, r)
+        kind, shape, half, r = _draw_object(rng, i)
         footprint = math.hypot(half[0], half[1])
         for _ in range(200):  # a free spot on the table, in the robot's reach
             x, y = float(rng.uniform(table_x + 0.05, table_x + 0.15)), float(rng.uniform(-0.22, 0.22))
@@ -158,13 +162,100 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
         else:
             continue  # the table is full: fewer objects this time
         taken.append((x, y, footprint))
-        objects.append(ObjectSpec(
-            name=f"obj{len(objects)}_{kind}", kind=kind, shape=shape, half_size_m=half, mass_kg=float(rng.uniform(*mass_range)),
-            friction=float(rng.uniform(*friction_range)), crush_force_n=crush,
-            color=names[int(rng.integers(len(names)))], position_m=(x, y, table_h + half[2] + 0.002),
-            yaw_rad=float(rng.uniform(-math.pi, math.pi)),
-        ))
+        objects.append(_finish_object(rng, len(objects), kind, shape, half, (x, y), table_h))
     return SceneSpec(seed, variant, tuple(boxes), tuple(objects), table_h, diffuse, direction)
+
+
+def _draw_object(rng: np.random.Generator, i: int) -> tuple[str, str, tuple[float, float, float], float]:
+    """Object ``i``'s kind, shape, half sizes and size draw (the first is always a cube)."""
+    kind = list(OBJECT_KINDS)[0] if i == 0 else str(rng.choice(list(OBJECT_KINDS)))
+    shape, size_range = OBJECT_KINDS[kind][:2]
+    r = float(rng.uniform(*size_range))
+    half: tuple[float, float, float]
+    if shape == "box":
+        half = (r, r * float(rng.uniform(0.8, 1.2)) if kind == "block" else r, r if kind == "cube" else r * 1.5)
+    elif shape == "cylinder":
+        half = (r, r, r * float(rng.uniform(1.4, 2.0)))
+    elif shape == "ellipsoid":
+        half = (r * 1.35, r, r)  # lying on its side
+    else:
+        half = (r, r, r)
+    return kind, shape, half, r
+
+
+def _finish_object(rng: np.random.Generator, index: int, kind: str, shape: str, half: tuple[float, float, float],
+                   xy: tuple[float, float], table_h: float, yaw: float | None = None) -> ObjectSpec:
+    """The rest of an object's draw (mass, friction, colour, yaw unless given) at ``xy`` on the table."""
+    _, _, mass_range, crush, friction_range = OBJECT_KINDS[kind]
+    mass, friction = float(rng.uniform(*mass_range)), float(rng.uniform(*friction_range))
+    color = list(COLORS)[int(rng.integers(len(COLORS)))]
+    drawn_yaw = float(rng.uniform(-math.pi, math.pi))
+    return ObjectSpec(name=f"obj{index}_{kind}", kind=kind, shape=shape, half_size_m=half, mass_kg=mass, friction=friction,
+                      crush_force_n=crush, color=color, position_m=(xy[0], xy[1], table_h + half[2] + 0.002),
+                      yaw_rad=drawn_yaw if yaw is None else yaw)
+
+
+def footprint_polygon(shape: str, half: tuple[float, float, float], xy: tuple[float, float], yaw: float, n: int = 16) -> np.ndarray:
+    """An object's outline seen from above (world x, y; N x 2, convex): a box's four corners, a
+    round shape's ``n``-gon around its outline (so it lies outside the true outline, never inside)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    if shape == "box":
+        local = np.array([[half[0], half[1]], [-half[0], half[1]], [-half[0], -half[1]], [half[0], -half[1]]])
+    else:
+        a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+        grow = 1.0 / math.cos(math.pi / n)  # the polygon circumscribes the ellipse
+        local = np.stack([half[0] * grow * np.cos(a), half[1] * grow * np.sin(a)], axis=1)
+    return local @ np.array([[c, s], [-s, c]]) + np.asarray(xy)
+
+
+def separation_m(a: np.ndarray, b: np.ndarray) -> float:
+    """A lower bound on the distance between two convex outlines (the largest gap along their
+    edges' normals; negative where they overlap)."""
+    best = -math.inf
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
+        pa, pb = a @ normals.T, b @ normals.T
+        gaps = np.maximum(pb.min(axis=0) - pa.max(axis=0), pa.min(axis=0) - pb.max(axis=0))
+        best = max(best, float(gaps.max()))
+    return best
+
+
+def _clutter(rng: np.random.Generator, table_x: float, table_h: float, n_objects: int | None) -> list[ObjectSpec]:
+    """6-10 objects on the near part of the work table, about half set beside another."""
+    count = n_objects if n_objects is not None else int(rng.integers(CLUTTER_COUNT[0], CLUTTER_COUNT[1] + 1))
+    objects: list[ObjectSpec] = []
+    outlines: list[np.ndarray] = []
+    x_range, y_range = (table_x + 0.05, table_x + 0.20), (-0.24, 0.24)
+    for i in range(count):
+        kind, shape, half, _ = _draw_object(rng, i)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        beside = objects and rng.uniform() < TOUCH_SHARE
+        gap = float(rng.uniform(*TOUCH_GAP_M)) if beside else 0.01
+        placed = None
+        for _ in range(200):
+            if beside:  # beside a neighbour, along a random direction, as near as the gap allows
+                j = int(rng.integers(len(objects)))
+                a = float(rng.uniform(-math.pi, math.pi))
+                u = np.array([math.cos(a), math.sin(a)])
+                centre = np.asarray(objects[j].position_m[:2])
+                for d in np.arange(0.0, 0.2, 0.0005):
+                    xy = centre + u * d
+                    outline = footprint_polygon(shape, half, (float(xy[0]), float(xy[1])), yaw)
+                    if separation_m(outline, outlines[j]) >= gap:
+                        break
+            else:
+                xy = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
+                outline = footprint_polygon(shape, half, (float(xy[0]), float(xy[1])), yaw)
+            on_table = x_range[0] - 0.03 <= xy[0] <= x_range[1] + 0.05 and y_range[0] - 0.03 <= xy[1] <= y_range[1] + 0.03
+            if on_table and all(separation_m(outline, other) >= min(gap, 0.01) - 1e-9 for other in outlines):
+                placed = (float(xy[0]), float(xy[1]))
+                break
+        if placed is None:
+            continue  # the table is full: fewer objects this time
+        outlines.append(outline)
+        objects.append(_finish_object(rng, len(objects), kind, shape, half, placed, table_h, yaw))
+    return objects
 
 
 def _v(values) -> str:

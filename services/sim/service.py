@@ -68,7 +68,7 @@ class SimService(Service[SimSettings]):
     settings_type = SimSettings
 
     async def run(self) -> None:
-        self._build(self.settings.seed, self.settings.variant)
+        self._build(self.settings.seed, self.settings.variant, layout=self.settings.layout)
         bus = self.bus
         self._pubs: dict[str, Publisher[Any]] = {
             "camera": bus.publisher(keys.SIM_CAMERA, camera="wrist"),
@@ -93,9 +93,9 @@ class SimService(Service[SimSettings]):
         self.tasks.create_task(self._physics(), name="physics")
         self.set_health("ready", f"seed {self.settings.seed} ({self.settings.variant}), {len(self.twin.object_names)} objects")
 
-    def _build(self, seed: int, variant: str, base_pose: Pose2D | None = None) -> None:
+    def _build(self, seed: int, variant: str, base_pose: Pose2D | None = None, layout: str = "spread") -> None:
         s = self.settings
-        self.twin = Twin(make_scene(seed, variant), s.physics_hz)  # type: ignore[arg-type]
+        self.twin = Twin(make_scene(seed, variant, layout=layout), s.physics_hz)  # type: ignore[arg-type]
         self.twin.place_arm(s.start_pose_rad)
         if base_pose is not None:
             self.twin.place_base(base_pose.x_m, base_pose.y_m, base_pose.yaw_rad)
@@ -160,14 +160,14 @@ class SimService(Service[SimSettings]):
             if renderer is not None:
                 renderer.close()
         t, seq = self.twin.time_s, self._seq
-        self._build(request.seed, request.variant, request.base_pose)
+        self._build(request.seed, request.variant, request.base_pose, request.layout)
         self.twin.data.time = t  # sim time and sequence numbers run on: consumers never see time go back
         self._seq = seq
         for schedule in self._schedules.values():
             schedule.next = t
         self._wall0 = time.monotonic() - t / self.settings.realtime_factor if self.settings.realtime_factor > 0 else time.monotonic()
         self._rtf_window: list[tuple[float, float]] = []
-        log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant})
+        log.info("world rebuilt", extra={"seed": request.seed, "variant": request.variant, "layout": request.layout})
         self.set_health("ready", f"seed {request.seed} ({request.variant}), {len(self.twin.object_names)} objects")
         return SimResetDone(stamp_ns=now_ns(), seed=request.seed, variant=request.variant, objects=tuple(self.twin.object_names))
 

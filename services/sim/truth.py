@@ -11,7 +11,7 @@ import numpy as np
 from common.robot import ROBOT
 from common.schemas import JointState, RGBDFrame
 from services.sim.config import LOOK_POSE_RAD
-from services.sim.scene import ObjectSpec, make_scene
+from services.sim.scene import Layout, ObjectSpec, make_scene
 from services.sim.sensors import LidarCaster, WristCamera
 from services.sim.twin import Twin
 
@@ -19,10 +19,10 @@ _C = ROBOT.camera.color
 INTRINSICS = ROBOT.camera.intrinsics()
 
 
-def view(seed: int, pose=LOOK_POSE_RAD, settle_steps: int = 200, base_pose=None) -> tuple[RGBDFrame, np.ndarray, np.ndarray, Twin]:
-    """(frame, ideal depth m, geom id per pixel, the twin) for the scene of ``seed``, the robot at
-    the origin or at ``base_pose`` (x, y, yaw in the world)."""
-    twin = Twin(make_scene(seed))
+def view(seed: int, pose=LOOK_POSE_RAD, settle_steps: int = 200, base_pose=None, layout: Layout = "spread") -> tuple[RGBDFrame, np.ndarray, np.ndarray, Twin]:
+    """(frame, ideal depth m, geom id per pixel, the twin) for the scene of ``seed`` (its
+    ``layout``), the robot at the origin or at ``base_pose`` (x, y, yaw in the world)."""
+    twin = Twin(make_scene(seed, layout=layout))
     twin.place_arm(pose)
     if base_pose is not None:
         twin.place_base(*base_pose)
