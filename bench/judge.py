@@ -54,11 +54,29 @@ FINGER_CLEARANCE_M = 0.01
 """The fingers must open this much wider than the object's narrow side (both pads clear it)."""
 MIN_HEIGHT_M = 0.015
 """An object lower than this leaves the finger tips nothing to close on above the support."""
-REACH_MARGIN_M = 0.06
-"""The arm is not asked to reach fully stretched: the band's far end, less this (as the motion
-service's standoff does, without using it)."""
+REACH_MARGIN_M = 0.01
+"""The arm is not asked to reach fully stretched: its upper and fore arm reach this much less than
+their length (for the base's stopping error)."""
 BASE_CLEARANCE_M = 0.03
 """The base's footprint must keep this far from every obstacle of the room."""
+
+
+def top_down_reach_m(top_z_m: float) -> float | None:
+    """How far from the arm's axis (horizontally, world or base frame alike) the tool reaches
+    top-down to an object's top at ``top_z_m`` (the base on the floor), from the description's
+    DH model: pointing down, the wrist pitch joint stands the wrist link and the tool above the
+    top, and the upper and fore arm (shoulder pitch to wrist pitch) must span the rest, less
+    ``REACH_MARGIN_M``. None where the height is out of their reach."""
+    from common.robot.description import ROBOT
+
+    j = ROBOT.joints
+    shoulder_z = ROBOT.base.arm_mount_xyz_m[2] + j[0].d_m
+    wrist_z = top_z_m + ROBOT.gripper.tcp_from_flange_m + j[4].d_m
+    span = j[1].a_m + j[2].a_m - REACH_MARGIN_M
+    dz = wrist_z - shoulder_z
+    if abs(dz) >= span:
+        return None
+    return math.sqrt(span * span - dz * dz) + j[0].a_m
 
 
 @dataclass(frozen=True)
@@ -119,14 +137,10 @@ def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0
     if neighbours and not closing_directions(obj, neighbours):
         return Verdict(False, "boxed in: no closing direction leaves room for both fingers between it and its neighbours")
     base = ROBOT.base
-    shoulder_z = base.arm_mount_xyz_m[2] + ROBOT.joints[0].d_m
     top_z = obj.position_m[2] + hz
-    # top-down: the tool above the object's top, the flange a tool length above that
-    dz = top_z + ROBOT.gripper.tcp_from_flange_m - shoulder_z
-    reach = ROBOT.reach_m - ROBOT.gripper.tcp_from_flange_m - REACH_MARGIN_M
-    if abs(dz) >= reach:
+    far = top_down_reach_m(top_z)
+    if far is None:
         return Verdict(False, f"out of the arm's reach in height: its top at {top_z:.2f} m")
-    far = math.sqrt(reach * reach - dz * dz)  # from the arm's axis, horizontally
     near = base.length_m / 2 - base.arm_mount_xyz_m[0] + max(hx, hy)  # the object in front of the base, not under it
     if far <= near:
         return Verdict(False, f"out of the arm's reach: its top at {top_z:.2f} m leaves no reach beyond the base's front")

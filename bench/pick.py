@@ -49,20 +49,13 @@ DARK = {"black"}
 
 
 def in_reach_at_start(obj) -> bool:
-    """The object within the arm's top-down reach band from the start pose (the origin, facing
-    +x), by the judge's geometry: no base motion needed."""
-    from bench.judge import REACH_MARGIN_M
+    """The object within the arm's top-down reach from the start pose (the origin, facing +x),
+    by the judge's geometry (``bench.judge.top_down_reach_m``): no base motion needed."""
+    from bench.judge import top_down_reach_m
     from common.robot.description import ROBOT
 
-    base = ROBOT.base
-    hx, hy, hz = obj.half_size_m
-    dz = obj.position_m[2] + hz + ROBOT.gripper.tcp_from_flange_m - (base.arm_mount_xyz_m[2] + ROBOT.joints[0].d_m)
-    reach = ROBOT.reach_m - ROBOT.gripper.tcp_from_flange_m - REACH_MARGIN_M
-    if abs(dz) >= reach:
-        return False
-    far = math.sqrt(reach * reach - dz * dz)
-    r = math.dist((base.arm_mount_xyz_m[0], 0.0), obj.position_m[:2])
-    return r <= far
+    far = top_down_reach_m(obj.position_m[2] + obj.half_size_m[2])
+    return far is not None and math.dist((ROBOT.base.arm_mount_xyz_m[0], 0.0), obj.position_m[:2]) <= far
 
 
 def parse_seeds(text: str) -> list[int]:

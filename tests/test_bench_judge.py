@@ -52,15 +52,41 @@ def test_the_base_pose_it_finds_is_free_and_within_reach(room0):
         assert math.dist(arm, obj.position_m[:2]) < ROBOT.reach_m  # the arm's axis within reach of it, horizontally
 
 
-def test_fewer_than_a_tenth_of_the_objects_of_seeds_0_to_9_are_excluded():
+def test_an_object_boxed_in_by_its_neighbours_is_not_counted_and_one_beside_a_single_neighbour_is(room0):
+    """The fingers need room on both sides along some closing direction: a cube with blocks
+    touching two opposite faces still closes across the other two; with all four faces touched,
+    it is boxed in."""
+    import math
+
+    from bench.judge import closing_directions
+
+    cube = _moved(make_scene(0).objects[0], position_m=(0.5, 0.0, 0.4), yaw_rad=0.0, half_size_m=(0.03, 0.03, 0.03))
+    side = 0.03 + 0.002 + 0.02  # a 4 cm block 2 mm from each face
+
+    def block(x: float, y: float):
+        return _moved(cube, name=f"block_{x:.2f}_{y:.2f}", position_m=(0.5 + x, y, 0.4), half_size_m=(0.02, 0.02, 0.03))
+
+    assert [round(math.degrees(a)) % 180 for a in closing_directions(cube)] == [0, 90]
+    two = (block(side, 0.0), block(-side, 0.0))  # on the +x and -x faces
+    assert [round(math.degrees(a)) % 180 for a in closing_directions(cube, two)] == [90]  # across y
+    assert pickable(0, cube, room0, neighbours=two).pickable
+    four = (*two, block(0.0, side), block(0.0, -side))
+    assert closing_directions(cube, four) == []
+    assert pickable(0, cube, room0, neighbours=four).reason.startswith("boxed in")
+
+
+@pytest.mark.parametrize("layout", ["spread", "clutter"])
+def test_fewer_than_a_tenth_of_the_objects_of_seeds_0_to_9_are_excluded(layout):
     """The issue's bound on the benchmark's denominator: what is left out must be the exception."""
     excluded, total = [], 0
     for seed in range(10):
         room = room_obstacles(seed)
-        for obj in make_scene(seed).objects:
+        objects = make_scene(seed, layout=layout).objects
+        for obj in objects:
             total += 1
-            verdict = pickable(seed, obj, room)
+            neighbours = tuple(o for o in objects if o is not obj) if layout == "clutter" else ()
+            verdict = pickable(seed, obj, room, neighbours=neighbours)
             if not verdict.pickable:
                 excluded.append((seed, obj.name, verdict.reason))
-    assert total == 38
+    assert total == {"spread": 38, "clutter": 75}[layout]
     assert len(excluded) < 0.1 * total, excluded

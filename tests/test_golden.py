@@ -22,7 +22,7 @@ GOLDEN_OPTIONS = CodecOptions(color="png")
 SUFFIX = ".msgpack"
 
 KNOWN_RETIRED: frozenset[str] = frozenset({
-    "mg.TrackUpdate.v1", "mg.NavigationGoal.v1", "mg.SimReset.v1", "mg.SimReset.v2", "mg.SimGroundTruth.v1", "mg.SimGroundTruth.v2", "mg.GraspResult.v1",
+    "mg.TrackUpdate.v1", "mg.NavigationGoal.v1", "mg.SimReset.v1", "mg.SimReset.v2", "mg.TrackUpdate.v2", "mg.SimGroundTruth.v1", "mg.SimGroundTruth.v2", "mg.GraspResult.v1",
     "mg.JointSetpoint.v1", "mg.VoiceTranscript.v1", "mg.ArmCommand.v1", "mg.GripperCommand.v1", "mg.GraspGoal.v1", "mg.NavigationGoal.v2"})
 """Schema ids whose golden files stay as history although no class decodes them anymore."""
 

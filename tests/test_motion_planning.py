@@ -182,6 +182,27 @@ def test_the_grasp_comes_from_what_the_track_says():
         grasp_geometry(_update(arm_point, (0.06, 0.04, 0.01)).model_copy(update={"point_base_m": None}), 0.03, 0.03)
 
 
+def test_the_fingers_open_only_as_wide_as_the_room_beside_the_object_allows():
+    """A neighbour beside the narrow side: the opening narrows to keep the fingers off it; with
+    no room there, the fingers close across the other side where it has room; with no room on
+    either, the narrow side as without the room (contact sensing stops a finger landing on it)."""
+    from services.motion.grasp_plan import FINGER_SPARE_M, ROOM_SAFETY_M, fit_fingers
+
+    g = ROBOT.gripper
+    free = fit_fingers(0.3, 0.05, 0.04, None, 0.04)
+    assert free[:2] == (pytest.approx(0.3 + math.pi / 2), pytest.approx(0.08)) and "no room measured" in free[2]
+    assert fit_fingers(0.3, 0.05, 0.04, (0.07, 0.07), 0.04)[:2] == free[:2]  # room enough: as without it
+    yaw, width, why = fit_fingers(0.3, 0.05, 0.04, (0.055, 0.03), 0.04)  # 5.5 cm from the centre across the narrow side
+    assert yaw == pytest.approx(0.3 + math.pi / 2) and "narrowed" in why
+    assert width / 2 + g.finger_thickness_m + ROOM_SAFETY_M == pytest.approx(0.055) and (width - 0.04) / 2 >= FINGER_SPARE_M
+    yaw, width, why = fit_fingers(0.3, 0.045, 0.04, (0.022, 0.07), 0.04)  # touching across the narrow side: across the other
+    assert yaw == pytest.approx(0.3) and width == pytest.approx(0.085) and why == "across the long side"
+    yaw, width, why = fit_fingers(0.3, 0.05, 0.04, (0.04, 0.03), 0.04)  # a 2 cm gap beside the narrow side: the finger in its middle
+    assert yaw == pytest.approx(0.3 + math.pi / 2) and width == pytest.approx(0.04 + (0.02 - g.finger_thickness_m)) and "middle" in why
+    yaw, width, why = fit_fingers(0.3, 0.05, 0.04, (0.021, 0.026), 0.04)  # boxed in: no better choice
+    assert (yaw, width) == free[:2] and "no room for a finger" in why
+
+
 def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
     """In reach: a top-down line from the pre-grasp pose down to the grasp, the wrist roll
     continuous along it; out of reach: ``out_of_reach`` with where the base should stand."""

@@ -92,6 +92,7 @@ def test_same_seed_same_scene_and_seeds_differ():
 
 
 def test_a_cluttered_table_has_6_to_10_objects_some_in_contact_none_overlapping_and_leaves_the_spread_scene_alone():
+    touching, total = 0, 0
     for seed in range(10):
         clutter = make_scene(seed, layout="clutter")
         assert clutter.boxes == make_scene(seed).boxes  # the same room
@@ -99,7 +100,9 @@ def test_a_cluttered_table_has_6_to_10_objects_some_in_contact_none_overlapping_
         outlines = [footprint_polygon(o.shape, o.half_size_m, o.position_m[:2], o.yaw_rad) for o in clutter.objects]
         gaps = [min(separation_m(a, b) for j, b in enumerate(outlines) if j != i) for i, a in enumerate(outlines)]
         assert min(gaps) >= 0.0, seed  # no two overlap
-        assert sum(g < 0.005 for g in gaps) >= 2, seed  # some in contact (under 5 mm: no finger fits between)
+        touching += sum(g < 0.005 for g in gaps)  # in contact: under 5 mm, no finger fits between
+        total += len(gaps)
+    assert touching >= total / 3, (touching, total)
     assert make_scene(3, layout="clutter") == make_scene(3, layout="clutter")
     assert make_scene(3) == make_scene(3)
 

@@ -185,3 +185,43 @@ def test_size_position_and_distance_words():
     assert g.ground("the red cup", regions)[0] == 1  # tall
     with pytest.raises(SegmentationError, match="nothing green"):
         g.ground("the green ball", regions)
+
+
+@pytest.mark.parametrize("colour", ["blue", "black"])
+def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
+    """How far from an object's centre the fingers may open, along its two axes, in the strip
+    the fingers go down in: from the depth around its mask, against the twin's truth. A block
+    stands 8 mm beside a cube's face (a black one too: its depth is mostly missing, and the
+    blank it leaves counts): the room across that face is the gap; across the other, free."""
+    import dataclasses
+
+    from services.sim.config import LOOK_POSE_RAD
+    from services.sim.scene import make_scene
+    from services.sim.sensors import WristCamera
+    from services.sim.truth import capture
+    from services.sim.twin import Twin
+    from services.vision.localization import ROOM_M, finger_room
+    from services.vision.tracker import FINGER_STRIP_M
+
+    base = make_scene(0)
+    x0, y0 = 0.56, 0.03  # near the middle of the wrist view from the look pose
+    cube = dataclasses.replace(base.objects[0], position_m=(x0, y0, base.objects[0].position_m[2]), yaw_rad=0.0, color="orange")
+    half = cube.half_size_m[0]
+    block = dataclasses.replace(cube, name="obj1_block", kind="block", color=colour, half_size_m=(0.02, 0.03, half),
+                                position_m=(x0, y0 - (half + 0.008 + 0.03), cube.position_m[2]))
+    twin = Twin(dataclasses.replace(base, objects=(cube, block)))
+    twin.place_arm(LOOK_POSE_RAD)
+    twin.step(200)
+    camera = WristCamera(twin.model)
+    frame, _, geoms = capture(twin, camera, 1)
+    camera.close()
+    mask = geoms == twin.model.geom(cube.name).id
+    loc = localize(frame, mask)
+    room = finger_room(frame, mask, loc, FINGER_STRIP_M)
+    assert room is not None
+    gap = loc.point_base_m[1] - (y0 - half - 0.008)  # to the block's face, from the seen centre (the arm frame's y is the world's)
+    axis_y = abs(loc.major_axis[1]) > 0.7  # which of the cube's axes points at the block
+    across_block, across_free = (room[1], room[0]) if axis_y else (room[0], room[1])
+    assert across_block == pytest.approx(gap, abs=0.004), room
+    assert across_free == pytest.approx(ROOM_M), room
+

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
@@ -99,12 +99,16 @@ class TrackUpdate(Message):
     ``major_axis_base`` the unit direction of the major axis in the base frame, for the wrist roll.
     ``top_z_m`` (its highest points) and ``support_z_m`` (the surface it stands on, from the depth
     around it) are heights in the arm base frame, for how deep a grasp may go.
+    ``clear_m`` is the room beside it for a gripper's fingers (``(across_minor, across_major)``:
+    from its centre to the nearest thing standing beside it along its minor and its major axis,
+    in the strip the fingers go down in; as far as was looked where nothing is nearer), from the
+    depth around it in the frame it was last seen in; None where unknown.
     ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
-    Version 2 added ``top_z_m`` and ``support_z_m``.
+    Version 2 added ``top_z_m`` and ``support_z_m``, version 3 ``clear_m``.
     """
 
     SCHEMA = "TrackUpdate"
-    VERSION = 2
+    VERSION = 3
 
     stamp_ns: Stamp
     track_id: Identifier
@@ -122,6 +126,7 @@ class TrackUpdate(Message):
     major_axis_base: Vec3 | None = None
     top_z_m: float | None = None
     support_z_m: float | None = None
+    clear_m: tuple[Annotated[float, Field(ge=0.0, le=10.0)], Annotated[float, Field(ge=0.0, le=10.0)]] | None = None
     confidence: Fraction
     age_ms: float = Field(ge=0.0)
     lost: bool = False

@@ -249,8 +249,12 @@ class GraspRun:
             self.track.offer(update, time.monotonic())
 
     def estimate(self, last: int = 1) -> GraspGeometry:
-        """The grasp from the track's ``last`` best newest views (``TrackFilter.estimate``)."""
-        return self.track.estimate(self.s.open_margin_m, last)
+        """The grasp from the track's ``last`` best newest views (``TrackFilter.estimate``); with
+        no fresh view since the track was last cleared, the attempt ends (lost, to retry)."""
+        try:
+            return self.track.estimate(self.s.open_margin_m, last)
+        except ValueError as exc:
+            raise GraspStop(LOST, str(exc), retry=True) from None
 
     # ----------------------------------------------------------------------------- phases
     async def locate(self) -> None:
@@ -264,7 +268,7 @@ class GraspRun:
                     raise GraspStop(LOST, found)
                 found = await self.search(found)
             await self.confirm(found)
-        await self.wait(lambda: self.track.accepted, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
+        await self.wait(lambda: len(self.track.updates) > 0, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
         pan = float(self.arm.current_q()[0])
         if abs(pan) > FACE_PAN_RAD and self.goal.allow_base_motion and self.alive["base"]:
             await self.face_target(pan)
@@ -587,7 +591,8 @@ class GraspRun:
         await self.feedback("ik")
         self.target = self.estimate()
         pregrasp, line = await self.solve_or_approach(self.target)
-        await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm")
+        await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm, "
+                                    f"{self.target.fingers}")
         await self.feedback("precheck")
         self.precheck(pregrasp, line)
         self.grip("position", width_m=self.target.open_width_m)

@@ -24,6 +24,9 @@ SUPPORT_HALF_M = 0.25  # and its half size around the object
 MIN_PREGRASP_M = 0.06  # the shortest approach line
 WAYPOINT_TOL_M = 0.005  # the approach line's waypoints before the grasp pose: near enough
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
+FINGER_SPARE_M = 0.008  # the least room an open finger leaves beside the object's side (the estimate's error)
+ROOM_SAFETY_M = 0.005  # kept between an open finger's outer face and the nearest thing beside the object
+FINGER_MIN_SLACK_M = 0.004  # a gap narrower than a finger and this is taken as no gap
 
 
 class GraspStop(MobigraspError):
@@ -41,13 +44,15 @@ class GraspStop(MobigraspError):
 class GraspGeometry:
     """Where to grasp, ``base_link`` frame: the TCP at ``grasp_m``, the fingers closing along
     ``closing_yaw_rad`` (across the object's narrow side), opened to ``open_width_m`` first; the
-    object's estimated ``top_z_m`` and ``bottom_z_m``."""
+    object's estimated ``top_z_m`` and ``bottom_z_m``; ``fingers`` says how the closing and the
+    opening were chosen (``fit_fingers``)."""
 
     grasp_m: np.ndarray
     closing_yaw_rad: float
     open_width_m: float
     top_z_m: float
     bottom_z_m: float
+    fingers: str = ""
 
     @property
     def support(self) -> Box:
@@ -82,9 +87,44 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -
     depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
     tcp_z = top - depth + g.finger_length_m / 2
     major = update.major_axis_base or (1.0, 0.0, 0.0)
-    closing = math.atan2(major[1], major[0]) + math.pi / 2  # across the narrow side
-    open_width = min(g.max_width_m, max(minor + open_margin_m, 0.05))
-    return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height)
+    major_yaw = math.atan2(major[1], major[0])
+    closing, open_width, fingers = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m)
+    return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height, fingers)
+
+
+def fit_fingers(major_yaw: float, major: float, minor: float, clear: tuple[float, float] | None,
+                open_margin_m: float) -> tuple[float, float, str]:
+    """The closing direction, opening and why (yaw rad, width m, text) for an object ``major`` x
+    ``minor`` whose major axis points along ``major_yaw``: across its narrow side, opened
+    ``open_margin_m`` wider (at least 5 cm). With ``clear`` (the track's room beside it, from its
+    centre across its minor and its major axis), each side's gap (from the object's side to the
+    nearest thing beside it) is fitted: where a finger fits with ``FINGER_SPARE_M`` to the object
+    and ``ROOM_SAFETY_M`` to the neighbour, the opening is narrowed to keep that; where it fits
+    with less, the finger goes down the middle of the gap; of the two directions, the one whose
+    finger keeps the most room (the narrow side by 5 mm's preference). Where no finger fits
+    either gap, the narrow side, as without ``clear``."""
+    g = ROBOT.gripper
+    yaw, width = major_yaw + math.pi / 2, min(g.max_width_m, max(minor + open_margin_m, 0.05))
+    if clear is None:
+        return yaw, width, "across the narrow side (no room measured beside it)"
+    best, best_score = (yaw, width, f"across the narrow side: no room for a finger beside either side "
+                                    f"({clear[0] * 1000:.0f} and {clear[1] * 1000:.0f} mm from its centre)"), -math.inf
+    for yaw, across, room, preference, side in ((major_yaw + math.pi / 2, minor, clear[0], 0.005, "narrow"),
+                                                (major_yaw, major, clear[1], 0.0, "long")):
+        want = min(g.max_width_m, max(across + open_margin_m, 0.05))
+        slack = room - across / 2 - g.finger_thickness_m  # the gap beside the object, less a finger
+        if across + 2 * FINGER_SPARE_M > g.max_width_m or slack < FINGER_MIN_SLACK_M:
+            continue
+        if slack >= FINGER_SPARE_M + ROOM_SAFETY_M:
+            width = min(want, 2 * (room - g.finger_thickness_m - ROOM_SAFETY_M))
+            score = min((width - across) / 2, FINGER_SPARE_M + ROOM_SAFETY_M)
+            how = f", narrowed to the room beside it ({room * 1000:.0f} mm from its centre)" if width < want else ""
+        else:  # tight: the finger down the middle of the gap
+            width, score = min(across + slack, g.max_width_m), slack / 2
+            how = f", the fingers down the middle of a {(room - across / 2) * 1000:.0f} mm gap"
+        if score + preference > best_score:
+            best, best_score = (yaw, width, f"across the {side} side{how}"), score + preference
+    return best
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,10 @@ tests drive it with synthetic updates.
 * **The estimate**: the median of the ``last`` most confident of the newest ``3 * last`` fresh
   views (confidence in steps of 0.1, the newer first among equals): close up, a dark object's
   depth thins out and its views lose confidence, and the better views before count. The height
-  is the 80th percentile of every view's, the support the 20th percentile of the surfaces seen
-  (the surface does not rise: a close view's ring may lie on the object itself).
+  is the 80th percentile of every view's, and so is the width across the narrow side at least
+  (close up, a view may show only part of it); the support is the 20th percentile of the
+  surfaces seen (the surface does not rise: a close view's ring may lie on the object itself),
+  the finger room the least of the views the point is the median of.
 """
 
 from __future__ import annotations
@@ -99,9 +101,15 @@ class TrackFilter:
             tops = [u.top_z_m for u in recent if u.top_z_m is not None]
             points = [u.point_base_m for u in recent if u.point_base_m is not None]
             extents = [u.extent_m for u in recent if u.extent_m is not None]
+            clears = [u.clear_m for u in recent if u.clear_m is not None]
             best = best.model_copy(update={"point_base_m": tuple(np.median(points, axis=0).tolist()),
                                            "extent_m": tuple(np.median(extents, axis=0).tolist()),
-                                           "top_z_m": float(np.median(tops)) if tops else None})
+                                           "top_z_m": float(np.median(tops)) if tops else None,
+                                           "clear_m": tuple(np.min(clears, axis=0).tolist()) if clears else None})
+        minors = [u.extent_m[1] for u in self.updates if u.extent_m is not None]
+        if best.extent_m is not None and minors:  # close up, a view may show part of its width: not narrower than most views
+            major, minor, vertical = best.extent_m
+            best = best.model_copy(update={"extent_m": (major, max(minor, float(np.percentile(minors, 80))), vertical)})
         supports = [u.support_z_m for u in self.updates if u.support_z_m is not None]
         if supports:
             best = best.model_copy(update={"support_z_m": float(np.percentile(supports, 20))})

@@ -104,7 +104,10 @@ TOUCH_GAP_M = (0.0005, 0.004)
 """How far apart a cluttered object is put from the neighbour it is set beside (in contact, for
 the gripper's fingers: no finger goes between them)."""
 TOUCH_SHARE = 0.5
-"""The share of a cluttered table's objects (after the first) set beside another."""
+"""The chance that a cluttered table's object (after the first) is set beside another (one not
+beside a third already: in contact in pairs)."""
+FREE_GAP_M = 0.015
+"""How far a cluttered object is from every other it is not set beside (a finger fits between)."""
 
 
 def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_objects: int | None = None,
@@ -147,8 +150,7 @@ def make_scene(seed: int, variant: Literal["indoor", "outdoor"] = "indoor", n_ob
                                  float(rng.uniform(0, math.pi)), (0.45, 0.42, 0.35, 1)))
         diffuse, direction = float(rng.uniform(0.8, 1.0)), tuple(np.round(rng.uniform(-0.5, 0.5, 2), 3).tolist()) + (-1.0,)
     if layout == "clutter":
-        objects = _clutter(rng, table_x, table_h, n_objects)
-        return SceneSpec(seed, variant, tuple(boxes), tuple(objects), table_h, diffuse, direction)
+        return SceneSpec(seed, variant, tuple(boxes), tuple(_clutter(rng, table_x, table_h, n_objects)), table_h, diffuse, direction)
     objects: list[ObjectSpec] = []
     count = n_objects if n_objects is not None else int(rng.integers(3, 7))
     taken: list[tuple[float, float, float]] = []
@@ -222,20 +224,24 @@ def separation_m(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _clutter(rng: np.random.Generator, table_x: float, table_h: float, n_objects: int | None) -> list[ObjectSpec]:
-    """6-10 objects on the near part of the work table, about half set beside another."""
+    """6-10 objects on the near part of the work table, pairs of them in contact."""
     count = n_objects if n_objects is not None else int(rng.integers(CLUTTER_COUNT[0], CLUTTER_COUNT[1] + 1))
     objects: list[ObjectSpec] = []
     outlines: list[np.ndarray] = []
-    x_range, y_range = (table_x + 0.05, table_x + 0.20), (-0.24, 0.24)
-    for i in range(count):
-        kind, shape, half, _ = _draw_object(rng, i)
+    paired: set[int] = set()
+    x_range, y_range = (table_x + 0.04, table_x + 0.14), (-0.20, 0.20)  # where the spread layout's objects are, and wider
+    for i in range(count + 6):  # an object that finds no room is drawn again (up to 6 times in all)
+        if len(objects) == count:
+            break
+        kind, shape, half, _ = _draw_object(rng, len(objects))
         yaw = float(rng.uniform(-math.pi, math.pi))
-        beside = objects and rng.uniform() < TOUCH_SHARE
-        gap = float(rng.uniform(*TOUCH_GAP_M)) if beside else 0.01
-        placed = None
-        for _ in range(200):
+        alone = [j for j in range(len(objects)) if j not in paired]
+        beside = bool(alone) and rng.uniform() < TOUCH_SHARE
+        gap = float(rng.uniform(*TOUCH_GAP_M)) if beside else FREE_GAP_M
+        placed, j = None, -1
+        for _ in range(500):
             if beside:  # beside a neighbour, along a random direction, as near as the gap allows
-                j = int(rng.integers(len(objects)))
+                j = alone[int(rng.integers(len(alone)))]
                 a = float(rng.uniform(-math.pi, math.pi))
                 u = np.array([math.cos(a), math.sin(a)])
                 centre = np.asarray(objects[j].position_m[:2])
@@ -247,12 +253,14 @@ def _clutter(rng: np.random.Generator, table_x: float, table_h: float, n_objects
             else:
                 xy = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
                 outline = footprint_polygon(shape, half, (float(xy[0]), float(xy[1])), yaw)
-            on_table = x_range[0] - 0.03 <= xy[0] <= x_range[1] + 0.05 and y_range[0] - 0.03 <= xy[1] <= y_range[1] + 0.03
-            if on_table and all(separation_m(outline, other) >= min(gap, 0.01) - 1e-9 for other in outlines):
+            on_table = x_range[0] - 0.01 <= xy[0] <= x_range[1] + 0.03 and y_range[0] - 0.03 <= xy[1] <= y_range[1] + 0.03
+            if on_table and all(separation_m(outline, other) >= (gap if k == j else FREE_GAP_M) - 1e-9 for k, other in enumerate(outlines)):
                 placed = (float(xy[0]), float(xy[1]))
                 break
         if placed is None:
-            continue  # the table is full: fewer objects this time
+            continue  # no room for this one: another draw
+        if beside:
+            paired |= {j, len(objects)}
         outlines.append(outline)
         objects.append(_finish_object(rng, len(objects), kind, shape, half, placed, table_h, yaw))
     return objects

@@ -116,6 +116,97 @@ def _support_z(frame: RGBDFrame, mask: np.ndarray, T_arm_camera: np.ndarray, top
     return float(np.median(below))
 
 
+ROOM_M = 0.06
+"""How far from the object's centre the finger room is looked for; farther counts as free (an
+open finger's outer face is at most 5.5 cm out)."""
+ROOM_ABOVE_SUPPORT_M = 0.008
+"""A point this far above the support (or higher) beside the object stands in a finger's way."""
+ROOM_MASK_GROW_PX = 4
+"""The mask grown by this much before its surroundings are read: its own edge is not a neighbour."""
+ROOM_BLANK_PX = 9
+"""Pixels without depth count beside the object where they are most of a square this wide around
+them (a dark surface, whose depth is mostly missing)."""
+ROOM_MIN_POINTS = 3
+"""The nearest few points of a neighbour are ignored below this many (a stray pixel is not one)."""
+ROOM_STEP_PX = 2
+"""The room is read from every second pixel each way (a neighbour is tens of pixels wide)."""
+
+
+def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float, room_m: float = ROOM_M,
+                support_z_m: float | None = None) -> tuple[float, float] | None:
+    """The free room beside the object for a parallel gripper's fingers, arm base frame:
+    ``(across_minor, across_major)``, each the distance from the object's centre (``loc``'s
+    point) to the nearest thing standing beside it along that axis, within a strip ``strip_m``
+    wide across it (where the fingers go), looked for out to ``room_m`` (none nearer: ``room_m``).
+    What stands beside it: depth points outside the mask, more than ``ROOM_ABOVE_SUPPORT_M``
+    above the support, and pixels without depth (a black surface: something may stand there),
+    placed where their ray crosses the height of the object's top; those between the object's
+    own sides (nearer the centre along the axis than its half size) are not in a finger's way.
+    Every ``ROOM_STEP_PX``-th pixel each way is read. The support is ``loc``'s, else ``support_z_m``
+    (seen before). Where the image ends nearer than that along an axis, the room is as far as it
+    shows (what stands beyond is unknown). None without a joint state or a support."""
+    support = loc.support_z_m if loc.support_z_m is not None else support_z_m
+    if frame.joint_state is None or loc.point_base_m is None or support is None:
+        return None
+    centre = np.asarray(loc.point_base_m[:2])
+    k = frame.intrinsics
+    z_obj = loc.point_camera_m[2]
+    grow = int(math.ceil(room_m * 1.2 * k.fx_px / max(z_obj, 0.05)))  # the room, in pixels at the object's depth (and nearer)
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    y0, y1 = max(0, ys.min() - grow), min(h, ys.max() + grow + 1)
+    x0, x1 = max(0, xs.min() - grow), min(w, xs.max() + grow + 1)
+    own = cv2.dilate(mask[y0:y1, x0:x1].astype(np.uint8), np.ones((2 * ROOM_MASK_GROW_PX + 1,) * 2, np.uint8)) > 0
+    depth = frame.depth[y0:y1, x0:x1].astype(np.float64) * frame.depth_scale_m
+    T = fk(frame.joint_state.position) @ T_flange_camera()
+    # without depth: only where it is a surface's worth (a black object), not the thin seams of
+    # missing depth along edges
+    blank = cv2.blur((depth <= 0).astype(np.float32), (ROOM_BLANK_PX, ROOM_BLANK_PX)) > 0.5
+    read = np.zeros_like(own)
+    read[::ROOM_STEP_PX, ::ROOM_STEP_PX] = True
+    vy, vx = np.nonzero(read & ~own & ((depth > 0) | blank))
+    rays = np.stack([(vx + x0 - k.cx_px) / k.fx_px, (vy + y0 - k.cy_px) / k.fy_px, np.ones(len(vx))], axis=1) @ T[:3, :3].T
+    z = depth[vy, vx]
+    seen = z > 0
+    pts = rays[seen] * z[seen, None] + T[:3, 3]
+    pts = pts[pts[:, 2] > support + ROOM_ABOVE_SUPPORT_M]
+    # no depth (a black surface, a shadow): something may stand there; where its ray crosses the
+    # height of the object's top, it is taken to stand
+    top = loc.top_z_m if loc.top_z_m is not None else support + 0.03
+    dark = rays[~seen]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (top - T[2, 3]) / dark[:, 2]
+    dark = dark[np.isfinite(s) & (s > 0)] * s[np.isfinite(s) & (s > 0), None] + T[:3, 3]
+    pts = np.concatenate([pts, dark])
+    major = np.array(loc.major_axis[:2], dtype=np.float64)
+    major /= max(float(np.linalg.norm(major)), 1e-9)
+    minor = np.array([-major[1], major[0]])
+    rel = pts[:, :2] - centre
+    along_major, along_minor = rel @ major, rel @ minor
+    half_major, half_minor = loc.extent_m[0] / 2, loc.extent_m[1] / 2
+
+    def nearest(along: np.ndarray, across: np.ndarray, half: float) -> float:
+        d = np.abs(along[(np.abs(across) < strip_m / 2) & (np.abs(along) > half) & (np.abs(along) < room_m)])
+        return float(np.sort(d)[ROOM_MIN_POINTS - 1]) if len(d) >= ROOM_MIN_POINTS else room_m
+
+    def in_view(axis: np.ndarray) -> float:
+        """How far out along ``axis`` (both ways) the image shows, at the support's height."""
+        steps = np.arange(0.0, room_m + 1e-9, 0.002)
+        seen = room_m
+        for sign in (1.0, -1.0):
+            xy = centre + sign * steps[:, None] * axis
+            p = (np.column_stack([xy, np.full(len(steps), support)]) - T[:3, 3]) @ T[:3, :3]  # into the camera frame
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u, v = k.fx_px * p[:, 0] / p[:, 2] + k.cx_px, k.fy_px * p[:, 1] / p[:, 2] + k.cy_px
+            outside = ~((p[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))
+            if outside.any():
+                seen = min(seen, float(steps[int(np.argmax(outside))]))
+        return seen
+
+    return (min(nearest(along_minor, along_major, half_minor), in_view(minor)),
+            min(nearest(along_major, along_minor, half_major), in_view(major)))
+
+
 def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
     """The axes: in the base frame, the smallest rectangle around the points seen from above (z
     up: the sides of a box, whichever way it turns; a square's too, where principal axes are
