@@ -61,22 +61,31 @@ BASE_CLEARANCE_M = 0.03
 """The base's footprint must keep this far from every obstacle of the room."""
 
 
-def top_down_reach_m(top_z_m: float) -> float | None:
-    """How far from the arm's axis (horizontally, world or base frame alike) the tool reaches
-    top-down to an object's top at ``top_z_m`` (the base on the floor), from the description's
-    DH model: pointing down, the wrist pitch joint stands the wrist link and the tool above the
-    top, and the upper and fore arm (shoulder pitch to wrist pitch) must span the rest, less
-    ``REACH_MARGIN_M``. None where the height is out of their reach."""
+GRASP_TILT_RAD = math.radians(30.0)
+"""The grasps the judge allows: top-down, or tilted up to this much outwards (the motion
+service's ``oblique`` approach tilts as much)."""
+
+
+def grasp_reach_m(top_z_m: float, tilt_rad: float = GRASP_TILT_RAD) -> float | None:
+    """How far from the arm's axis (horizontally, world or base frame alike) the tool reaches an
+    object's top at ``top_z_m`` (the base on the floor), pointing down or tilted outwards by up
+    to ``tilt_rad``, from the description's DH model: the wrist pitch joint stands the wrist
+    link and the tool back along the tool's axis from the top, and the upper and fore arm
+    (shoulder pitch to wrist pitch) must span the rest, less ``REACH_MARGIN_M``. None where the
+    height is out of their reach."""
     from common.robot.description import ROBOT
 
     j = ROBOT.joints
     shoulder_z = ROBOT.base.arm_mount_xyz_m[2] + j[0].d_m
-    wrist_z = top_z_m + ROBOT.gripper.tcp_from_flange_m + j[4].d_m
+    wrist = ROBOT.gripper.tcp_from_flange_m + j[4].d_m  # tool point to wrist pitch joint
     span = j[1].a_m + j[2].a_m - REACH_MARGIN_M
-    dz = wrist_z - shoulder_z
-    if abs(dz) >= span:
-        return None
-    return math.sqrt(span * span - dz * dz) + j[0].a_m
+    best = None
+    for tilt in np.linspace(0.0, tilt_rad, 7):
+        dz = top_z_m + wrist * math.cos(tilt) - shoulder_z
+        if abs(dz) < span:
+            reach = math.sqrt(span * span - dz * dz) + wrist * math.sin(tilt) + j[0].a_m
+            best = reach if best is None else max(best, reach)
+    return best
 
 
 @dataclass(frozen=True)
@@ -117,7 +126,7 @@ def closing_directions(obj: ObjectSpec, neighbours: tuple[ObjectSpec, ...] = ())
 
 def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0, radius_step_m: float = 0.02,
              neighbours: tuple[ObjectSpec, ...] = ()) -> Verdict:
-    """Whether this gripper could pick ``obj`` top-down from some base pose in the room of
+    """Whether this gripper could pick ``obj`` (top-down or tilted) from some base pose in the room of
     ``seed``: its narrow side fits the open fingers, it is tall enough for them, some closing
     direction leaves room for both fingers between it and its ``neighbours`` (the other objects
     on the table), the arm reaches its top, and a base pose facing it with the object within the
@@ -138,7 +147,7 @@ def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0
         return Verdict(False, "boxed in: no closing direction leaves room for both fingers between it and its neighbours")
     base = ROBOT.base
     top_z = obj.position_m[2] + hz
-    far = top_down_reach_m(top_z)
+    far = grasp_reach_m(top_z)
     if far is None:
         return Verdict(False, f"out of the arm's reach in height: its top at {top_z:.2f} m")
     near = base.length_m / 2 - base.arm_mount_xyz_m[0] + max(hx, hy)  # the object in front of the base, not under it

@@ -49,12 +49,12 @@ DARK = {"black"}
 
 
 def in_reach_at_start(obj) -> bool:
-    """The object within the arm's top-down reach from the start pose (the origin, facing +x),
-    by the judge's geometry (``bench.judge.top_down_reach_m``): no base motion needed."""
-    from bench.judge import top_down_reach_m
+    """The object within the arm's reach (top-down or tilted) from the start pose (the origin,
+    facing +x), by the judge's geometry (``bench.judge.grasp_reach_m``): no base motion needed."""
+    from bench.judge import grasp_reach_m
     from common.robot.description import ROBOT
 
-    far = top_down_reach_m(obj.position_m[2] + obj.half_size_m[2])
+    far = grasp_reach_m(obj.position_m[2] + obj.half_size_m[2])
     return far is not None and math.dist((ROBOT.base.arm_mount_xyz_m[0], 0.0), obj.position_m[:2]) <= far
 
 

@@ -226,6 +226,35 @@ def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
     assert stop.value.standoff.distance_m > 0.5
 
 
+def test_beyond_the_top_down_reach_the_grasp_tilts_outwards_and_keeps_the_finger_tips_as_high(ik):
+    """Past the farthest top-down grasp, ``auto`` tilts the approach 30 degrees outwards (the
+    wrist link leaning back over the arm reaches farther); the fingers closing along the tilt,
+    the lower pad's tip stays no lower than a top-down grasp's tips would be (the grasp raised)."""
+    from services.motion.grasp_plan import GraspStop, grasp_geometry, plan_grasp
+    from services.motion.ik import OBLIQUE_TILT_RAD
+
+    g = ROBOT.gripper
+
+    def geometry(r: float):  # the major axis across the line from the arm: the fingers close along it, the worst case
+        return grasp_geometry(_update((r, 0.0, 0.05), (0.05, 0.03, 0.05), (0.0, 1.0, 0.0)), 0.05, 0.03)
+    top_reach = None
+    for r in np.arange(0.40, 0.70, 0.01):
+        try:
+            plan_grasp(ik, geometry(r), "top")
+        except GraspStop:
+            top_reach = float(r)
+            break
+    assert top_reach is not None
+    far = geometry(top_reach + 0.03)
+    plan = plan_grasp(ik, far)
+    assert plan.mode == "oblique"
+    assert math.acos(-plan.axis[2]) == pytest.approx(OBLIQUE_TILT_RAD, abs=1e-6) and plan.axis[0] > 0  # tilted outwards
+    T = T_base_arm() @ fk(plan.line[-1], "tcp")
+    tips = [T[:3, 3] + side * far.open_width_m / 2 * T[:3, 0] + g.finger_length_m / 2 * T[:3, 2] for side in (1.0, -1.0)]
+    assert min(t[2] for t in tips) >= far.grasp_m[2] - g.finger_length_m / 2 - 0.002, tips
+    assert np.linalg.norm(T[:3, 3][:2] - far.grasp_m[:2]) < 0.001  # over the object's centre
+
+
 def test_collaborative_mode_keeps_the_tool_under_its_speed_cap():
     """A fast sweep: at full speed the TCP goes well over 250 mm/s; with the cap, the scale that
     ``plan_motion`` picks streams it (the very ruckig trajectory, through our FK) under 250 mm/s."""

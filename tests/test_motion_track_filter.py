@@ -84,6 +84,22 @@ def test_the_support_is_a_low_percentile_of_the_surfaces_seen(track):
     assert geometry.bottom_z_m == pytest.approx(table, abs=1e-6)
 
 
+def test_the_width_and_the_finger_room_are_not_what_one_close_view_says():
+    """Close up, a view may show part of the object's width, or miss the neighbour beside it:
+    the grasp's width is at least most views' (80th percentile), the room a low percentile."""
+    partial = TrackFilter("t", min_confidence=0.5, max_jump_m=0.05)
+    for i in range(5):
+        partial.offer(update(extent=(0.06, 0.04, 0.05), seq=i), float(i))
+    partial.offer(update(extent=(0.06, 0.02, 0.05), seq=5), 5.0)  # close up: part of its width
+    assert partial.estimate(MARGIN_M).open_width_m == pytest.approx(0.04 + MARGIN_M)  # not the close view's 2 cm + margin
+    neighbour = TrackFilter("t", min_confidence=0.5, max_jump_m=0.05)
+    for i in range(6):  # a neighbour 3.5 cm from the centre across the narrow side, missed by the last two views
+        neighbour.offer(update(extent=(0.06, 0.04, 0.05), seq=i).model_copy(update={"clear_m": (0.035 if i < 4 else 0.06, 0.06)}), float(i))
+    geometry = neighbour.estimate(MARGIN_M)
+    assert math.cos(geometry.closing_yaw_rad) == pytest.approx(1.0, abs=1e-6) or math.cos(geometry.closing_yaw_rad) == pytest.approx(-1.0, abs=1e-6)
+    assert geometry.fingers == "across the long side"  # the fingers close along x: off the neighbour beside it in y
+
+
 def test_clear_forgets_the_views_before_a_drive(track):
     track.offer(update(x=0.30), 1.0)
     track.clear()

@@ -8,9 +8,11 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   track ``<goal id>``. A goal with a ``track_id`` uses that track. Either way the first fresh
   ``vision/track`` update with a 3D point locates the target.
 * ``ik``: the grasp pose from what the track says (``grasp_geometry``), solved with placo, and
-  a straight approach line to it (``plan_grasp``). The goal's ``auto`` approach means top-down:
-  from the side, a table-top object is lost by the wrist camera on the way, and the fingers
-  sweep the table (``front`` stays available when a goal asks for it).
+  a straight approach line to it (``plan_grasp``). The goal's ``auto`` approach means top-down,
+  else ``oblique`` (tilted 30 degrees outwards: it reaches a few centimetres farther, over a
+  table's edge that stops the base): from the side, a table-top object is lost by the wrist
+  camera on the way, and the fingers sweep the table (``front`` stays available when a goal
+  asks for it).
 * ``approach_base``: out of reach, and the goal allows base motion, the base's Approach action
   (``base/navigate``, mode ``approach`` on this track) brings the target to the standoff distance
   ``ik.standoff`` gives, guided by the track; the grasp is then solved again from views taken after
@@ -74,8 +76,8 @@ from common.schemas.types import Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.contact import ContactSensor, ContactWatch
-from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, plan_grasp
-from services.motion.ik import ArmIK, IKError, Standoff
+from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, oblique_grasp, plan_grasp
+from services.motion.ik import Approach, ArmIK, IKError, Standoff
 from services.motion.track_filter import TrackFilter
 
 if TYPE_CHECKING:
@@ -158,6 +160,8 @@ class GraspRun:
         self.track = TrackFilter(self.track_id, settings.min_track_confidence, settings.max_track_jump_m)
         self.tracking_required = True
         self.target: GraspGeometry | None = None
+        self.mode: Approach = "top"
+        """The approach the present plan takes (``plan_grasp``'s: top or oblique for ``auto``)."""
         self.gripper: GripperState | None = None
         self.vision_at_start: set[str] = set()
         self.base_at_start: set[str] = set()
@@ -396,6 +400,11 @@ class GraspRun:
         self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
         return plan.pregrasp, plan.line
 
+    def aimed(self, geometry: GraspGeometry) -> GraspGeometry:
+        """``geometry`` as the present approach mode grasps it (an ``oblique`` grasp is raised:
+        ``oblique_grasp``)."""
+        return oblique_grasp(self.arm.ik, geometry) if self.mode == "oblique" else geometry
+
     async def solve_or_approach(self, target: GraspGeometry) -> tuple[np.ndarray, list[np.ndarray]]:
         """``solve``; out of reach, the base brings the target into reach (``approach_base``:
         the base's Approach action on this track, as often as ``max_base_approaches``) and the
@@ -522,7 +531,7 @@ class GraspRun:
                 return
             seen = self.track.accepted
             try:  # the pre-grasp pose only (one IK from the present target): the line is planned again at the pose
-                self.target = self.estimate()
+                self.target = self.aimed(self.estimate())
                 pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
                 if np.linalg.norm(pre - aimed[0]) < RETARGET_DEADBAND_M:
                     return  # the same target, give or take the views' jitter
@@ -591,6 +600,7 @@ class GraspRun:
         await self.feedback("ik")
         self.target = self.estimate()
         pregrasp, line = await self.solve_or_approach(self.target)
+        self.target = self.aimed(self.target)
         await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm, "
                                     f"{self.target.fingers}")
         await self.feedback("precheck")
@@ -605,6 +615,7 @@ class GraspRun:
             pregrasp, line = self.solve(self.target, seed=arm.current_q())
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
+        self.target = self.aimed(self.target)
         self.precheck(pregrasp, line)
         await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
         self.grip("position", width_m=self.target.open_width_m)
@@ -622,11 +633,15 @@ class GraspRun:
         await self.feedback("verify")
         self.verify(grip)
         await self.feedback("lift")
-        lift = arm.tcp_m() + (0.0, 0.0, self.goal.lift_height_m)
-        try:
-            q_lift = arm.ik.solve(lift, "auto", self.target.closing_yaw_rad, seed=arm.current_q()).q
-        except IKError as exc:
-            raise GraspStop(FAILED, f"cannot lift: {exc}") from None
+        q_lift = None
+        for height, mode in ((self.goal.lift_height_m, self.mode), (self.goal.lift_height_m, "top"), (self.goal.lift_height_m / 2, self.mode)):
+            try:  # straight up as it was grasped, else turned top-down, else half as high
+                q_lift = arm.ik.solve(arm.tcp_m() + (0.0, 0.0, height), mode, self.target.closing_yaw_rad, seed=arm.current_q()).q
+                break
+            except IKError as exc:
+                why = str(exc)
+        if q_lift is None:
+            raise GraspStop(FAILED, f"cannot lift: {why}")
         self.target = None  # the object goes up with the fingers: no support surface under them now
         await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
         await asyncio.sleep(self.s.settle_s)
@@ -694,7 +709,8 @@ class GraspRun:
         await self.feedback("locate", f"{why}; backing off for another look")
         with contextlib.suppress(IKError):  # straight up first: the fingers may be around or on the object
             up = arm.tcp_m() + (0.0, 0.0, self.s.pregrasp_distance_m)
-            q_up = arm.ik.solve(up, "top", None, seed=arm.current_q(), tolerance_m=WAYPOINT_TOL_M).q
+            q_up = arm.ik.solve(up, self.mode if self.mode in ("top", "oblique") else "top", None, seed=arm.current_q(),
+                                tolerance_m=WAYPOINT_TOL_M).q
             await self.move(q_up, self.scale * self.s.approach_speed_scale, "backing off")
         if self.look_q is not None:
             await self.move(self.look_q, self.scale, "back to the look pose")

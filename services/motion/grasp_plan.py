@@ -6,7 +6,7 @@ tests and the benchmarks' judge (``bench/judge.py``) call them on synthetic or t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -133,22 +133,57 @@ class GraspPlan:
     line: list[np.ndarray]  # joints along it, the grasp pose last
     axis: np.ndarray  # the approach direction (base_link)
     distance_m: float  # the approach line's length
-    mode: Approach  # top or front
+    mode: Approach  # top, oblique or front
+    grasp_m: np.ndarray | None = None  # the TCP at the grasp pose (an oblique grasp is raised)
 
 
 def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", distance_m: float = 0.12, steps: int = 4,
                seed: np.ndarray | None = None) -> GraspPlan:
     """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
-    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``GraspStop``
-    (``out_of_reach``, with the standoff pose where the base should stand) if there is none: a
-    standoff for the grasp pose, or, where the grasp pose reaches and the line does not, for the
-    shortest line's start (higher up, so nearer)."""
-    mode: Approach = "top" if approach == "auto" else approach  # auto: top-down (see the module's ik)
-    hardest = geometry.grasp_m  # where the base must bring into reach: the grasp, or the line's start
+    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``auto``: top-down,
+    else ``oblique`` (tilted outwards: it reaches farther; the grasp raised by as much as the
+    tilt lowers a finger, ``oblique_grasp``). ``GraspStop`` (``out_of_reach``, with the standoff
+    pose where the base should stand for a top-down grasp) if there is none: a standoff for the
+    grasp pose, or, where the grasp pose reaches and the line does not, for the shortest line's
+    start (higher up, so nearer)."""
+    modes: tuple[Approach, ...] = ("top", "oblique") if approach == "auto" else (approach,)
+    whys, hardest = [], geometry.grasp_m
+    for mode in modes:
+        target = oblique_grasp(ik, geometry) if mode == "oblique" else geometry
+        plan, why, hard = _plan_line(ik, target, mode, distance_m, steps, seed)
+        if plan is not None:
+            return plan
+        whys.append(why)
+        if mode == modes[0]:
+            hardest = hard
+    first: Approach = "top" if modes[0] in ("top", "oblique") else modes[0]
+    try:
+        stand = ik.standoff(hardest, first)
+    except IKError:
+        stand = None
+    raise GraspStop(GraspOutcome.OUT_OF_REACH, "; ".join(whys), stand)
+
+
+def oblique_grasp(ik: ArmIK, geometry: GraspGeometry) -> GraspGeometry:
+    """``geometry`` for the ``oblique`` approach: the tilted fingers closing along a direction
+    that leans with the tilt put one pad lower by up to half the opening times the tilt's sine;
+    the grasp is raised by that, so that the lower finger tip stays where a top-down one would."""
+    axis = ik.approach_axis(geometry.grasp_m, "oblique")
+    c = np.array([math.cos(geometry.closing_yaw_rad), math.sin(geometry.closing_yaw_rad), 0.0])
+    tilted = c - (c @ axis) * axis
+    drop = geometry.open_width_m / 2 * abs(tilted[2]) / float(np.linalg.norm(tilted))
+    return replace(geometry, grasp_m=geometry.grasp_m + np.array([0.0, 0.0, drop]))
+
+
+def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: float, steps: int,
+               seed: np.ndarray | None) -> tuple[GraspPlan | None, str, np.ndarray]:
+    """One approach mode's plan, or None with why and the point the base must bring into reach
+    (the grasp, or the line's start where the grasp reaches and the line does not)."""
+    hardest = geometry.grasp_m
     try:
         grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
         axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
-        hardest = geometry.grasp_m - axis * MIN_PREGRASP_M  # the grasp reaches: the line's start is what does not
+        hardest = geometry.grasp_m - axis * MIN_PREGRASP_M
         why = ""
         for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
             line: list[np.ndarray] = []
@@ -161,11 +196,7 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
                 why = f"no {mode} approach line to the grasp: {exc}"
                 continue
             line.reverse()
-            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode)
+            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode, geometry.grasp_m), "", hardest
     except IKError as exc:
         why = str(exc)
-    try:
-        stand = ik.standoff(hardest, mode)
-    except IKError:
-        stand = None
-    raise GraspStop(GraspOutcome.OUT_OF_REACH, why, stand)
+    return None, why, hardest

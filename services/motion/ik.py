@@ -3,8 +3,10 @@ check that says where the base should stand when a target is out of reach.
 
 A 5-DoF arm (base yaw, three pitches, wrist roll) cannot take every 6-D pose, so the TCP
 *position* is a hard requirement and the *approach* is what the arm allows: ``top`` (the tool
-pointing down), ``front`` (the tool horizontal, along the line from the shoulder to the target),
-or ``auto`` (top-down where it reaches, else front). The wrist roll then turns the fingers' closing
+pointing down), ``oblique`` (down, tilted ``OBLIQUE_TILT_RAD`` outwards, away from the shoulder:
+it reaches farther, the wrist link leaning back over the arm), ``front`` (the tool horizontal,
+along the line from the shoulder to the target), or ``auto`` (top-down where it reaches, else
+front). The wrist roll then turns the fingers' closing
 axis (the flange's x axis) onto ``closing_yaw_rad``, the direction across the object's narrow side
 seen from above. placo solves the weighted tasks (position strongly, the approach axis, the
 closing axis, a light posture regularization) under the URDF's joint limits, from several seeds;
@@ -29,7 +31,9 @@ URDF = Path(__file__).resolve().parents[2] / "common" / "robot" / "generated" / 
 ARM_JOINTS = ROBOT.arm_joint_names
 POSITION_TOL_M = 0.001
 APPROACH_TOL_RAD = math.radians(5.0)
-Approach = Literal["top", "front", "auto"]
+Approach = Literal["top", "oblique", "front", "auto"]
+OBLIQUE_TILT_RAD = math.radians(30.0)
+"""The ``oblique`` approach's tilt from straight down, outwards."""
 SEEDS = ((0.0, 0.6, 1.0, 1.5, 0.0), (0.0, 0.2, 1.4, 1.5, 0.0), (0.0, 0.9, 0.5, 1.7, 0.0), (0.0, 0.4, 0.4, 0.8, 0.0),
          (0.0, -0.2, 0.9, 1.6, 0.0))
 
@@ -98,12 +102,16 @@ class ArmIK:
 
     # --------------------------------------------------------------------------------- solve
     def approach_axis(self, target: np.ndarray, approach: str) -> np.ndarray:
-        """The direction the tool moves in along the approach (``top``: down; ``front``: away from the shoulder)."""
+        """The direction the tool moves in along the approach (``top``: down; ``front``: away
+        from the shoulder; ``oblique``: down, tilted ``OBLIQUE_TILT_RAD`` away from the shoulder)."""
         if approach == "top":
             return np.array([0.0, 0.0, -1.0])
         horizontal = target[:2] - self._shoulder[:2]
         n = np.linalg.norm(horizontal)
-        return np.array([*(horizontal / n), 0.0]) if n > 1e-6 else np.array([1.0, 0.0, 0.0])
+        out = np.array([*(horizontal / n), 0.0]) if n > 1e-6 else np.array([1.0, 0.0, 0.0])
+        if approach == "oblique":
+            return out * math.sin(OBLIQUE_TILT_RAD) + np.array([0.0, 0.0, -math.cos(OBLIQUE_TILT_RAD)])
+        return out
 
     def _solve_from(self, target: np.ndarray, axis: np.ndarray, closing: np.ndarray | None, seed, aim: bool = True) -> IKResult:
         q0 = np.array(seed, dtype=float)
@@ -153,6 +161,9 @@ class ArmIK:
                 if mode == "front":  # tool horizontal: the fingers close across, horizontally or vertically
                     side = np.cross(axis, [0.0, 0.0, 1.0])
                     closing = side if abs(side @ closing) >= math.sqrt(0.5) else np.array([0.0, 0.0, 1.0])
+                elif mode == "oblique":  # the closing direction seen from above, in the tilted tool's plane
+                    closing = closing - (closing @ axis) * axis
+                    closing /= np.linalg.norm(closing)
             # the fingers are symmetric: from a seed, turn the wrist the short way; without one,
             # take the closing direction that leaves the wrist roll nearest the middle of its range
             if closing is not None and seed is not None and self.tcp(np.asarray(seed, dtype=float))[:3, 0] @ closing < 0:

@@ -15,7 +15,7 @@ tests drive it with synthetic updates.
   is the 80th percentile of every view's, and so is the width across the narrow side at least
   (close up, a view may show only part of it); the support is the 20th percentile of the
   surfaces seen (the surface does not rise: a close view's ring may lie on the object itself),
-  the finger room the least of the views the point is the median of.
+  and so is the finger room (the neighbours stand still; a view may miss one).
 """
 
 from __future__ import annotations
@@ -101,11 +101,11 @@ class TrackFilter:
             tops = [u.top_z_m for u in recent if u.top_z_m is not None]
             points = [u.point_base_m for u in recent if u.point_base_m is not None]
             extents = [u.extent_m for u in recent if u.extent_m is not None]
-            clears = [u.clear_m for u in recent if u.clear_m is not None]
             best = best.model_copy(update={"point_base_m": tuple(np.median(points, axis=0).tolist()),
                                            "extent_m": tuple(np.median(extents, axis=0).tolist()),
-                                           "top_z_m": float(np.median(tops)) if tops else None,
-                                           "clear_m": tuple(np.min(clears, axis=0).tolist()) if clears else None})
+                                           "top_z_m": float(np.median(tops)) if tops else None})
+        clears = [u.clear_m for u in self.updates if u.clear_m is not None]
+        best = best.model_copy(update={"clear_m": tuple(np.percentile(clears, 20, axis=0).tolist()) if clears else None})
         minors = [u.extent_m[1] for u in self.updates if u.extent_m is not None]
         if best.extent_m is not None and minors:  # close up, a view may show part of its width: not narrower than most views
             major, minor, vertical = best.extent_m
