@@ -125,8 +125,13 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                                 await asyncio.sleep(push["delay_s"])
                                 await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(
                                     name=name, velocity_m_s=push["velocity_m_s"], duration_s=push["duration_s"]))
-                    pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback, base=True,
-                                           layout=layout)
+                    try:
+                        pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback,
+                                               base=True, layout=layout)
+                    except Exception as exc:  # the twin did not rebuild, or gave no truth: a failed pick, recorded, and on to the next
+                        pick = {"success": False, "outcome": "error", "phase": "", "reason": f"{type(exc).__name__}: {exc}"[:160],
+                                "held": False, "lifted_m": 0.0, "crushed": False, "seconds": 0.0, "attempts": 1, "attempt_ends": [],
+                                "peak_press_n": 0.0, "moved_m": 0.0, "neighbours_moved_m": 0.0}
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,

@@ -43,9 +43,13 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     import time
 
     from common.bus import keys
+    from common.bus.errors import QueryTimeout
     from common.schemas import GraspGoal, LocalizeRequest, Pose2D, SimReset
 
-    await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout))
+    try:
+        await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout))
+    except QueryTimeout:  # a twin busy with the last pick's physics: once more, with time
+        await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout), timeout_s=120.0)
     if base:  # the twin put the robot back at the origin: the base's map and pose start over there
         reply = await bus.query(keys.BASE_LOCALIZE, LocalizeRequest(pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), reset_map=True))
         if not reply.accepted:
