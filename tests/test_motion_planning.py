@@ -227,9 +227,10 @@ def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
 
 
 def test_beyond_the_top_down_reach_the_grasp_tilts_outwards_and_keeps_the_finger_tips_as_high(ik):
-    """Past the farthest top-down grasp, ``auto`` tilts the approach 30 degrees outwards (the
-    wrist link leaning back over the arm reaches farther); the fingers closing along the tilt,
-    the lower pad's tip stays no lower than a top-down grasp's tips would be (the grasp raised)."""
+    """Past the farthest top-down grasp, the ``oblique`` approach (what a grasp takes where the
+    base cannot bring the target nearer) tilts 30 degrees outwards (the wrist link leaning back
+    over the arm reaches farther); the fingers closing along the tilt, the lower pad's tip stays
+    no lower than a top-down grasp's tips would be (the grasp raised)."""
     from services.motion.grasp_plan import GraspStop, grasp_geometry, plan_grasp
     from services.motion.ik import OBLIQUE_TILT_RAD
 
@@ -246,7 +247,9 @@ def test_beyond_the_top_down_reach_the_grasp_tilts_outwards_and_keeps_the_finger
             break
     assert top_reach is not None
     far = geometry(top_reach + 0.03)
-    plan = plan_grasp(ik, far)
+    with pytest.raises(GraspStop):
+        plan_grasp(ik, far)  # auto: top-down only
+    plan = plan_grasp(ik, far, "oblique")
     assert plan.mode == "oblique"
     assert math.acos(-plan.axis[2]) == pytest.approx(OBLIQUE_TILT_RAD, abs=1e-6) and plan.axis[0] > 0  # tilted outwards
     T = T_base_arm() @ fk(plan.line[-1], "tcp")
@@ -273,3 +276,27 @@ def test_collaborative_mode_keeps_the_tool_under_its_speed_cap():
         tcp.append((T_base_arm() @ fk(sp.position, "tcp"))[:3, 3])
     assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1) / 0.01) <= 0.25 + 1e-6
     assert len(capped.samples) > 10 and capped.samples[-1][0] == pytest.approx(capped.duration_s)
+
+
+def test_a_contact_is_the_tool_pressing_along_its_motion_not_the_model_error_across_it():
+    """The watch on the way down: the tool's force estimate changing along the motion (the tool
+    pressing on what it runs into) is a contact; the same change across the motion (the gravity
+    model's error in another pose, a servo lagging sideways) is not; without an axis, either is."""
+    from services.motion.contact import ContactWatch
+
+    class Sensor:
+        def __init__(self) -> None:
+            self.now = np.zeros(3)
+
+        def force(self, q, effort, acceleration=None):
+            return self.now
+
+    for axis, push, contact in (((0, 0, -1), (0, 0, -8.0), True), ((0, 0, -1), (8.0, 0, 0), False), (None, (8.0, 0, 0), True),
+                                ((0, 0, -1), (0, 0, 8.0), False)):
+        sensor = Sensor()
+        watch = ContactWatch(sensor, 6.0, axis=axis)  # type: ignore[arg-type]
+        for _ in range(3):  # the reference, at rest
+            assert watch.check(None, None) is None
+        sensor.now = np.array(push)
+        found = [watch.check(None, None) for _ in range(3)]
+        assert (found[-1] is not None) == contact, (axis, push)

@@ -90,10 +90,13 @@ class ContactWatch:
     has changed by more than ``threshold_n`` (the median of the last three states) from the
     reference: the mean of the first
     ``reference_states`` states it was given (the arm at rest: a servo still settling from the
-    last move reads its own inertia and tracking error, not a contact)."""
+    last move reads its own inertia and tracking error, not a contact). With ``axis`` (the
+    motion's direction, base frame), what counts is the change along it: the tool pressing on
+    what it runs into; the model's error across the motion is not a contact."""
 
-    def __init__(self, sensor: ContactSensor, threshold_n: float, reference_states: int = 3) -> None:
+    def __init__(self, sensor: ContactSensor, threshold_n: float, reference_states: int = 3, axis=None) -> None:
         self.sensor, self.threshold_n = sensor, threshold_n
+        self.axis = None if axis is None else np.asarray(axis, dtype=float) / float(np.linalg.norm(axis))
         self.reference_states = reference_states
         self._first: list[np.ndarray] = []
         self.reference: np.ndarray | None = None
@@ -118,7 +121,8 @@ class ContactWatch:
                 self.reference = np.mean(self._first, axis=0)
             return None
         change = force - self.reference
-        magnitude = float(np.linalg.norm(change))
+        # the estimate is the force the tool applies: what it runs into pushes it along the motion
+        magnitude = float(np.linalg.norm(change)) if self.axis is None else max(0.0, float(change @ self.axis))
         self.peak_n = max(self.peak_n, magnitude)
         self.history.append(magnitude)
         del self.history[:-20]

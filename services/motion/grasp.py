@@ -77,7 +77,7 @@ from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.contact import ContactSensor, ContactWatch
 from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, oblique_grasp, plan_grasp
-from services.motion.ik import Approach, ArmIK, IKError, Standoff
+from services.motion.ik import OBLIQUE_TILT_RAD, Approach, ArmIK, IKError, Standoff
 from services.motion.track_filter import TrackFilter
 
 if TYPE_CHECKING:
@@ -90,6 +90,7 @@ COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the c
 REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
 FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
 MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
+BASE_PROGRESS = 0.8  # a base approach that leaves the target more than this share of the last distance to go made no headway
 ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
 REST_WAIT_S = 2.0  # how long the approach waits for rest before it takes the reference anyway
@@ -394,9 +395,11 @@ class GraspRun:
         await self.feedback("locate", f"{why}: the base turns {math.degrees(angle_rad):.0f} deg to look further")
         await self.navigate(goal, "-turn", LOST)
 
-    def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
-        """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry``; GraspStop if out of reach."""
-        plan = plan_grasp(self.arm.ik, geometry, self.goal.approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
+    def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None, keep_mode: bool = False) -> tuple[np.ndarray, list[np.ndarray]]:
+        """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry`` (the goal's approach,
+        ``auto`` top-down; with ``keep_mode``, the present plan's); GraspStop if out of reach."""
+        approach = self.mode if keep_mode and self.goal.approach == "auto" else self.goal.approach
+        plan = plan_grasp(self.arm.ik, geometry, approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
         self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
         return plan.pregrasp, plan.line
 
@@ -407,19 +410,39 @@ class GraspRun:
 
     async def solve_or_approach(self, target: GraspGeometry) -> tuple[np.ndarray, list[np.ndarray]]:
         """``solve``; out of reach, the base brings the target into reach (``approach_base``:
-        the base's Approach action on this track, as often as ``max_base_approaches``) and the
-        grasp is solved again from views taken after the base stopped."""
+        the base's Approach action on this track, as often as ``max_base_approaches``, while each
+        brings it nearer) and the grasp is solved again from views taken after the base stopped;
+        where the base cannot bring it into a top-down reach (not allowed, none alive, or stopped
+        short: a table's edge), the grasp tilts (``oblique``) if that reaches."""
+        left = -1.0
         for attempt in range(self.s.max_base_approaches + 1):
             try:
                 return self.solve(target)
             except GraspStop as stop:
-                if (stop.outcome != OUT_OF_REACH or stop.standoff is None or not self.goal.allow_base_motion
-                        or attempt == self.s.max_base_approaches or not self.alive["base"]):
+                if stop.outcome != OUT_OF_REACH:
                     raise
+                far = stop.standoff.distance_m if stop.standoff is not None else math.inf
+                if (stop.standoff is None or not self.goal.allow_base_motion or attempt == self.s.max_base_approaches
+                        or not self.alive["base"] or (left >= 0 and far > BASE_PROGRESS * left)):
+                    return self.solve_tilted(target, stop)
+                left = far
                 await self.approach_base(target, stop.standoff)
                 await self.feedback("ik", "from views after the base stopped")
                 self.target = target = self.estimate()
         raise AssertionError("unreachable")  # the loop returns or raises
+
+    def solve_tilted(self, target: GraspGeometry, stop: GraspStop) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The ``oblique`` grasp where the top-down one is out of reach (and the base cannot help);
+        ``stop`` (the top-down one's) where that does not reach either."""
+        if self.goal.approach != "auto":
+            raise stop
+        try:
+            plan = plan_grasp(self.arm.ik, target, "oblique", self.s.pregrasp_distance_m, self.s.approach_steps)
+        except GraspStop:
+            raise stop from None
+        log.info("grasp %s: out of the top-down reach; tilted %.0f deg outwards", self.ctx.goal_id, math.degrees(OBLIQUE_TILT_RAD))
+        self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
+        return plan.pregrasp, plan.line
 
     async def approach_base(self, target: GraspGeometry, stand: Standoff) -> None:
         """Drive the base until the target is ``stand`` away (the standoff ``ik.standoff`` gave, in
@@ -612,7 +635,7 @@ class GraspRun:
         await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
         self.target = self.estimate(self.s.settle_updates)
         try:
-            pregrasp, line = self.solve(self.target, seed=arm.current_q())
+            pregrasp, line = self.solve(self.target, seed=arm.current_q(), keep_mode=True)
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
         self.target = self.aimed(self.target)
@@ -634,8 +657,8 @@ class GraspRun:
         self.verify(grip)
         await self.feedback("lift")
         q_lift = None
-        for height, mode in ((self.goal.lift_height_m, self.mode), (self.goal.lift_height_m, "top"), (self.goal.lift_height_m / 2, self.mode)):
-            try:  # straight up as it was grasped, else turned top-down, else half as high
+        for height, mode in ((self.goal.lift_height_m, self.mode), (self.goal.lift_height_m, "auto"), (self.goal.lift_height_m / 2, self.mode)):
+            try:  # straight up as it was grasped, else as the arm reaches (top-down, else front), else half as high
                 q_lift = arm.ik.solve(arm.tcp_m() + (0.0, 0.0, height), mode, self.target.closing_yaw_rad, seed=arm.current_q()).q
                 break
             except IKError as exc:
@@ -653,7 +676,7 @@ class GraspRun:
         pressing at once) and ends the attempt, to be retried from a fresh view. The setpoints go
         out with torque caps (``compliant_limits``): until the contact is sensed, a finger that
         lands on something presses about ``COMPLIANT_FACTOR`` times the threshold, no harder."""
-        watch = ContactWatch(self.arm.contact, self.contact_force_n)
+        watch = ContactWatch(self.arm.contact, self.contact_force_n, axis=self.axis)
         seen: list[int] = [-1]
         n = len(ROBOT.joints)
 

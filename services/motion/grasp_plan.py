@@ -140,28 +140,22 @@ class GraspPlan:
 def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", distance_m: float = 0.12, steps: int = 4,
                seed: np.ndarray | None = None) -> GraspPlan:
     """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
-    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``auto``: top-down,
-    else ``oblique`` (tilted outwards: it reaches farther; the grasp raised by as much as the
-    tilt lowers a finger, ``oblique_grasp``). ``GraspStop`` (``out_of_reach``, with the standoff
+    approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``auto``: top-down;
+    ``oblique``: tilted outwards (it reaches farther; the grasp raised by as much as the tilt
+    lowers a finger, ``oblique_grasp``), what the grasp takes where the base cannot bring a
+    target into the top-down reach. ``GraspStop`` (``out_of_reach``, with the standoff
     pose where the base should stand for a top-down grasp) if there is none: a standoff for the
     grasp pose, or, where the grasp pose reaches and the line does not, for the shortest line's
     start (higher up, so nearer)."""
-    modes: tuple[Approach, ...] = ("top", "oblique") if approach == "auto" else (approach,)
-    whys, hardest = [], geometry.grasp_m
-    for mode in modes:
-        target = oblique_grasp(ik, geometry) if mode == "oblique" else geometry
-        plan, why, hard = _plan_line(ik, target, mode, distance_m, steps, seed)
-        if plan is not None:
-            return plan
-        whys.append(why)
-        if mode == modes[0]:
-            hardest = hard
-    first: Approach = "top" if modes[0] in ("top", "oblique") else modes[0]
+    mode: Approach = "top" if approach == "auto" else approach
+    plan, why, hardest = _plan_line(ik, oblique_grasp(ik, geometry) if mode == "oblique" else geometry, mode, distance_m, steps, seed)
+    if plan is not None:
+        return plan
     try:
-        stand = ik.standoff(hardest, first)
+        stand = ik.standoff(hardest, "top" if mode == "oblique" else mode)
     except IKError:
         stand = None
-    raise GraspStop(GraspOutcome.OUT_OF_REACH, "; ".join(whys), stand)
+    raise GraspStop(GraspOutcome.OUT_OF_REACH, why, stand)
 
 
 def oblique_grasp(ik: ArmIK, geometry: GraspGeometry) -> GraspGeometry:
