@@ -90,6 +90,7 @@ COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the c
 REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
 FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
 MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
+TILT_INSTEAD_M = 0.12  # out of the top-down reach by less than this drive: the grasp tilts instead, where that reaches
 BASE_PROGRESS = 0.8  # a base approach that leaves the target more than this share of the last distance to go made no headway
 ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
@@ -409,11 +410,13 @@ class GraspRun:
         return oblique_grasp(self.arm.ik, geometry) if self.mode == "oblique" else geometry
 
     async def solve_or_approach(self, target: GraspGeometry) -> tuple[np.ndarray, list[np.ndarray]]:
-        """``solve``; out of reach, the base brings the target into reach (``approach_base``:
-        the base's Approach action on this track, as often as ``max_base_approaches``, while each
-        brings it nearer) and the grasp is solved again from views taken after the base stopped;
-        where the base cannot bring it into a top-down reach (not allowed, none alive, or stopped
-        short: a table's edge), the grasp tilts (``oblique``) if that reaches."""
+        """``solve``; out of the top-down reach by a few centimetres (the base would stand under
+        ``TILT_INSTEAD_M`` from where it is), the grasp tilts (``oblique``) if that reaches: a
+        base creeping up to a table often stops short. Else the base brings the target into reach
+        (``approach_base``: the base's Approach action on this track, as often as
+        ``max_base_approaches``, while each brings it nearer) and the grasp is solved again from
+        views taken after the base stopped; where the base cannot (not allowed, none alive, or
+        stopped short), the tilted grasp once more."""
         left = -1.0
         for attempt in range(self.s.max_base_approaches + 1):
             try:
@@ -422,6 +425,9 @@ class GraspRun:
                 if stop.outcome != OUT_OF_REACH:
                     raise
                 far = stop.standoff.distance_m if stop.standoff is not None else math.inf
+                if far <= TILT_INSTEAD_M:
+                    with contextlib.suppress(GraspStop):
+                        return self.solve_tilted(target, stop)
                 if (stop.standoff is None or not self.goal.allow_base_motion or attempt == self.s.max_base_approaches
                         or not self.alive["base"] or (left >= 0 and far > BASE_PROGRESS * left)):
                     return self.solve_tilted(target, stop)
@@ -432,8 +438,8 @@ class GraspRun:
         raise AssertionError("unreachable")  # the loop returns or raises
 
     def solve_tilted(self, target: GraspGeometry, stop: GraspStop) -> tuple[np.ndarray, list[np.ndarray]]:
-        """The ``oblique`` grasp where the top-down one is out of reach (and the base cannot help);
-        ``stop`` (the top-down one's) where that does not reach either."""
+        """The ``oblique`` grasp where the top-down one is out of reach; ``stop`` (the top-down
+        one's) where that does not reach either."""
         if self.goal.approach != "auto":
             raise stop
         try:
@@ -635,7 +641,12 @@ class GraspRun:
         await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
         self.target = self.estimate(self.s.settle_updates)
         try:
-            pregrasp, line = self.solve(self.target, seed=arm.current_q(), keep_mode=True)
+            try:
+                pregrasp, line = self.solve(self.target, seed=arm.current_q(), keep_mode=True)
+            except GraspStop as stop:  # the final estimate moved it just out of reach: tilted, if that reaches
+                if stop.outcome != OUT_OF_REACH or self.mode == "oblique":
+                    raise
+                pregrasp, line = self.solve_tilted(self.target, stop)
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
         self.target = self.aimed(self.target)
