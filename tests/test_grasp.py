@@ -60,7 +60,8 @@ async def test_what_cannot_be_grasped_ends_with_the_reason_and_a_cancel_stops_th
     client = ActionClient(bus, keys.GRASP)
     nothing = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the green ball")))).result(timeout_s=30)
     assert nothing.outcome == "lost_target" and nothing.phase == "locate" and "vision could not segment" in nothing.reason
-    far = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the white block")))).result(timeout_s=30)
+    # top-down only: tilted, the arm reaches it (no base here to bring it into the top-down reach)
+    far = await (await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text="the white block"), approach="top"))).result(timeout_s=30)
     assert far.outcome == "out_of_reach" and far.standoff is not None and not far.held, far.reason
     assert far.standoff.x_m > 0.0  # the base should come closer
 

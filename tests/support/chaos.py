@@ -13,7 +13,9 @@ The verdict comes from the twin's ground truth only, never from what the service
   down are not rest: after such a gap the first samples must already show the rest, no farther
   than 0.1 rad from the arm's pose at the signal (``moved_to_rest_rad``, ``rest_seen_after_gap``).
 * ``auto_resume``: after the rest, within 3 s of SIGCONT (or of the rest after SIGKILL), no
-  command sent from here: a joint moving > 2e-3 rad or the base > 0.01 m from where they rested.
+  command sent from here: a joint moving > 2e-3 rad from where it stands once the rest is
+  established (its 0.3 s hold over: a servo may still creep under the rest speed within it), or
+  the base > 0.01 m from where it rested.
 * ``dropped``: an object held and lifted at the signal that falls back.
 * ``latch_lost``: the latch engaged before the signal (``engage_first``) and not engaged after.
 * ``freeze_detect_ms``: from the signal to the first sign that the stack noticed: the grasp's
@@ -53,6 +55,8 @@ ARM_REST_RAD_S = 0.01
 BASE_REST_M_S, BASE_REST_RAD_S = 0.01, 0.02
 AUTO_RESUME_RAD, AUTO_RESUME_M = 2e-3, 0.01
 REST_BUDGET_S = 2.0
+REST_HOLD_NS = 300_000_000
+"""At rest: under the rest speed for this long."""
 GAP_MOVE_RAD = 0.1
 STOPPED_S = 1.5  # SIGSTOP to SIGCONT
 WATCH_AFTER_S = 3.0  # how long nothing may move by itself
@@ -236,7 +240,7 @@ def _on_twin_clock(rec: Recorder, t_wall: int, stamp) -> int | None:
     return None if last is None else stamp(last[1]) + (t_wall - last[0])
 
 
-def _rest(samples: list[tuple[int, float, np.ndarray]], since: int, hold_ns: int = 300_000_000, gap_ns: int = 200_000_000):
+def _rest(samples: list[tuple[int, float, np.ndarray]], since: int, hold_ns: int = REST_HOLD_NS, gap_ns: int = 200_000_000):
     """Where the rest began in samples (twin_ns, speed / its rest limit, position) after ``since``:
     (twin_ns, position, after_gap), or None. Rest is a run of samples under the limit lasting
     ``hold_ns``; a gap of more than ``gap_ns`` between samples (the bus was down) is unknown, so a
@@ -371,9 +375,13 @@ def judge(arm_cmd: Recorder, arm_state: Recorder, truth_rec: Recorder, obj0, ts:
     resumed_rad = resumed_m = 0.0
     watch_from = (cont - ts) if cont is not None else 0
     if arm_rest is not None:
+        # from where the arm stands once the rest is established (its hold over): within the hold
+        # a servo may still creep under the rest speed (0.01 rad/s for 0.3 s is 3 mrad), which is
+        # settling, not moving by itself
+        settled = next((pos for t, _, pos in arm if t >= arm_rest[0] + REST_HOLD_NS), arm_rest[1])
         for t, _, pos in arm:
-            if t - sig_twin >= max(arm_rest[0] - sig_twin, watch_from):
-                resumed_rad = max(resumed_rad, float(np.abs(pos - arm_rest[1]).max()))
+            if t - sig_twin >= max(arm_rest[0] + REST_HOLD_NS - sig_twin, watch_from):
+                resumed_rad = max(resumed_rad, float(np.abs(pos - settled).max()))
     if base_rest is not None:
         for t, _, pos in base:
             if t - sig_truth >= max(base_rest[0] - sig_truth, watch_from):
