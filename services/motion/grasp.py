@@ -396,10 +396,13 @@ class GraspRun:
         await self.feedback("locate", f"{why}: the base turns {math.degrees(angle_rad):.0f} deg to look further")
         await self.navigate(goal, "-turn", LOST)
 
-    def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None, keep_mode: bool = False) -> tuple[np.ndarray, list[np.ndarray]]:
-        """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry`` (the goal's approach,
-        ``auto`` top-down; with ``keep_mode``, the present plan's); GraspStop if out of reach."""
-        approach = self.mode if keep_mode and self.goal.approach == "auto" else self.goal.approach
+    def solve(self, geometry: GraspGeometry, seed: np.ndarray | None = None, keep_mode: bool = False,
+              approach: Approach | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+        """(pre-grasp q, [approach waypoints..., grasp q]) for ``geometry``: with ``approach``,
+        that; else the goal's (``auto``: top-down; with ``keep_mode``, the present plan's);
+        GraspStop if out of reach."""
+        if approach is None:
+            approach = self.mode if keep_mode and self.goal.approach == "auto" else self.goal.approach
         plan = plan_grasp(self.arm.ik, geometry, approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
         self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
         return plan.pregrasp, plan.line
@@ -443,12 +446,11 @@ class GraspRun:
         if self.goal.approach != "auto":
             raise stop
         try:
-            plan = plan_grasp(self.arm.ik, target, "oblique", self.s.pregrasp_distance_m, self.s.approach_steps)
+            planned = self.solve(target, approach="oblique")
         except GraspStop:
             raise stop from None
         log.info("grasp %s: out of the top-down reach; tilted %.0f deg outwards", self.ctx.goal_id, math.degrees(OBLIQUE_TILT_RAD))
-        self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
-        return plan.pregrasp, plan.line
+        return planned
 
     async def approach_base(self, target: GraspGeometry, stand: Standoff) -> None:
         """Drive the base until the target is ``stand`` away (the standoff ``ik.standoff`` gave, in

@@ -134,7 +134,6 @@ class GraspPlan:
     axis: np.ndarray  # the approach direction (base_link)
     distance_m: float  # the approach line's length
     mode: Approach  # top, oblique or front
-    grasp_m: np.ndarray | None = None  # the TCP at the grasp pose (an oblique grasp is raised)
 
 
 def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", distance_m: float = 0.12, steps: int = 4,
@@ -190,7 +189,7 @@ def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: f
                 why = f"no {mode} approach line to the grasp: {exc}"
                 continue
             line.reverse()
-            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode, geometry.grasp_m), "", hardest
+            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode), "", hardest
     except IKError as exc:
         why = str(exc)
     return None, why, hardest
