@@ -180,10 +180,26 @@ def test_the_approach_stands_off_the_target_facing_it_and_follows_it():
 def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked():
     clock = [0.0]
     goal = NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5)
-    lost = _run(goal, lambda: (np.array([2.0, 0.0]), 0.3, True), clock)
+    free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
+    seen = [(np.array([2.0, 0.0]), 0.0, False)]
+    lost = _run(goal, lambda: seen[0], clock, track_stale_s=1.0)
+    assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s > 0.0  # seen: it drives
+    seen[0] = (np.array([2.0, 0.0]), 0.2, True)  # the tracker lost it: the base stands while it searches
+    for _ in range(19):
+        clock[0] += 0.05
+        tick = lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05)
+        assert (tick.linear_m_s, tick.angular_rad_s, tick.phase) == (0.0, 0.0, "planning")
+    seen[0] = (np.array([2.0, 0.1]), 0.0, False)  # found again within the second: on its way
+    clock[0] += 0.05
+    assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s > 0.0
+    seen[0] = (np.array([2.0, 0.1]), 0.2, True)  # lost again, and not found for over a second: the goal ends
+    clock[0] += 0.5
+    lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05)
+    clock[0] += 0.6
     with pytest.raises(NavigationEnded) as end:
-        lost.goal_pose(np.zeros(3))
+        lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05)
     assert end.value.outcome == "lost_target" and "lost t1" in end.value.reason
+    clock[0] = 0.0
     never = _run(goal, lambda: None, clock, track_stale_s=1.0)
     never.goal_pose(np.zeros(3))
     clock[0] = 1.5

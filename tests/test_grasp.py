@@ -45,7 +45,7 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
     result = await handle.result(timeout_s=90)
     await asyncio.sleep(0.3)
     follower.cancel()
-    assert result.outcome == "succeeded" and result.held, result.reason
+    assert result.outcome == "succeeded" and result.held, (result.phase, result.reason, result.attempts)
     assert phases == PHASES
     await asyncio.sleep(1.0)
     after = await object_truth(bus, "obj1_block")
@@ -128,7 +128,7 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
     result = await handle.result(timeout_s=150)
     await asyncio.sleep(0.5)
     follower.cancel()
-    assert result.outcome == "succeeded" and result.held, result.reason
+    assert result.outcome == "succeeded" and result.held, (result.phase, result.reason, result.attempts)
     assert phases[:3] == ["locate", "ik", "approach_base"] and phases[-1] == "done"
     end = await bus.subscribe(keys.SIM_TRUTH).recv(timeout_s=5)
     assert end.base_position_m[0] - start.base_position_m[0] > 0.15  # the base drove closer

@@ -90,3 +90,26 @@ async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovere
     result, before, after, phases = await _grasp_with(bus, client, "execute", push)
     _held(result, before, after)
     assert after.moved_m > 0.03
+
+
+
+async def test_a_target_the_tracker_loses_while_the_arm_reaches_is_looked_for_again_and_held(bus, procs):
+    """The tracker reports the target lost as the arm sets off (here the test speaks for it, on
+    vision's key, beside vision's own updates: the twin cannot move an object faster than the
+    tracker follows): the arm stops, goes back to the look pose, sees the block afresh and holds
+    it on the next attempt. Lost is a miss to retry, also while the arm is still stopping."""
+    await grasp_stack(bus, procs, seed=SEED)
+    client = ActionClient(bus, keys.GRASP)
+    tracks = bus.subscribe(keys.TRACK, policy="latest")
+
+    async def lose(bus) -> None:
+        real = await tracks.recv(timeout_s=2)
+        lost = real.model_copy(update={"lost": True, "mask": None, "box": None, "age_ms": 200.0, "confidence": 0.1})
+        publisher = bus.publisher(keys.TRACK)
+        for _ in range(80):  # 0.4 s at 200 Hz, against vision's 30 Hz of fresh updates
+            publisher.put(lost.model_copy(update={"stamp_ns": real.stamp_ns + 1}))
+            await asyncio.sleep(0.005)
+    result, before, after, _ = await _grasp_with(bus, client, "execute", lose)
+    _held(result, before, after)
+    assert result.attempts[0].outcome == "lost_target" and result.attempts[0].phase == "execute", result.attempts
+    assert "the tracker lost" in result.attempts[0].reason

@@ -106,6 +106,8 @@ class NavigationRun:
         self._started = clock()
         self._deadline: float | None = None
         self._targets: deque[np.ndarray] = deque(maxlen=5)
+        self.target_lost = False
+        """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray) -> np.ndarray:
@@ -117,8 +119,11 @@ class NavigationRun:
         now = self.clock()
         if seen is not None:
             xy, age_s, lost = seen
-            if lost:
-                raise NavigationEnded("lost_target", f"the tracker lost {g.track_id}")
+            self.target_lost = lost
+            if lost:  # the base holds while the tracker searches wider; it ends only if that does not find it
+                if now - self._last_view > self.p.track_stale_s:
+                    raise NavigationEnded("lost_target", f"the tracker lost {g.track_id} (no fresh view for {now - self._last_view:.1f} s)")
+                return self.stand if self.stand is not None else np.asarray(pose, dtype=float)
             if age_s <= 0.0 and (not self._targets or not np.array_equal(xy, self._targets[-1])):
                 self._targets.append(np.asarray(xy, dtype=float))
                 self._last_view = now
@@ -149,8 +154,8 @@ class NavigationRun:
         now = self.clock()
         goal = self.goal_pose(pose)
         remaining = self._distance(pose, goal)
-        if self.goal.mode == "approach" and not self._targets:
-            return Tick(0.0, 0.0, "planning", 0.0)  # waiting for the first view of the target
+        if self.goal.mode == "approach" and (not self._targets or self.target_lost):
+            return Tick(0.0, 0.0, "planning", remaining if self._targets else 0.0)  # waiting for a (first) view of the target
         if self._deadline is None:  # from the first goal pose known
             self._deadline = now + self.p.time_budget_s + self.p.time_per_m_s * remaining
         elif now > self._deadline:

@@ -738,6 +738,7 @@ class GraspRun:
         the target seen afresh (the remembered track, else the prompt segmented again)."""
         arm = self.arm
         self.target = None
+        self.tracking_required = False  # the miss is known: a lost track while the arm stops is not another stop
         if arm.moving:
             arm.halt(why)
             await self.wait(lambda: not arm.moving, 2.0, "the arm stopping")

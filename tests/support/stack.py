@@ -46,6 +46,9 @@ class Stack:
         base = {k: v for k, v in (os.environ if env is None else env).items() if not k.startswith("MOBIGRASP_")}
         # a console a test's deployment starts listens on a free port
         self.env: dict[str, str] = {**base, "MOBIGRASP_ROBOT": robot, "PYTHONUNBUFFERED": "1", "MOBIGRASP_CONSOLE_HTTP_PORT": "0"}
+        level = os.environ.get("MOBIGRASP_TEST_LOG_LEVEL")  # debugging a run: every service's logs at this level
+        if level:
+            self.env.update({f"MOBIGRASP_{name.upper()}_LOG_LEVEL": level for name in SERVICES})
         self.security = security
         """A folder of ``mobigrasp security init``: mutual TLS and the router's ACL; the test itself is the operator."""
         if security is not None:
