@@ -165,6 +165,46 @@ def pickable(seed: int, obj: ObjectSpec, room=None, angle_step_deg: float = 10.0
     return Verdict(False, "no free base pose within the arm's reach (walls, furniture)")
 
 
+FAR_DISTANCE_M = (0.8, 1.5)
+"""``far_start``: the base's centre this far from the object (horizontally), m."""
+FAR_TURN_RAD = math.pi / 2
+"""``far_start``: the base turned up to this much away from facing the object, either way."""
+
+
+def far_start(seed: int, obj: ObjectSpec, rng: np.random.Generator, room=None, tries: int = 400) -> tuple[float, float, float] | None:
+    """A start pose (x, y, yaw; world) for a far pick of ``obj`` drawn with ``rng``: the base's
+    centre ``FAR_DISTANCE_M`` from it, on a bearing where the base can stand and turn in place
+    (its footprint's circle, ``BASE_CLEARANCE_M`` spare, free of the room's obstacles and tables:
+    ``room_obstacles``), turned up to ``FAR_TURN_RAD`` from facing it. Ground truth and the robot
+    description only; None if no draw of ``tries`` finds a free place."""
+    from common.robot.description import ROBOT
+    from tests.support.rooms import room_obstacles
+
+    g, occupied = room if room is not None else room_obstacles(seed)
+    radius = math.hypot(ROBOT.base.length_m, ROBOT.base.width_m) / 2 + BASE_CLEARANCE_M
+    ox, oy = obj.position_m[:2]
+    for _ in range(tries):
+        distance, bearing = rng.uniform(*FAR_DISTANCE_M), rng.uniform(-math.pi, math.pi)
+        x, y = ox + distance * math.cos(bearing), oy + distance * math.sin(bearing)
+        if _disc_free(g, occupied, x, y, radius):
+            facing = math.atan2(oy - y, ox - x)
+            yaw = facing + rng.uniform(-FAR_TURN_RAD, FAR_TURN_RAD)
+            return float(x), float(y), float(math.atan2(math.sin(yaw), math.cos(yaw)))
+    return None
+
+
+def _disc_free(g, occupied, x: float, y: float, radius: float) -> bool:
+    """No occupied cell within ``radius`` of (x, y), and all of it on the room's grid."""
+    span = int(math.ceil(radius / g.resolution_m)) + 1
+    r0, c0 = g.world_to_cell(x, y)
+    rows, cols = np.mgrid[int(r0) - span:int(r0) + span + 1, int(c0) - span:int(c0) + span + 1]
+    cx, cy = g.cell_to_world(rows, cols)
+    near = np.hypot(cx - x, cy - y) <= radius + g.resolution_m / 2
+    if not g.contains(rows[near], cols[near]).all():
+        return False
+    return not occupied[rows[near], cols[near]].any()
+
+
 def _footprint_free(g, occupied, x: float, y: float, yaw: float, half_length: float, half_width: float) -> bool:
     step = g.resolution_m / 2
     c, s = math.cos(yaw), math.sin(yaw)

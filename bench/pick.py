@@ -23,9 +23,13 @@ then ``moving_success_rate`` (target >= 0.85). ``--clutter``: the scenes' clutte
 objects on the table's near part, about half set 0.5-4 mm beside another: ``make_scene``'s
 ``layout="clutter"``); an object that no closing direction leaves both fingers room beside is
 excluded as boxed in (the judge's ``closing_directions``, true outlines); then
-``clutter_success_rate`` (target >= 0.85) with ``neighbours_moved`` (target <= 0.05). Not yet
-here (issue 18): ``--far``.
-Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--max-picks N]``.
+``clutter_success_rate`` (target >= 0.85) with ``neighbours_moved`` (target <= 0.05). ``--far``:
+each pick starts 0.8-1.5 m from the object, turned up to 90 degrees from facing it, where the
+base can stand and turn (``bench.judge.far_start``, drawn reproducibly per object); the object is
+clicked if the wrist view from there shows it, else named by text and searched for (the motion
+service with ``search=true``); then ``far_success_rate`` (target >= 0.9), also split by
+``far_in_view`` and ``far_out_of_view``.
+Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--far] [--max-picks N]``.
 """
 
 from __future__ import annotations
@@ -48,14 +52,17 @@ SMALL_M = 0.045
 DARK = {"black"}
 
 
-def in_reach_at_start(obj) -> bool:
-    """The object within the arm's reach (top-down or tilted) from the start pose (the origin,
-    facing +x), by the judge's geometry (``bench.judge.grasp_reach_m``): no base motion needed."""
+def in_reach_at_start(obj, start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bool:
+    """The object within the arm's reach (top-down or tilted) from the start pose (x, y, yaw;
+    world: the origin, facing +x, unless ``--far``), by the judge's geometry
+    (``bench.judge.grasp_reach_m``): no base motion needed."""
     from bench.judge import grasp_reach_m
     from common.robot.description import ROBOT
 
     far = grasp_reach_m(obj.position_m[2] + obj.half_size_m[2])
-    return far is not None and math.dist((ROBOT.base.arm_mount_xyz_m[0], 0.0), obj.position_m[:2]) <= far
+    x, y, yaw = start
+    mount = ROBOT.base.arm_mount_xyz_m[0]
+    return far is not None and math.dist((x + mount * math.cos(yaw), y + mount * math.sin(yaw)), obj.position_m[:2]) <= far
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -76,7 +83,16 @@ def push_for(seed: int, index: int) -> dict:
             "velocity_m_s": (float(speed * math.cos(angle)), float(speed * math.sin(angle))), "duration_s": float(distance / speed)}
 
 
-async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, clutter: bool = False) -> tuple[list[dict], list[dict]]:
+def far_start_for(seed: int, index: int, obj, room) -> tuple[float, float, float] | None:
+    """The start of object ``index`` of scene ``seed`` in a ``--far`` run, drawn reproducibly
+    (``bench.judge.far_start``: 0.8-1.5 m from it, turned up to 90 degrees from facing it)."""
+    from bench.judge import far_start
+
+    return far_start(seed, obj, np.random.default_rng(2000 * seed + index), room)
+
+
+async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, clutter: bool = False,
+                far: bool = False) -> tuple[list[dict], list[dict]]:
     from bench.gripper import PROFILE
     from bench.judge import pickable
     from bench.stack import pick_once, router_and
@@ -89,7 +105,8 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
     trials: list[dict] = []
     excluded: list[dict] = []
     layout = "clutter" if clutter else "spread"
-    services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", f"layout={layout}"], ["services.base"], ["services.vision"], ["services.gripper"], ["services.motion"]]
+    services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", f"layout={layout}"], ["services.base"], ["services.vision"], ["services.gripper"],
+                ["services.motion", *(["--set", "search=true"] if far else [])]]  # far: a target out of view is searched for
     with router_and(*services) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "base", "vision", "gripper", "motion"):
@@ -109,8 +126,18 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                         continue
                     if max_picks is not None and len(trials) >= max_picks:
                         break
-                    if obj.name in clicks:
-                        x, y = clicks[obj.name]
+                    start = (0.0, 0.0, 0.0)
+                    in_view = clicks
+                    if far:
+                        drawn = far_start_for(seed, index, obj, room)
+                        if drawn is None:
+                            excluded.append({"seed": seed, "object": obj.name, "reason": "no free far start pose in the room"})
+                            continue
+                        start = drawn
+                        _, _, far_geoms, far_twin = view(seed, layout=layout, base_pose=start)
+                        in_view = {o.name: click for o, _, click in visible_objects(far_twin, far_geoms)}
+                    if obj.name in in_view:
+                        x, y = in_view[obj.name]
                         prompt, how = SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)), "clicked"
                     else:
                         prompt, how = SegmentationPrompt(text=f"the {obj.color} {obj.kind}"), "text"
@@ -127,7 +154,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                                     name=name, velocity_m_s=push["velocity_m_s"], duration_s=push["duration_s"]))
                     try:
                         pick = await pick_once(bus, client, truth, seed, obj.name, prompt, PROFILE[obj.kind], on_feedback=on_feedback,
-                                               base=True, layout=layout)
+                                               base=True, layout=layout, base_pose=start)
                     except Exception as exc:  # the twin did not rebuild, or gave no truth: a failed pick, recorded, and on to the next
                         pick = {"success": False, "outcome": "error", "phase": "", "reason": f"{type(exc).__name__}: {exc}"[:160],
                                 "held": False, "lifted_m": 0.0, "crushed": False, "seconds": 0.0, "attempts": 1, "attempt_ends": [],
@@ -135,7 +162,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
-                        "in_reach": in_reach_at_start(obj), "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
+                        "in_reach": in_reach_at_start(obj, start), "start": [round(v, 3) for v in start], "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
                         "fragile": PROFILE[obj.kind] == "fragile", **pick, "dropped": pick["held"] and pick["lifted_m"] < 0.02,
                         "push": push})
                     print(f"bench/pick: {json.dumps(trials[-1])}", file=sys.stderr, flush=True)
@@ -153,9 +180,10 @@ def main() -> int:
     parser.add_argument("--max-picks", type=int, default=None, help="stop after this many picks (a smoke run)")
     parser.add_argument("--moving", action="store_true", help="every object is pushed 3-10 cm at 2-5 cm/s during its grasp")
     parser.add_argument("--clutter", action="store_true", help="cluttered tables: 6-10 objects, some in contact")
+    parser.add_argument("--far", action="store_true", help="each pick starts 0.8-1.5 m from the object, turned up to 90 degrees from it")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds)
-    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving, args.clutter))
+    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving, args.clutter, args.far))
     counted = len(trials) + len(excluded)
     report = {
         "pick_success_rate": rate(trials), "picks": len(trials),
@@ -165,6 +193,9 @@ def main() -> int:
         "excluded": excluded, "excluded_count": len(excluded), "excluded_fraction": round(len(excluded) / counted, 3) if counted else None,
         "moving_success_rate": rate(trials) if args.moving else None,
         "clutter_success_rate": rate(trials) if args.clutter else None,
+        "far_success_rate": rate(trials) if args.far else None,
+        "far_in_view_success_rate": rate(trials, "how", "clicked") if args.far else None,
+        "far_out_of_view_success_rate": rate(trials, "how", "text") if args.far else None,
         "crushed": sum(t["crushed"] for t in trials), "dropped": sum(t["dropped"] for t in trials),
         "attempts_mean": round(float(np.mean([t["attempts"] for t in trials])), 2) if trials else None,
         "retried_successes": sum(t["success"] and t["attempts"] > 1 for t in trials),
@@ -172,7 +203,7 @@ def main() -> int:
         "peak_press_n_max": max((t["peak_press_n"] for t in trials), default=None),
         "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
         "seeds": args.seeds, "trials": trials,
-        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "clutter_success_rate": 0.85, "crushed": 0, "dropped": 0,
+        "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "clutter_success_rate": 0.85, "far_success_rate": 0.9, "crushed": 0, "dropped": 0,
                     "excluded_fraction": 0.1, "neighbours_moved": 0.05},
     }
     print(json.dumps(report))

@@ -28,7 +28,7 @@ def router_and(*services: list[str], robot: str = "bench", log_dir: str | None =
 
 
 async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: str, timeout_s: float = 180.0, on_feedback=None,
-                    base: bool = False, layout: str = "spread") -> dict:
+                    base: bool = False, layout: str = "spread", base_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict:
     """One grasp goal on a freshly rebuilt world of ``seed`` (its ``layout``), judged by the twin's truth: the goal's
     ``succeeded`` with ``held``, ``name`` 5 cm up or more after the lift, not crushed. ``client``
     is a grasp ActionClient, ``truth`` a ``latest`` subscription to ``sim/truth``;
@@ -37,7 +37,8 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     the origin after each rebuild, as the robot does (a real robot is not teleported: without this,
     its odometry would jump back, and the tracked target with it). A goal that is refused or lost is a failed pick, recorded with its
     error. The trial also reports the attempts, the peak press on the object and how far every
-    other object moved (``neighbours_moved_m``, the largest)."""
+    other object moved (``neighbours_moved_m``, the largest). ``base_pose`` (x, y, yaw; world):
+    where the rebuilt world puts the robot (the base's map starts over there)."""
     import asyncio
     import math
     import time
@@ -46,14 +47,16 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     from common.bus.errors import QueryTimeout
     from common.schemas import GraspGoal, LocalizeRequest, Pose2D, SimReset
 
+    start_pose = Pose2D(x_m=base_pose[0], y_m=base_pose[1], yaw_rad=base_pose[2])
+    reset = SimReset(seed=seed, layout=layout, base_pose=start_pose)
     try:
-        await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout))
+        await bus.query(keys.SIM_RESET, reset)
     except QueryTimeout:  # a twin busy with the last pick's physics: once more, with time
-        await bus.query(keys.SIM_RESET, SimReset(seed=seed, layout=layout), timeout_s=120.0)
-    if base:  # the twin put the robot back at the origin: the base's map and pose start over there
-        reply = await bus.query(keys.BASE_LOCALIZE, LocalizeRequest(pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), reset_map=True))
+        await bus.query(keys.SIM_RESET, reset, timeout_s=120.0)
+    if base:  # the twin put the robot at its start: the base's map and pose start over there
+        reply = await bus.query(keys.BASE_LOCALIZE, LocalizeRequest(pose=start_pose, reset_map=True))
         if not reply.accepted:
-            raise RuntimeError(f"the base refused to start over at the origin: {reply.reason}")
+            raise RuntimeError(f"the base refused to start over at {base_pose}: {reply.reason}")
     await asyncio.sleep(2.0)  # the scene settles, frames and states flow again
     start = {o.name: o for o in (await truth.recv(timeout_s=5)).objects}
     z0 = start[name].position_m[2]

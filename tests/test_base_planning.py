@@ -349,6 +349,9 @@ def test_monitor_slows_in_the_slow_zone():
     beside = monitor_with([[0.1, HALF_W + 0.2]]).gate(0.3, 0.0, 10 * S)
     assert beside.action == "slow" and beside.linear_m_s == pytest.approx(0.12)
     assert monitor_with([[5.0, 0.0]]).gate(-0.5, 0.0, 10 * S).linear_m_s == pytest.approx(-0.2)  # blind rear
+    creep = monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.06, 0.0, 10 * S)  # a creep is slowed to 5 cm/s, no lower
+    assert creep.action == "slow" and creep.linear_m_s == pytest.approx(0.05)
+    assert monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.04, 0.0, 10 * S) == Gate(0.04, 0.0, "pass", "clear")
 
 
 def test_monitor_lets_the_base_back_away_from_what_is_in_front():

@@ -177,6 +177,27 @@ def test_the_approach_stands_off_the_target_facing_it_and_follows_it():
     assert stand[2] == pytest.approx(-0.3, abs=0.02)  # the target 0.3 rad to the left of straight ahead
 
 
+def test_an_approach_stands_where_the_base_has_room_round_the_target():
+    """The target near a table's far edge, the base behind the table: the line from the base
+    would stand it on the table, so the stand pose goes round to where the footprint is free,
+    facing the target, and stays on that line as the base drives."""
+    from services.base.controller import simulate_collision
+
+    g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
+    x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
+    table = (x >= -0.6) & (x <= 0.1) & (y >= -0.4) & (y <= 0.4)
+    costmap = Costmap(g, table)
+    clock = [0.0]
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.45), lambda: (np.array([0.0, 0.0]), 0.0, False), clock)
+    behind = np.array([-1.5, 0.05, 0.0])
+    assert run.goal_pose(behind)[:2] == pytest.approx([-0.45, 0.0], abs=0.02)  # without the costmap: on the table
+    stand = run.goal_pose(behind, lambda: costmap)
+    assert simulate_collision(tuple(stand), 0.0, 0.0, 0.0, costmap, padding_m=0.03) > 0.0  # room to stand there
+    assert math.hypot(*stand[:2]) == pytest.approx(0.45, abs=1e-6) and stand[0] > 0.0  # the table's free side
+    assert abs(math.remainder(math.atan2(-stand[1], -stand[0]) - stand[2], 2 * math.pi)) < 1e-6  # facing the target
+    assert run.goal_pose(np.array([-1.2, 0.7, 0.5]), lambda: costmap) == pytest.approx(stand)  # on the way round: the same line
+
+
 def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked():
     clock = [0.0]
     goal = NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5)
@@ -192,10 +213,13 @@ def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked(
     seen[0] = (np.array([2.0, 0.1]), 0.0, False)  # found again within the second: on its way
     clock[0] += 0.05
     assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s > 0.0
-    seen[0] = (np.array([2.0, 0.1]), 0.2, True)  # lost again, and not found for over a second: the goal ends
-    clock[0] += 0.5
-    lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05)
-    clock[0] += 0.6
+    clock[0] += 0.8  # no fresh view for a while (the tracker misses, it has not yet said lost): still driving
+    assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s > 0.0
+    seen[0] = (np.array([2.0, 0.1]), 0.2, True)  # then lost: the search gets its second, with the base standing
+    assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s == 0.0
+    clock[0] += 0.9
+    assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s == 0.0
+    clock[0] += 0.2  # not found for over a second: the goal ends
     with pytest.raises(NavigationEnded) as end:
         lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05)
     assert end.value.outcome == "lost_target" and "lost t1" in end.value.reason

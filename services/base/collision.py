@@ -38,6 +38,10 @@ class CollisionMonitorParams(Params):
     """Slow-down zone: the footprint grown by this, ahead in the direction of travel."""
     slow_ratio: Annotated[float, Field(gt=0.0, le=1.0)] = 0.4
     """Speeds are scaled by this while a point is in the slow-down zone."""
+    slow_min_linear_m_s: NonNegative = 0.05
+    """...but a command is not slowed below this creep by it (the controller already creeps up to
+    a goal: slowed again, 2 cm/s made a table's last 20 cm take 10 s); the approach check and
+    the stop zone still hold near contact."""
     rotation_margin_m: NonNegative = 0.03
     """A rotation in place stops when a point is within the circumscribed radius plus this."""
     time_before_collision_s: Positive = 1.0
@@ -138,8 +142,9 @@ class CollisionMonitor:
         scale, reason = 1.0, "clear"
         if v < -p.max_reverse_linear_m_s:
             scale, reason = p.max_reverse_linear_m_s / abs(v), "reversing into the lidar's blind cone"
-        if (points_in_footprint(pts, p.slow_margin_m) & ahead).any() and p.slow_ratio < scale:
-            scale, reason = p.slow_ratio, "slow-down zone"
+        slow = max(p.slow_ratio, min(1.0, p.slow_min_linear_m_s / abs(v)))
+        if (points_in_footprint(pts, p.slow_margin_m) & ahead).any() and slow < scale:
+            scale, reason = slow, "slow-down zone"
         t_contact_s = simulate_collision((0.0, 0.0, 0.0), v, w, p.time_before_collision_s, pts)
         if t_contact_s < math.inf:
             room_m = abs(v) * t_contact_s - p.stop_margin_m

@@ -3,9 +3,13 @@
 ``pose`` goals plan on the costmap (the map plus the live scan), follow the path with regulated
 pure pursuit and replan every ``replan_s``. ``approach`` goals stand off a tracked target: the
 stand pose is computed from the target's latest position in the map (median of the newest fresh
-views) at every tick, so the goal moves with the track; far from it the base plans there, close
-to it (within ``direct_m``) it drives the straight line, slowly, facing the target, so the wrist
-camera keeps it in view.
+views) at every tick, so the goal moves with the track; it lies on the line from the base to the
+target, or, where the footprint has no room at its end (a table's side too near the target), on
+the nearest line round the target where it has. Far from it the base plans there, close to it
+(within ``direct_m``) it drives the straight line, slowly, facing the target, so the wrist camera
+keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
+tracker searches wider meanwhile); not found within ``track_stale_s`` of standing, the goal ends
+``lost_target``.
 
 No progress along the path for ``progress_timeout_s`` (blocked by the collision monitor, or
 circling), no plan, or a command the controller finds would touch something starts a recovery:
@@ -26,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from common.schemas import NavigationGoal
-from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit
+from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit, simulate_collision
 from services.base.frames import wrap
 from services.base.path import Path
 from services.base.planner import Costmap, PlanningError, plan_path
@@ -34,6 +38,10 @@ from services.base.planner import Costmap, PlanningError, plan_path
 log = logging.getLogger("mobigrasp.base.navigation")
 
 RECOVERIES = ("back off", "turn in place")
+STAND_CLEARANCE_M = 0.03
+"""An approach's stand pose: the footprint must keep this far from the costmap's obstacles."""
+STAND_STEP_RAD = math.radians(10.0)
+"""The lines of approach tried round the target where the one from the base has no room."""
 
 
 @dataclass(frozen=True)
@@ -106,12 +114,18 @@ class NavigationRun:
         self._started = clock()
         self._deadline: float | None = None
         self._targets: deque[np.ndarray] = deque(maxlen=5)
+        self._line: float | None = None
+        """The line of approach chosen round the target where the one from the base had no room (``_free_heading``)."""
         self.target_lost = False
+        self._lost_at = -math.inf
         """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
 
     # ------------------------------------------------------------------------ the goal pose
-    def goal_pose(self, pose: np.ndarray) -> np.ndarray:
-        """Where the base should end, (x, y, yaw) in the map."""
+    def goal_pose(self, pose: np.ndarray, costmap: Callable[[], Costmap] | None = None) -> np.ndarray:
+        """Where the base should end, (x, y, yaw) in the map. An approach's stand pose is on the
+        line from the base to the target, unless the base could not stand there (``costmap``:
+        the side of a table too near the target); then on the nearest line round it where it can
+        (``_free_heading``)."""
         g = self.goal
         if g.mode == "pose":
             return np.array([g.pose.x_m, g.pose.y_m, g.pose.yaw_rad])  # type: ignore[union-attr]
@@ -119,10 +133,13 @@ class NavigationRun:
         now = self.clock()
         if seen is not None:
             xy, age_s, lost = seen
+            if lost and not self.target_lost:
+                self._lost_at = now
             self.target_lost = lost
             if lost:  # the base holds while the tracker searches wider; it ends only if that does not find it
-                if now - self._last_view > self.p.track_stale_s:
-                    raise NavigationEnded("lost_target", f"the tracker lost {g.track_id} (no fresh view for {now - self._last_view:.1f} s)")
+                if now - self._lost_at > self.p.track_stale_s:
+                    raise NavigationEnded("lost_target", f"the tracker lost {g.track_id} and did not find it again "
+                                                         f"in {now - self._lost_at:.1f} s with the base standing")
                 return self.stand if self.stand is not None else np.asarray(pose, dtype=float)
             if age_s <= 0.0 and (not self._targets or not np.array_equal(xy, self._targets[-1])):
                 self._targets.append(np.asarray(xy, dtype=float))
@@ -138,10 +155,42 @@ class NavigationRun:
         heading = math.atan2(target[1] - pose[1], target[0] - pose[0])
         if self.stand is not None and self._distance(pose, self.stand) < 0.15:
             heading = float(self.stand[2]) + g.standoff_bearing_rad  # close in: the line of approach stands
+        elif costmap is not None:
+            heading = self._free_heading(target, heading, costmap())
         yaw = wrap(heading - g.standoff_bearing_rad)
         stand = np.array([target[0] - g.standoff_m * math.cos(heading), target[1] - g.standoff_m * math.sin(heading), yaw])
         self.stand = stand
         return stand
+
+    def _stand_at(self, target: np.ndarray, heading: float) -> tuple[float, float, float]:
+        g = self.goal
+        return (float(target[0] - g.standoff_m * math.cos(heading)), float(target[1] - g.standoff_m * math.sin(heading)),
+                wrap(heading - g.standoff_bearing_rad))
+
+    def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
+        """The line of approach (the direction from the stand pose to the target): ``heading``
+        (from where the base is) if the footprint, ``STAND_CLEARANCE_M`` spare, is free of the
+        costmap's obstacles at its stand pose; else the line last chosen, if still free; else
+        the free one nearest ``heading``, in steps of ``STAND_STEP_RAD`` either way (nowhere
+        free: ``heading``, and the goal ends as it would have)."""
+        def free(h: float) -> bool:
+            return simulate_collision(self._stand_at(target, h), 0.0, 0.0, 0.0, costmap, padding_m=STAND_CLEARANCE_M) > 0.0
+        if free(heading):
+            self._line = None
+            return heading
+        if self._line is not None and free(self._line):
+            return self._line
+        steps = int(round(math.pi / STAND_STEP_RAD))
+        for k in range(1, steps + 1):
+            for side in (1.0, -1.0):
+                h = wrap(heading + side * k * STAND_STEP_RAD)
+                if free(h):
+                    if self._line is None or abs(wrap(h - self._line)) > 1e-6:
+                        log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead",
+                                 self.goal.track_id, math.degrees(wrap(h - heading)))
+                    self._line = h
+                    return h
+        return heading
 
     @staticmethod
     def _distance(pose, goal) -> float:
@@ -152,7 +201,7 @@ class NavigationRun:
         """The command for now; raises ``NavigationEnded`` when the goal is over."""
         pose = np.asarray(pose, dtype=float)
         now = self.clock()
-        goal = self.goal_pose(pose)
+        goal = self.goal_pose(pose, costmap)
         remaining = self._distance(pose, goal)
         if self.goal.mode == "approach" and (not self._targets or self.target_lost):
             return Tick(0.0, 0.0, "planning", remaining if self._targets else 0.0)  # waiting for a (first) view of the target

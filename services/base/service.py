@@ -111,6 +111,7 @@ class BaseService(Service[BaseSettings]):
         self.applied = (0.0, 0.0)
         self.gate_action = "pass"
         self._last_tick: Tick | None = None
+        self._traced_ns = 0
         self._pose_pub = self.bus.publisher(keys.BASE_POSE)
         odom_pub, scan_pub = self.bus.publisher(keys.ODOMETRY), self.bus.publisher(keys.LIDAR_SCAN)
 
@@ -411,6 +412,11 @@ class BaseService(Service[BaseSettings]):
             if gate.action != self.gate_action and (v or w or gate.action == "pass"):
                 log.info("collision monitor: %s (%s)", gate.action, gate.reason)
                 self.gate_action = gate.action
+            if run is not None and self._last_tick is not None and log.isEnabledFor(logging.DEBUG) and self.clock.now_ns() - self._traced_ns > 5e8:
+                self._traced_ns = self.clock.now_ns()  # twice a second: where the goal stands and what the gate made of it
+                t = self._last_tick
+                log.debug("navigation %s: %.2f m to go, asked (%.3f, %.3f), sent (%.3f, %.3f), gate %s (%s), pose %s", t.phase, t.distance_remaining_m,
+                          t.linear_m_s, t.angular_rad_s, v, w, gate.action, gate.reason, np.round(pose, 3).tolist() if pose is not None else None)
             self._send(v, w, source)
 
     def _stalled(self, gap: float) -> None:

@@ -513,8 +513,8 @@ class GraspRun:
         finally:
             result.cancel()
             handle.close()
-        if outcome.outcome == "lost_target":
-            raise GraspStop(LOST, f"the base lost the target on the way: {outcome.reason}")
+        if outcome.outcome == "lost_target":  # a miss: the next attempt looks again (the track, else the prompt)
+            raise GraspStop(LOST, f"the base lost the target on the way: {outcome.reason}", retry=True)
         if outcome.outcome == "canceled":  # by someone else: the operator's console, say
             raise GraspStop(FAILED, f"the base's goal was canceled: {outcome.reason}")
         if outcome.outcome != "succeeded":

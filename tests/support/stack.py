@@ -240,16 +240,18 @@ async def drain(sub: Any, quiet_s: float = 0.3) -> list:
 
 
 # --------------------------------------------------------------------------------- the grasp stack
-async def grasp_stack(bus: Bus, stack: Stack, seed: int, lidar: bool = False, sim_time: bool = False) -> dict[str, subprocess.Popen]:
+async def grasp_stack(bus: Bus, stack: Stack, seed: int, lidar: bool = False, sim_time: bool = False,
+                      motion: tuple[str, ...] = ()) -> dict[str, subprocess.Popen]:
     """The twin, vision, gripper and motion, up and ready (the gripper fault-free, a wrist frame in);
     with ``sim_time`` every service runs on the twin's clock, as the supervisor runs a sim
-    deployment (then the caller's goals go out on that clock too: ``bus_clock``)."""
+    deployment (then the caller's goals go out on that clock too: ``bus_clock``); ``motion``:
+    more arguments for the motion service (``--set search=true``)."""
     env = {"MOBIGRASP_USE_SIM_TIME": "1"} if sim_time else None
     running = {
         "sim": stack.start("-m", "services.sim", "--set", f"seed={seed}", "--set", f"lidar_hz={40 if lidar else 0}", name="sim"),
         "vision": stack.start("-m", "services.vision", name="vision", env=env),
         "gripper": stack.start("-m", "services.gripper", name="gripper", env=env),
-        "motion": stack.start("-m", "services.motion", name="motion", env=env),
+        "motion": stack.start("-m", "services.motion", *motion, name="motion", env=env),
     }
     for name in running:
         await wait_alive(bus, name, timeout_s=40)
