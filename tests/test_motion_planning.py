@@ -300,3 +300,29 @@ def test_a_contact_is_the_tool_pressing_along_its_motion_not_the_model_error_acr
         sensor.now = np.array(push)
         found = [watch.check(None, None) for _ in range(3)]
         assert (found[-1] is not None) == contact, (axis, push)
+
+
+def _pixel(q, point) -> tuple[float, float, float]:
+    """(u, v, depth) of ``point`` (the arm's base frame) in the wrist camera at ``q``."""
+    T = np.linalg.inv(fk(q, "camera"))
+    p = T[:3, :3] @ np.asarray(point) + T[:3, 3]
+    c = ROBOT.camera.color
+    return c.fx_px * p[0] / p[2] + c.cx_px, c.fy_px * p[1] / p[2] + c.cy_px, p[2]
+
+
+def test_the_gaze_pitches_the_wrist_to_bring_a_far_target_mid_view():
+    from common.robot.description import LOOK_NEAR_RAD
+    from services.motion.grasp_plan import gaze
+
+    c = ROBOT.camera.color
+    far = (1.1, 0.0, 0.14)  # on a table 1.1 m off: at the near look's top edge, about to leave it as the base drives
+    u, v, z = _pixel(np.array(LOOK_NEAR_RAD), far)
+    assert v < 50, (u, v, z)
+    q = gaze(np.array(LOOK_NEAR_RAD), far)
+    assert np.array_equal(np.delete(q, 3), np.delete(np.array(LOOK_NEAR_RAD), 3))  # the wrist pitch only
+    u, v, z = _pixel(q, far)
+    assert z > 0 and abs(v - c.cy_px) < 40 and 0 <= u < c.width_px, (u, v)
+    near = (0.45, 0.0, 0.14)  # closing in, the wrist pitches back down
+    assert gaze(q, near)[3] > q[3] + 0.2
+    u, v, _ = _pixel(gaze(q, near), near)
+    assert abs(v - c.cy_px) < 40, v

@@ -62,6 +62,16 @@ def test_lost_until_the_next_fresh_view(track):
     assert track.lost == ""
 
 
+def test_where_to_look_is_the_newest_estimate_fresh_or_carried(track):
+    assert track.latest is None
+    track.offer(update(x=0.30), 1.0)
+    track.offer(update(x=0.35, age_ms=200.0, confidence=0.2), 1.1)  # a miss, carried by the base's odometry
+    assert track.latest is not None and track.latest.point_base_m[0] == pytest.approx(0.35)
+    assert track.updates[-1].point_base_m[0] == pytest.approx(0.30)  # not a view: the estimate is the fresh ones'
+    track.offer(update(x=0.9, track="other"), 1.2)
+    assert track.latest.point_base_m[0] == pytest.approx(0.35)
+
+
 def test_the_estimate_is_the_median_of_the_most_confident_newest_views(track):
     with pytest.raises(ValueError, match="no fresh view of track t"):
         track.estimate(MARGIN_M)

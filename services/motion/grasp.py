@@ -58,7 +58,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from typing import TYPE_CHECKING, Any, Literal, Protocol, TypeVar
 
 import numpy as np
@@ -76,7 +76,7 @@ from common.schemas.types import Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.contact import ContactSensor, ContactWatch
-from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, oblique_grasp, plan_grasp
+from services.motion.grasp_plan import WAYPOINT_TOL_M, GraspGeometry, GraspStop, gaze, oblique_grasp, plan_grasp
 from services.motion.ik import OBLIQUE_TILT_RAD, Approach, ArmIK, IKError, Standoff
 from services.motion.track_filter import TrackFilter
 
@@ -88,6 +88,9 @@ log = logging.getLogger("mobigrasp.motion.grasp")
 
 COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the contact threshold at the tool
 REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
+EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
+GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
+GAZE_DEADBAND_RAD = 0.05  # and only by more than this
 FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
 MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
 TILT_INSTEAD_M = 0.12  # out of the top-down reach by less than this drive: the grasp tilts instead, where that reaches
@@ -170,6 +173,10 @@ class GraspRun:
         """The base processes alive when the goal started: the platform under the arm (its
         odometry places the track), watched in every phase, not only while it drives."""
         self.look_q: np.ndarray | None = None
+        self._gazed_at = -math.inf
+        """When ``keep_in_view`` last corrected the look (monotonic, s)."""
+        self.base_moved = False
+        """A navigation goal was sent: a click, box or drawing from before no longer points where it did."""
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -286,6 +293,8 @@ class GraspRun:
         await self.turn_base(pan, f"found {math.degrees(pan):.0f} deg to the side")
         ahead = self.arm.current_q()
         ahead[0] = 0.0
+        if self.track.latest is not None and self.track.latest.point_base_m is not None:
+            ahead = gaze(ahead, self.track.latest.point_base_m)  # carried through the turn: mid-view, not at its edge
         await self.move(ahead, self.scale, "straight ahead again")
         self.look_q = ahead
         self.track.clear()
@@ -322,12 +331,24 @@ class GraspRun:
         """The goal's prompt confirmed on frame ``ref``: vision tracks it (again) as this goal's track."""
         prompt = self.goal.prompt
         assert prompt is not None
-        source: Literal["text", "box", "draw", "click"] = "text" if prompt.text else "box" if prompt.box else "draw" if prompt.strokes else "click"
+        source = self._prompt_kind()
         await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id, source=source,
                                                                     intent="confirm", prompt=prompt, frame_ref=ref, profile=self.goal.profile))
 
+    def _prompt_kind(self) -> Literal["text", "box", "draw", "click"]:
+        prompt = self.goal.prompt
+        assert prompt is not None
+        return "text" if prompt.text else "box" if prompt.box else "draw" if prompt.strokes else "click"
+
     async def segment_prompt(self) -> FrameRef | str:
         """The goal's prompt segmented on the newest wrist frame: that frame, or why nothing was found."""
+        found = await self._segment()
+        return found if isinstance(found, str) else found[0]
+
+    async def _segment(self) -> tuple[FrameRef, bool] | str:
+        """``segment_prompt``'s frame, and whether the best mask touches the image's border (cut
+        off there: the corner of a table looks like a small object; a search looks on for one
+        seen whole), or why nothing was found."""
         assert self.goal.prompt is not None
         frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
         try:
@@ -342,7 +363,10 @@ class GraspRun:
             result = await self.bus.query(keys.SEGMENT, request)
         except (RemoteError, BusError) as exc:
             return f"vision could not segment the prompt: {exc}"
-        return ref if result.masks else "vision found nothing for the prompt"
+        if not result.masks:
+            return "vision found nothing for the prompt"
+        box, (h, w) = result.masks[0].box, frame.depth.shape
+        return ref, bool(box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX)
 
     def search_poses(self) -> list[np.ndarray]:
         """Where the wrist camera looks for a target not in view: the far look pose straight
@@ -360,13 +384,19 @@ class GraspRun:
     async def search(self, why: str) -> FrameRef:
         """Look for the prompt from each search pose (the operator sees each look: the feedback
         says which, the overlay shows the view); with base motion allowed, the base turns in place
-        by ``search_turn_rad`` and the looks are made again, up to a full turn. The frame it was
-        found on, or ``GraspStop`` (``lost_target``) with where it looked."""
+        by ``search_turn_rad`` and the looks are made again, up to a full turn. A match cut by the
+        image's border does not end the search (a table's corner passes for "the orange cube"):
+        the looks go on for one seen whole, and only if none is, the first cut one is taken, looked
+        at again from where it was seen. The frame it was found on, or ``GraspStop``
+        (``lost_target``) with where it looked."""
         poses = self.search_poses()
         turns = max(0, round(2 * math.pi / self.s.search_turn_rad) - 1) if self.goal.allow_base_motion and self.alive["base"] else 0
         looked = 0
+        cut: tuple[np.ndarray, int] | None = None  # the first match cut by the image's border: taken if no whole one is seen
         for turn in range(turns + 1):
             if turn:
+                if cut is not None:
+                    break  # the base stays: the match at the edge of a view from here is looked at again
                 await self.turn_base(self.s.search_turn_rad, f"not found in {looked} looks")
             for i, q in enumerate(poses):
                 looked += 1
@@ -374,11 +404,26 @@ class GraspRun:
                                               + (f", the base turned {turn} x {math.degrees(self.s.search_turn_rad):.0f} deg" if turn else ""))
                 await self.move(q, self.scale, "a search pose")
                 await asyncio.sleep(self.s.search_settle_s)  # a frame from here, not from on the way
-                found = await self.segment_prompt()
-                if not isinstance(found, str):
-                    log.info("grasp %s: found on look %d (q %s)", self.ctx.goal_id, looked, np.round(q, 2).tolist())
-                    self.look_q = q  # a retry looks again from where it was found
-                    return found
+                found = await self._segment()
+                if isinstance(found, str):
+                    continue
+                ref, at_edge = found
+                if at_edge:
+                    log.info("grasp %s: look %d: a match cut by the image's border; looking on for one seen whole", self.ctx.goal_id, looked)
+                    cut = cut or (q, looked)
+                    continue
+                log.info("grasp %s: found on look %d (q %s)", self.ctx.goal_id, looked, np.round(q, 2).tolist())
+                self.look_q = q  # a retry looks again from where it was found
+                return ref
+        if cut is not None:  # only ever seen at the edge of a view: from there again, the best there is
+            q, at = cut
+            await self.move(q, self.scale, "the search pose of the match at the edge")
+            await asyncio.sleep(self.s.search_settle_s)
+            again = await self.segment_prompt()
+            if not isinstance(again, str):
+                log.info("grasp %s: found at the edge of look %d (q %s)", self.ctx.goal_id, at, np.round(q, 2).tolist())
+                self.look_q = q
+                return again
         raise GraspStop(LOST, f"{why}; not found in {looked} looks{' and a full turn of the base' if turns else ''}")
 
     async def turn_base(self, angle_rad: float, why: str) -> None:
@@ -472,7 +517,9 @@ class GraspRun:
         goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m, standoff_bearing_rad=bearing,
                               position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
-        await self.navigate(goal, "-base", OUT_OF_REACH)
+        self._gazed_at = -math.inf
+        await self.navigate(goal, "-base", OUT_OF_REACH, on_tick=self.keep_in_view)
+        await self.wait(lambda: not self.arm.moving, self.s.move_timeout_s, "the look settling after the drive")
         # the points so far are in the arm's frame as it stood before the drive; the base reports
         # success only after standing still, so the views from here on are from where it stopped
         self.track.clear()
@@ -486,12 +533,36 @@ class GraspRun:
         await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
                         "fresh views of the target after the base stopped")
 
-    async def navigate(self, goal: NavigationGoal, suffix: str, failed: GraspOutcome) -> None:
+    async def keep_in_view(self) -> None:
+        """While the base drives up to the target: the wrist pitched to keep it mid-view (``gaze``
+        at the track's newest estimate), every ``GAZE_PERIOD_S``; closing in, a target seen level
+        drops out of the bottom of the view."""
+        now = time.monotonic()
+        latest = self.track.latest
+        if now - self._gazed_at < GAZE_PERIOD_S or latest is None or latest.point_base_m is None:
+            return
+        self._gazed_at = now
+        q = self.arm.current_q()
+        want = gaze(q, latest.point_base_m)
+        if abs(want[3] - q[3]) < GAZE_DEADBAND_RAD:
+            return
+        try:
+            if self.arm.moving:
+                self.arm.retarget(want)
+            else:
+                await self.arm.fresh_state()
+                self.arm.start_move(want, self.scale)
+        except PlanRejected as exc:
+            log.info("grasp %s: the look kept as it is: %s", self.ctx.goal_id, exc)
+
+    async def navigate(self, goal: NavigationGoal, suffix: str, failed: GraspOutcome,
+                       on_tick: Callable[[], Awaitable[None]] | None = None) -> None:
         """Run a base navigation goal under the grasp's watch (a stop cancels it); a goal that ends
         without a result is ``failed``; one that lost the target, ``lost_target``; one canceled by
         someone else, ``failed``; one that stopped short (blocked, out of time) is logged, and
         what the views say from where it stopped decides."""
         client = ActionClient(self.bus, keys.NAVIGATE, clock_ns=self.now_ns)
+        self.base_moved = True
         try:
             handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}{suffix}")
         except (GoalRejected, BusError) as exc:
@@ -505,6 +576,8 @@ class GraspRun:
                     with contextlib.suppress(BusError, TimeoutError):
                         await handle.cancel("the grasp stopped")
                     raise
+                if on_tick is not None:
+                    await on_tick()
                 await asyncio.sleep(1.0 / self.s.control_hz)
             try:
                 outcome = result.result()
@@ -758,6 +831,9 @@ class GraspRun:
         except GraspStop:
             if self.goal.prompt is None:
                 raise
+            if self.base_moved and not self.goal.prompt.text:  # its pixels point elsewhere from here: another object, or none
+                raise GraspStop(LOST, f"the track did not come back, and the {self._prompt_kind()} was given on a view "
+                                      "from where the base stood before it moved") from None
             await self.feedback("locate", "the track did not come back: segmenting the prompt again")
             await self.locate()
 

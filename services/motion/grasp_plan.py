@@ -12,7 +12,7 @@ import numpy as np
 
 from common.errors import MobigraspError
 from common.robot import ROBOT
-from common.robot.kinematics import T_base_arm
+from common.robot.kinematics import T_base_arm, fk
 from common.schemas import GraspOutcome, TrackUpdate
 from services.motion.check import Box
 from services.motion.ik import Approach, ArmIK, IKError, Standoff
@@ -27,6 +27,8 @@ RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less th
 FINGER_SPARE_M = 0.008  # the least room an open finger leaves beside the object's side (the estimate's error)
 ROOM_SAFETY_M = 0.005  # kept between an open finger's outer face and the nearest thing beside the object
 FINGER_MIN_SLACK_M = 0.004  # a gap narrower than a finger and this is taken as no gap
+GAZE_PITCH_RAD = (1.0, 1.8)  # the wrist pitches a look may take (``gaze``): from far out to looking down by the base
+GAZE_STEP_RAD = 0.02
 
 
 class GraspStop(MobigraspError):
@@ -193,3 +195,26 @@ def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: f
     except IKError as exc:
         why = str(exc)
     return None, why, hardest
+
+
+def gaze(q: np.ndarray, point_m) -> np.ndarray:
+    """``q`` (a look pose) with the wrist pitch that points the camera's optical axis nearest at
+    ``point_m`` (the arm's base frame), within ``GAZE_PITCH_RAD``: a target far off sits at the
+    top of a view looking down, and a base driving up to it would lose it out of the image; the
+    other joints stay."""
+    point = np.asarray(point_m, dtype=float)
+    j = ROBOT.joints[3]
+    pitches = np.arange(max(GAZE_PITCH_RAD[0], j.lower_rad), min(GAZE_PITCH_RAD[1], j.upper_rad) + 1e-9, GAZE_STEP_RAD)
+    best, best_angle = float(q[3]), math.inf
+    for pitch in pitches:
+        trial = np.array(q, dtype=float)
+        trial[3] = pitch
+        T = fk(trial, "camera")
+        to = point - T[:3, 3]
+        angle = math.acos(float(np.clip(T[:3, 2] @ to / max(np.linalg.norm(to), 1e-9), -1.0, 1.0)))
+        if angle < best_angle:
+            best, best_angle = float(pitch), angle
+    out = np.array(q, dtype=float)
+    out[3] = best
+    return out
+

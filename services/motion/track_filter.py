@@ -46,6 +46,8 @@ class TrackFilter:
         """When the last one was accepted (the caller's clock, s)."""
         self.lost = ""
         """Why the target is lost, until the next fresh update; empty while it is not."""
+        self.latest: TrackUpdate | None = None
+        """The newest update with a point, fresh or not (a miss carries the estimate along): where to look."""
         self._jumps = 0
         self.set_aside: dict[str, int] = {"lost": 0, "no point": 0, "aged": 0, "doubtful": 0, "jump": 0}
         """Updates of this track not taken since the last ``clear``, by why: what a timeout reports."""
@@ -54,6 +56,8 @@ class TrackFilter:
         """Take one update of any track; whether it was accepted as a fresh view of this one."""
         if update.track_id != self.track_id:
             return False
+        if update.point_base_m is not None:
+            self.latest = update
         if update.lost:
             self.lost = f"the tracker lost {self.track_id}"
             self.set_aside["lost"] += 1
