@@ -33,6 +33,21 @@ def test_cells_and_world_points_agree_and_poses_compose():
     assert transform_points(a, np.array([[0.0, 0.0], [1.0, 0.0]]))[1] == pytest.approx([1 + math.cos(0.5), 2 + math.sin(0.5)])
 
 
+def test_the_pose_history_gives_the_pose_at_a_stamp_the_yaw_the_short_way_round():
+    from common.robot.pose_history import PoseHistory
+
+    history = PoseHistory(keep=3)
+    assert history.at(5) is None and history.latest() is None
+    history.append(100, (0.0, 0.0, 3.1))
+    history.append(200, (1.0, 2.0, -3.1))  # across +-pi: 0.083 rad of turn, not 6.2
+    assert history.at(150) == pytest.approx([0.5, 1.0, 3.1 + (2 * math.pi - 6.2) / 2])
+    assert history.at(50) == pytest.approx([0.0, 0.0, 3.1]) and history.at(999) == pytest.approx([1.0, 2.0, -3.1])
+    history.append(150, (9.0, 9.0, 0.0))  # older than the newest: dropped, the order stands
+    history.append(300, (2.0, 2.0, 0.0))
+    history.append(400, (3.0, 2.0, 0.0))  # keeps 3: the first is gone
+    assert len(history) == 3 and history.at(100) == pytest.approx([1.0, 2.0, -3.1])
+
+
 def test_a_scan_frees_what_the_beams_cross_marks_what_they_hit_and_leaves_the_rest_unknown():
     m = OccupancyMap.empty(6.0, 0.05)
     angles = np.linspace(-0.3, 0.3, 61)
@@ -181,8 +196,6 @@ def test_an_approach_stands_where_the_base_has_room_round_the_target():
     """The target near a table's far edge, the base behind the table: the line from the base
     would stand it on the table, so the stand pose goes round to where the footprint is free,
     facing the target, and stays on that line as the base drives."""
-    from services.base.controller import simulate_collision
-
     g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
     x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
     table = (x >= -0.6) & (x <= 0.1) & (y >= -0.4) & (y <= 0.4)
@@ -192,7 +205,12 @@ def test_an_approach_stands_where_the_base_has_room_round_the_target():
     behind = np.array([-1.5, 0.05, 0.0])
     assert run.goal_pose(behind)[:2] == pytest.approx([-0.45, 0.0], abs=0.02)  # without the costmap: on the table
     stand = run.goal_pose(behind, lambda: costmap)
-    assert simulate_collision(tuple(stand), 0.0, 0.0, 0.0, costmap, padding_m=0.03) > 0.0  # room to stand there
+    line = math.atan2(-stand[1], -stand[0])
+    assert not costmap.pose_collides(stand[0] - 0.08 * math.cos(line), stand[1] - 0.08 * math.sin(line), stand[2])  # room, 8 cm back
+    assert costmap.pose_collides(-0.45 - 0.08, 0.0, 0.0)  # which the line from behind has not
+    near = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.35), lambda: (np.array([0.13, 0.0]), 0.0, False), clock)
+    front = near.goal_pose(np.array([1.5, 0.0, math.pi]), lambda: costmap)  # its front 3 cm from the edge, in the next cell: the line stands
+    assert front[:2] == pytest.approx([0.48, 0.0])
     assert math.hypot(*stand[:2]) == pytest.approx(0.45, abs=1e-6) and stand[0] > 0.0  # the table's free side
     assert abs(math.remainder(math.atan2(-stand[1], -stand[0]) - stand[2], 2 * math.pi)) < 1e-6  # facing the target
     assert run.goal_pose(np.array([-1.2, 0.7, 0.5]), lambda: costmap) == pytest.approx(stand)  # on the way round: the same line

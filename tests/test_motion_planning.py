@@ -326,3 +326,9 @@ def test_the_gaze_pitches_the_wrist_to_bring_a_far_target_mid_view():
     assert gaze(q, near)[3] > q[3] + 0.2
     u, v, _ = _pixel(gaze(q, near), near)
     assert abs(v - c.cy_px) < 40, v
+    beside = (0.3, -0.5, 0.14)  # the base going round a table: the target off to the right
+    assert not 0 <= _pixel(q, beside)[0] < c.width_px
+    turned = gaze(q, beside, pan=True)
+    u, v, z = _pixel(turned, beside)
+    assert z > 0 and abs(u - c.cx_px) < 40 and abs(v - c.cy_px) < 40, (u, v)
+    assert np.array_equal(np.delete(turned, (0, 3)), np.delete(q, (0, 3)))

@@ -83,11 +83,12 @@ def T_base_arm(robot: Robot = ROBOT) -> np.ndarray:
 
 def T_odom_arm(odom) -> np.ndarray:
     """The arm base frame in the frame of a planar base pose (4 x 4): ``odom`` is an ``Odometry``
-    (its ``frame_id``, ``odom`` or ``map``, is the frame)."""
-    c, s = math.cos(odom.pose.yaw_rad), math.sin(odom.pose.yaw_rad)
+    (its ``frame_id``, ``odom`` or ``map``, is the frame), or the pose as (x, y, yaw)."""
+    x, y, yaw = (odom.pose.x_m, odom.pose.y_m, odom.pose.yaw_rad) if hasattr(odom, "pose") else (float(v) for v in odom)
+    c, s = math.cos(yaw), math.sin(yaw)
     T = np.eye(4)
     T[:2, :2] = ((c, -s), (s, c))
-    T[:2, 3] = (odom.pose.x_m, odom.pose.y_m)
+    T[:2, 3] = (x, y)
     return T @ T_base_arm()
 
 

@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from common.schemas import NavigationGoal
-from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit, simulate_collision
+from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit
 from services.base.frames import wrap
 from services.base.path import Path
 from services.base.planner import Costmap, PlanningError, plan_path
@@ -38,8 +38,11 @@ from services.base.planner import Costmap, PlanningError, plan_path
 log = logging.getLogger("mobigrasp.base.navigation")
 
 RECOVERIES = ("back off", "turn in place")
-STAND_CLEARANCE_M = 0.03
-"""An approach's stand pose: the footprint must keep this far from the costmap's obstacles."""
+STAND_SLACK_M = 0.08
+"""A line of approach has room if the footprint is free of the costmap's obstacle cells this far
+back along it from the stand pose: the cells (5 cm) and the collision monitor's stop zone make a
+stand a few centimetres from a table edge look blocked, and the base creeps up as far as it can;
+a table's side 20 cm into the stand is what rules a line out."""
 STAND_STEP_RAD = math.radians(10.0)
 """The lines of approach tried round the target where the one from the base has no room."""
 
@@ -169,12 +172,13 @@ class NavigationRun:
 
     def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
         """The line of approach (the direction from the stand pose to the target): ``heading``
-        (from where the base is) if the footprint, ``STAND_CLEARANCE_M`` spare, is free of the
-        costmap's obstacles at its stand pose; else the line last chosen, if still free; else
+        (from where the base is) if the footprint has room on it (``STAND_SLACK_M``); else the
+        line last chosen, if it still has; else
         the free one nearest ``heading``, in steps of ``STAND_STEP_RAD`` either way (nowhere
         free: ``heading``, and the goal ends as it would have)."""
-        def free(h: float) -> bool:
-            return simulate_collision(self._stand_at(target, h), 0.0, 0.0, 0.0, costmap, padding_m=STAND_CLEARANCE_M) > 0.0
+        def free(h: float) -> bool:  # room to stand on the line STAND_SLACK_M back from the stand pose
+            x, y, yaw = self._stand_at(target, h)
+            return not costmap.pose_collides(x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw)
         if free(heading):
             self._line = None
             return heading

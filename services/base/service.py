@@ -17,7 +17,6 @@ service's heartbeat goes silent (a grasp's approach, when motion freezes or dies
 from __future__ import annotations
 
 import asyncio
-import bisect
 import contextlib
 import logging
 import time
@@ -31,6 +30,7 @@ from common.errors import ConfigError, MobigraspError
 from common.frozen import fresh_only
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm
+from common.robot.pose_history import PoseHistory
 from common.runtime.driver import DriverError, relay_stream
 from common.runtime.freshness import stamp_problem
 from common.runtime.liveness import HeartbeatWatch
@@ -54,7 +54,7 @@ from services.base.collision import CollisionMonitor, CollisionMonitorParams
 from services.base.config import BaseSettings
 from services.base.drive import VelocityLimiter
 from services.base.drivers import BASE_DRIVERS, LIDAR_DRIVERS, scan_signature
-from services.base.frames import compose, inverse, transform_points, wrap
+from services.base.frames import compose, inverse, transform_points
 from services.base.grid import OccupancyMap
 from services.base.navigation import NavigationEnded, NavigationParams, NavigationRun, Tick
 from services.base.planner import Costmap
@@ -91,7 +91,7 @@ class BaseService(Service[BaseSettings]):
         """Localizing on a saved map, what the lidar sees now, marked and cleared scan by scan (the
         costmap's obstacle layer: a chair the map does not have). Mapping, the map is that layer."""
         self.odom: Odometry | None = None
-        self._odom_history: deque[tuple[int, np.ndarray]] = deque(maxlen=256)
+        self._odom_history = PoseHistory()
         self._near_memory: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
         self._pending_pose: tuple[float, float, float] | None = s.initial_pose
         self.monitor = CollisionMonitor(CollisionMonitorParams(stop_margin_m=s.stop_margin_m, slow_margin_m=s.slow_margin_m,
@@ -174,30 +174,21 @@ class BaseService(Service[BaseSettings]):
     # ------------------------------------------------------------------------ state estimation
     def _on_odom(self, odom: Odometry) -> None:
         self.odom, self._odom_at = odom, self.clock.now_ns()
-        self._odom_history.append((odom.stamp_ns, np.array([odom.pose.x_m, odom.pose.y_m, odom.pose.yaw_rad])))
+        self._odom_history.append(odom.stamp_ns, (odom.pose.x_m, odom.pose.y_m, odom.pose.yaw_rad))
         if self._pending_pose is not None:
-            self.slam.set_pose(self._pending_pose, self._odom_history[-1][1])
+            self.slam.set_pose(self._pending_pose, self._odom_history.latest())
             self._pending_pose = None
 
     def odom_at(self, stamp_ns: int) -> np.ndarray | None:
-        """The odometry pose at ``stamp_ns``: interpolated between the samples around it, the
-        nearest one outside them."""
-        history = self._odom_history
-        if not history:
-            return None
-        stamps = [t for t, _ in history]
-        i = bisect.bisect_left(stamps, stamp_ns)
-        if i == 0 or i == len(history):
-            return history[0 if i == 0 else -1][1]
-        (t0, a), (t1, b) = history[i - 1], history[i]
-        f = (stamp_ns - t0) / max(t1 - t0, 1)
-        return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * wrap(b[2] - a[2])])
+        """The odometry pose at ``stamp_ns`` (``PoseHistory.at``)."""
+        return self._odom_history.at(stamp_ns)
 
     def pose(self) -> np.ndarray | None:
         """The base's pose in the map now: the last match's correction applied to odometry."""
-        if not self._odom_history or self._pending_pose is not None:
+        latest = self._odom_history.latest()
+        if latest is None or self._pending_pose is not None:
             return None
-        return compose(self.slam.T_map_odom, self._odom_history[-1][1])
+        return compose(self.slam.T_map_odom, latest)
 
     def _on_scan(self, scan: LidarScan) -> None:
         hits, ends = scan_points(scan)

@@ -88,6 +88,10 @@ log = logging.getLogger("mobigrasp.motion.grasp")
 
 COMPLIANT_FACTOR = 2.0  # the approach's torque caps allow this many times the contact threshold at the tool
 REACQUIRE_S = 3.0  # after the base turned to a target, its track has this long to be seen again before the prompt is looked for again
+APPROACH_YAW_TOL_RAD = 0.25
+"""The base's approach ends this near the line facing the target: the arm's yaw makes up the rest,
+and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
+collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
 GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
 GAZE_DEADBAND_RAD = 0.05  # and only by more than this
@@ -515,7 +519,7 @@ class GraspRun:
         else:
             await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
         goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m, standoff_bearing_rad=bearing,
-                              position_tolerance_m=0.02, yaw_tolerance_rad=0.05, max_speed_m_s=self.s.base_approach_speed_m_s,
+                              position_tolerance_m=0.02, yaw_tolerance_rad=APPROACH_YAW_TOL_RAD, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
         self._gazed_at = -math.inf
         await self.navigate(goal, "-base", OUT_OF_REACH, on_tick=self.keep_in_view)
@@ -534,17 +538,18 @@ class GraspRun:
                         "fresh views of the target after the base stopped")
 
     async def keep_in_view(self) -> None:
-        """While the base drives up to the target: the wrist pitched to keep it mid-view (``gaze``
-        at the track's newest estimate), every ``GAZE_PERIOD_S``; closing in, a target seen level
-        drops out of the bottom of the view."""
+        """While the base drives up to the target: the arm turned and the wrist pitched to keep it
+        mid-view (``gaze`` at the track's newest estimate), every ``GAZE_PERIOD_S``: closing in, a
+        target seen level drops out of the bottom of the view, and a base going round a table to
+        it turns it out of the side."""
         now = time.monotonic()
         latest = self.track.latest
         if now - self._gazed_at < GAZE_PERIOD_S or latest is None or latest.point_base_m is None:
             return
         self._gazed_at = now
         q = self.arm.current_q()
-        want = gaze(q, latest.point_base_m)
-        if abs(want[3] - q[3]) < GAZE_DEADBAND_RAD:
+        want = gaze(q, latest.point_base_m, pan=True)
+        if max(abs(want[3] - q[3]), abs(want[0] - q[0])) < GAZE_DEADBAND_RAD:
             return
         try:
             if self.arm.moving:

@@ -197,24 +197,30 @@ def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: f
     return None, why, hardest
 
 
-def gaze(q: np.ndarray, point_m) -> np.ndarray:
-    """``q`` (a look pose) with the wrist pitch that points the camera's optical axis nearest at
-    ``point_m`` (the arm's base frame), within ``GAZE_PITCH_RAD``: a target far off sits at the
-    top of a view looking down, and a base driving up to it would lose it out of the image; the
-    other joints stay."""
+def gaze(q: np.ndarray, point_m, pan: bool = False) -> np.ndarray:
+    """``q`` (a look pose) with the wrist pitch (and with ``pan`` the arm's yaw too) that points
+    the camera's optical axis nearest at ``point_m`` (the arm's base frame), the pitch within
+    ``GAZE_PITCH_RAD``: a target far off sits at the top of a view looking down, and a base
+    driving up to it, or round a table to it, would lose it out of the image; the other joints
+    stay. Coordinate descent over the two joints, each on a grid of ``GAZE_STEP_RAD``."""
     point = np.asarray(point_m, dtype=float)
-    j = ROBOT.joints[3]
-    pitches = np.arange(max(GAZE_PITCH_RAD[0], j.lower_rad), min(GAZE_PITCH_RAD[1], j.upper_rad) + 1e-9, GAZE_STEP_RAD)
-    best, best_angle = float(q[3]), math.inf
-    for pitch in pitches:
-        trial = np.array(q, dtype=float)
-        trial[3] = pitch
-        T = fk(trial, "camera")
-        to = point - T[:3, 3]
-        angle = math.acos(float(np.clip(T[:3, 2] @ to / max(np.linalg.norm(to), 1e-9), -1.0, 1.0)))
-        if angle < best_angle:
-            best, best_angle = float(pitch), angle
     out = np.array(q, dtype=float)
-    out[3] = best
+    pitch_joint, yaw_joint = ROBOT.joints[3], ROBOT.joints[0]
+    pitches = np.arange(max(GAZE_PITCH_RAD[0], pitch_joint.lower_rad), min(GAZE_PITCH_RAD[1], pitch_joint.upper_rad) + 1e-9, GAZE_STEP_RAD)
+    if pan:
+        out[0] = float(np.clip(math.atan2(point[1], point[0]), yaw_joint.lower_rad, yaw_joint.upper_rad))
+    for _ in range(2 if pan else 1):
+        out[3] = min(pitches, key=lambda p: _off_axis(out, 3, float(p), point))
+        if pan:
+            yaws = np.clip(out[0] + np.arange(-0.2, 0.2 + 1e-9, GAZE_STEP_RAD), yaw_joint.lower_rad, yaw_joint.upper_rad)
+            out[0] = min(yaws, key=lambda y: _off_axis(out, 0, float(y), point))
     return out
 
+
+def _off_axis(q: np.ndarray, joint: int, value: float, point: np.ndarray) -> float:
+    """The angle between the camera's optical axis and ``point``, with ``q[joint]`` at ``value``."""
+    trial = q.copy()
+    trial[joint] = value
+    T = fk(trial, "camera")
+    to = point - T[:3, 3]
+    return math.acos(float(np.clip(T[:3, 2] @ to / max(float(np.linalg.norm(to)), 1e-9), -1.0, 1.0)))

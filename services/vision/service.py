@@ -15,14 +15,17 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from common.bus import Publisher, keys
 from common.bus.channel import RawSample
 from common.errors import MobigraspError
 from common.frozen import Signature, fresh_only
 from common.robot.kinematics import T_odom_arm, odom_point
+from common.robot.pose_history import PoseHistory
 from common.runtime.driver import load_driver, relay_stream
 from common.runtime.service import Service
-from common.schemas import JointState, Odometry, RGBDFrame, SegmentationRequest, TrackUpdate
+from common.schemas import JointState, RGBDFrame, SegmentationRequest, TrackUpdate
 from common.schemas.codec import decode
 from services.vision.config import VisionSettings
 from services.vision.drivers import CAMERA_DRIVERS
@@ -97,20 +100,25 @@ class VisionService(Service[VisionSettings]):
                     mask = (await self.server.handle(request)).masks[0].mask
                     async with self._tracker_lock:
                         await asyncio.to_thread(self.tracker.start, prompt.prompt_id, frame, mask,
-                                                T_odom_arm(self.last_odom[0]) if self.last_odom else None)
+                                                self._T_odom_arm(frame.stamp_ns))
                     log.info("tracking started", extra={"prompt_id": prompt.prompt_id})
                 except MobigraspError as exc:  # a confirm that cannot be tracked moves nothing: say why
                     log.warning("cannot track the confirmed prompt", extra={"prompt_id": prompt.prompt_id, "reason": str(exc)})
 
+    def _T_odom_arm(self, stamp_ns: int) -> np.ndarray | None:
+        """The arm base frame in the odometry frame at ``stamp_ns`` (None before any odometry)."""
+        pose = self.odom_history.at(stamp_ns)
+        return None if pose is None else T_odom_arm(pose)
+
     async def _track(self, frames_in) -> None:
         """Each newest frame while a target is tracked: one ``vision/track`` update."""
         updates = self._track_pub
-        odometry = self.bus.subscribe(keys.ODOMETRY, policy="latest")
-        last_odom = self.last_odom
+        odometry = self.bus.subscribe(keys.ODOMETRY)
+        history = self.odom_history
 
         async def follow_odometry() -> None:
             async for odom in odometry:
-                last_odom[:] = [odom]
+                history.append(odom.stamp_ns, (odom.pose.x_m, odom.pose.y_m, odom.pose.yaw_rad))
 
         self.tasks.create_task(follow_odometry(), name="odometry")
         async for sample in frames_in:
@@ -121,12 +129,13 @@ class VisionService(Service[VisionSettings]):
                 async with self._tracker_lock:
                     if self.tracker.track is None:
                         continue
-                    update = await asyncio.to_thread(self.tracker.update, frame, T_odom_arm(last_odom[0]) if last_odom else None)
+                    update = await asyncio.to_thread(self.tracker.update, frame, self._T_odom_arm(frame.stamp_ns))
             except MobigraspError as exc:
                 log.warning("tracking skipped a frame", extra={"reason": str(exc)})
                 continue
-            if last_odom and update.point_base_m is not None:
-                update = update.model_copy(update={"point_odom_m": odom_point(last_odom[0], update.point_base_m)})
+            pose = self.odom_history.at(frame.stamp_ns)
+            if pose is not None and update.point_base_m is not None:
+                update = update.model_copy(update={"point_odom_m": odom_point(pose, update.point_base_m)})
             if self.camera_frozen:  # a view from before the freeze, done late: it must not look fresh
                 update = _source_lost(update)
             self.last_track = update
@@ -147,8 +156,9 @@ class VisionService(Service[VisionSettings]):
 
     async def run(self) -> None:
         s = self.settings
-        self.last_odom: list[Odometry] = []
-        """The newest base odometry (empty until the base publishes): carries tracks along as it drives."""
+        self.odom_history = PoseHistory()
+        """The base's odometry (empty until the base publishes): carries tracks along as it drives,
+        each frame with the pose of its own capture time."""
         self.camera_frozen = False
         """The camera repeats itself (``camera_frozen_s``): its frames are not published, the track is lost."""
         self.last_track = None
