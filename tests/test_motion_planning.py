@@ -332,3 +332,22 @@ def test_the_gaze_pitches_the_wrist_to_bring_a_far_target_mid_view():
     u, v, z = _pixel(turned, beside)
     assert z > 0 and abs(u - c.cx_px) < 40 and abs(v - c.cy_px) < 40, (u, v)
     assert np.array_equal(np.delete(turned, (0, 3)), np.delete(q, (0, 3)))
+
+
+def test_a_mask_seen_at_the_edge_is_placed_from_its_depth_and_the_capture_pose():
+    """Where a search turns the camera to look at a match cut by the image's border: the mask's
+    centroid at its median depth, through the capture joint state, lands on the true point."""
+    from common.testing import sample_rgbd_frame
+    from services.motion.grasp import _mask_point
+
+    frame = sample_rgbd_frame()
+    k, depth_m = frame.intrinsics, 0.8
+    mask = np.zeros(frame.depth.shape, bool)
+    mask[200:240, 0:30] = True  # cut by the left border
+    depth = np.zeros(frame.depth.shape, np.uint16)
+    depth[mask] = round(depth_m / frame.depth_scale_m)
+    frame = frame.model_copy(update={"depth": depth})
+    camera = np.array([(14.5 - k.cx_px) / k.fx_px * depth_m, (219.5 - k.cy_px) / k.fy_px * depth_m, depth_m, 1.0])
+    truth = (fk(frame.joint_state.position, "camera") @ camera)[:3]
+    assert _mask_point(frame, mask) == pytest.approx(truth, abs=1e-3)
+    assert np.isnan(_mask_point(frame.model_copy(update={"depth": np.zeros_like(depth)}), mask)).all()  # no depth: nowhere

@@ -68,6 +68,7 @@ from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected, RemoteError
 from common.robot import ROBOT
 from common.robot.description import LOOK_FAR_RAD, LOOK_NEAR_RAD
+from common.robot.kinematics import fk
 from common.runtime.liveness import HeartbeatWatch, instance_of
 from common.schemas import GraspAttempt, GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, JointState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
 from common.schemas.camera import FrameRef
@@ -93,6 +94,7 @@ APPROACH_YAW_TOL_RAD = 0.25
 and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
+MAX_EDGE_LOOKS = 3  # a search turns to at most this many of the matches it saw cut by the border
 GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
 GAZE_DEADBAND_RAD = 0.05  # and only by more than this
 FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the base turns to face it first
@@ -152,6 +154,19 @@ class Arm(Protocol):
 
     def hold_measured(self, why: str) -> None:
         """Stop at once where the arm is measured to be (the servos stop pushing: a contact)."""
+
+
+def _mask_point(frame: RGBDFrame, mask: np.ndarray) -> np.ndarray:
+    """The middle of ``mask`` in the arm's base frame: its pixels' centroid at their median depth,
+    through the frame's intrinsics and its capture joint state (NaN without depth or joint state)."""
+    z = frame.depth[mask].astype(float) * frame.depth_scale_m
+    z = z[z > 0.0]
+    if frame.joint_state is None or z.size == 0:
+        return np.full(3, np.nan)
+    ys, xs = np.nonzero(mask)
+    k, depth = frame.intrinsics, float(np.median(z))
+    camera = np.array([(xs.mean() - k.cx_px) / k.fx_px * depth, (ys.mean() - k.cy_px) / k.fy_px * depth, depth, 1.0])
+    return (fk(frame.joint_state.position, "camera") @ camera)[:3]
 
 
 class GraspRun:
@@ -349,10 +364,11 @@ class GraspRun:
         found = await self._segment()
         return found if isinstance(found, str) else found[0]
 
-    async def _segment(self) -> tuple[FrameRef, bool] | str:
-        """``segment_prompt``'s frame, and whether the best mask touches the image's border (cut
-        off there: the corner of a table looks like a small object; a search looks on for one
-        seen whole), or why nothing was found."""
+    async def _segment(self) -> tuple[FrameRef, np.ndarray | None] | str:
+        """``segment_prompt``'s frame and, if the best mask touches the image's border (cut off
+        there: the corner of a table looks like a small object; a search looks on for one seen
+        whole), where it is (the arm's base frame, from the frame's depth inside the mask; NaN
+        where the depth has none); None if it is whole. Or why nothing was found."""
         assert self.goal.prompt is not None
         frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
         try:
@@ -369,8 +385,11 @@ class GraspRun:
             return f"vision could not segment the prompt: {exc}"
         if not result.masks:
             return "vision found nothing for the prompt"
-        box, (h, w) = result.masks[0].box, frame.depth.shape
-        return ref, bool(box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX)
+        best, (h, w) = result.masks[0], frame.depth.shape
+        box = best.box
+        if not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
+            return ref, None
+        return ref, _mask_point(frame, best.mask)
 
     def search_poses(self) -> list[np.ndarray]:
         """Where the wrist camera looks for a target not in view: the far look pose straight
@@ -390,17 +409,17 @@ class GraspRun:
         says which, the overlay shows the view); with base motion allowed, the base turns in place
         by ``search_turn_rad`` and the looks are made again, up to a full turn. A match cut by the
         image's border does not end the search (a table's corner passes for "the orange cube"):
-        the looks go on for one seen whole, and only if none is, the first cut one is taken, looked
-        at again from where it was seen. The frame it was found on, or ``GraspStop``
-        (``lost_target``) with where it looked."""
+        the looks go on for one seen whole, and only if none is, the camera is turned to the cut
+        ones (``gaze`` at their depth) and one is taken if it is seen whole from there. The frame
+        it was found on, or ``GraspStop`` (``lost_target``) with where it looked."""
         poses = self.search_poses()
         turns = max(0, round(2 * math.pi / self.s.search_turn_rad) - 1) if self.goal.allow_base_motion and self.alive["base"] else 0
         looked = 0
-        cut: tuple[np.ndarray, int] | None = None  # the first match cut by the image's border: taken if no whole one is seen
+        cut: list[tuple[np.ndarray, int, np.ndarray]] = []  # matches cut by the image's border: looked at whole before taken
         for turn in range(turns + 1):
             if turn:
-                if cut is not None:
-                    break  # the base stays: the match at the edge of a view from here is looked at again
+                if cut:
+                    break  # the base stays: the matches at the edge of a view from here are looked at first
                 await self.turn_base(self.s.search_turn_rad, f"not found in {looked} looks")
             for i, q in enumerate(poses):
                 looked += 1
@@ -412,22 +431,24 @@ class GraspRun:
                 if isinstance(found, str):
                     continue
                 ref, at_edge = found
-                if at_edge:
+                if at_edge is not None:
                     log.info("grasp %s: look %d: a match cut by the image's border; looking on for one seen whole", self.ctx.goal_id, looked)
-                    cut = cut or (q, looked)
+                    if np.isfinite(at_edge).all():
+                        cut.append((q, looked, at_edge))
                     continue
                 log.info("grasp %s: found on look %d (q %s)", self.ctx.goal_id, looked, np.round(q, 2).tolist())
                 self.look_q = q  # a retry looks again from where it was found
                 return ref
-        if cut is not None:  # only ever seen at the edge of a view: from there again, the best there is
-            q, at = cut
-            await self.move(q, self.scale, "the search pose of the match at the edge")
+        for q, at, point in cut[:MAX_EDGE_LOOKS]:  # only ever seen at the edge of a view: looked at, it must be seen whole
+            look = gaze(q, point, pan=True)
+            await self.feedback("locate", f"searching for the prompt: looking at the match at the edge of look {at}")
+            await self.move(look, self.scale, "a look at the match at the edge")
             await asyncio.sleep(self.s.search_settle_s)
-            again = await self.segment_prompt()
-            if not isinstance(again, str):
-                log.info("grasp %s: found at the edge of look %d (q %s)", self.ctx.goal_id, at, np.round(q, 2).tolist())
-                self.look_q = q
-                return again
+            again = await self._segment()
+            if not isinstance(again, str) and again[1] is None:
+                log.info("grasp %s: found whole, looked at from the edge of look %d (q %s)", self.ctx.goal_id, at, np.round(look, 2).tolist())
+                self.look_q = look
+                return again[0]
         raise GraspStop(LOST, f"{why}; not found in {looked} looks{' and a full turn of the base' if turns else ''}")
 
     async def turn_base(self, angle_rad: float, why: str) -> None:
