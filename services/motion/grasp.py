@@ -410,17 +410,16 @@ class GraspRun:
         by ``search_turn_rad`` and the looks are made again, up to a full turn. A match cut by the
         image's border does not end the search (a table's corner passes for "the orange cube"):
         the looks go on for one seen whole, and only if none is, the camera is turned to the cut
-        ones (``gaze`` at their depth) and one is taken if it is seen whole from there. The frame
+        ones (``gaze`` at their depth) and one is taken if it is seen whole from there, before the
+        base turns for the next round. The frame
         it was found on, or ``GraspStop`` (``lost_target``) with where it looked."""
         poses = self.search_poses()
         turns = max(0, round(2 * math.pi / self.s.search_turn_rad) - 1) if self.goal.allow_base_motion and self.alive["base"] else 0
         looked = 0
-        cut: list[tuple[np.ndarray, int, np.ndarray]] = []  # matches cut by the image's border: looked at whole before taken
         for turn in range(turns + 1):
             if turn:
-                if cut:
-                    break  # the base stays: the matches at the edge of a view from here are looked at first
                 await self.turn_base(self.s.search_turn_rad, f"not found in {looked} looks")
+            cut: list[tuple[np.ndarray, int, np.ndarray]] = []  # matches cut by the image's border: looked at whole before taken
             for i, q in enumerate(poses):
                 looked += 1
                 await self.feedback("locate", f"searching for the prompt: look {i + 1} of {len(poses)}"
@@ -439,16 +438,16 @@ class GraspRun:
                 log.info("grasp %s: found on look %d (q %s)", self.ctx.goal_id, looked, np.round(q, 2).tolist())
                 self.look_q = q  # a retry looks again from where it was found
                 return ref
-        for q, at, point in cut[:MAX_EDGE_LOOKS]:  # only ever seen at the edge of a view: looked at, it must be seen whole
-            look = gaze(q, point, pan=True)
-            await self.feedback("locate", f"searching for the prompt: looking at the match at the edge of look {at}")
-            await self.move(look, self.scale, "a look at the match at the edge")
-            await asyncio.sleep(self.s.search_settle_s)
-            again = await self._segment()
-            if not isinstance(again, str) and again[1] is None:
-                log.info("grasp %s: found whole, looked at from the edge of look %d (q %s)", self.ctx.goal_id, at, np.round(look, 2).tolist())
-                self.look_q = look
-                return again[0]
+            for q, at, point in cut[:MAX_EDGE_LOOKS]:  # only seen at the edge of a view from here: looked at, it must be seen whole
+                look = gaze(q, point, pan=True)
+                await self.feedback("locate", f"searching for the prompt: looking at the match at the edge of look {at}")
+                await self.move(look, self.scale, "a look at the match at the edge")
+                await asyncio.sleep(self.s.search_settle_s)
+                again = await self._segment()
+                if not isinstance(again, str) and again[1] is None:
+                    log.info("grasp %s: found whole, looked at from the edge of look %d (q %s)", self.ctx.goal_id, at, np.round(look, 2).tolist())
+                    self.look_q = look
+                    return again[0]
         raise GraspStop(LOST, f"{why}; not found in {looked} looks{' and a full turn of the base' if turns else ''}")
 
     async def turn_base(self, angle_rad: float, why: str) -> None:
