@@ -411,8 +411,8 @@ class GraspRun:
         image's border does not end the search (a table's corner passes for "the orange cube"):
         the looks go on for one seen whole, and only if none is, the camera is turned to the cut
         ones (``gaze`` at their depth) and one is taken if it is seen whole from there, before the
-        base turns for the next round. The frame
-        it was found on, or ``GraspStop`` (``lost_target``) with where it looked."""
+        base turns for the next round. The frame it was found on, or ``GraspStop``
+        (``lost_target``) with where it looked."""
         poses = self.search_poses()
         turns = max(0, round(2 * math.pi / self.s.search_turn_rad) - 1) if self.goal.allow_base_motion and self.alive["base"] else 0
         looked = 0
