@@ -37,7 +37,8 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     the origin after each rebuild, as the robot does (a real robot is not teleported: without this,
     its odometry would jump back, and the tracked target with it). A goal that is refused or lost is a failed pick, recorded with its
     error. The trial also reports the attempts, the peak press on the object and how far every
-    other object moved (``neighbours_moved_m``, the largest). ``base_pose`` (x, y, yaw; world):
+    other object moved (``neighbours_moved_m``, the largest), and which object rose 5 cm or more
+    (``lifted_object``: the target, another, or none). ``base_pose`` (x, y, yaw; world):
     where the rebuilt world puts the robot (the base's map starts over there)."""
     import asyncio
     import math
@@ -84,8 +85,11 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     after = now[name]
     lifted = after.position_m[2] - z0
     neighbours = [math.dist(now[n].position_m[:2], o.position_m[:2]) for n, o in start.items() if n != name and n in now]
+    rises = {n: now[n].position_m[2] - o.position_m[2] for n, o in start.items() if n in now}
+    taken = max(rises, key=lambda n: rises[n], default=None)  # what the robot brought up, whichever it was
     return {"success": bool(outcome == "succeeded" and held and lifted > 0.05 and not after.crushed), "outcome": outcome,
             "phase": phase, "reason": reason[:160], "held": bool(held), "lifted_m": round(lifted, 3), "crushed": bool(after.crushed),
             "seconds": round(seconds, 1), "attempts": len(attempts) or 1, "attempt_ends": [a[:120] for a in attempts],
             "peak_press_n": round(after.peak_press_n, 1), "moved_m": round(after.moved_m, 3),
-            "neighbours_moved_m": round(max(neighbours, default=0.0), 3)}
+            "neighbours_moved_m": round(max(neighbours, default=0.0), 3),
+            "lifted_object": taken if taken is not None and rises[taken] > 0.05 else None}
