@@ -18,8 +18,9 @@ with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, ``a
 (a miss is retried by the motion service), ``neighbours_moved`` (the share of picks that moved
 another object more than 2 cm), ``wrong_object_lifted`` (picks that brought up another object
 than the one pointed at: the twin's truth, each trial's ``lifted_object``), ``peak_press_n_max``
-(the hardest the robot pressed on a target), and every trial. ``--moving``: each object is pushed 3-10 cm at 2-5 cm/s in a random direction,
-starting at a random phase between locate and approach (``push_for``: reproducible per object);
+(the hardest the robot pressed on a target), and every trial. ``--moving``: each object is
+pushed 3-10 cm at 2-5 cm/s in a random direction, starting at a random phase between locate and
+approach (``push_for``: reproducible per object);
 then ``moving_success_rate`` (target >= 0.85). ``--clutter``: the scenes' cluttered layout (6-10
 objects on the table's near part, about half set 0.5-4 mm beside another: ``make_scene``'s
 ``layout="clutter"``); an object that no closing direction leaves both fingers room beside is
@@ -164,7 +165,9 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
                         "in_reach": in_reach_at_start(obj, start), "start": [round(v, 3) for v in start], "dark": obj.color in DARK, "small": 2 * min(hx, hy) < SMALL_M,
-                        "fragile": PROFILE[obj.kind] == "fragile", **pick, "dropped": pick["held"] and pick["lifted_m"] < 0.02,
+                        "fragile": PROFILE[obj.kind] == "fragile", **pick,
+                        # held, and the target not up: dropped, unless another object was what came up
+                        "dropped": pick["held"] and pick["lifted_m"] < 0.02 and pick["lifted_object"] in (None, obj.name),
                         "push": push})
                     print(f"bench/pick: {json.dumps(trials[-1])}", file=sys.stderr, flush=True)
     return trials, excluded

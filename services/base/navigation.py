@@ -120,8 +120,8 @@ class NavigationRun:
         self._line: float | None = None
         """The line of approach chosen round the target where the one from the base had no room (``_free_heading``)."""
         self.target_lost = False
-        self._lost_at = -math.inf
         """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
+        self._lost_at = -math.inf
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray, costmap: Callable[[], Costmap] | None = None) -> np.ndarray:
@@ -160,12 +160,12 @@ class NavigationRun:
             heading = float(self.stand[2]) + g.standoff_bearing_rad  # close in: the line of approach stands
         elif costmap is not None:
             heading = self._free_heading(target, heading, costmap())
-        yaw = wrap(heading - g.standoff_bearing_rad)
-        stand = np.array([target[0] - g.standoff_m * math.cos(heading), target[1] - g.standoff_m * math.sin(heading), yaw])
+        stand = np.array(self._stand_at(target, heading))
         self.stand = stand
         return stand
 
     def _stand_at(self, target: np.ndarray, heading: float) -> tuple[float, float, float]:
+        """The stand pose ``standoff_m`` short of ``target`` on the line ``heading``, at the goal's bearing to it."""
         g = self.goal
         return (float(target[0] - g.standoff_m * math.cos(heading)), float(target[1] - g.standoff_m * math.sin(heading)),
                 wrap(heading - g.standoff_bearing_rad))
@@ -173,9 +173,8 @@ class NavigationRun:
     def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
         """The line of approach (the direction from the stand pose to the target): ``heading``
         (from where the base is) if the footprint has room on it (``STAND_SLACK_M``); else the
-        line last chosen, if it still has; else
-        the free one nearest ``heading``, in steps of ``STAND_STEP_RAD`` either way (nowhere
-        free: ``heading``, and the goal ends as it would have)."""
+        line last chosen, if it still has; else the free one nearest ``heading``, in steps of
+        ``STAND_STEP_RAD`` either way (nowhere free: ``heading``, and the goal ends as it would have)."""
         def free(h: float) -> bool:  # room to stand on the line STAND_SLACK_M back from the stand pose
             x, y, yaw = self._stand_at(target, h)
             return not costmap.pose_collides(x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw)

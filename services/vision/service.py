@@ -113,7 +113,7 @@ class VisionService(Service[VisionSettings]):
     async def _track(self, frames_in) -> None:
         """Each newest frame while a target is tracked: one ``vision/track`` update."""
         updates = self._track_pub
-        odometry = self.bus.subscribe(keys.ODOMETRY)
+        odometry = self.bus.subscribe(keys.ODOMETRY, policy="fifo")  # every sample: frames are placed at their own time
         history = self.odom_history
 
         async def follow_odometry() -> None:
