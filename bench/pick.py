@@ -2,8 +2,9 @@
 
 For each object the twin's world is rebuilt (the robot at its start pose) and the object is
 pointed out as a person would: a click on its most interior pixel in the wrist view where it is
-visible (the twin's truth), else by text (its colour and kind: "the orange cube"). One grasp goal,
-base motion allowed, the force profile by kind (``bench/gripper.py``'s). The twin's ground truth
+visible (the twin's truth), else by text (its colour and kind: "the orange cube"), searched for
+where nothing in view matches (the motion service runs with ``search=true`` in every mode). One
+grasp goal, base motion allowed, the force profile by kind (``bench/gripper.py``'s). The twin's ground truth
 decides: held, 5 cm up or more after the lift, not crushed, not dropped.
 
 What counts: every object, unless the independent judge (``bench/judge.py::pickable``: ground
@@ -28,8 +29,7 @@ excluded as boxed in (the judge's ``closing_directions``, true outlines); then
 ``clutter_success_rate`` (target >= 0.85) with ``neighbours_moved`` (target <= 0.05). ``--far``:
 each pick starts 0.8-1.5 m from the object, turned up to 90 degrees from facing it, where the
 base can stand and turn (``bench.judge.far_start``, drawn reproducibly per object); the object is
-clicked if the wrist view from there shows it, else named by text and searched for (the motion
-service with ``search=true``); then ``far_success_rate`` (target >= 0.9), also split by
+clicked if the wrist view from there shows it, else named by text and searched for; then ``far_success_rate`` (target >= 0.9), also split by
 ``far_in_view`` and ``far_out_of_view``.
 Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--far] [--max-picks N]``.
 """
@@ -108,7 +108,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
     excluded: list[dict] = []
     layout = "clutter" if clutter else "spread"
     services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", f"layout={layout}"], ["services.base"], ["services.vision"], ["services.gripper"],
-                ["services.motion", *(["--set", "search=true"] if far else [])]]  # far: a target out of view is searched for
+                ["services.motion", "--set", "search=true"]]  # a target out of view is searched for (in clutter, one hidden behind others)
     with router_and(*services) as (port, _):
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "base", "vision", "gripper", "motion"):

@@ -78,8 +78,8 @@ from common.schemas import (
 from common.schemas.arm import TrajectoryPoint
 from common.schemas.camera import CameraIntrinsics, FrameRef
 from common.schemas.grasp import GraspOutcome
-from common.schemas.types import PixelBox, Pose2D
-from common.schemas.vision import PromptPoint, PromptStroke, SegmentationPrompt, SegmentMask
+from common.schemas.types import HEIGHT_UNSEEN, PixelBox, Pose2D
+from common.schemas.vision import HeightMap, PromptPoint, PromptStroke, SegmentationPrompt, SegmentMask
 
 STAMP_NS = 1_718_000_000_123_456_789
 """A fixed robot-clock time the samples are stamped around."""
@@ -187,6 +187,7 @@ def _vision_samples(frame: RGBDFrame, rng: np.random.Generator) -> list[Message]
             stamp_ns=STAMP_NS + 33_000_000, track_id="track-7", frame_ref=ref, mask=masks[0].mask,
             box=boxes[0], point_camera_m=(-0.061, 0.048, 0.523), point_base_m=(0.412, 0.087, 0.035),
             extent_m=(0.095, 0.082, 0.11), major_axis_base=(0.98, 0.199, 0.0), top_z_m=0.087, support_z_m=-0.024, clear_m=(0.052, 0.07),
+            surroundings=HeightMap(origin_m=(0.342, 0.017), cell_m=0.005, heights_mm=_heights()),
             confidence=0.87, age_ms=33.3, lost=False,
         ),
         OperatorPrompt(
@@ -196,6 +197,14 @@ def _vision_samples(frame: RGBDFrame, rng: np.random.Generator) -> list[Message]
         GraspGoal(prompt=prompt, profile="fragile", approach="top", lift_height_m=0.15,
                   allow_base_motion=False, speed_scale=0.6),
     ]
+
+
+def _heights() -> np.ndarray:
+    """A 28 x 28 height map (mm): the support at -24, a neighbour at 110 in one corner, unseen behind."""
+    heights = np.full((28, 28), -24, dtype=np.int16)
+    heights[20:, 22:] = 110
+    heights[:4, :] = HEIGHT_UNSEEN
+    return heights
 
 
 def _lidar_scan(rng: np.random.Generator) -> LidarScan:

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.errors import DecodeError
-from common.schemas import REGISTRY, Message
+from common.schemas import REGISTRY, Message, TrackUpdate
 from common.schemas.codec import (
     DEFAULT_LIMITS,
     EXT_ARRAY,
@@ -230,7 +230,7 @@ def test_out_of_range_numbers_into_an_image(value: object) -> None:
 
 
 def test_wrong_ext_kind_for_the_field() -> None:
-    mask = msgpack.unpackb(PAYLOADS["mg.TrackUpdate.v3"], raw=False, ext_hook=msgpack.ExtType)[1]["mask"]
+    mask = msgpack.unpackb(PAYLOADS[TrackUpdate.schema_id()], raw=False, ext_hook=msgpack.ExtType)[1]["mask"]
     assert _rejected(_with_field(FRAME, "color", mask), FRAME).field == "color"
     assert _rejected(_with_field(FRAME, "stamp_ns", msgpack.ExtType(EXT_ARRAY, b"")), FRAME).field == "stamp_ns"
 

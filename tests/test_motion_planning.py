@@ -203,6 +203,81 @@ def test_the_fingers_open_only_as_wide_as_the_room_beside_the_object_allows():
     assert (yaw, width) == free[:2] and "no room for a finger" in why
 
 
+def test_a_closing_direction_whose_finger_met_something_is_not_taken_again():
+    """After a contact on the way down (a neighbour the depth did not show, the palm over a taller
+    one) the next attempt closes another way: the other axis, then a diagonal; with every way
+    touched, the first choice again. Either sign of a direction is the same direction."""
+    from services.motion.grasp_plan import fit_fingers
+
+    narrow = 0.3 + math.pi / 2
+    first = fit_fingers(0.3, 0.05, 0.04, (0.07, 0.07), 0.04)
+    assert first[0] == pytest.approx(narrow)
+    for touched in (narrow, narrow + math.pi, narrow - 0.2):  # the same direction, its reverse, a near one
+        yaw, width, why = fit_fingers(0.3, 0.05, 0.04, (0.07, 0.07), 0.04, avoid=(touched,))
+        assert yaw == pytest.approx(0.3) and width == pytest.approx(0.085) and "long side" in why, (touched, why)
+    yaw, _, why = fit_fingers(0.3, 0.05, 0.04, None, 0.04, avoid=(narrow,))  # no room measured: the long side still
+    assert yaw == pytest.approx(0.3) and "met something" in why
+    yaw, width, why = fit_fingers(0.3, 0.03, 0.03, (0.07, 0.07), 0.04, avoid=(narrow, 0.3))  # both axes touched: a diagonal
+    assert abs(yaw - narrow) == pytest.approx(math.pi / 4) and "diagonally" in why
+    assert width == pytest.approx(min(ROBOT.gripper.max_width_m, 0.03 * math.sqrt(2) + 0.04))
+    every = (narrow, 0.3, narrow + math.pi / 4, narrow - math.pi / 4)
+    yaw, width, why = fit_fingers(0.3, 0.03, 0.03, (0.07, 0.07), 0.04, avoid=every)
+    assert (yaw, width) == pytest.approx(fit_fingers(0.3, 0.03, 0.03, (0.07, 0.07), 0.04)[:2]) and "no other way" in why
+    yaw, _, why = fit_fingers(0.3, 0.08, 0.04, (0.07, 0.07), 0.04, avoid=(narrow,))  # too long for the other ways: the narrow side again
+    assert yaw == pytest.approx(narrow) and "no other way" in why
+
+
+def _around(centre_arm, cell=0.005, half=0.07, support_z=0.0, stands=()):
+    """A ``HeightMap`` (arm frame) around ``centre_arm``: the support everywhere, and each of
+    ``stands`` ((x0, y0, x1, y1) in the arm frame, height z) as tall as it says."""
+    from common.schemas import HeightMap
+
+    n = int(round(2 * half / cell))
+    origin = (centre_arm[0] - half, centre_arm[1] - half)
+    heights = np.full((n, n), round(support_z * 1000), dtype=np.int16)
+    xs = origin[0] + (np.arange(n) + 0.5) * cell
+    ys = origin[1] + (np.arange(n) + 0.5) * cell
+    for (x0, y0, x1, y1), z in stands:
+        heights[np.ix_((ys >= y0) & (ys <= y1), (xs >= x0) & (xs <= x1))] = round(z * 1000)
+    return HeightMap(origin_m=origin, cell_m=cell, heights_mm=heights)
+
+
+def test_the_grasp_keeps_the_palm_clear_of_a_taller_neighbour():
+    """A 10 cm can 1 mm beside a 7 cm block, off the fingers' strip but under the palm's outline:
+    the grasp goes only as deep as leaves the palm 5 mm over the can; where that would leave
+    hardly a grip, the fingers close the other way (the palm's narrow side over the can); with
+    nothing beside it, as deep as the fingers go."""
+    from services.motion.grasp_plan import MIN_GRIP_DEPTH_M, PALM_SPARE_M, grasp_geometry, palm_depth
+
+    g = ROBOT.gripper
+    centre = np.array([0.45, 0.0, 0.035])  # arm frame: the block's top at 0.07, on a support at 0.0
+    block = _update(centre, (0.05, 0.048, 0.07)).model_copy(update={"top_z_m": 0.07, "support_z_m": 0.0})
+    free = grasp_geometry(block.model_copy(update={"surroundings": _around(centre)}), 0.07, 0.04)
+    assert free.top_z_m - (free.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(g.finger_length_m - 0.005)  # as deep as they go
+    assert abs(math.sin(free.closing_yaw_rad)) == pytest.approx(1.0)  # across the narrow side (y)
+    # the can beside the block's long side, along x: under the palm's 5 cm across (y is the closing)
+    can = ((centre[0] + 0.026, -0.027, centre[0] + 0.08, 0.027), 0.10)
+    raised = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(can,))}), 0.07, 0.04)
+    depth = raised.top_z_m - (raised.grasp_m[2] - g.finger_length_m / 2)
+    T = T_base_arm()
+    top_base = (T @ np.array([0.0, 0.0, 0.07, 1.0]))[2]
+    can_base = (T @ np.array([0.0, 0.0, 0.10, 1.0]))[2]
+    palm_under = raised.grasp_m[2] + g.finger_length_m / 2
+    assert abs(math.sin(raised.closing_yaw_rad)) == pytest.approx(1.0)  # still across the narrow side, shallower
+    assert palm_under == pytest.approx(can_base + PALM_SPARE_M, abs=0.002) and depth >= MIN_GRIP_DEPTH_M and "less deep" in raised.fingers
+    # a 11.5 cm post by the block's corner, under the palm closing across y but not across x: turned
+    post = ((centre[0] + 0.018, centre[1] + 0.03, centre[0] + 0.03, centre[1] + 0.05), 0.115)
+    turned = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(post,))}), 0.07, 0.04)
+    assert abs(math.cos(turned.closing_yaw_rad)) == pytest.approx(1.0) and "turned" in turned.fingers, turned.fingers
+    assert turned.top_z_m - (turned.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(g.finger_length_m - 0.005)
+    assert palm_depth(_around(centre, stands=(can,)), T, raised.grasp_m[:2], math.pi / 2, top_base, 0.05) == pytest.approx(
+        top_base + g.finger_length_m - can_base - PALM_SPARE_M, abs=0.001)
+    # a neighbour far taller under the palm either way: no shallower than the least grip
+    tower = ((centre[0] - 0.07, centre[1] + 0.02, centre[0] + 0.07, centre[1] + 0.07), 0.3)
+    deep = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(tower, can))}), 0.07, 0.04)
+    assert deep.top_z_m - (deep.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(MIN_GRIP_DEPTH_M)
+
+
 def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
     """In reach: a top-down line from the pre-grasp pose down to the grasp, the wrist roll
     continuous along it; out of reach: ``out_of_reach`` with where the base should stand."""

@@ -224,4 +224,18 @@ def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     across_block, across_free = (room[1], room[0]) if axis_y else (room[0], room[1])
     assert across_block == pytest.approx(gap, abs=0.004), room
     assert across_free == pytest.approx(ROOM_M), room
+    # what the palm would meet: the block as tall as it is over its footprint, the table elsewhere
+    from common.robot.kinematics import T_base_arm
+    from services.vision.localization import hand_room
+
+    clear, around = hand_room(frame, mask, loc, FINGER_STRIP_M)
+    assert clear == room and around is not None
+    T = T_base_arm()  # the scene's world is the base frame here: into the arm frame, where the map is
+    inv = np.linalg.inv(T)
+    ax, ay = (inv @ np.array([x0, block.position_m[1], 0.0, 1.0]))[:2]
+    block_top = (inv @ np.array([0.0, 0.0, block.position_m[2] + block.half_size_m[2], 1.0]))[2]
+    over_block = around.highest_m(ax + np.linspace(-0.015, 0.015, 7), np.full(7, ay))
+    assert np.nanmax(over_block) == pytest.approx(block_top, abs=0.006), over_block
+    fx, fy = (inv @ np.array([x0 - 0.05, y0 + 0.05, 0.0, 1.0]))[:2]  # bare table, nearer the camera, off to the side
+    assert float(around.highest_m([fx], [fy])[0]) == pytest.approx(loc.support_z_m, abs=0.005)
 

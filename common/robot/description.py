@@ -65,6 +65,10 @@ class Gripper:
     finger_depth_m: float = 0.022
     pad_friction: float = 1.2
     palm_length_m: float = 0.045
+    palm_width_m: float = 0.09
+    """The palm's size along the closing direction (flange x)."""
+    palm_depth_m: float = 0.05
+    """And across it (flange y)."""
     mass_kg: float = 0.35
     opening_per_rev_m: float = 0.01
 

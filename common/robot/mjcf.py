@@ -78,8 +78,8 @@ def robot_body(robot: Robot = ROBOT) -> str:
     last = robot.joints[-1]
     lines += [
         f'{pad}<body name="flange" {_frame(dh_transform(0.0, last.d_m, last.a_m, last.alpha_rad))} gravcomp="1">',
-        f'{pad}  {_inertial(g.mass_kg, (0, 0, g.palm_length_m / 2), box_inertia(g.mass_kg, (0.09, 0.05, g.palm_length_m)))}',
-        f'{pad}  <geom name="palm" type="box" size="{_v((0.045, 0.025, g.palm_length_m / 2))}" pos="0 0 {_f(g.palm_length_m / 2)}" '
+        f'{pad}  {_inertial(g.mass_kg, (0, 0, g.palm_length_m / 2), box_inertia(g.mass_kg, (g.palm_width_m, g.palm_depth_m, g.palm_length_m)))}',
+        f'{pad}  <geom name="palm" type="box" size="{_v((g.palm_width_m / 2, g.palm_depth_m / 2, g.palm_length_m / 2))}" pos="0 0 {_f(g.palm_length_m / 2)}" '
         'rgba="0.3 0.3 0.35 1" contype="1" conaffinity="3"/>',
         f'{pad}  <site name="tcp" pos="{_v(T_flange_tcp(robot)[:3, 3])}" size="0.008" rgba="1 0 0 1"/>',
     ]

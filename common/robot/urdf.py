@@ -75,7 +75,7 @@ def generate_urdf(robot: Robot = ROBOT) -> str:
         del start
         parent = body.name
     last = robot.joints[-1]
-    out.append(_box_link("flange", g.mass_kg, (0.09, 0.05, g.palm_length_m), (0.0, 0.0, g.palm_length_m / 2)))
+    out.append(_box_link("flange", g.mass_kg, (g.palm_width_m, g.palm_depth_m, g.palm_length_m), (0.0, 0.0, g.palm_length_m / 2)))
     out.append(_fixed("flange_mount", parent, "flange", dh_transform(0.0, last.d_m, last.a_m, last.alpha_rad)))
     out.append('  <link name="tcp"/>')
     out.append(_fixed("tcp_mount", "flange", "tcp", T_flange_tcp(robot)))

@@ -37,6 +37,7 @@ from common.schemas.sim import (
 )
 from common.schemas.types import PixelBox, Pose2D, Pose3D
 from common.schemas.vision import (
+    HeightMap,
     PromptPoint,
     PromptStroke,
     SegmentationPrompt,
@@ -60,6 +61,6 @@ __all__ = [
     "SafetyReleaseRequest", "SafetyReleaseResponse", "SafetyState",
     "GripperMotorCommand", "GripperMotorState", "SimClock", "SimGroundTruth", "SimObject", "SimObjectMotion", "SimProp", "SimReset", "SimResetDone",
     "PixelBox", "Pose2D", "Pose3D",
-    "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",
+    "HeightMap", "PromptPoint", "PromptStroke", "SegmentationPrompt", "SegmentationRequest", "SegmentationResult",
     "SegmentMask", "TrackUpdate",
 ]

@@ -25,6 +25,10 @@ Float32Vector = Annotated[np.ndarray, ArraySpec("float32", 1)]
 PcmSamples = Annotated[np.ndarray, ArraySpec("int16", 1)]
 """Mono 16-bit PCM audio samples, sent as raw little-endian bytes."""
 
+HeightCells = Annotated[np.ndarray, ArraySpec("int16", 2)]
+"""H x W int16 heights, mm; ``HEIGHT_UNSEEN`` where nothing was seen over the cell."""
+HEIGHT_UNSEEN = -32768
+
 OccupancyCells = Annotated[np.ndarray, ArraySpec("int8", 2)]
 """H x W int8 occupancy (ROS ``OccupancyGrid.data``): -1 unknown, 0 free .. 100 occupied; row 0
 is the smallest y."""

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from common.schemas.camera import FrameRef, RGBDFrame
 from common.schemas.message import Message, Struct
-from common.schemas.types import Fraction, Identifier, MaskImage, PixelBox, ShortText, Stamp, Vec3
+from common.schemas.types import HEIGHT_UNSEEN, Fraction, HeightCells, Identifier, MaskImage, PixelBox, ShortText, Stamp, Vec3
 
 
 class PromptPoint(Struct):
@@ -89,6 +90,36 @@ class SegmentationResult(Message):
     decoder_ms: float = Field(default=0.0, ge=0.0)
 
 
+class HeightMap(Struct):
+    """The highest point seen over each cell of a square grid, in a frame with z up: cell (row
+    ``i``, column ``j``) spans x from ``origin_m[0] + j * cell_m`` and y from ``origin_m[1] + i *
+    cell_m``, one ``cell_m`` each; ``heights_mm[i, j]`` is the highest z seen over it, mm
+    (``types.HEIGHT_UNSEEN`` where nothing was)."""
+
+    origin_m: tuple[float, float]
+    cell_m: float = Field(gt=0.0, le=0.1)
+    heights_mm: HeightCells
+
+    @model_validator(mode="after")
+    def _cells(self) -> "HeightMap":
+        if not (1 <= self.heights_mm.shape[0] <= 256 and 1 <= self.heights_mm.shape[1] <= 256):
+            raise ValueError(f"heights_mm of shape {self.heights_mm.shape}: 1 to 256 cells per side")
+        return self
+
+    def highest_m(self, x_m, y_m) -> "np.ndarray":
+        """The height over each point (arrays of x, y in the map's frame), m; NaN where unseen or
+        off the grid."""
+        x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
+        j = np.floor((x - self.origin_m[0]) / self.cell_m).astype(int)
+        i = np.floor((y - self.origin_m[1]) / self.cell_m).astype(int)
+        rows, cols = self.heights_mm.shape
+        inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
+        out = np.full(x.shape, np.nan)
+        values = self.heights_mm[i[inside], j[inside]]
+        out[inside] = np.where(values == HEIGHT_UNSEEN, np.nan, values / 1000.0)
+        return out
+
+
 class TrackUpdate(Message):
     """The tracked target in one frame.
 
@@ -103,12 +134,15 @@ class TrackUpdate(Message):
     from its centre to the nearest thing standing beside it along its minor and its major axis,
     in the strip the fingers go down in; as far as was looked where nothing is nearer), from the
     depth around it in the frame it was last seen in; None where unknown.
+    ``surroundings`` is what stands around it, arm base frame: a ``HeightMap`` centred on it, from
+    the same depth (its own pixels left out; a pixel without depth counts where its ray crosses
+    the height of the object's top), for what the hand beyond its fingers would meet (the palm).
     ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
-    Version 2 added ``top_z_m`` and ``support_z_m``, version 3 ``clear_m``.
+    Version 2 added ``top_z_m`` and ``support_z_m``, version 3 ``clear_m``, version 4 ``surroundings``.
     """
 
     SCHEMA = "TrackUpdate"
-    VERSION = 3
+    VERSION = 4
 
     stamp_ns: Stamp
     track_id: Identifier
@@ -127,6 +161,7 @@ class TrackUpdate(Message):
     top_z_m: float | None = None
     support_z_m: float | None = None
     clear_m: tuple[Annotated[float, Field(ge=0.0, le=10.0)], Annotated[float, Field(ge=0.0, le=10.0)]] | None = None
+    surroundings: HeightMap | None = None
     confidence: Fraction
     age_ms: float = Field(ge=0.0)
     lost: bool = False

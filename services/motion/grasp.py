@@ -196,6 +196,9 @@ class GraspRun:
         """When ``keep_in_view`` last corrected the look (monotonic, s)."""
         self.base_moved = False
         """A navigation goal was sent: a click, box or drawing from before no longer points where it did."""
+        self.touched: list[float] = []
+        """The closing directions (yaw, ``base_link``) whose fingers met something on the way down:
+        the next attempts close another way (``grasp_plan.fit_fingers``); emptied when the base moves."""
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -284,7 +287,7 @@ class GraspRun:
         """The grasp from the track's ``last`` best newest views (``TrackFilter.estimate``); with
         no fresh view since the track was last cleared, the attempt ends (lost, to retry)."""
         try:
-            return self.track.estimate(self.s.open_margin_m, last)
+            return self.track.estimate(self.s.open_margin_m, last, tuple(self.touched))
         except ValueError as exc:
             raise GraspStop(LOST, str(exc), retry=True) from None
 
@@ -588,6 +591,7 @@ class GraspRun:
         what the views say from where it stopped decides."""
         client = ActionClient(self.bus, keys.NAVIGATE, clock_ns=self.now_ns)
         self.base_moved = True
+        self.touched.clear()  # the directions were the base's before it moved
         try:
             handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}{suffix}")
         except (GoalRejected, BusError) as exc:
@@ -810,6 +814,7 @@ class GraspRun:
                 self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
                                        f"(the last states: {', '.join(f'{f:.1f}' for f in watch.history)} N)")
                 above = float(self.arm.tcp_m()[2] - self.aim.grasp_m[2])
+                self.touched.append(self.aim.closing_yaw_rad)  # the next attempt closes another way
                 raise GraspStop(FAILED, f"contact on the way down, {above * 1000:.0f} mm above the grasp pose: {contact.magnitude_n:.1f} N "
                                         f"(limit {self.contact_force_n:g} N); the arm stopped where it was", retry=True)
         deadline = time.monotonic() + REST_WAIT_S

@@ -13,7 +13,7 @@ import numpy as np
 from common.errors import MobigraspError
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
-from common.schemas import GraspOutcome, TrackUpdate
+from common.schemas import GraspOutcome, HeightMap, TrackUpdate
 from services.motion.check import Box
 from services.motion.ik import Approach, ArmIK, IKError, Standoff
 
@@ -27,6 +27,9 @@ RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less th
 FINGER_SPARE_M = 0.008  # the least room an open finger leaves beside the object's side (the estimate's error)
 ROOM_SAFETY_M = 0.005  # kept between an open finger's outer face and the nearest thing beside the object
 FINGER_MIN_SLACK_M = 0.004  # a gap narrower than a finger and this is taken as no gap
+PALM_SPARE_M = 0.005  # kept between the palm's underside (and outline) and what stands beside the object
+MIN_GRIP_DEPTH_M = 0.015  # the finger tips go at least this far below the object's top
+AVOID_RAD = math.radians(30)  # a closing direction within this of one that met a contact is not taken again
 GAZE_PITCH_RAD = (1.0, 1.8)  # the wrist pitches a look may take (``gaze``): from far out to looking down by the base
 GAZE_STEP_RAD = 0.02
 
@@ -63,12 +66,16 @@ class GraspGeometry:
         return Box("support surface", (x - SUPPORT_HALF_M, y - SUPPORT_HALF_M, z - 0.05), (x + SUPPORT_HALF_M, y + SUPPORT_HALF_M, z))
 
 
-def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -> GraspGeometry:
+def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, avoid: tuple[float, ...] = ()) -> GraspGeometry:
     """The grasp for the object as ``update`` sees it: the finger tips ``TIP_CLEARANCE_M`` above
     its bottom, or as deep as the fingers go, whichever is higher. The top and the bottom are
     the track's (its highest points, the surface around it) where it has them; else the top
     from the visible points' centroid and spread, and the object ``height_m`` tall (the
-    tallest its views have shown it)."""
+    tallest its views have shown it). ``avoid``: closing directions that met a contact on the
+    way down (``fit_fingers``). With the track's ``surroundings``, the grasp goes no deeper than
+    leaves the palm clear of what stands beside the object (``palm_depth``), at least
+    ``MIN_GRIP_DEPTH_M``; where that would leave hardly a grip, the fingers close the other way if
+    the palm goes deeper there."""
     if update.point_base_m is None or update.extent_m is None:
         raise GraspStop(GraspOutcome.LOST_TARGET, f"track {update.track_id} gives no 3D point in the arm frame")
     g = ROBOT.gripper
@@ -87,15 +94,49 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float) -
     else:  # no surface seen around it (or not below its top): what the views showed
         height = max(height_m, vertical, MIN_HEIGHT_M)
     depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
-    tcp_z = top - depth + g.finger_length_m / 2
     major = update.major_axis_base or (1.0, 0.0, 0.0)
     major_yaw = math.atan2(major[1], major[0])
-    closing, open_width, fingers = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m)
+    closing, open_width, fingers = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, avoid)
+    if update.surroundings is not None:  # the palm over what stands beside it: as deep as leaves it clear
+        palm = palm_depth(update.surroundings, T, p[:2], closing, top, depth)
+        if palm < depth - 0.001 and palm < MIN_GRIP_DEPTH_M + 0.005:  # hardly a grip that way: the other axis, if the palm goes deeper there
+            other = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, (*avoid, closing))
+            other_palm = palm_depth(update.surroundings, T, p[:2], other[0], top, depth)
+            if other[0] != closing and other_palm > palm + 0.005:
+                (closing, open_width, fingers), palm = other, other_palm
+                fingers += ", turned: the palm clears what stands beside it that way"
+        if palm < depth - 0.001:
+            fingers += f", {(depth - max(palm, MIN_GRIP_DEPTH_M)) * 1000:.0f} mm less deep: the palm over something beside it"
+            depth = max(palm, min(depth, MIN_GRIP_DEPTH_M))
+    tcp_z = top - depth + g.finger_length_m / 2
     return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height, fingers)
 
 
+def palm_depth(around: HeightMap, T_base_arm: np.ndarray, centre_m, closing_yaw_rad: float, top_z_m: float, depth_m: float) -> float:
+    """How far below the object's top (``top_z_m``, ``base_link``) the finger tips may go, at most
+    ``depth_m``, with the palm's underside ``PALM_SPARE_M`` above the highest thing ``around`` shows
+    under the palm's outline (the palm centred on ``centre_m``, its width along the closing
+    direction, ``PALM_SPARE_M`` wider each way). The object's own points are not in ``around``."""
+    g = ROBOT.gripper
+    step = around.cell_m / 2
+    along = np.arange(-g.palm_width_m / 2 - PALM_SPARE_M, g.palm_width_m / 2 + PALM_SPARE_M + 1e-9, step)
+    across = np.arange(-g.palm_depth_m / 2 - PALM_SPARE_M, g.palm_depth_m / 2 + PALM_SPARE_M + 1e-9, step)
+    a, b = (v.ravel() for v in np.meshgrid(along, across))
+    c, s = math.cos(closing_yaw_rad), math.sin(closing_yaw_rad)
+    base = np.column_stack([centre_m[0] + a * c - b * s, centre_m[1] + a * s + b * c, np.zeros(len(a)), np.ones(len(a))])
+    arm = base @ np.linalg.inv(T_base_arm).T
+    heights = around.highest_m(arm[:, 0], arm[:, 1])
+    seen = np.isfinite(heights)
+    if not seen.any():
+        return depth_m
+    z = (np.column_stack([arm[seen, 0], arm[seen, 1], heights[seen], np.ones(int(seen.sum()))]) @ T_base_arm.T)[:, 2]
+    highest = float(z.max())
+    # the palm's underside is the finger length above the tips: tips at top - depth
+    return float(min(depth_m, top_z_m + g.finger_length_m - highest - PALM_SPARE_M))
+
+
 def fit_fingers(major_yaw: float, major: float, minor: float, clear: tuple[float, float] | None,
-                open_margin_m: float) -> tuple[float, float, str]:
+                open_margin_m: float, avoid: tuple[float, ...] = ()) -> tuple[float, float, str]:
     """The closing direction, opening and why (yaw rad, width m, text) for an object ``major`` x
     ``minor`` whose major axis points along ``major_yaw``: across its narrow side, opened
     ``open_margin_m`` wider (at least 5 cm). With ``clear`` (the track's room beside it, from its
@@ -104,15 +145,54 @@ def fit_fingers(major_yaw: float, major: float, minor: float, clear: tuple[float
     and ``ROOM_SAFETY_M`` to the neighbour, the opening is narrowed to keep that; where it fits
     with less, the finger goes down the middle of the gap; of the two directions, the one whose
     finger keeps the most room (the narrow side by 5 mm's preference). Where no finger fits
-    either gap, the narrow side, as without ``clear``."""
+    either gap, the narrow side, as without ``clear``.
+
+    ``avoid``: closing directions (yaw rad, either sign) on which a finger met something on the
+    way down (a neighbour the depth did not show: a black one, one taller than the object, the
+    palm over it). Those within ``AVOID_RAD`` are not taken again while another fits: the other
+    axis, then the diagonals (the object's width across them, no room measured there). Where
+    no other direction is left (each met a contact, or is too wide for the gripper), the choice as without ``avoid``."""
     g = ROBOT.gripper
-    yaw, width = major_yaw + math.pi / 2, min(g.max_width_m, max(minor + open_margin_m, 0.05))
+    chosen = _fit_axes(major_yaw, major, minor, clear, open_margin_m, avoid)
+    if chosen is not None or not avoid:
+        return chosen if chosen is not None else _fit_axes(major_yaw, major, minor, clear, open_margin_m, ())  # type: ignore[return-value]
+    for turn in (math.pi / 4, -math.pi / 4):  # the diagonals
+        yaw = major_yaw + math.pi / 2 + turn
+        across = major * abs(math.sin(turn)) + minor * abs(math.cos(turn))  # a box's width that way (a round one's is less)
+        if across + 2 * FINGER_SPARE_M <= g.max_width_m and not _avoided(yaw, avoid):
+            width = min(g.max_width_m, max(across + open_margin_m, 0.05))
+            return yaw, width, f"diagonally, {math.degrees(turn):+.0f} deg off the narrow side (a finger met something on the way down across both sides)"
+    yaw, width, how = _fit_axes(major_yaw, major, minor, clear, open_margin_m, ())  # type: ignore[misc]
+    return yaw, width, how + " (no other way left: each met something on the way down or is too wide for the gripper)"
+
+
+def _avoided(yaw: float, avoid: tuple[float, ...]) -> bool:
+    """Whether the closing direction ``yaw`` is within ``AVOID_RAD`` of one in ``avoid`` (the
+    fingers are symmetric: yaw and yaw + pi are one direction)."""
+    return any(abs((yaw - a + math.pi / 2) % math.pi - math.pi / 2) < AVOID_RAD for a in avoid)
+
+
+def _fit_axes(major_yaw: float, major: float, minor: float, clear: tuple[float, float] | None,
+              open_margin_m: float, avoid: tuple[float, ...]) -> tuple[float, float, str] | None:
+    """``fit_fingers`` across the object's two axes, those in ``avoid`` left out (None: none left)."""
+    g = ROBOT.gripper
+    narrow = major_yaw + math.pi / 2
     if clear is None:
-        return yaw, width, "across the narrow side (no room measured beside it)"
-    best, best_score = (yaw, width, f"across the narrow side: no room for a finger beside either side "
-                                    f"({clear[0] * 1000:.0f} and {clear[1] * 1000:.0f} mm from its centre)"), -math.inf
-    for yaw, across, room, preference, side in ((major_yaw + math.pi / 2, minor, clear[0], 0.005, "narrow"),
+        for yaw, across, side in ((narrow, minor, "narrow"), (major_yaw, major, "long")):
+            if not _avoided(yaw, avoid) and (side == "narrow" or across + 2 * FINGER_SPARE_M <= g.max_width_m):
+                why = "no room measured beside it" + (", the narrow side met something on the way down" if side == "long" else "")
+                return yaw, min(g.max_width_m, max(across + open_margin_m, 0.05)), f"across the {side} side ({why})"
+        return None
+    best: tuple[float, float, str] | None = None
+    best_score = -math.inf
+    if not _avoided(narrow, avoid):
+        best = (narrow, min(g.max_width_m, max(minor + open_margin_m, 0.05)),
+                f"across the narrow side: no room for a finger beside either side "
+                f"({clear[0] * 1000:.0f} and {clear[1] * 1000:.0f} mm from its centre)")
+    for yaw, across, room, preference, side in ((narrow, minor, clear[0], 0.005, "narrow"),
                                                 (major_yaw, major, clear[1], 0.0, "long")):
+        if _avoided(yaw, avoid):
+            continue
         want = min(g.max_width_m, max(across + open_margin_m, 0.05))
         slack = room - across / 2 - g.finger_thickness_m  # the gap beside the object, less a finger
         if across + 2 * FINGER_SPARE_M > g.max_width_m or slack < FINGER_MIN_SLACK_M:
@@ -126,6 +206,11 @@ def fit_fingers(major_yaw: float, major: float, minor: float, clear: tuple[float
             how = f", the fingers down the middle of a {(room - across / 2) * 1000:.0f} mm gap"
         if score + preference > best_score:
             best, best_score = (yaw, width, f"across the {side} side{how}"), score + preference
+    if best is None and _avoided(narrow, avoid):  # the narrow side met something, and the long one has no room measured for a finger
+        across = major
+        if across + 2 * FINGER_SPARE_M <= g.max_width_m and not _avoided(major_yaw, avoid):
+            best = (major_yaw, min(g.max_width_m, max(across + open_margin_m, 0.05)),
+                    "across the long side (the narrow side met something on the way down)")
     return best
 
 

@@ -92,8 +92,9 @@ class TrackFilter:
         self._jumps = 0
         self.set_aside = dict.fromkeys(self.set_aside, 0)
 
-    def estimate(self, open_margin_m: float, last: int = 1) -> GraspGeometry:
-        """The grasp from the median of the ``last`` best of the newest views (see the module)."""
+    def estimate(self, open_margin_m: float, last: int = 1, avoid: tuple[float, ...] = ()) -> GraspGeometry:
+        """The grasp from the median of the ``last`` best of the newest views (see the module);
+        ``avoid``: closing directions that met a contact (``grasp_plan.fit_fingers``)."""
         if not self.updates:
             raise ValueError(f"no fresh view of track {self.track_id} to estimate a grasp from")
         newest = list(self.updates)[-3 * last:]
@@ -117,4 +118,4 @@ class TrackFilter:
         supports = [u.support_z_m for u in self.updates if u.support_z_m is not None]
         if supports:
             best = best.model_copy(update={"support_z_m": float(np.percentile(supports, 20))})
-        return grasp_geometry(best, height, open_margin_m)
+        return grasp_geometry(best, height, open_margin_m, avoid)

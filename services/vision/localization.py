@@ -15,7 +15,8 @@ import numpy as np
 
 from common.errors import MobigraspError
 from common.robot.kinematics import T_flange_camera, fk
-from common.schemas import RGBDFrame
+from common.schemas import HeightMap, RGBDFrame
+from common.schemas.types import HEIGHT_UNSEEN
 
 MIN_VALID_PX = 50
 TRIM = (10.0, 90.0)  # percentiles of depth kept: drops background bleed and flying pixels
@@ -130,25 +131,18 @@ ROOM_MIN_POINTS = 3
 """The nearest few points of a neighbour are ignored below this many (a stray pixel is not one)."""
 ROOM_STEP_PX = 2
 """The room is read from every second pixel each way (a neighbour is tens of pixels wide)."""
+SURROUND_HALF_M = 0.07
+"""``surroundings`` reaches this far from the object's centre each way: the palm (4.5 cm along
+the closing, 2.5 cm across) and the open fingers' outer faces (5.5 cm), with room to spare."""
+SURROUND_CELL_M = 0.005
 
 
-def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float, room_m: float = ROOM_M,
-                support_z_m: float | None = None) -> tuple[float, float] | None:
-    """The free room beside the object for a parallel gripper's fingers, arm base frame:
-    ``(across_minor, across_major)``, each the distance from the object's centre (``loc``'s
-    point) to the nearest thing standing beside it along that axis, within a strip ``strip_m``
-    wide across it (where the fingers go), looked for out to ``room_m`` (none nearer: ``room_m``).
-    What stands beside it: depth points outside the mask, more than ``ROOM_ABOVE_SUPPORT_M``
-    above the support, and pixels without depth (a black surface: something may stand there),
-    placed where their ray crosses the height of the object's top; those between the object's
-    own sides (nearer the centre along the axis than its half size) are not in a finger's way.
-    Every ``ROOM_STEP_PX``-th pixel each way is read. The support is ``loc``'s, else ``support_z_m``
-    (seen before). Where the image ends nearer than that along an axis, the room is as far as it
-    shows (what stands beyond is unknown). None without a joint state or a support."""
-    support = loc.support_z_m if loc.support_z_m is not None else support_z_m
-    if frame.joint_state is None or loc.point_base_m is None or support is None:
-        return None
-    centre = np.asarray(loc.point_base_m[:2])
+def _beside(frame: RGBDFrame, mask: np.ndarray, loc: Localization, room_m: float, support: float) -> np.ndarray:
+    """What is seen beside the object out to ``room_m`` from its mask (N x 3, arm base frame):
+    depth points outside the mask (the support too), and pixels without depth (a black surface:
+    something may stand there), placed where their ray crosses the height of the object's top.
+    Every ``ROOM_STEP_PX``-th pixel each way is read."""
+    assert frame.joint_state is not None
     k = frame.intrinsics
     z_obj = loc.point_camera_m[2]
     grow = int(math.ceil(room_m * 1.2 * k.fx_px / max(z_obj, 0.05)))  # the room, in pixels at the object's depth (and nearer)
@@ -169,7 +163,6 @@ def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: 
     z = depth[vy, vx]
     seen = z > 0
     pts = rays[seen] * z[seen, None] + T[:3, 3]
-    pts = pts[pts[:, 2] > support + ROOM_ABOVE_SUPPORT_M]
     # no depth (a black surface, a shadow): something may stand there; where its ray crosses the
     # height of the object's top, it is taken to stand
     top = loc.top_z_m if loc.top_z_m is not None else support + 0.03
@@ -177,7 +170,45 @@ def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: 
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (top - T[2, 3]) / dark[:, 2]
     dark = dark[np.isfinite(s) & (s > 0)] * s[np.isfinite(s) & (s > 0), None] + T[:3, 3]
-    pts = np.concatenate([pts, dark])
+    return np.concatenate([pts, dark])
+
+
+def _support(loc: Localization, support_z_m: float | None) -> float | None:
+    return loc.support_z_m if loc.support_z_m is not None else support_z_m
+
+
+def hand_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float,
+              support_z_m: float | None = None) -> tuple[tuple[float, float] | None, HeightMap | None]:
+    """``finger_room`` and ``surroundings`` from one read of the depth beside the object."""
+    support = _support(loc, support_z_m)
+    if frame.joint_state is None or loc.point_base_m is None or support is None:
+        return None, None
+    beside = _beside(frame, mask, loc, max(ROOM_M, SURROUND_HALF_M * math.sqrt(2)), support)
+    return (finger_room(frame, mask, loc, strip_m, support_z_m=support, beside=beside),
+            surroundings(frame, mask, loc, support_z_m=support, beside=beside))
+
+
+def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float, room_m: float = ROOM_M,
+                support_z_m: float | None = None, beside: np.ndarray | None = None) -> tuple[float, float] | None:
+    """The free room beside the object for a parallel gripper's fingers, arm base frame:
+    ``(across_minor, across_major)``, each the distance from the object's centre (``loc``'s
+    point) to the nearest thing standing beside it along that axis, within a strip ``strip_m``
+    wide across it (where the fingers go), looked for out to ``room_m`` (none nearer: ``room_m``).
+    What stands beside it is ``_beside``'s; those between the object's own sides (nearer the
+    centre along the axis than its half size) are not in a finger's way. The support is
+    ``loc``'s, else ``support_z_m`` (seen before). Where the image ends nearer than that along
+    an axis, the room is as far as it shows (what stands beyond is unknown). None without a
+    joint state or a support. ``beside``: ``_beside``'s points, where already read (out to
+    ``room_m`` or farther)."""
+    support = _support(loc, support_z_m)
+    if frame.joint_state is None or loc.point_base_m is None or support is None:
+        return None
+    centre = np.asarray(loc.point_base_m[:2])
+    k = frame.intrinsics
+    h, w = mask.shape
+    T = fk(frame.joint_state.position) @ T_flange_camera()
+    pts = _beside(frame, mask, loc, room_m, support) if beside is None else beside
+    pts = pts[pts[:, 2] > support + ROOM_ABOVE_SUPPORT_M]  # what stands: not the support
     major = np.array(loc.major_axis[:2], dtype=np.float64)
     major /= max(float(np.linalg.norm(major)), 1e-9)
     minor = np.array([-major[1], major[0]])
@@ -205,6 +236,28 @@ def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: 
 
     return (min(nearest(along_minor, along_major, half_minor), in_view(minor)),
             min(nearest(along_major, along_minor, half_major), in_view(major)))
+
+
+
+def surroundings(frame: RGBDFrame, mask: np.ndarray, loc: Localization, half_m: float = SURROUND_HALF_M, cell_m: float = SURROUND_CELL_M,
+                 support_z_m: float | None = None, beside: np.ndarray | None = None) -> HeightMap | None:
+    """What is around the object as a ``HeightMap`` (arm base frame) centred on it, ``half_m`` out
+    each way in cells of ``cell_m``: the highest of ``_beside``'s points over each cell (the
+    support where nothing stands; the object's own pixels left out), ``HEIGHT_UNSEEN`` where none
+    fell (out of view, hidden). None without a joint state
+    or a support (as ``finger_room``); ``beside`` as there (out to ``half_m`` times sqrt 2)."""
+    support = _support(loc, support_z_m)
+    if frame.joint_state is None or loc.point_base_m is None or support is None:
+        return None
+    n = int(round(2 * half_m / cell_m))
+    origin = (float(loc.point_base_m[0]) - n * cell_m / 2, float(loc.point_base_m[1]) - n * cell_m / 2)
+    pts = _beside(frame, mask, loc, half_m * math.sqrt(2), support) if beside is None else beside
+    j = np.floor((pts[:, 0] - origin[0]) / cell_m).astype(int)
+    i = np.floor((pts[:, 1] - origin[1]) / cell_m).astype(int)
+    inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+    heights = np.full((n, n), HEIGHT_UNSEEN, dtype=np.int16)
+    np.maximum.at(heights, (i[inside], j[inside]), np.clip(np.round(pts[inside, 2] * 1000.0), -32000, 32000).astype(np.int16))
+    return HeightMap(origin_m=origin, cell_m=cell_m, heights_mm=heights)
 
 
 def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:

@@ -26,8 +26,8 @@ import numpy as np
 
 from common.robot import ROBOT
 from common.robot.kinematics import fk
-from common.schemas import PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
-from services.vision.localization import LocalizationError, finger_room, localize
+from common.schemas import HeightMap, PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
+from services.vision.localization import LocalizationError, hand_room, localize
 from services.vision.segmentation import SegmentationError, Segmenter
 
 log = logging.getLogger("mobigrasp.vision.tracker")
@@ -67,6 +67,8 @@ class Track:
     support_z: float | None = None
     clear: tuple[float, float] | None = None
     """The finger room beside it in the frame it was last seen in (``localization.finger_room``)."""
+    around: HeightMap | None = None
+    """What stands around it in that frame (``localization.surroundings``)."""
     history: list[float] = field(default_factory=list)
     T_odom_arm: np.ndarray | None = None
     carried_m: float = 0.0
@@ -91,9 +93,10 @@ class Tracker:
         if frame.joint_state is None:
             raise LocalizationError("the frame has no joint state: the target cannot be placed in the arm base frame")
         loc = localize(frame, mask)
+        clear, around = hand_room(frame, mask, loc, FINGER_STRIP_M)
         self.track = Track(track_id, np.array(loc.point_base_m), colour_signature(frame.color, mask), frame.stamp_ns,
                            mask=mask, extent=loc.extent_m, axis=loc.major_axis, top_z=loc.top_z_m, support_z=loc.support_z_m,
-                           clear=finger_room(frame, mask, loc, FINGER_STRIP_M), T_odom_arm=T_odom_arm)
+                           clear=clear, around=around, T_odom_arm=T_odom_arm)
         return self._update_message(frame, loc.point_camera_m, seen=True)
 
     def stop(self) -> None:
@@ -127,7 +130,7 @@ class Tracker:
             track.point_arm = np.array(loc.point_base_m)
             track.mask, track.extent, track.axis, track.top_z = mask, loc.extent_m, loc.major_axis, loc.top_z_m
             track.support_z = loc.support_z_m if loc.support_z_m is not None else track.support_z
-            track.clear = finger_room(frame, mask, loc, FINGER_STRIP_M, support_z_m=track.support_z)
+            track.clear, track.around = hand_room(frame, mask, loc, FINGER_STRIP_M, support_z_m=track.support_z)
             track.signature = 0.8 * track.signature + 0.2 * colour_signature(frame.color, mask)
             track.last_seen_ns, track.misses, track.lost, track.carried_m = frame.stamp_ns, 0, False, 0.0
             track.confidence = min(1.0, 0.5 + 0.5 * loc.quality)
@@ -184,7 +187,7 @@ class Tracker:
             frame_ref=frame.ref(),
             mask=track.mask if seen else None, box=box, point_camera_m=point_camera,
             point_base_m=_point(track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
-            top_z_m=track.top_z, support_z_m=track.support_z, clear_m=track.clear,
+            top_z_m=track.top_z, support_z_m=track.support_z, clear_m=track.clear, surroundings=track.around,
             confidence=float(np.clip(track.confidence, 0.0, 1.0)), age_ms=max(0.0, (frame.stamp_ns - track.last_seen_ns) / 1e6),
             lost=track.lost,
         )
