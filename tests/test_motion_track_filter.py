@@ -115,3 +115,33 @@ def test_clear_forgets_the_views_before_a_drive(track):
     track.clear()
     assert not track.updates
     assert track.offer(update(x=0.60), 2.0)  # from a new base pose: no jump against the old frame
+
+
+def test_a_lost_click_is_looked_for_where_the_track_last_placed_the_target():
+    """After a miss whose track does not come back, a click, box or drawing is segmented again as
+    a click at the track's newest estimate (carried by odometry while unseen), projected into the
+    wrist camera as the arm stands: the pixel that looks at that point, None off the image."""
+    from types import SimpleNamespace
+
+    from common.robot import ROBOT
+    from common.robot.description import LOOK_NEAR_RAD
+    from common.robot.kinematics import fk
+    from services.motion.grasp import GraspRun
+
+    q = np.array(LOOK_NEAR_RAD)
+    T = fk(q, "camera")
+    point = T[:3, :3] @ np.array([0.03, -0.02, 0.35]) + T[:3, 3]  # 35 cm in front of the camera, off its axis
+    track = TrackFilter("t", 0.5, 0.05)
+    run = SimpleNamespace(track=track, arm=SimpleNamespace(current_q=lambda: q))
+    assert GraspRun.click_at_estimate(run) is None  # nothing seen yet
+    track.offer(update(*point), 0.0)
+    click = GraspRun.click_at_estimate(run)
+    assert click is not None and len(click.points) == 1 and click.points[0].positive
+    k = ROBOT.camera.intrinsics()
+    u, v = click.points[0].x_px, click.points[0].y_px
+    assert (u - k.cx_px) / k.fx_px * 0.35 == pytest.approx(0.03) and (v - k.cy_px) / k.fy_px * 0.35 == pytest.approx(-0.02)
+    behind = T[:3, :3] @ np.array([0.0, 0.0, -0.2]) + T[:3, 3]
+    aside = T[:3, :3] @ np.array([0.5, 0.0, 0.3]) + T[:3, 3]  # far off the image's side
+    for elsewhere in (behind, aside):
+        track.offer(update(*elsewhere, age_ms=40.0), 1.0)  # a miss still moves the estimate
+        assert GraspRun.click_at_estimate(run) is None

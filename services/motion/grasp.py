@@ -37,8 +37,9 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
 Retry: a miss (an empty grip, a slip in the lift, a contact on the way down, the track lost or
 stale while reaching, the final estimate out of reach) ends the attempt, not the goal: the
 gripper opens, the arm goes straight up and back to the pose it first looked from, the remembered
-track is waited for afresh (else the prompt is segmented again), and the next attempt starts at
-``ik``, up to ``max_attempts``. The result lists how each attempt ended.
+track is waited for afresh (else, for a click, box or drawing, a click where the track last
+placed the target; else the prompt is segmented again), and the next attempt starts at ``ik``,
+up to ``max_attempts``. The result lists how each attempt ended.
 
 Safety, checked every control period while a goal runs: a cancel, the e-stop, a vision or
 gripper process vanishing (liveliness) or frozen (its heartbeat silent), in every phase, the
@@ -70,7 +71,22 @@ from common.robot import ROBOT
 from common.robot.description import LOOK_FAR_RAD, LOOK_NEAR_RAD
 from common.robot.kinematics import fk
 from common.runtime.liveness import HeartbeatWatch, instance_of
-from common.schemas import GraspAttempt, GraspFeedback, GraspGoal, GraspOutcome, GraspResult, GripperCommand, GripperState, JointState, NavigationGoal, OperatorPrompt, RGBDFrame, SegmentationRequest
+from common.schemas import (
+    GraspAttempt,
+    GraspFeedback,
+    GraspGoal,
+    GraspOutcome,
+    GraspResult,
+    GripperCommand,
+    GripperState,
+    JointState,
+    NavigationGoal,
+    OperatorPrompt,
+    PromptPoint,
+    RGBDFrame,
+    SegmentationPrompt,
+    SegmentationRequest,
+)
 from common.schemas.camera import FrameRef
 from common.schemas.grasp import GraspPhase
 from common.schemas.types import Pose2D, clip
@@ -349,30 +365,31 @@ class GraspRun:
         await self.confirm(found)
         return True
 
-    async def confirm(self, ref: FrameRef) -> None:
-        """The goal's prompt confirmed on frame ``ref``: vision tracks it (again) as this goal's track."""
-        prompt = self.goal.prompt
+    async def confirm(self, ref: FrameRef, prompt: SegmentationPrompt | None = None) -> None:
+        """The goal's prompt (or ``prompt``) confirmed on frame ``ref``: vision tracks it (again) as this goal's track."""
+        prompt = prompt or self.goal.prompt
         assert prompt is not None
-        source = self._prompt_kind()
+        source = self._prompt_kind(prompt)
         await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id, source=source,
                                                                     intent="confirm", prompt=prompt, frame_ref=ref, profile=self.goal.profile))
 
-    def _prompt_kind(self) -> Literal["text", "box", "draw", "click"]:
-        prompt = self.goal.prompt
+    def _prompt_kind(self, prompt: SegmentationPrompt | None = None) -> Literal["text", "box", "draw", "click"]:
+        prompt = prompt or self.goal.prompt
         assert prompt is not None
         return "text" if prompt.text else "box" if prompt.box else "draw" if prompt.strokes else "click"
 
-    async def segment_prompt(self) -> FrameRef | str:
-        """The goal's prompt segmented on the newest wrist frame: that frame, or why nothing was found."""
-        found = await self._segment()
+    async def segment_prompt(self, prompt: SegmentationPrompt | None = None) -> FrameRef | str:
+        """The goal's prompt (or ``prompt``) segmented on the newest wrist frame: that frame, or why nothing was found."""
+        found = await self._segment(prompt)
         return found if isinstance(found, str) else found[0]
 
-    async def _segment(self) -> tuple[FrameRef, np.ndarray | None] | str:
+    async def _segment(self, prompt: SegmentationPrompt | None = None) -> tuple[FrameRef, np.ndarray | None] | str:
         """``segment_prompt``'s frame and, if the best mask touches the image's border (cut off
         there: the corner of a table looks like a small object; a search looks on for one seen
         whole), where it is (the arm's base frame, from the frame's depth inside the mask; NaN
         where the depth has none); None if it is whole. Or why nothing was found."""
-        assert self.goal.prompt is not None
+        prompt = prompt or self.goal.prompt
+        assert prompt is not None
         frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
         try:
             frame: RGBDFrame = await frames.recv(timeout_s=self.s.locate_timeout_s)
@@ -381,7 +398,7 @@ class GraspRun:
         finally:
             frames.close()
         ref = frame.ref()
-        request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=self.goal.prompt)
+        request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=prompt)
         try:
             result = await self.bus.query(keys.SEGMENT, request)
         except (RemoteError, BusError) as exc:
@@ -861,11 +878,48 @@ class GraspRun:
         except GraspStop:
             if self.goal.prompt is None:
                 raise
-            if self.base_moved and not self.goal.prompt.text:  # its pixels point elsewhere from here: another object, or none
-                raise GraspStop(LOST, f"the track did not come back, and the {self._prompt_kind()} was given on a view "
-                                      "from where the base stood before it moved") from None
+            if not self.goal.prompt.text:  # a click, box or drawing: where the target was last seen, not where it was given
+                if await self.click_where_last_seen():
+                    return
+                if self.base_moved:  # its pixels point elsewhere from here: another object, or none
+                    raise GraspStop(LOST, f"the track did not come back, nor was it found where it was last seen, and the "
+                                          f"{self._prompt_kind()} was given on a view from where the base stood before it moved") from None
             await self.feedback("locate", "the track did not come back: segmenting the prompt again")
             await self.locate()
+
+    async def click_where_last_seen(self) -> bool:
+        """A click at the track's last estimate (carried by the base's odometry while unseen),
+        projected into the wrist camera as the arm stands now, segmented and confirmed as the
+        track again; whether it was found (a target the track lost after a push, a contact, or a
+        drive, whose original pixels point elsewhere now)."""
+        click = self.click_at_estimate()
+        if click is None:
+            return False
+        await self.feedback("locate", "the track did not come back: a click where it was last seen")
+        found = await self.segment_prompt(click)
+        if isinstance(found, str):
+            log.info("grasp %s: nothing where the target was last seen: %s", self.ctx.goal_id, found)
+            return False
+        await self.confirm(found, click)
+        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+                        "fresh views of the target where it was last seen")
+        return True
+
+    def click_at_estimate(self) -> SegmentationPrompt | None:
+        """The track's newest estimate as a click in the wrist camera's image at the arm's present
+        joints (the robot description's intrinsics); None without one, or where it falls off the image."""
+        latest = self.track.latest
+        if latest is None or latest.point_base_m is None:
+            return None
+        T = np.linalg.inv(fk(self.arm.current_q(), "camera"))
+        p = T[:3, :3] @ np.asarray(latest.point_base_m) + T[:3, 3]
+        k = ROBOT.camera.intrinsics()
+        if p[2] < 0.05:
+            return None
+        u, v = k.fx_px * p[0] / p[2] + k.cx_px, k.fy_px * p[1] / p[2] + k.cy_px
+        if not (EDGE_PX <= u < k.width_px - EDGE_PX and EDGE_PX <= v < k.height_px - EDGE_PX):
+            return None
+        return SegmentationPrompt(points=(PromptPoint(x_px=float(u), y_px=float(v)),))
 
     def verify(self, state: GripperState | None, when: str = "") -> None:
         """``GraspStop`` (a miss, to retry) unless the gripper holds something between its fingers."""
