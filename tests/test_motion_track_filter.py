@@ -145,3 +145,37 @@ def test_a_lost_click_is_looked_for_where_the_track_last_placed_the_target():
     for elsewhere in (behind, aside):
         track.offer(update(*elsewhere, age_ms=40.0), 1.0)  # a miss still moves the estimate
         assert GraspRun.click_at_estimate(run) is None
+
+
+def test_the_surroundings_are_the_highest_any_view_used_saw():
+    """Two views' height maps, offset by half a cell-row's worth: the estimate's map is on the
+    newest one's grid, with a neighbour one view missed, and unseen only where neither saw."""
+    from common.schemas import HeightMap
+    from common.schemas.types import HEIGHT_UNSEEN
+    from services.motion.track_filter import merged
+
+    a = np.full((4, 4), 10, dtype=np.int16)
+    a[0, 0] = 90  # a neighbour only the first view saw
+    a[3, :] = HEIGHT_UNSEEN
+    b = np.full((4, 4), 12, dtype=np.int16)
+    b[3, 3] = HEIGHT_UNSEEN
+    first = HeightMap(origin_m=(0.0, 0.0), cell_m=0.01, heights_mm=a)
+    newest = HeightMap(origin_m=(0.0, 0.0), cell_m=0.01, heights_mm=b)
+    both = merged([first, newest])
+    assert both.origin_m == newest.origin_m and both.heights_mm[0, 0] == 90 and both.heights_mm[1, 1] == 12
+    assert both.heights_mm[3, 3] == HEIGHT_UNSEEN and both.heights_mm[3, 0] == 12
+    shifted = HeightMap(origin_m=(0.01, 0.0), cell_m=0.01, heights_mm=b)  # one cell over: the neighbour falls off its grid
+    assert merged([first, shifted]).heights_mm[0, 0] == 12
+    # in the estimate: a neighbour 35 mm over the object's top under the palm, seen by the older view only
+    def around(tall: bool) -> HeightMap:
+        heights = np.full((28, 28), -125, dtype=np.int16)  # the support, arm frame mm
+        if tall:
+            heights[10:18, 18:24] = -40  # x 0.32-0.35, y -0.02-0.02
+        return HeightMap(origin_m=(0.23, -0.07), cell_m=0.005, heights_mm=heights)
+
+    track = TrackFilter("t", 0.5, 0.05)
+    for seq, tall in ((1, True), (2, False)):
+        track.offer(update(seq=seq, top=-0.075).model_copy(update={"surroundings": around(tall)}), float(seq))
+    newest_only, both_views = track.estimate(MARGIN_M, last=1), track.estimate(MARGIN_M, last=2)
+    assert "less deep" not in newest_only.fingers and "less deep" in both_views.fingers
+    assert both_views.grasp_m[2] > newest_only.grasp_m[2] + 0.02

@@ -105,9 +105,10 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
             if other[0] != closing and other_palm > palm + 0.005:
                 (closing, open_width, fingers), palm = other, other_palm
                 fingers += ", turned: the palm clears what stands beside it that way"
-        if palm < depth - 0.001:
-            fingers += f", {(depth - max(palm, MIN_GRIP_DEPTH_M)) * 1000:.0f} mm less deep: the palm over something beside it"
-            depth = max(palm, min(depth, MIN_GRIP_DEPTH_M))
+        shallower = max(palm, min(depth, MIN_GRIP_DEPTH_M))
+        if shallower < depth - 0.001:
+            fingers += f", {(depth - shallower) * 1000:.0f} mm less deep: the palm over something beside it"
+            depth = shallower
     tcp_z = top - depth + g.finger_length_m / 2
     return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height, fingers)
 

@@ -15,7 +15,8 @@ tests drive it with synthetic updates.
   is the 80th percentile of every view's, and so is the width across the narrow side at least
   (close up, a view may show only part of it); the support is the 20th percentile of the
   surfaces seen (the surface does not rise: a close view's ring may lie on the object itself),
-  and so is the finger room (the neighbours stand still; a view may miss one).
+  and so is the finger room (the neighbours stand still; a view may miss one); the surroundings
+  are the highest any of the views used saw over each cell (``merged``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.schemas import TrackUpdate
+from common.schemas import HeightMap, TrackUpdate
+from common.schemas.types import HEIGHT_UNSEEN
 from services.motion.grasp_plan import GraspGeometry, grasp_geometry
 
 
@@ -109,6 +111,9 @@ class TrackFilter:
             best = best.model_copy(update={"point_base_m": tuple(np.median(points, axis=0).tolist()),
                                            "extent_m": tuple(np.median(extents, axis=0).tolist()),
                                            "top_z_m": float(np.median(tops)) if tops else None})
+        maps = [u.surroundings for u in recent if u.surroundings is not None]
+        if len(maps) > 1:
+            best = best.model_copy(update={"surroundings": merged(maps)})
         clears = [u.clear_m for u in self.updates if u.clear_m is not None]
         best = best.model_copy(update={"clear_m": tuple(np.percentile(clears, 20, axis=0).tolist()) if clears else None})
         minors = [u.extent_m[1] for u in self.updates if u.extent_m is not None]
@@ -119,3 +124,18 @@ class TrackFilter:
         if supports:
             best = best.model_copy(update={"support_z_m": float(np.percentile(supports, 20))})
         return grasp_geometry(best, height, open_margin_m, avoid)
+
+
+def merged(maps: list[HeightMap]) -> HeightMap:
+    """The highest each of ``maps`` saw over each cell of the last one's grid (a view may miss a
+    neighbour, or see it from a side the others did not); unseen where none saw the cell."""
+    last = maps[-1]
+    rows, cols = last.heights_mm.shape
+    x = last.origin_m[0] + (np.arange(cols) + 0.5) * last.cell_m
+    y = last.origin_m[1] + (np.arange(rows) + 0.5) * last.cell_m
+    X, Y = np.meshgrid(x, y)
+    highest = np.full(X.shape, np.nan)
+    for m in maps:
+        highest = np.fmax(highest, m.highest_m(X, Y))
+    heights = np.where(np.isnan(highest), HEIGHT_UNSEEN, np.round(np.nan_to_num(highest) * 1000.0)).astype(np.int16)
+    return HeightMap(origin_m=last.origin_m, cell_m=last.cell_m, heights_mm=heights)
