@@ -242,40 +242,38 @@ def _around(centre_arm, cell=0.005, half=0.07, support_z=0.0, stands=()):
     return HeightMap(origin_m=origin, cell_m=cell, heights_mm=heights)
 
 
-def test_the_grasp_keeps_the_palm_clear_of_a_taller_neighbour():
-    """A 10 cm can 1 mm beside a 7 cm block, off the fingers' strip but under the palm's outline:
-    the grasp goes only as deep as leaves the palm 5 mm over the can; where that would leave
-    hardly a grip, the fingers close the other way (the palm's narrow side over the can); with
-    nothing beside it, as deep as the fingers go."""
-    from services.motion.grasp_plan import MIN_GRIP_DEPTH_M, PALM_SPARE_M, grasp_geometry, palm_depth
+def test_the_fingers_close_the_way_that_keeps_the_palm_clear_of_a_taller_neighbour():
+    """What stands beside the object under the palm's outline (the track's surroundings): the
+    fingers close the other way where the palm clears it there; where neither way does, as deep
+    as before (a shallow grip slips), the plan saying the palm may meet it; with nothing beside
+    it, across the narrow side as deep as the fingers go."""
+    from services.motion.grasp_plan import PALM_SPARE_M, grasp_geometry, palm_depth
 
     g = ROBOT.gripper
+    full = g.finger_length_m - 0.005
     centre = np.array([0.45, 0.0, 0.035])  # arm frame: the block's top at 0.07, on a support at 0.0
     block = _update(centre, (0.05, 0.048, 0.07)).model_copy(update={"top_z_m": 0.07, "support_z_m": 0.0})
+
+    def depth(geometry) -> float:
+        return geometry.top_z_m - (geometry.grasp_m[2] - g.finger_length_m / 2)
+
     free = grasp_geometry(block.model_copy(update={"surroundings": _around(centre)}), 0.07, 0.04)
-    assert free.top_z_m - (free.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(g.finger_length_m - 0.005)  # as deep as they go
-    assert abs(math.sin(free.closing_yaw_rad)) == pytest.approx(1.0)  # across the narrow side (y)
-    # the can beside the block's long side, along x: under the palm's 5 cm across (y is the closing)
-    can = ((centre[0] + 0.026, -0.027, centre[0] + 0.08, 0.027), 0.10)
-    raised = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(can,))}), 0.07, 0.04)
-    depth = raised.top_z_m - (raised.grasp_m[2] - g.finger_length_m / 2)
-    T = T_base_arm()
-    top_base = (T @ np.array([0.0, 0.0, 0.07, 1.0]))[2]
-    can_base = (T @ np.array([0.0, 0.0, 0.10, 1.0]))[2]
-    palm_under = raised.grasp_m[2] + g.finger_length_m / 2
-    assert abs(math.sin(raised.closing_yaw_rad)) == pytest.approx(1.0)  # still across the narrow side, shallower
-    assert palm_under == pytest.approx(can_base + PALM_SPARE_M, abs=0.002) and depth >= MIN_GRIP_DEPTH_M and "less deep" in raised.fingers
-    # a 11.5 cm post by the block's corner, under the palm closing across y but not across x: turned
+    assert depth(free) == pytest.approx(full) and abs(math.sin(free.closing_yaw_rad)) == pytest.approx(1.0)  # across y
+    assert "palm" not in free.fingers
+    # an 11.5 cm post by the block's corner: under the palm closing across y, not across x
     post = ((centre[0] + 0.018, centre[1] + 0.03, centre[0] + 0.03, centre[1] + 0.05), 0.115)
     turned = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(post,))}), 0.07, 0.04)
     assert abs(math.cos(turned.closing_yaw_rad)) == pytest.approx(1.0) and "turned" in turned.fingers, turned.fingers
-    assert turned.top_z_m - (turned.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(g.finger_length_m - 0.005)
-    assert palm_depth(_around(centre, stands=(can,)), T, raised.grasp_m[:2], math.pi / 2, top_base, 0.05) == pytest.approx(
-        top_base + g.finger_length_m - can_base - PALM_SPARE_M, abs=0.001)
-    # a neighbour far taller under the palm either way: no shallower than the least grip
-    tower = ((centre[0] - 0.07, centre[1] + 0.02, centre[0] + 0.07, centre[1] + 0.07), 0.3)
-    deep = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(tower, can))}), 0.07, 0.04)
-    assert deep.top_z_m - (deep.grasp_m[2] - g.finger_length_m / 2) == pytest.approx(MIN_GRIP_DEPTH_M)
+    assert depth(turned) == pytest.approx(full)
+    # a 10 cm can along the block's long side: under the palm either way
+    can = ((centre[0] + 0.026, -0.027, centre[0] + 0.08, 0.027), 0.10)
+    kept = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(can,))}), 0.07, 0.04)
+    assert abs(math.sin(kept.closing_yaw_rad)) == pytest.approx(1.0) and depth(kept) == pytest.approx(full)
+    T = T_base_arm()
+    top_base, can_base = ((T @ np.array([0.0, 0.0, z, 1.0]))[2] for z in (0.07, 0.10))
+    clear_depth = top_base + g.finger_length_m - can_base - PALM_SPARE_M  # the palm's underside 5 mm over the can
+    assert f"{(full - clear_depth) * 1000:.0f} mm before the grasp pose" in kept.fingers, kept.fingers
+    assert palm_depth(_around(centre, stands=(can,)), T, kept.grasp_m[:2], math.pi / 2, top_base, 0.05) == pytest.approx(clear_depth, abs=0.001)
 
 
 def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):

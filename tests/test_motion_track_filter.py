@@ -166,7 +166,7 @@ def test_the_surroundings_are_the_highest_any_view_used_saw():
     assert both.heights_mm[3, 3] == HEIGHT_UNSEEN and both.heights_mm[3, 0] == 12
     shifted = HeightMap(origin_m=(0.01, 0.0), cell_m=0.01, heights_mm=b)  # one cell over: the neighbour falls off its grid
     assert merged([first, shifted]).heights_mm[0, 0] == 12
-    # in the estimate: a neighbour 35 mm over the object's top under the palm, seen by the older view only
+    # in the estimate: a neighbour 35 mm over the object's top under the palm either way, seen by the older view only
     def around(tall: bool) -> HeightMap:
         heights = np.full((28, 28), -125, dtype=np.int16)  # the support, arm frame mm
         if tall:
@@ -177,5 +177,4 @@ def test_the_surroundings_are_the_highest_any_view_used_saw():
     for seq, tall in ((1, True), (2, False)):
         track.offer(update(seq=seq, top=-0.075).model_copy(update={"surroundings": around(tall)}), float(seq))
     newest_only, both_views = track.estimate(MARGIN_M, last=1), track.estimate(MARGIN_M, last=2)
-    assert "less deep" not in newest_only.fingers and "less deep" in both_views.fingers
-    assert both_views.grasp_m[2] > newest_only.grasp_m[2] + 0.02
+    assert "palm" not in newest_only.fingers and "the palm may meet something" in both_views.fingers, both_views.fingers

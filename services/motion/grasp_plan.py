@@ -28,7 +28,6 @@ FINGER_SPARE_M = 0.008  # the least room an open finger leaves beside the object
 ROOM_SAFETY_M = 0.005  # kept between an open finger's outer face and the nearest thing beside the object
 FINGER_MIN_SLACK_M = 0.004  # a gap narrower than a finger and this is taken as no gap
 PALM_SPARE_M = 0.005  # kept between the palm's underside (and outline) and what stands beside the object
-MIN_GRIP_DEPTH_M = 0.015  # the finger tips go at least this far below the object's top
 AVOID_RAD = math.radians(30)  # a closing direction within this of one that met a contact is not taken again
 GAZE_PITCH_RAD = (1.0, 1.8)  # the wrist pitches a look may take (``gaze``): from far out to looking down by the base
 GAZE_STEP_RAD = 0.02
@@ -72,10 +71,10 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
     the track's (its highest points, the surface around it) where it has them; else the top
     from the visible points' centroid and spread, and the object ``height_m`` tall (the
     tallest its views have shown it). ``avoid``: closing directions that met a contact on the
-    way down (``fit_fingers``). With the track's ``surroundings``, the grasp goes no deeper than
-    leaves the palm clear of what stands beside the object (``palm_depth``), at least
-    ``MIN_GRIP_DEPTH_M``; where that would leave hardly a grip, the fingers close the other way if
-    the palm goes deeper there."""
+    way down (``fit_fingers``). With the track's ``surroundings``, where the palm would meet what
+    stands beside the object before the grasp pose (``palm_depth``), the fingers close the other
+    way if the palm clears it there; else as deep all the same (in the twin, grasps made shallow
+    to clear the palm slipped in the lift), the plan's text saying so."""
     if update.point_base_m is None or update.extent_m is None:
         raise GraspStop(GraspOutcome.LOST_TARGET, f"track {update.track_id} gives no 3D point in the arm frame")
     g = ROBOT.gripper
@@ -97,18 +96,15 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
     major = update.major_axis_base or (1.0, 0.0, 0.0)
     major_yaw = math.atan2(major[1], major[0])
     closing, open_width, fingers = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, avoid)
-    if update.surroundings is not None:  # the palm over what stands beside it: as deep as leaves it clear
+    if update.surroundings is not None:  # the palm over what stands beside it: the other way where that clears it
         palm = palm_depth(update.surroundings, T, p[:2], closing, top, depth)
-        if palm < depth - 0.001 and palm < MIN_GRIP_DEPTH_M + 0.005:  # hardly a grip that way: the other axis, if the palm goes deeper there
+        if palm < depth - 0.001:
             other = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, (*avoid, closing))
-            other_palm = palm_depth(update.surroundings, T, p[:2], other[0], top, depth)
-            if other[0] != closing and other_palm > palm + 0.005:
-                (closing, open_width, fingers), palm = other, other_palm
+            if other[0] != closing and palm_depth(update.surroundings, T, p[:2], other[0], top, depth) >= depth - 0.001:
+                closing, open_width, fingers = other
                 fingers += ", turned: the palm clears what stands beside it that way"
-        shallower = max(palm, min(depth, MIN_GRIP_DEPTH_M))
-        if shallower < depth - 0.001:
-            fingers += f", {(depth - shallower) * 1000:.0f} mm less deep: the palm over something beside it"
-            depth = shallower
+            else:  # as deep all the same: a shallow grip slips, and contact sensing stops a palm that lands
+                fingers += f", the palm may meet something beside it {(depth - palm) * 1000:.0f} mm before the grasp pose"
     tcp_z = top - depth + g.finger_length_m / 2
     return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height, fingers)
 
