@@ -178,3 +178,42 @@ def test_the_surroundings_are_the_highest_any_view_used_saw():
         track.offer(update(seq=seq, top=-0.075).model_copy(update={"surroundings": around(tall)}), float(seq))
     newest_only, both_views = track.estimate(MARGIN_M, last=1), track.estimate(MARGIN_M, last=2)
     assert "palm" not in newest_only.fingers and "the palm may meet something" in both_views.fingers, both_views.fingers
+
+
+async def test_what_is_found_where_the_target_was_last_seen_must_be_near_it():
+    """The click at the last estimate finds something: it is taken as the target again only
+    within ``REFIND_M`` of that estimate; a neighbour farther off (the target fell or was pushed
+    away) or a find without depth is not, so the grasp never goes on to another object."""
+    from types import SimpleNamespace
+
+    from common.robot.description import LOOK_NEAR_RAD
+    from common.robot.kinematics import fk
+    from services.motion.grasp import REFIND_M, GraspRun
+
+    q = np.array(LOOK_NEAR_RAD)
+    T = fk(q, "camera")
+    point = T[:3, :3] @ np.array([0.0, 0.0, 0.35]) + T[:3, 3]
+    track = TrackFilter("t", 0.5, 0.05)
+    track.offer(update(*point), 0.0)
+    confirmed: list = []
+
+    async def run_with(found) -> bool:
+        async def segment(prompt, where=False):
+            assert where and len(prompt.points) == 1
+            return ("ref", found)
+
+        async def nothing(*args, **kwargs):
+            return None
+
+        async def confirm(ref, prompt):
+            confirmed.append(ref)
+
+        run = SimpleNamespace(track=track, arm=SimpleNamespace(current_q=lambda: q), _segment=segment, feedback=nothing, wait=nothing,
+                              confirm=confirm, ctx=SimpleNamespace(goal_id="g"), s=SimpleNamespace(settle_updates=3, locate_timeout_s=1.0))
+        run.click_at_estimate = lambda: GraspRun.click_at_estimate(run)
+        return await GraspRun.click_where_last_seen(run)
+
+    assert await run_with(point + (0.0, REFIND_M * 0.5, 0.0)) and confirmed == ["ref"]
+    assert not await run_with(point + (0.07, 0.0, 0.0))  # the neighbour beside it
+    assert not await run_with(np.full(3, np.nan))  # no depth there to tell
+    assert confirmed == ["ref"]

@@ -110,6 +110,7 @@ APPROACH_YAW_TOL_RAD = 0.25
 and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
+REFIND_M = 0.03  # a target looked for where it was last seen is what is found there within this of that point
 MAX_EDGE_LOOKS = 3  # a search turns to at most this many of the matches it saw cut by the border
 GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
 GAZE_DEADBAND_RAD = 0.05  # and only by more than this
@@ -383,11 +384,12 @@ class GraspRun:
         found = await self._segment(prompt)
         return found if isinstance(found, str) else found[0]
 
-    async def _segment(self, prompt: SegmentationPrompt | None = None) -> tuple[FrameRef, np.ndarray | None] | str:
+    async def _segment(self, prompt: SegmentationPrompt | None = None, where: bool = False) -> tuple[FrameRef, np.ndarray | None] | str:
         """``segment_prompt``'s frame and, if the best mask touches the image's border (cut off
         there: the corner of a table looks like a small object; a search looks on for one seen
         whole), where it is (the arm's base frame, from the frame's depth inside the mask; NaN
-        where the depth has none); None if it is whole. Or why nothing was found."""
+        where the depth has none); None if it is whole (``where``: where it is, whole or not). Or
+        why nothing was found."""
         prompt = prompt or self.goal.prompt
         assert prompt is not None
         frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
@@ -407,7 +409,7 @@ class GraspRun:
             return "vision found nothing for the prompt"
         best, (h, w) = result.masks[0], frame.depth.shape
         box = best.box
-        if not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
+        if not where and not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
             return ref, None
         return ref, _mask_point(frame, best.mask)
 
@@ -889,18 +891,28 @@ class GraspRun:
 
     async def click_where_last_seen(self) -> bool:
         """A click at the track's last estimate (carried by the base's odometry while unseen),
-        projected into the wrist camera as the arm stands now, segmented and confirmed as the
-        track again; whether it was found (a target the track lost after a push, a contact, or a
-        drive, whose original pixels point elsewhere now)."""
+        projected into the wrist camera as the arm stands now, segmented and, if what it finds is
+        within ``REFIND_M`` of that estimate (else it is another object: a neighbour the target
+        stood beside, and the pick would take the wrong object), confirmed as the track again;
+        whether it was found (a target the track lost after a push, a contact, or a drive, whose
+        original pixels point elsewhere now)."""
         click = self.click_at_estimate()
         if click is None:
             return False
         await self.feedback("locate", "the track did not come back: a click where it was last seen")
-        found = await self.segment_prompt(click)
+        latest = self.track.latest
+        last = np.asarray(latest.point_base_m) if latest is not None and latest.point_base_m is not None else None
+        found = await self._segment(click, where=True)
         if isinstance(found, str):
             log.info("grasp %s: nothing where the target was last seen: %s", self.ctx.goal_id, found)
             return False
-        await self.confirm(found, click)
+        ref, point = found
+        off = float(np.linalg.norm(point - last)) if last is not None and point is not None else math.nan
+        if not off <= REFIND_M:  # another object there now (the target fell, was pushed, or the estimate drifted), or no depth to tell
+            log.info("grasp %s: what the click where the target was last seen found is %s from it (limit %.0f mm): not taken",
+                     self.ctx.goal_id, f"{off * 1000:.0f} mm" if math.isfinite(off) else "at no depth", REFIND_M * 1000)
+            return False
+        await self.confirm(ref, click)
         await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
                         "fresh views of the target where it was last seen")
         return True
