@@ -27,7 +27,7 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     commands = bus.publisher(keys.ARM_COMMAND)
     estop = bus.publisher(keys.ESTOP)
     sim = procs.start("-m", "services.sim", "--set", "seed=3", "--set", "camera_hz=0", "--set", "lidar_hz=0", name="sim")
-    procs.start("-m", "services.motion", "--set", "heartbeat_period_s=0.2", name="motion")
+    motion = procs.start("-m", "services.motion", "--set", "heartbeat_period_s=0.2", name="motion")
     await wait_alive(bus, "sim", timeout_s=30)
     await wait_alive(bus, "motion", timeout_s=30)
     await states.recv(timeout_s=10)
@@ -87,5 +87,26 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     # twin's servos never saw the ramp), and then no motion without a new command
     after = await drain(applied, 0.5)
     assert len(after) == 1 and np.abs(np.array(after[0].velocity)).max() == 0.0, after
+    with pytest.raises(TimeoutError):
+        await applied.recv(timeout_s=1.0)
+
+    # motion itself frozen mid-motion: the servos go on to the last setpoint and stand there;
+    # after SIGCONT, the states queued meanwhile (oldest first) must not be taken for where the
+    # arm is: one hold at the pose the twin reports after the freeze, and nothing more
+    twin = bus.subscribe(keys.SIM_ARM_STATE, policy="latest")
+    commands.put(ArmCommand(stamp_ns=now_ns(), command_id="j4", mode="joints", joint_target=(0.4, 0.4, 1.0, 1.2, -0.5)))
+    await recv_until(applied, lambda sp: np.abs(np.array(sp.velocity)).max() > 0.3)  # under way
+    os.kill(motion.pid, signal.SIGSTOP)
+    try:
+        await asyncio.sleep(1.2)
+        resting = np.array((await twin.recv(timeout_s=2)).position[:5])
+        await drain(applied, 0.2)
+    finally:
+        os.kill(motion.pid, signal.SIGCONT)
+    stop = await recv_until(beats, lambda b: "control loop stalled" in b.detail, timeout_s=5)
+    assert "controlled stop" in stop.detail
+    after = await drain(applied, 0.8)
+    assert len(after) == 1 and np.abs(np.array(after[0].velocity)).max() == 0.0, after
+    assert np.abs(np.array(after[0].position) - resting).max() < 1e-3, (after[0].position, resting)
     with pytest.raises(TimeoutError):
         await applied.recv(timeout_s=1.0)

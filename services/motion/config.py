@@ -37,8 +37,8 @@ class MotionSettings(ServiceSettings):
     stale_state_s: float = Field(default=0.2, gt=0.0, description="joint state older than this while moving: controlled stop, s")
     base_silent_s: float = Field(default=1.5, gt=0.0, description="a grasp ends when the base under the arm (not driving) is silent "
                                  "this long; while it drives for the grasp, the heartbeat timeout (0.5 s) holds, s")
-    stall_stop_s: float = Field(default=0.5, gt=0.0, description="this process's own control loop stalled this long while moving "
-                                "(frozen, starved): controlled stop, the goal ends; nothing carries on after a freeze, s")
+    stall_stop_s: float = Field(default=0.5, gt=0.0, description="this process's own control loop stalled this long while moving or during a "
+                                "grasp (frozen, starved): controlled stop, the goal ends; nothing carries on after a freeze, s")
     command_max_age_s: float = Field(default=0.5, gt=0.0, description="older commands are refused (stale), s")
     collaborative: bool = Field(default=False, description="collaborative mode: joint speeds capped at the collaborative scale, the tool at collaborative_tool_speed_m_s")
     collaborative_speed_scale: float = Field(default=0.35, gt=0.0, le=1.0, description="speed scale in collaborative mode")

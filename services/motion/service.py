@@ -9,7 +9,9 @@ the future, or repeating a command id of its sender is refused; the safety latch
 (stop category 2: the servos stay powered and hold where the ramp ends) and refuses every command
 and goal until it is released, after which nothing moves until a new command or goal; joint state older
 than ``stale_state_s`` while moving gives a controlled stop (ruckig's velocity interface), and the
-arm does not move again until a new command arrives. A point out of reach is refused with the
+arm does not move again until a new command arrives. This process's own stall (frozen, starved)
+longer than ``stall_stop_s`` while moving, or during a grasp, is a controlled stop too, and ends
+the grasp; the states queued during a stall are not taken for where the arm is. A point out of reach is refused with the
 standoff pose the base would need; a motion that fails the pre-execution check (``check.py``:
 joint range, floor, the base's body, self-collision) is refused with the reason.
 
@@ -64,7 +66,9 @@ class MotionService(Service[MotionSettings]):
         self.effort_limit: tuple[float, ...] = ()  # torque caps streamed with the setpoints (a compliant approach)
         self.streamer = JointStreamer(1.0 / s.control_hz, s.collaborative_speed_scale if s.collaborative else 1.0)
         self.state: JointState | None = None
-        self._state_at = 0.0
+        self._state_at = 0.0  # when the newest state arrived (monotonic)
+        self._live_at = 0.0  # states that arrive before this are the backlog of a stall (monotonic)
+        self._control_at = time.monotonic()  # the control loop's last cycle
         self.moving = False
         self.refused = 0
         self._command_ids = RecentIds()
@@ -147,19 +151,40 @@ class MotionService(Service[MotionSettings]):
     def speed_scale(self, wanted: float) -> float:
         return min(wanted, self.settings.collaborative_speed_scale if self.settings.collaborative else 1.0)
 
+    def _state_problem(self, now: float | None = None) -> str | None:
+        """Why the newest joint state may not be taken for where the arm is now (a motion must
+        not start from it), or None. After a stall of this process (frozen, starved) the states
+        queued meanwhile arrive first: none counts until the control loop has seen the stall
+        and the burst is through (``stale_state_s`` after it)."""
+        now = time.monotonic() if now is None else now
+        if self.state is None:
+            return "no joint state from the arm yet"
+        stalled = now - self._control_at
+        if stalled > self.settings.stall_stop_s:
+            return f"motion's control loop has not run for {stalled:.2f} s (this process stalled): nothing starts on what it knew before"
+        if self._state_at < self._live_at:
+            return "no joint state since motion's control loop stalled (the states queued meanwhile are old)"
+        if now - self._state_at > self.settings.stale_state_s:
+            return "no fresh joint state"
+        return None
+
     async def fresh_state(self) -> None:
         """Wait for a joint state received from now on (the motion starts where the arm is now,
         not where it was before a long computation); ``PlanRejected`` if none comes in time."""
         since = time.monotonic()
-        while self._state_at < since:
-            if time.monotonic() - since > self.settings.stale_state_s:
-                raise PlanRejected(f"no fresh joint state within {self.settings.stale_state_s:g} s")
+        while self._state_at < since or self._state_problem() is not None:
+            waited = time.monotonic() - max(since, self._live_at)  # after a stall, from the end of its burst
+            if waited > self.settings.stale_state_s:
+                raise PlanRejected(f"no fresh joint state within {self.settings.stale_state_s:g} s ({self._state_problem() or 'none came'})")
             await asyncio.sleep(0.002)
 
     def start_move(self, q, scale: float, support=None) -> None:
         """Stream to ``q`` after the pre-execution check (``PlanRejected`` says why not)."""
-        if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
-            raise PlanRejected("no fresh joint state")
+        if self.controlled_stop:  # the arm stopped on its own during a grasp: the grasp ends, nothing new starts
+            raise PlanRejected(self.controlled_stop)
+        problem = self._state_problem()
+        if problem:
+            raise PlanRejected(problem)
         if not self.moving:
             self.streamer.reset(self.current_q())
         self._resync = False  # a new move starts from the measured pose: no hold pending over it
@@ -181,6 +206,10 @@ class MotionService(Service[MotionSettings]):
 
     def retarget(self, q) -> None:
         """Move the target of the motion under way (no stop); refused by the check, it keeps the old one."""
+        stalled = time.monotonic() - self._control_at
+        if stalled > self.settings.stall_stop_s:  # the control loop stops this motion when it runs next
+            log.warning("retarget refused: motion's control loop has not run for %.2f s", stalled)
+            return
         try:
             check_motion(self.current_q(), q, dt_s=1.0 / self.settings.control_hz, speed_scale=self.streamer.speed_scale)
         except PlanRejected as exc:
@@ -256,8 +285,9 @@ class MotionService(Service[MotionSettings]):
         self.controlled_stop = ""
         self._resync = False  # a new command starts from the measured pose: no hold pending over it
         self.arm.enable()  # a new command re-arms a driver after a fault
-        if self.state is None or time.monotonic() - self._state_at > self.settings.stale_state_s:
-            return self._refuse(command, "no fresh joint state")
+        problem = self._state_problem()
+        if problem or self.state is None:
+            return self._refuse(command, problem or "no joint state from the arm yet")
         measured = np.array(self.state.position[: len(ROBOT.joints)])
         if not self.moving:  # start from where the arm is
             self.streamer.reset(measured)
@@ -295,21 +325,32 @@ class MotionService(Service[MotionSettings]):
         s = self.settings
         period = 1.0 / s.control_hz
         next_t = last_t = resumed_t = time.monotonic()
+        last_cpu = time.thread_time()
         while True:
-            now = time.monotonic()
+            now, cpu = time.monotonic(), time.thread_time()
             gap = now - last_t
-            if gap > s.stale_state_s:  # this process stalled: the states queued meanwhile were not read yet
+            # not run at all (frozen, starved: this thread got under a quarter of the time), not
+            # busy with its own long computation (a grasp's planning: the arm stands meanwhile)
+            not_run = cpu - last_cpu < 0.25 * gap
+            last_cpu = cpu
+            if gap > s.stale_state_s:
+                # this process stalled: the states queued meanwhile (in the sockets, in the
+                # subscription) come in a burst now, the oldest first; none of them says where
+                # the arm is now, and none is taken for it until the burst is through
                 resumed_t = now
-            if gap > s.stall_stop_s and self.moving:
+                self._live_at = now + s.stale_state_s
+            if gap > s.stall_stop_s and (self.moving or (self.grasp is not None and not_run)):
                 # frozen (SIGSTOP, starved): the servos held the last setpoint meanwhile and stand
                 # there. Carrying on would be a restart nobody asked for (ISO 3691-4), and a ramp
                 # from the trajectory's own state (still at speed) would drag the arm on: stop
-                # streaming, and hold the measured pose once a fresh state is in
-                log.error("control loop stalled %.2f s while moving: stopped, holding the measured pose", gap)
+                # streaming, and hold the measured pose once a fresh state is in. A grasp ends
+                # even if the arm stood still: what it knew of the target and of the other
+                # services is as old as the stall
+                log.error("control loop stalled %.2f s %s", gap, "while moving: stopped, holding the measured pose" if self.moving else "during a grasp: it ends")
+                self._resync = self._resync or self.moving  # standing still, the servos hold the setpoint they had
                 self.moving = False
-                self._resync = True
                 self.last = self.controlled_stop = f"controlled stop: motion's control loop stalled {gap:.2f} s"
-            last_t = now
+            last_t = self._control_at = now
             self.safety.check()  # a latch gone quiet closes the gate here (and halts through _safety_stop)
             if self.moving:
                 if min(now - self._state_at, now - resumed_t) > s.stale_state_s and not self.streamer.halted:
@@ -318,7 +359,7 @@ class MotionService(Service[MotionSettings]):
                     self.last = self.controlled_stop = "controlled stop: joint state stale"
                     self._resync = True
                 self._step()
-            if self._resync and now - self._state_at <= s.stale_state_s:
+            if self._resync and self._state_problem(now) is None:
                 self._hold_measured()
             grasp = f"grasp {self.grasp.ctx.goal_id}: {self.grasp.phase}" if self.grasp is not None else ""
             detail = "; ".join(x for x in ("moving" if self.moving else "idle", grasp, self.last,
