@@ -31,7 +31,8 @@ each pick starts 0.8-1.5 m from the object, turned up to 90 degrees from facing 
 base can stand and turn (``bench.judge.far_start``, drawn reproducibly per object); the object is
 clicked if the wrist view from there shows it, else named by text and searched for; then ``far_success_rate`` (target >= 0.9), also split by
 ``far_in_view`` and ``far_out_of_view``.
-Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--far] [--max-picks N]``.
+Usage: ``.venv/bin/python bench/pick.py [--seeds 0-9] [--moving] [--clutter] [--far] [--max-picks N] [--objects NAME,...]``
+(``--objects``: only those objects of each scene, to rerun a failed pick; not a measure).
 """
 
 from __future__ import annotations
@@ -94,7 +95,7 @@ def far_start_for(seed: int, index: int, obj, room) -> tuple[float, float, float
 
 
 async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, clutter: bool = False,
-                far: bool = False) -> tuple[list[dict], list[dict]]:
+                far: bool = False, only: set[str] | None = None) -> tuple[list[dict], list[dict]]:
     from bench.gripper import PROFILE
     from bench.judge import pickable
     from bench.stack import pick_once, router_and
@@ -120,6 +121,8 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                 clicks = {obj.name: click for obj, _, click in visible_objects(twin, geoms)}
                 room = room_obstacles(seed)
                 for index, obj in enumerate(twin.spec.objects):
+                    if only is not None and obj.name not in only:
+                        continue
                     neighbours = tuple(o for o in twin.spec.objects if o is not obj) if clutter else ()
                     verdict = pickable(seed, obj, room, neighbours=neighbours)
                     if not verdict.pickable:
@@ -185,9 +188,11 @@ def main() -> int:
     parser.add_argument("--moving", action="store_true", help="every object is pushed 3-10 cm at 2-5 cm/s during its grasp")
     parser.add_argument("--clutter", action="store_true", help="cluttered tables: 6-10 objects, some in contact")
     parser.add_argument("--far", action="store_true", help="each pick starts 0.8-1.5 m from the object, turned up to 90 degrees from it")
+    parser.add_argument("--objects", default=None, help="only these objects of each scene, by name (obj0_cube,obj2_ball): a rerun of some picks, not a measure")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds)
-    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving, args.clutter, args.far))
+    only = set(args.objects.split(",")) if args.objects else None
+    trials, excluded = asyncio.run(picks(seeds, args.max_picks, args.moving, args.clutter, args.far, only))
     counted = len(trials) + len(excluded)
     report = {
         "pick_success_rate": rate(trials), "picks": len(trials),
@@ -207,7 +212,7 @@ def main() -> int:
         "wrong_object_lifted": sum(t["lifted_object"] not in (None, t["object"]) for t in trials),
         "peak_press_n_max": max((t["peak_press_n"] for t in trials), default=None),
         "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
-        "seeds": args.seeds, "trials": trials,
+        "seeds": args.seeds, "objects": args.objects, "trials": trials,
         "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "clutter_success_rate": 0.85, "far_success_rate": 0.9, "crushed": 0, "dropped": 0,
                     "excluded_fraction": 0.1, "neighbours_moved": 0.05},
     }

@@ -151,9 +151,12 @@ def test_frame_cache_keeps_encoded_frames_and_decodes_on_request(views):
         cache.get(FrameRef(sequence=frames[0].sequence, stamp_ns=frames[0].stamp_ns))
 
 
-def test_colour_words_pick_the_object(views):
+def text_hits(views, text_for) -> tuple[int, int, list[str]]:
+    """Over the objects of ``views`` seen whole enough (400 px) and alone in their colour: how
+    many the text ``text_for(obj)`` segments (IoU over 0.7 with the twin's truth), of how many, and
+    which it missed, why."""
     segmenter = RGBDSegmenter()
-    hits = total = 0
+    hits, total, missed = 0, 0, []
     for frame, _, geoms, twin in views:
         emb = segmenter.set_image(frame)
         visible = list(visible_objects(twin, geoms, 400))
@@ -162,10 +165,31 @@ def test_colour_words_pick_the_object(views):
                 continue  # ambiguous by colour alone
             total += 1
             try:
-                hits += iou(segmenter.predict(emb, SegmentationPrompt(text=f"pick up the {obj.color} one"))[0].mask, truth) > 0.7
-            except SegmentationError:
-                pass
-    assert total >= 10 and hits / total >= 0.8, f"{hits}/{total}"
+                found = iou(segmenter.predict(emb, SegmentationPrompt(text=text_for(obj)))[0].mask, truth)
+            except SegmentationError as exc:
+                found, why = 0.0, str(exc)
+            else:
+                why = f"IoU {found:.2f}"
+            hits += found > 0.7
+            if found <= 0.7:
+                missed.append(f"seed {twin.spec.seed}: {obj.name} ({why})")
+    return hits, total, missed
+
+
+def test_colour_words_pick_the_object(views):
+    hits, total, missed = text_hits(views, lambda obj: f"pick up the {obj.color} one")
+    assert total >= 10 and hits / total >= 0.8, f"{hits}/{total}; missed {missed}"
+
+
+def test_colour_and_kind_find_each_object_from_a_metre_back():
+    """The far look from 1-1.4 m off the objects: the depth noise there (the D415's grows with the
+    depth squared) must not join the objects to the walls, a ball just behind a cube is its own
+    object, and a dark cube's depth fragments are one. 22 of 32 before those three."""
+    from common.robot.description import LOOK_FAR_RAD
+
+    far = [view(seed, pose=LOOK_FAR_RAD, base_pose=(back, 0.0, 0.0), settle_steps=50) for seed in range(6) for back in (-0.5, -0.8)]
+    hits, total, missed = text_hits(far, lambda obj: f"the {obj.color} {obj.kind}")
+    assert total >= 25 and hits / total >= 0.9, f"{hits}/{total}; missed {missed}"
 
 
 def test_size_position_and_distance_words():

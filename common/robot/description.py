@@ -115,6 +115,11 @@ class DepthCamera:
     mass_kg: float = 0.072
     size_m: Vec3 = (0.099, 0.023, 0.020)
 
+    @property
+    def depth_sigma_per_m2(self) -> float:
+        """The depth noise's RMS over the depth squared (``sigma_z / z^2``, 1/m)."""
+        return self.subpixel_px / (self.color.fx_px * self.baseline_m)
+
     def intrinsics(self):
         """The color (and aligned depth) stream's intrinsics as the ``CameraIntrinsics`` a frame
         carries: the one place the twin's camera model is turned into a message field."""

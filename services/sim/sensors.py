@@ -111,7 +111,7 @@ class _ColorNoise:
 def d415_depth(z_m: np.ndarray, color: np.ndarray, cam: DepthCamera, noise: _NoiseBank) -> np.ndarray:
     """Ideal z (m) -> D415-like depth in device units (uint16, 0 = no data)."""
     gauss, uniform = noise.draw()
-    k = np.float32(cam.subpixel_px / (cam.color.fx_px * cam.baseline_m))
+    k = np.float32(cam.depth_sigma_per_m2)
     noisy = z_m + gauss * (z_m * z_m * k)
     invalid = (z_m < cam.min_range_m) | (z_m > cam.max_range_m)
     # stereo fails at depth discontinuities (occlusion shadows) ...

@@ -16,13 +16,19 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.robot import ROBOT
 from common.schemas import RGBDFrame, SegmentationPrompt
 from services.vision.grounding import Grounder, WordGrounder, describe
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt, stroke_mask
 
 MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
+NOISE_SIGMAS = 3.5
+"""... and farther off, this many times the depth noise there (the D415's grows with the depth
+squared: 5.4 mm at 1.5 m); less, and the speckle of a floor seen from a metre or two joins every
+object to the walls."""
 EDGE_RATIO = 0.02  # a depth jump above 2% of the depth separates two surfaces
 MIN_AREA_PX = 40
+DEPTH_GAP_M, DEPTH_GAP_SHARE = 0.04, 0.04  # pieces this much apart in depth are two objects, however close in the image
 MAX_OBJECT_SPAN_M = 0.35  # an object on the support that spans more than this is not one to grasp
 MIN_SUPPORT_SHARE = 0.05  # a second support plane is looked for when this share of the points lies above the first
 MIN_TOP_SHARE = 0.05  # ... and this share of those is at one height (a table top), over the span below
@@ -110,9 +116,11 @@ class RGBDSegmenter:
         valid = z > 0
         xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         points = np.stack([(xs - k.cx_px) / k.fx_px * z, (ys - k.cy_px) / k.fy_px * z, z], axis=-1)
+        # a jump between two measured neighbours (a hole beside a pixel is no edge: on a dark
+        # object every measured pixel has one)
         jump = np.zeros_like(z)
-        jump[:, 1:] = np.abs(z[:, 1:] - z[:, :-1])
-        jump[1:] = np.maximum(jump[1:], np.abs(z[1:] - z[:-1]))
+        jump[:, 1:] = np.where(valid[:, 1:] & valid[:, :-1], np.abs(z[:, 1:] - z[:, :-1]), 0)
+        jump[1:] = np.maximum(jump[1:], np.where(valid[1:] & valid[:-1], np.abs(z[1:] - z[:-1]), 0))
         edges = valid & (jump > EDGE_RATIO * np.maximum(z, 0.1))
         sample = points[valid][:: max(1, int(valid.sum()) // 4000)].astype(np.float64)
         n, d, inliers = _fit_plane(sample, self._rng)
@@ -137,7 +145,8 @@ class RGBDSegmenter:
                 upper = height - np.float32(level)
                 height = np.where(valid & (upper > -0.02), upper, height)
                 inliers = max(inliers, len(on_it) / len(sample))
-        above = valid & (height > MIN_HEIGHT_M) & ~edges
+        sigma = z * z * np.float32(ROBOT.camera.depth_sigma_per_m2)
+        above = valid & (height > np.maximum(np.float32(MIN_HEIGHT_M), np.float32(NOISE_SIGMAS) * sigma)) & ~edges
         count, labels, stats, _ = cv2.connectedComponentsWithStats(above.astype(np.uint8), connectivity=4)
         lab = cv2.cvtColor(frame.color, cv2.COLOR_RGB2LAB).astype(np.float32)
         return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, frame.color, labels, stats[:, cv2.CC_STAT_AREA])
@@ -202,15 +211,57 @@ class RGBDSegmenter:
         border = set(np.unique(np.concatenate([groups[0], groups[-1], groups[:, 0], groups[:, -1]])).tolist())
         masks = []
         for g in range(1, count):
-            piece = above & (groups == g)
-            area = int(piece.sum())
+            group = above & (groups == g)
+            area = int(group.sum())
             if area < 4 * MIN_AREA_PX or (g in border and area > 0.05 * h * w):
                 continue
-            mask = self._close_holes(emb, piece)
-            if not _object_sized(emb, mask):
-                continue  # a wall, a cabinet, the floor seen as "above" a wrong plane: nothing a hand picks up
-            masks.append(mask)
+            for piece in self._split_by_depth(emb, group):
+                if int(piece.sum()) < 4 * MIN_AREA_PX:
+                    continue
+                mask = self._close_holes(emb, piece)
+                if not _object_sized(emb, mask):
+                    continue  # a wall, a cabinet, the floor seen as "above" a wrong plane: nothing a hand picks up
+                masks.append(mask)
         return masks
+
+    @staticmethod
+    def _split_by_depth(emb: RGBDEmbedding, group: np.ndarray) -> list[np.ndarray]:
+        """The pieces a few pixels apart that the joining put together, parted again where their
+        depths differ by more than ``DEPTH_GAP_M`` (or that share of the depth): a ball seen just
+        behind a cube is two objects, a dark object's fragments at one depth are one. The pieces
+        of ``MIN_AREA_PX / 4`` pixels or more decide the parts; smaller ones (fragments, speckle)
+        go to the part nearest them in depth."""
+        ids, counts = np.unique(emb.labels[group], return_counts=True)
+        keep = ids > 0
+        ids, counts = ids[keep], counts[keep]
+        if len(ids) < 2:
+            return [group]
+        depth = np.array([float(np.median(emb.z[emb.labels == i])) for i in ids])
+
+        def gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            return np.abs(a - b) > np.maximum(DEPTH_GAP_M, DEPTH_GAP_SHARE * np.maximum(a, b))
+
+        def parts(which: np.ndarray) -> list[np.ndarray]:
+            """Indices of ``which`` in runs of depth with no gap between neighbours."""
+            order = which[np.argsort(depth[which])]
+            cuts = np.flatnonzero(gap(depth[order][1:], depth[order][:-1])) + 1
+            return np.split(order, cuts)
+
+        big = np.flatnonzero(counts >= MIN_AREA_PX / 4)
+        found = parts(big) if len(big) else []
+        centres = np.array([np.median(depth[p]) for p in found])
+        loose = []
+        for i in np.flatnonzero(counts < MIN_AREA_PX / 4):
+            k = int(np.argmin(np.abs(centres - depth[i]))) if len(centres) else -1
+            if k >= 0 and not gap(centres[k:k + 1], depth[i:i + 1])[0]:
+                found[k] = np.append(found[k], i)
+            else:
+                loose.append(i)  # fragments at a depth no bigger piece has (a dark object's)
+        if loose:
+            found += parts(np.array(loose))
+        if len(found) < 2:
+            return [group]
+        return [group & np.isin(emb.labels, ids[p]) for p in found]
 
     def _chosen_pieces(self, emb: RGBDEmbedding, prompt: SegmentationPrompt) -> set[int]:
         h, w = emb.shape
