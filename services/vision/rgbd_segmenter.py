@@ -231,12 +231,15 @@ class RGBDSegmenter:
         behind a cube is two objects, a dark object's fragments at one depth are one. The pieces
         of ``MIN_AREA_PX / 4`` pixels or more decide the parts; smaller ones (fragments, speckle)
         go to the part nearest them in depth."""
-        ids, counts = np.unique(emb.labels[group], return_counts=True)
-        keep = ids > 0
-        ids, counts = ids[keep], counts[keep]
+        labels, zs = emb.labels[group], emb.z[group]
+        inside = labels > 0
+        labels, zs = labels[inside], zs[inside]
+        order = np.lexsort((zs, labels))  # by piece, then by depth: each piece's median is its middle
+        labels, zs = labels[order], zs[order]
+        ids, starts, counts = np.unique(labels, return_index=True, return_counts=True)
         if len(ids) < 2:
             return [group]
-        depth = np.array([float(np.median(emb.z[emb.labels == i])) for i in ids])
+        depth = (zs[starts + (counts - 1) // 2] + zs[starts + counts // 2]) / 2
 
         def gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             return np.abs(a - b) > np.maximum(DEPTH_GAP_M, DEPTH_GAP_SHARE * np.maximum(a, b))
