@@ -14,6 +14,7 @@ Layout of a security folder (default ``run/security/<robot>/``, outside git)::
                                           ``console-web`` for the console's https
     zenoh/<identity>.json5  zenoh/router.json5   zenoh configs for other tools (zenoh CLI, zenohd)
     security.json                         robot, router names and addresses, when made
+    processes/<identity>/                 what the supervisor hands each child: that identity only
 
 Private keys are written mode 0600 in folders of mode 0700.
 """
@@ -104,18 +105,25 @@ class Manifest:
             raise ConfigError(f"{path}: not a security folder's manifest ({exc}); run mobigrasp security init") from exc
 
 
-def _write_private(path: Path, data: bytes) -> None:
+def _write(path: Path, data: bytes, mode: int) -> None:
+    """Whole or not at all: a process that reads the file while it is rewritten (a re-export
+    while a service reconnects) gets the old one or the new one, never half a key."""
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    os.chmod(path.parent, 0o700)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
-    os.chmod(path, 0o600)
+    os.chmod(part, mode)
+    os.replace(part, path)
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    _write(path, data, 0o600)
+    os.chmod(path.parent, 0o700)
 
 
 def _write_public(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    path.write_bytes(data)
+    _write(path, data, 0o644)
 
 
 def init(folder: Path, robot: str, hosts: tuple[str, ...] = (), port: int = DEFAULT_PORT, *, force: bool = False,
@@ -205,9 +213,11 @@ def write_configs(folder: Path, manifest: Manifest) -> list[Path]:
 
 
 def export(folder: Path, identity: str, out: Path) -> Path:
-    """A security folder holding only ``identity`` (and the CA's certificate): for the GPU box."""
-    if identity not in access.IDENTITIES:
-        raise ConfigError(f"no identity {identity!r}; known: {', '.join(access.IDENTITIES)}")
+    """A security folder holding only ``identity`` (and the CA's certificate, never its key): for
+    the GPU box, and for each process the supervisor starts (:func:`process_dir`). ``identity`` may
+    also be ``router``: a router on a machine of its own."""
+    if identity not in (*access.IDENTITIES, ROUTER):
+        raise ConfigError(f"no identity {identity!r}; known: {', '.join((*access.IDENTITIES, ROUTER))}")
     manifest = Manifest.read(folder)
     if not cert_path(folder, identity).is_file():
         raise ConfigError(f"{folder} has no certificate for {identity!r}")
@@ -218,6 +228,20 @@ def export(folder: Path, identity: str, out: Path) -> Path:
     write_configs(out, manifest)
     os.chmod(out, 0o700)
     return out
+
+
+PROCESSES = "processes"
+"""The sub-folder of a security folder where the supervisor puts each child's own folder."""
+
+
+def process_dir(folder: Path, identity: str) -> Path:
+    """The folder a supervised process gets: ``folder/processes/<identity>``, exported from
+    ``folder`` when the supervisor starts (a renewed certificate takes effect at its next start),
+    holding that identity's certificate and key and the CA's certificate only. A process cannot
+    present another identity's certificate, nor sign one."""
+    out = folder / PROCESSES / identity
+    (folder / PROCESSES).mkdir(mode=0o700, exist_ok=True)
+    return export(folder, identity, out)
 
 
 # ------------------------------------------------------------------------------------------ check
@@ -308,7 +332,21 @@ def check(folder: Path, robot: str | None = None, now: dt.datetime | None = None
                 found.append(Finding("warn", "zenoh/router.json5", "its ACL is not the access table's any more (the router "
                                      "generates its own at start; init --force or export rewrites the file)"))
             if text.get("transport", {}).get("link", {}).get("tls") != router_tls(folder):
-                found.append(Finding("error", "zenoh/router.json5", "names other certificate files than this folder's"))
+                found.append(Finding("error", "zenoh/router.json5", "names other certificate files than this folder's (or the "
+                                     "folder was moved: export or init --force rewrites the file)"))
+    for identity in present:
+        config_file = folder / "zenoh" / f"{identity}.json5"
+        if identity in SERVERS or not config_file.exists():
+            continue
+        try:
+            tls = json.loads(config_file.read_text()).get("transport", {}).get("link", {}).get("tls")
+        except (ValueError, AttributeError) as exc:
+            found.append(Finding("error", f"zenoh/{identity}.json5", f"unreadable: {exc}"))
+            continue
+        if tls != client_tls(folder, identity):
+            found.append(Finding("error", f"zenoh/{identity}.json5", f"does not present this folder's identities/{identity}/ "
+                                 "certificate with its CA (another identity's, or the folder was moved: export or init --force "
+                                 "rewrites the file)"))
     return found
 
 
@@ -329,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     p_check.add_argument("--dir", type=Path, help="folder (default run/security/<robot>)")
     p_check.add_argument("--json", action="store_true")
     p_export = sub.add_parser("export", help="one identity's certificate, key and the CA certificate, for another machine")
-    p_export.add_argument("identity", choices=access.IDENTITIES)
+    p_export.add_argument("identity", choices=(*access.IDENTITIES, ROUTER))
     p_export.add_argument("--robot", default=robot_default)
     p_export.add_argument("--dir", type=Path, help="folder (default run/security/<robot>)")
     p_export.add_argument("--out", type=Path, required=True)

@@ -43,6 +43,18 @@ def test_the_token_bucket_allows_a_burst_then_the_rate():
     assert bucket.take(t0 + 0.5) is False and bucket.take(t0 + 1.01) is True
 
 
+def test_a_sessions_sockets_share_its_prompt_limit():
+    """A page that reconnects (or a second tab) does not get a fresh burst; another login does."""
+    a = auth.Auth("operatorcode1", "viewercode22", ttl_s=60)
+    _, session = a.login("operatorcode1", "10.0.0.1")
+    first = session.prompt_bucket(rate_hz=0.01, burst=3)
+    assert [first.take() for _ in range(3)] == [True, True, True]
+    again = session.prompt_bucket(rate_hz=0.01, burst=3)  # the page's next socket
+    assert again is first and again.take() is False
+    _, other = a.login("operatorcode1", "10.0.0.1")
+    assert other.prompt_bucket(rate_hz=0.01, burst=3).take() is True
+
+
 def test_only_the_consoles_own_origins_and_the_configured_ones():
     allowed = auth.allowed_origins("http", "0.0.0.0", 8080, ["https://robot.local:8443/"])
     assert auth.origin_ok("http://127.0.0.1:8080", allowed) and auth.origin_ok("http://localhost:8080", allowed)

@@ -58,3 +58,40 @@ def test_what_the_console_sends_is_one_of_its_messages():
     for message in sent:
         as_page_gets_it = json.loads(json.dumps(p.wire(message)))
         assert adapter.validate_python(as_page_gets_it) == message
+
+
+def test_console_js_speaks_the_exported_schema():
+    """The page against the schema it is served with (static/protocol.schema.json): a handler for
+    every message the console sends and none for another, only fields a message has read from it
+    (in the handler, and in drawMap for the map), and every message it sends one of the viewer's,
+    with only that message's fields and all its required ones."""
+    import re
+
+    schema = json.loads(p.SCHEMA_FILE.read_text())
+    js = (p.SCHEMA_FILE.parent / "console.js").read_text()
+
+    def by_type(side: str) -> dict[str, dict]:
+        defs = schema[side]["$defs"].values()
+        return {m["properties"]["type"]["const"]: m for m in defs if "type" in m.get("properties", {})}
+
+    to_page, to_console = by_type("console_to_viewer"), by_type("viewer_to_console")
+    block = js.split("const handlers = {", 1)[1].split("\n};", 1)[0]
+    bodies = dict(re.findall(r"^  (\w+): \(m\) =>(.*?)(?=^  \w+: \(m\) =>|\Z)", block, re.M | re.S))
+    assert set(bodies) == set(to_page), f"handlers {sorted(bodies)} against the console's messages {sorted(to_page)}"
+    bodies["map"] += js.split("function drawMap(m)", 1)[1].split("\n}\n", 1)[0]
+    for kind, body in bodies.items():
+        read = set(re.findall(r"\bm\.(\w+)", body))
+        assert read <= set(to_page[kind]["properties"]), f"the {kind} handler reads {sorted(read - set(to_page[kind]['properties']))}"
+
+    sent = re.findall(r"send\(\{ type: \"(\w+)\"(.*?)\}\)", js)
+    prompt_fields = set(re.findall(r"prompt\(\{ (\w+):", js))
+    assert {kind for kind, _ in sent} == set(to_console), "the page sends every viewer message, and no other"
+    assert prompt_fields == {"points", "box", "strokes", "text"}
+    for kind, rest in sent:
+        fields = set(re.findall(r"(\w+)\s*:", rest)) | set(re.findall(r",\s*(\w+)\s*(?=,|$)", rest))
+        if "...fields" in rest:
+            fields |= prompt_fields
+        model = to_console[kind]
+        assert fields <= set(model["properties"]), f"{kind} sends {sorted(fields - set(model['properties']))}"
+        missing = set(model.get("required", ())) - {"type"} - fields
+        assert not missing, f"{kind} lacks its required {sorted(missing)}"

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import yaml
@@ -227,3 +228,22 @@ def test_the_demo_picks_up_the_default_object(child_env, tmp_path, flags):
         assert "mutual TLS" in done.stdout and (tmp_path / "run" / "security" / child_env["MOBIGRASP_ROBOT"] / "ca.pem").exists()
         router_log = (tmp_path / "run" / "logs" / "router.log").read_text()
         assert '"secure": true' in router_log and "access denied" not in router_log
+        # each process was handed its own certificate only: not the CA's key, not another identity's
+        master = tmp_path / "run" / "security" / child_env["MOBIGRASP_ROBOT"]
+        used = {}
+        for log_file in (tmp_path / "run" / "logs").glob("*.log"):
+            for raw in log_file.read_text(errors="replace").splitlines():
+                try:
+                    line = json.loads(raw)
+                except ValueError:  # not one of the JSON lines (a child's own print)
+                    continue
+                if isinstance(line, dict) and line.get("msg") in ("service starting", "router up"):
+                    used[line.get("identity") or "router"] = Path(line["security_dir"])
+        assert set(used) >= {"router", "supervisor", "sim", "safety", "vision", "motion", "base", "gripper", "console"}, used
+        for identity, folder in used.items():
+            if identity == "supervisor":  # the one that hands them out
+                assert folder == master, folder
+                continue
+            assert folder == master / "processes" / identity, (identity, folder)
+            assert sorted(p.name for p in (folder / "identities").iterdir()) == [identity]
+            assert (folder / "ca.pem").is_file() and not (folder / "ca.key").exists()

@@ -77,7 +77,16 @@ def test_the_gpu_node_reads_frames_and_answers_segmentation_and_tracking_only():
                              *(f"mg/{ROBOT}/health/{s}/*" for s in ("vision", "supervisor")),
                              *(keys.PROBE_PONG.key(ROBOT, service=s) for s in ("vision", "supervisor"))}
     assert g["ask"] == ()
-    assert keys.CAMERA_RGBD.wildcard(ROBOT) in g["subscribe"]
+    # what it reads: frames, and where the camera was for each (the arm's joints and the base's
+    # odometry: the tracker carries a target across the robot's own motion), and the prompts
+    # it segments; beyond those only what every process reads (the stop's state, the clock,
+    # health and liveliness, the probes about itself)
+    own = {keys.CAMERA_RGBD, keys.JOINT_STATE, keys.ODOMETRY, keys.OPERATOR_PROMPT}
+    everyones = {keys.SAFETY_STATE, keys.SIM_CLOCK, keys.HEARTBEAT}
+    assert {row.key for row in TABLE if isinstance(row.key, keys.Topic)
+            and allowed(GPU_NODE, "subscribe", _wild(row.key.pattern, None, None), ROBOT)} == own | everyones
+    probes = {keys.PROBE_PING.key(ROBOT, service=s) for s in ("vision", "supervisor")}  # its own only
+    assert set(g["subscribe"]) == {_wild(k.pattern, None, None) for k in own | everyones} | probes, g["subscribe"]
 
 
 def test_a_replay_never_commands_an_actuator_nor_releases():
@@ -89,12 +98,21 @@ def test_a_replay_never_commands_an_actuator_nor_releases():
 
 
 def test_each_sim_key_belongs_to_the_twin_and_its_one_user():
-    for row in TABLE:
-        if "/sim/" not in row.key.pattern or row.key is keys.SIM_CLOCK:
+    """The twin on one side, one driver or tool on the other; its clock is everyone's (every
+    process of a sim deployment runs on sim time)."""
+    rows = [row for row in TABLE if "/sim/" in row.key.pattern]
+    assert len(rows) == 13
+    for row in rows:
+        sides = [row.pub, row.sub] if isinstance(row.key, keys.Topic) else [row.ask, row.serve]
+        if row.key is keys.SIM_CLOCK:
+            assert sides == [("sim",), ("*",)]
             continue
-        sides = [set(row.pub), set(row.sub)] if isinstance(row.key, keys.Topic) else [set(row.ask), set(row.serve)]
-        assert "sim" in set.union(*sides), row.key.pattern
-        assert all("*" not in side for side in sides), row.key.pattern
+        assert sorted(len(side) for side in sides) == [1, 1] and ("sim",) in sides, (row.key.pattern, sides)
+        user = next(side[0] for side in sides if side != ("sim",))
+        assert user in ("vision", "motion", "base", "gripper", TOOLS), (row.key.pattern, user)
+    for identity in (OPERATOR, "console", GPU_NODE, REPLAY):  # none touches the twin's world
+        for op in ("put", "ask"):
+            assert not any("/sim/" in expr for expr in grants(ROBOT)[identity][op]), (identity, op)
 
 
 def test_a_process_speaks_for_itself_only():
@@ -130,6 +148,14 @@ def test_check_names_each_problem(pki, tmp_path):
     assert ("identities/vision", "not signed by this folder's CA (InvalidSignature)") in errors
     assert any(what == "identities/gripper" and "names ['base']" in detail for what, detail in errors)
     assert ("security.json", "made for robot 'sec1', not 'other-robot'") in errors
+    # a client config that presents another identity's certificate (the copy's own configs rewritten first)
+    security.write_configs(folder, security.Manifest.read(folder))
+    assert not [f for f in security.check(folder) if f.what.startswith("zenoh/") and f.level != "ok"]
+    tools = folder / "zenoh" / "tools.json5"
+    conf = json.loads(tools.read_text())
+    conf["transport"]["link"]["tls"] = security.client_tls(folder, OPERATOR)
+    tools.write_text(json.dumps(conf))
+    assert [f.what for f in security.check(folder) if f.what.startswith("zenoh/") and f.level == "error"] == ["zenoh/tools.json5"]
     later = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=security.LEAF_DAYS + 1)
     expired = [f.what for f in security.check(pki, ROBOT, now=later) if f.level == "error" and "expired" in f.detail]
     assert "identities/router" in expired and "identities/operator" in expired
@@ -147,6 +173,22 @@ def test_the_cli_inits_checks_and_exports(tmp_path):
     assert sorted(p.name for p in (tmp_path / "gpu" / "identities").iterdir()) == ["gpu-node"]
     assert not (tmp_path / "gpu" / "ca.key").exists()
     assert run("init", "--robot", "cli1", "--out", str(tmp_path / "s")).returncode == 2  # there already
+
+
+async def test_a_supervised_process_gets_its_own_certificate_only(pki, router):
+    from common.runtime.supervisor import own_security_dir
+
+    folder = Path(own_security_dir(pki, "motion"))
+    assert folder == pki / security.PROCESSES / "motion"
+    assert sorted(p.name for p in (folder / "identities").iterdir()) == ["motion"]
+    assert not (folder / "ca.key").exists() and security.key_path(folder, "motion").stat().st_mode & 0o777 == 0o600
+    assert [f for f in security.check(folder) if f.level == "error"] == []
+    async with await Bus.open(BusConfig(robot=ROBOT, connect=(router.endpoint,), identity="motion", security_dir=folder)) as bus:
+        assert "router" in [k.split("/")[3] for k in await bus.alive(keys.ALIVE.wildcard(ROBOT))]
+    with pytest.raises(ConfigError, match="no bus identity"):
+        own_security_dir(pki, None)
+    with pytest.raises(ConfigError, match="has no certificate for 'vision'"):
+        own_security_dir(folder, "vision")  # what it was handed holds its own identity only
 
 
 # ---------------------------------------------------------------------------------- sessions
@@ -179,6 +221,22 @@ async def test_no_certificate_or_another_cas_gets_no_session(router, pki, tmp_pa
     with pytest.raises(BusConnectError, match="refused the certificate"):
         await Bus.open(BusConfig(robot=ROBOT, connect=(router.endpoint,), identity=OPERATOR, security_dir=other, connect_timeout_s=1.0))
     _wait_log(router, lambda line: line.get("msg") == "connection refused")
+    # the router's side of mutual TLS: clients that trust the router (its CA) but present no
+    # certificate, or one that another CA signed, are refused by the router itself
+    trusting = {"root_ca_certificate": str(security.ca_path(pki).resolve()), "verify_name_on_connect": True}
+    foreign = {**security.client_tls(other, OPERATOR), **trusting}
+    for what, tls, reason in (("no certificate", trusting, "peer sent no certificates"),
+                              ("another CA's certificate", foreign, "invalid peer certificate")):
+        before = len(_router_log(router))
+        await asyncio.sleep(1.1)  # the router reports the same refusal once a second
+        with pytest.raises(BusConnectError):
+            await Bus.open(BusConfig(robot=ROBOT, connect=(router.endpoint,), connect_timeout_s=1.0,
+                                     zenoh_overrides={"transport/link/tls": tls}))
+        deadline = time.monotonic() + 10
+        while not (new := [x for x in _router_log(router)[before:] if x.get("msg") == "connection refused"]):
+            assert time.monotonic() < deadline, f"the router did not log refusing a client with {what}"
+            await asyncio.sleep(0.1)
+        assert reason in new[0]["reason"], (what, new)  # zenoh's log names the reason, not the peer
     tcp = BusConfig(robot=ROBOT, connect=(f"tcp/127.0.0.1:{router.port}",), connect_timeout_s=1.0)
     with pytest.raises(BusConnectError):
         await Bus.open(tcp)

@@ -137,10 +137,12 @@ TABLE: tuple[Row, ...] = (
     Row(keys.SIM_BASE_COMMAND, pub=(B,), sub=(S,)),
     Row(keys.SIM_GRIPPER_STATE, pub=(S,), sub=(G,)),
     Row(keys.SIM_GRIPPER_COMMAND, pub=(G,), sub=(S,)),
-    Row(keys.SIM_TRUTH, pub=(S,), sub=PEOPLE),
-    Row(keys.SIM_PROP, ask=PEOPLE, serve=(S,)),
-    Row(keys.SIM_OBJECT_MOTION, ask=PEOPLE, serve=(S,)),
-    Row(keys.SIM_RESET, ask=(C, *PEOPLE), serve=(S,)),
+    # the twin's truth and changes to its world: the tools (tests, benchmarks, mobigrasp sim); a person's
+    # console does not reset the world (READ_ALL still lets the people read the truth)
+    Row(keys.SIM_TRUTH, pub=(S,), sub=(TOOLS,)),
+    Row(keys.SIM_PROP, ask=(TOOLS,), serve=(S,)),
+    Row(keys.SIM_OBJECT_MOTION, ask=(TOOLS,), serve=(S,)),
+    Row(keys.SIM_RESET, ask=(TOOLS,), serve=(S,)),
     # diagnostics: every process answers probes about itself; the tools send them
     Row(keys.PROBE_PING, pub=PEOPLE, sub=(EVERYONE,), own="service", own_ops=("subscribe",)),
     Row(keys.PROBE_PONG, pub=(EVERYONE,), sub=PEOPLE, own="service"),

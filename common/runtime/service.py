@@ -153,7 +153,8 @@ async def serve(service_cls: type[Service[S]], settings: S, bus_config: BusConfi
     async with contextlib.AsyncExitStack() as resources:
         bus = await Bus.open(bus_config, retry_until_s=settings.connect_retry_s)
         resources.push_async_callback(bus.close)
-        log.info("service starting", extra={"instance": instance, "robot": bus.robot, "connect": ",".join(bus_config.connect)})
+        log.info("service starting", extra={"instance": instance, "robot": bus.robot, "connect": ",".join(bus_config.connect),
+                                               "identity": bus_config.identity, "security_dir": str(bus_config.security_dir or "")})
         service: Service[S] | None = None
         heartbeat: _Heartbeat | None = None
         crashed = False

@@ -80,6 +80,18 @@ def service_child(name: str, module: str | None = None, extra: list[str] | None 
     return ChildSpec(name, [*prefix, sys.executable, "-m", module or f"services.{name}", *(extra or [])], env)
 
 
+def own_security_dir(folder: Path, identity: str | None) -> str:
+    """What a child on a secure bus gets as ``MOBIGRASP_SECURITY_DIR``: a folder with its own
+    certificate and key and the CA's certificate only (``common.security.process_dir``), never the
+    whole folder with every identity's key and the CA's. ``ConfigError`` for a child with no
+    identity (a module of its own: name one in ``identities``) or none in ``folder``."""
+    from common import security
+
+    if not identity:
+        raise ConfigError("it has no bus identity (name one in the supervisor's identities setting)")
+    return str(security.process_dir(folder, identity))
+
+
 async def start_process(spec: ChildSpec, log_dir: Path) -> asyncio.subprocess.Process:
     log_dir.mkdir(parents=True, exist_ok=True)
     with open(log_dir / f"{spec.name}.log", "ab") as out:
@@ -131,6 +143,13 @@ class SupervisorService(Service[SupervisorSettings]):
                                  self.settings.identities.get(name))
             if sim_deployment and name != "sim":  # the twin plays the hardware: everyone runs on its clock
                 spec.env["MOBIGRASP_USE_SIM_TIME"] = "1"
+            if self.bus.config.security_dir is not None:
+                try:
+                    spec.env["MOBIGRASP_SECURITY_DIR"] = own_security_dir(self.bus.config.security_dir, spec.env.get("MOBIGRASP_IDENTITY"))
+                except (ConfigError, OSError) as exc:  # that child cannot join the bus; the others can
+                    self._event(name, "gave_up", 0, detail=f"no certificate to hand it: {exc}")
+                    self.set_health("degraded", f"{name} has no certificate")
+                    continue
             self.tasks.create_task(self._keep_running(spec), name=f"child-{name}")
         self.resources.push_async_callback(self._stop_all)
         self.set_health("ready", f"supervising {', '.join(self.settings.services)}")
@@ -301,7 +320,12 @@ async def run_up(settings: SupervisorSettings, bus_config, *, with_router: bool,
         argv = [sys.executable, "-m", "common.bus.router"]
         for endpoint in endpoints:
             argv += ["--listen", endpoint]
-        router = _RouterKeeper(ChildSpec("router", argv), settings, endpoints, lambda: running[0] if running else None)
+        env = {}
+        if bus_config.security_dir is not None:
+            from common.security import ROUTER
+
+            env["MOBIGRASP_SECURITY_DIR"] = own_security_dir(bus_config.security_dir, ROUTER)
+        router = _RouterKeeper(ChildSpec("router", argv, env), settings, endpoints, lambda: running[0] if running else None)
     try:
         if router is not None:
             await router.start()

@@ -7,7 +7,7 @@ code and the viewer code. It logs them and writes them to ``<state_dir>/<robot>.
 A viewer watches and may press STOP; an operator may also take control (or take it over from
 another operator, which is logged) and command. The WebSocket upgrade needs a session (401) and,
 when the browser sends an Origin, one of the allowed origins (403): another page open in the same
-browser cannot drive the robot. Logins are rate-limited per address; prompts per viewer.
+browser cannot drive the robot. Logins are rate-limited per address; prompts per session (all its sockets together).
 """
 
 from __future__ import annotations
@@ -40,6 +40,14 @@ class Session:
     role: Role
     expires: float
     name: str
+    prompts: "TokenBucket | None" = None
+
+    def prompt_bucket(self, rate_hz: float, burst: float) -> "TokenBucket":
+        """The session's prompt rate limit, shared by all its sockets: a page that reconnects, or
+        opens a second tab, does not get a fresh burst."""
+        if self.prompts is None:
+            self.prompts = TokenBucket(rate_hz, burst)
+        return self.prompts
 
 
 @dataclass

@@ -32,5 +32,5 @@ class ConsoleSettings(ServiceSettings):
     allowed_origins: tuple[str, ...] = Field(default=(), description="origins besides the console's own (loopback and http_host) whose "
                                              "pages may open the WebSocket, e.g. https://robot.local:8080")
     max_viewers: int = Field(default=16, ge=1, le=256, description="connected pages at most; one more is refused (503)")
-    prompt_rate_hz: float = Field(default=1.0, gt=0.0, le=20.0, description="prompts a viewer may send per second, sustained")
-    prompt_burst: int = Field(default=3, ge=1, le=20, description="prompts a viewer may send at once")
+    prompt_rate_hz: float = Field(default=1.0, gt=0.0, le=20.0, description="prompts a login session (all its sockets) may send per second, sustained")
+    prompt_burst: int = Field(default=3, ge=1, le=20, description="prompts a login session may send at once")

@@ -54,6 +54,7 @@ class ConsoleService(Service[ConsoleSettings]):
         if codes["operator"] == codes["viewer"]:
             raise ConfigError("operator_code and viewer_code must differ")
         self.auth = auth.Auth(codes["operator"], codes["viewer"], s.session_ttl_s)
+        self._local: auth.Session | None = None
         self.console = Console(self.bus, s, self.clock.now_ns, self.tasks)
         app = web.Application(client_max_size=MAX_MESSAGE_BYTES)
         app.router.add_get("/", self._index)
@@ -99,8 +100,10 @@ class ConsoleService(Service[ConsoleSettings]):
 
     # ------------------------------------------------------------------------------- login
     def _session(self, request: web.Request) -> auth.Session | None:
-        if self.settings.auth == "none":
-            return auth.Session(role="operator", expires=float("inf"), name="local")
+        if self.settings.auth == "none":  # loopback only; one session for all, so one prompt limit for all
+            if self._local is None:
+                self._local = auth.Session(role="operator", expires=float("inf"), name="local")
+            return self._local
         return self.auth.session(request.cookies.get(auth.COOKIE))
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
@@ -156,7 +159,7 @@ class ConsoleService(Service[ConsoleSettings]):
         await ws.prepare(request)
         viewer = Viewer(id=uuid.uuid4().hex[:8], send_json=lambda m: ws.send_str(dumps(m)), send_bytes=ws.send_bytes,
                         queue=asyncio.Queue(maxsize=self.settings.viewer_queue), role=session.role, login=session.name,
-                        prompts=auth.TokenBucket(self.settings.prompt_rate_hz, self.settings.prompt_burst))
+                        prompts=session.prompt_bucket(self.settings.prompt_rate_hz, self.settings.prompt_burst))
         pump = asyncio.create_task(viewer.pump())
         self.console.join(viewer)
         log.info("viewer joined", extra={"viewer": viewer.id, "who": session.name, "role": session.role, "remote": request.remote,
