@@ -247,10 +247,12 @@ async def test_no_certificate_or_another_cas_gets_no_session(router, pki, tmp_pa
         assert [k.split("/")[3] for k in alive] == ["router"]
 
 
-async def test_a_bus_refuses_locally_what_its_identity_may_not(router):
+async def test_a_bus_refuses_locally_what_its_identity_may_not(router, caplog):
     async with await Bus.open(router.config_as(GPU_NODE)) as bus:
         with pytest.raises(AccessDenied, match="'gpu-node' may not put 'mg/sec1/motion/command'"):
             bus.publisher(keys.ARM_COMMAND)
+        logged = [r for r in caplog.records if r.getMessage() == "access denied"]
+        assert [(r.identity, r.op, r.key) for r in logged] == [(GPU_NODE, "put", "mg/sec1/motion/command")]
         with pytest.raises(AccessDenied, match="may not ask"):
             await bus.query(keys.SAFETY_RELEASE, _release_request())
         bus.publisher(keys.TRACK)  # its own row
