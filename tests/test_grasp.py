@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -88,13 +87,21 @@ async def test_a_killed_vision_service_stops_the_arm_and_it_does_not_resume(bus,
 
 
 async def _assert_stopped_and_stays(states) -> None:
-    """Within a second of the stop the arm is at rest, and it does not move again by itself."""
-    deadline = time.monotonic() + 1.5
+    """Within 1.5 s of the stop the arm is at rest, and it does not move again by itself."""
+    # The arm's time is the twin's (its states' stamps): on a loaded machine the twin runs behind
+    # the wall clock and plays the halt's setpoints late. At rest: still for 0.3 s running (a
+    # state taken as the arm gets under way, its velocity still near zero, is not a rest).
+    state = await states.recv(timeout_s=2)
+    deadline_ns, still_since_ns = state.stamp_ns + int(1.5e9), None
     while True:
-        state = await states.recv(timeout_s=2)
         if np.abs(state.velocity[: len(ROBOT.joints)]).max() < 0.01:  # at rest (the servos settle within 0.6 deg/s)
-            break
-        assert time.monotonic() < deadline, f"still moving: {state.velocity}"
+            still_since_ns = state.stamp_ns if still_since_ns is None else still_since_ns
+            if state.stamp_ns - still_since_ns >= int(0.3e9):
+                break
+        else:
+            still_since_ns = None
+        assert state.stamp_ns < deadline_ns, f"still moving 1.5 s after the stop: {state.velocity}"
+        state = await states.recv(timeout_s=2)
     rest = np.array(state.position[: len(ROBOT.joints)])
     await asyncio.sleep(1.5)
     later = await states.recv(timeout_s=2)
