@@ -2,8 +2,12 @@
 click-to-mask latency over the bus, per backend.
 
 For each seed: the wrist camera's view of the work table; a click at each visible object's most
-interior pixel; IoU against the twin's rendered segmentation; the 3D point against the true
-centroid of the object's visible surface (arm base frame). Latency: this process publishes the
+interior pixel; IoU against the twin's rendered segmentation; ``centre_error_m``: the point the
+robot aims at (``point_base_m``, the centre of the object's footprint as seen) against the object's
+true centre, across (x, y; arm base frame), with the same for the trusted points' centroid, the
+estimate before, in the same run (``centroid_centre_error_m``; ``centre_error_ratio`` the first
+over the second); ``centroid_error_m``: that centroid against the true centroid of the object's
+visible surface (what it estimates). Latency: this process publishes the
 frames on the camera key, and a ``vision`` process in its segment role answers ``vision/segment``
 queries by frame reference (the first click on a frame includes the per-frame embedding, later
 ones reuse it). The last line is one JSON object. Usage:
@@ -11,7 +15,7 @@ ones reuse it). The last line is one JSON object. Usage:
 
 Tracking: on the first five seeds, the arm sways (all joints) for 40 frames while the tracker
 follows the first visible object: ``track_lost_rate`` over the frames where it is in view,
-``track_error_m`` against its visible centroid, ``track_hz`` from the update time on this CPU.
+``track_error_m`` its point against the object's true centre (x, y), ``track_hz`` from the update time on this CPU.
 Networks: ``encoder_ms`` (per frame) and ``decoder_ms`` (per click) of MobileSAM (``vit_t``) and
 ``sam_vit_b_*`` of SAM ViT-B, with random weights (the same compute as the official checkpoints)
 on this machine (cuda + fp16 where there is a GPU); ``sam_device`` names it. ``encoder_vs_reference``:
@@ -42,8 +46,9 @@ import numpy as np  # noqa: E402
 
 from bench.stack import router_and  # noqa: E402
 from common.bus import Bus, BusConfig, keys  # noqa: E402
+from common.robot.kinematics import fk  # noqa: E402
 from common.schemas import PromptPoint, SegmentationPrompt, SegmentationRequest  # noqa: E402
-from services.sim.truth import iou, view, visible_centroid_arm, visible_objects  # noqa: E402
+from services.sim.truth import iou, true_centre_arm, view, visible_centroid_arm, visible_objects  # noqa: E402
 from services.vision.localization import LocalizationError, localize  # noqa: E402
 from services.vision.rgbd_segmenter import RGBDSegmenter  # noqa: E402
 
@@ -60,11 +65,13 @@ def click(x: float, y: float) -> SegmentationPrompt:
 def local_quality(views: list) -> dict:
     segmenter = RGBDSegmenter()
     ious, errors, refused, set_ms, predict_ms = [], [], 0, [], []
+    centre_errors, centroid_centre_errors = [], []
     for frame, z, geoms, twin in views:
         t0 = time.perf_counter()
         emb = segmenter.set_image(frame)
         set_ms.append((time.perf_counter() - t0) * 1e3)
-        for _, truth, (x, y) in visible_objects(twin, geoms):
+        for obj, truth, (x, y) in visible_objects(twin, geoms):
+            name = obj.name
             t0 = time.perf_counter()
             try:
                 mask = segmenter.predict(emb, click(x, y))[0].mask
@@ -75,11 +82,20 @@ def local_quality(views: list) -> dict:
             ious.append(iou(mask, truth))
             try:
                 loc = localize(frame, mask)
-                errors.append(float(np.linalg.norm(np.array(loc.point_base_m) - visible_centroid_arm(frame, z, truth))))
             except LocalizationError:
                 refused += 1
+                continue
+            T_arm_camera = fk(frame.joint_state.position, "camera")
+            centroid = T_arm_camera[:3, :3] @ np.array(loc.point_camera_m) + T_arm_camera[:3, 3]  # the trusted points' centroid
+            errors.append(float(np.linalg.norm(centroid - visible_centroid_arm(frame, z, truth))))
+            centre = true_centre_arm(twin, name)
+            centre_errors.append(float(np.linalg.norm(np.array(loc.point_base_m[:2]) - centre[:2])))
+            centroid_centre_errors.append(float(np.linalg.norm(centroid[:2] - centre[:2])))
     return {"median_iou": float(np.median(ious)), "iou_p10": float(np.percentile(ious, 10)), "objects": len(ious),
             "centroid_error_m": float(np.median(errors)), "centroid_error_p90_m": float(np.percentile(errors, 90)),
+            "centre_error_m": float(np.median(centre_errors)), "centre_error_p90_m": float(np.percentile(centre_errors, 90)),
+            "centroid_centre_error_m": float(np.median(centroid_centre_errors)),
+            "centre_error_ratio": float(np.median(centre_errors) / np.median(centroid_centre_errors)),
             "localization_refused": refused, "set_image_ms": float(np.median(set_ms)), "predict_ms": float(np.median(predict_ms))}
 
 
@@ -140,7 +156,7 @@ def tracking(seed_list: list[int], frames_per_seed: int = 40, make_segmenter=RGB
                 continue  # out of view: not counted
             total += 1
             lost += update.lost
-            errors.append(float(np.linalg.norm(np.array(update.point_base_m) - visible_centroid_arm(f, z, truth))))
+            errors.append(float(np.linalg.norm(np.array(update.point_base_m[:2]) - true_centre_arm(twin, obj.name)[:2])))
         camera.close()
     return {"track_lost_rate": lost / max(total, 1), "track_error_m": float(np.median(errors)) if errors else None,
             "track_frames": total, "track_update_ms": float(np.median(update_ms)), "track_hz": 1000.0 / float(np.median(update_ms))}
@@ -247,7 +263,8 @@ def main() -> int:
     report = rounded({**quality, **latency, **tracked, **mobile, "sam_vit_b_encoder_ms": vit_b["encoder_ms"],
                       "sam_vit_b_decoder_ms": vit_b["decoder_ms"], "backends": backends})
     report.update(backend="rgbd", seeds=args.seeds,
-                  targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01},
+                  targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01,
+                               "centre_error_m<=0.01": quality["centre_error_m"] <= 0.01},
                   iou_ratio=round(quality["median_iou"] / 0.90, 3), centroid_error_ratio=round(quality["centroid_error_m"] / 0.01, 3))
     print(json.dumps(report))
     return 0

@@ -240,6 +240,35 @@ def test_squeezing_past_the_crush_force_marks_it_crushed():
     assert not gentle.crushed[0] and 0 < gentle.peak_squeeze_n[0] < 5.0
 
 
+def test_a_press_is_the_robots_net_push_down_not_a_held_objects_tilted_pads():
+    """``peak_press_n`` (what crushes an object a finger lands on): closed fingers pushed 1 cm into
+    a cube's top press it hard; a cube held and tilted in the grip is pressed by neither pad (one
+    pushes down, the other up, and friction carries its weight): the two cancel in the object."""
+    held = Twin(make_scene(1, n_objects=1))
+    held.step(250)
+    assert scripted_grasp(held, "obj0_cube", force_n=28.0) > 0.06
+    held.peak_press_n[0] = 0.0
+    q = held.data.qpos[held._arm_qpos].copy()
+    q[3] += 0.4  # the wrist pitched 23 degrees with the cube in the grip
+    run_arm(held, q, 1.5)
+    assert held.peak_squeeze_n[0] > 10.0 and held.peak_press_n[0] < 1.0, (held.peak_squeeze_n[0], held.peak_press_n[0])
+
+    pushed = Twin(make_scene(1, n_objects=1))
+    pushed.step(250)
+    pos, _ = pushed.object_pose("obj0_cube")
+    top = pos[2] + pushed.spec.objects[0].half_size_m[2]
+    yaw = math.atan2(pos[1], pos[0] - ROBOT.base.arm_mount_xyz_m[0])
+
+    def tips_at(z: float) -> np.ndarray:
+        return top_down_ik(np.array([pos[0], pos[1], z + ROBOT.gripper.finger_length_m / 2]), [yaw, 0.7, 0.8, 1.6, 0.0])
+
+    pushed.set_gripper(GripperCommand("position", width_m=0.0))
+    run_arm(pushed, tips_at(top + 0.05), 2.0)
+    assert pushed.peak_press_n[0] < 0.5
+    run_arm(pushed, tips_at(top - 0.01), 1.5)
+    assert pushed.peak_press_n[0] > 10.0
+
+
 def test_exported_scene_file_loads_in_mujoco(tmp_path):
     import subprocess
     import sys

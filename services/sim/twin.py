@@ -97,8 +97,8 @@ class Twin:
         self.peak_squeeze_n = [0.0] * len(spec.objects)
         self.squeeze_n = [0.0] * len(spec.objects)
         self.peak_press_n = [0.0] * len(spec.objects)
-        """The highest downward force of the robot on each object (a finger landing on it), N, as
-        the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
+        """The highest net downward force of the robot on each object (a finger landing on it,
+        the object pushed into its support), N, as the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
         is not a press; what a finger holds for 10 ms is)."""
         self._press = np.zeros((len(spec.objects), max(1, round(PRESS_WINDOW_S / self.dt))))
         self._press_at, self._pressing = 0, False
@@ -301,21 +301,26 @@ class Twin:
                 touching.add((min(g1, g2), max(g1, g2)))
                 continue
             if g1 in self._robot_geoms and g2 in self._object_geom:
-                obj = self._object_geom[g2]
+                obj, sign = self._object_geom[g2], 1.0
             elif g2 in self._robot_geoms and g1 in self._object_geom:
-                obj = self._object_geom[g1]
+                obj, sign = self._object_geom[g1], -1.0
             else:
                 continue
             mujoco.mj_contactForce(self.model, d, i, self._contact_force)
-            # the normal force, in the world: its downward part is a press (a finger on the object)
-            normal = c.frame[:3] * self._contact_force[0]
-            press[obj] += abs(float(normal[2]))
+            # the contact's force on the object, in the world (the frame's rows: the normal, from
+            # geom1 to geom2, and the two tangents; the force is geom1's on geom2)
+            on_object = sign * (c.frame.reshape(3, 3).T @ self._contact_force[:3])
+            press[obj] -= float(on_object[2])  # downward: positive
             if g1 in self._pads or g2 in self._pads:
+                normal = c.frame[:3] * self._contact_force[0]
                 squeeze[obj] += abs(float(math.hypot(normal[0], normal[1])))
         self.collisions += len(touching - self._touching)
         self._touching = touching
         self.squeeze_n = [force / 2 for force in squeeze]  # per side, now
-        self._press[:, self._press_at] = press  # a ring of the last PRESS_WINDOW_S
+        # the robot's net downward force on each object: a finger landing on it, or the object
+        # pushed into the table; a held object's two tilted pads (one pushing down, the other up)
+        # and the friction that carries its weight cancel, as they do in the object
+        self._press[:, self._press_at] = np.maximum(press, 0.0)  # a ring of the last PRESS_WINDOW_S
         self._press_at = (self._press_at + 1) % self._press.shape[1]
         if any(press) or self._pressing:
             means = self._press.mean(axis=1)

@@ -31,7 +31,11 @@ class Localization:
     point_camera_m: tuple[float, float, float]
     """Centroid of the trusted points, camera optical frame."""
     point_base_m: tuple[float, float, float] | None
-    """The same in the arm base frame (None when the frame carries no joint state)."""
+    """The object's centre in the arm base frame (None when the frame carries no joint state): seen
+    from above, the centre of the smallest rectangle around its trusted points (x, y), and their
+    mean height (z). Not their centroid: from an oblique view that is pulled toward the camera by
+    the side faces it sees (15 mm for the twin's objects, median, against 3.5 mm), and a grasp aimed
+    there puts a finger on the object's far edge."""
     quality: float
     """In [0, 1]: share of the mask with trusted depth, lowered by depth spread."""
     valid_px: int
@@ -78,10 +82,11 @@ def localize(frame: RGBDFrame, mask: np.ndarray, erode_px: int = 3) -> Localizat
         T = fk(frame.joint_state.position)  # flange in the arm base at capture
         T_arm_camera = T @ T_flange_camera()
         frame_pts = pts @ T_arm_camera[:3, :3].T + T_arm_camera[:3, 3]
-        point_base = tuple(float(v) for v in frame_pts.mean(axis=0))
         top_z = float(np.percentile(frame_pts[:, 2], 95))
         support_z = _support_z(frame, mask, T_arm_camera, top_z)
-    extent, major, width = _shape(frame_pts, vertical_known=point_base is not None)
+    extent, major, width, centre = _shape(frame_pts, vertical_known=frame.joint_state is not None)
+    if frame.joint_state is not None:
+        point_base = (float(centre[0]), float(centre[1]), float(frame_pts[:, 2].mean()))
     # From one oblique view the trusted points may be a single face (a line seen from above):
     # the mask's own narrow side, at the object's depth, bounds the width from the other side.
     (_, _), (rw, rh), _ = cv2.minAreaRect(np.column_stack(np.nonzero(mask)[::-1]).astype(np.float32))
@@ -260,21 +265,22 @@ def surroundings(frame: RGBDFrame, mask: np.ndarray, loc: Localization, half_m: 
     return HeightMap(origin_m=origin, cell_m=cell_m, heights_mm=heights)
 
 
-def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+def _shape(points: np.ndarray, vertical_known: bool) -> tuple[tuple[float, float, float], tuple[float, float, float], float, np.ndarray]:
     """The axes: in the base frame, the smallest rectangle around the points seen from above (z
     up: the sides of a box, whichever way it turns; a square's too, where principal axes are
-    arbitrary) plus the height; in the camera frame, plain PCA."""
+    arbitrary) plus the height, and that rectangle's centre (x, y); in the camera frame, plain PCA
+    and the points' centroid."""
     if vertical_known:
-        xy = points[:, :2] - points[:, :2].mean(axis=0)
-        (_, _), (w, h), angle = cv2.minAreaRect((xy * 1000.0).astype(np.float32))  # mm: minAreaRect works on pixels
+        mean = points[:, :2].mean(axis=0)
+        (cx, cy), (w, h), angle = cv2.minAreaRect(((points[:, :2] - mean) * 1000.0).astype(np.float32))  # mm: minAreaRect works on pixels
         a = math.radians(angle)
         side_w = np.array([math.cos(a), math.sin(a)])
         major2 = side_w if w >= h else np.array([-side_w[1], side_w[0]])
         extent = (float(max(w, h)) / 1000.0, float(min(w, h)) / 1000.0, float(np.ptp(points[:, 2])))
-        return extent, (float(major2[0]), float(major2[1]), 0.0), extent[1]
+        return extent, (float(major2[0]), float(major2[1]), 0.0), extent[1], mean + np.array([cx, cy]) / 1000.0
     centred = points - points.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     proj = centred @ vt.T
     ptp, major = np.ptp(proj, axis=0), vt[0]  # 3 each: the points are N x 3
     extent = (float(ptp[0]), float(ptp[1]), float(ptp[2]))
-    return extent, (float(major[0]), float(major[1]), float(major[2])), extent[1]
+    return extent, (float(major[0]), float(major[1]), float(major[2])), extent[1], points.mean(axis=0)
