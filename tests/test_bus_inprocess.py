@@ -25,14 +25,16 @@ def _joints(i: int) -> JointState:
 
 
 async def _settle(pub_bus: Bus, sub, topic, message, **parts: str) -> None:
-    """Publish until the subscriber sees one (declarations propagate asynchronously), then drain."""
-    for _ in range(200):
+    """Publish until the subscriber sees one (declarations propagate asynchronously), then drain;
+    a subscription that never hears one in 10 s fails here, naming it, not later as a timeout."""
+    deadline = time.monotonic() + 10.0
+    while True:
         await pub_bus.publish(topic, message, **parts)
         try:
             await sub.recv(timeout_s=0.05)
             break
         except TimeoutError:
-            continue
+            assert time.monotonic() < deadline, f"the subscription to {topic.pattern} heard none of 10 s of samples"
     while sub._channel.get_nowait() is not None:
         pass
 
