@@ -3,7 +3,6 @@ as the vision service would get it, with the noise-free depth and the geom id of
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
 
 import cv2
@@ -61,13 +60,10 @@ def visible_centroid_arm(frame: RGBDFrame, z: np.ndarray, truth: np.ndarray) -> 
 def true_centre_arm(twin: Twin, name: str) -> np.ndarray:
     """An object's true centre (its body's origin) in the arm base frame, the base where the twin
     has it now."""
-    from common.robot.kinematics import T_base_arm
+    from common.robot.kinematics import T_odom_arm
 
-    x, y, yaw = twin.base_pose()
-    c, s = math.cos(yaw), math.sin(yaw)
-    T_world_base = np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
     pos, _ = twin.object_pose(name)
-    return (np.linalg.inv(T_world_base @ T_base_arm()) @ np.append(pos, 1.0))[:3]
+    return (np.linalg.inv(T_odom_arm(twin.base_pose())) @ np.append(pos, 1.0))[:3]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
