@@ -9,7 +9,7 @@ import signal
 import pytest
 
 from common.bus import QueryTimeout, RemoteError, keys, now_ns
-from common.bus.action import ActionClient
+from common.bus.action import ActionClient, StartedGoals
 from common.bus.errors import GoalRejected
 from common.schemas import (
     FrameRef,
@@ -105,6 +105,26 @@ async def test_action_rejects_and_completes(bus, procs):
     assert handle.statuses[-1].state == "succeeded"
     late = await handle.cancel()  # the goal is over: nothing to cancel
     assert not late.accepted and "no such running goal" in late.reason
+
+
+async def test_a_cancel_while_the_goal_is_on_its_way_reaches_it_once_accepted(bus, procs):
+    """The console's and voice's way to start goals: a cancel in the round trip of the goal
+    query (the goal sent, its acceptance not back) is not lost; the goal is cancelled on arrival."""
+    procs.start("-m", "common.testing", "navdouble", "--set", "steps=200", "--set", "step_s=0.02", name="navdouble")
+    await wait_alive(bus, "navdouble")
+    started = StartedGoals()
+    goal_id = started.reserve()
+    sending = asyncio.create_task(started.send(ActionClient(bus, keys.NAVIGATE), NavigationGoal(mode="pose", pose=Pose2D(x_m=2.0, y_m=0.0, yaw_rad=0.0)), goal_id))
+    await asyncio.sleep(0)  # the query is out; its answer is not back
+    assert started and started.running == {} and list(started.sending) == [goal_id]
+    started.cancel_sending("the operator changed their mind")
+    handle = await sending
+    result = await handle.result(timeout_s=5)
+    assert result.outcome == "canceled" and handle.goal_id == goal_id
+    canceling = [s for s in handle.statuses if s.state == "canceling"]
+    assert canceling and canceling[0].detail == "the operator changed their mind"
+    started.forget(goal_id)
+    assert not started
 
 
 async def test_killed_service_token_disappears(bus, procs):

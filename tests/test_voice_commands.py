@@ -130,30 +130,35 @@ class Goals:
 
         self.servers = [ActionServer(bus, keys.GRASP, grasp), ActionServer(bus, keys.NAVIGATE, navigate)]
 
+    async def __aenter__(self) -> "Goals":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        for server in self.servers:  # also when the test failed: no goal outlives the bus
+            await server.close()
+
 
 def settings(**extra) -> VoiceSettings:
     return VoiceSettings(places={"home": (0.0, 0.0, 0.0), "table": (1.5, 0.5, 1.57)}, **extra)
 
 
 async def test_a_sure_grasp_prompts_vision_and_sends_motion_a_goal(bus):
-    goals = Goals(bus)
-    prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
-    transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
-    async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), now_ns, tasks)
-        await asyncio.sleep(0.3)
-        transcript = await commander.heard("u1", heard("pick up the red cup gently", 0.9), speech_end_ns=5)
-        assert transcript.intent.action == "grasp" and not transcript.needs_confirmation and transcript.speech_end_ns == 5
-        prompt = await prompts.recv(timeout_s=3)
-        assert (prompt.intent, prompt.source, prompt.prompt.text, prompt.profile) == ("grasp", "voice", "the red cup", "fragile")
-        assert (await transcripts.recv(timeout_s=3)).text == "pick up the red cup gently"
-        await recv_until_true(lambda: goals.grasps)
-        assert goals.grasps[0].prompt.text == "the red cup" and goals.grasps[0].profile == "fragile"
-        await commander.heard("u2", heard("stop", 0.95))
-        await asyncio.wait_for(goals.cancelled.wait(), 5)  # the goal voice started is cancelled
-        await recv_until_true(lambda: not commander.goals)  # and forgotten once it ended
-    for server in goals.servers:
-        await server.close()
+    async with Goals(bus) as goals:
+        prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
+        transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
+        async with asyncio.TaskGroup() as tasks:
+            commander = Commander(bus, settings(), now_ns, tasks)
+            await asyncio.sleep(0.3)
+            transcript = await commander.heard("u1", heard("pick up the red cup gently", 0.9), speech_end_ns=5)
+            assert transcript.intent.action == "grasp" and not transcript.needs_confirmation and transcript.speech_end_ns == 5
+            prompt = await prompts.recv(timeout_s=3)
+            assert (prompt.intent, prompt.source, prompt.prompt.text, prompt.profile) == ("grasp", "voice", "the red cup", "fragile")
+            assert (await transcripts.recv(timeout_s=3)).text == "pick up the red cup gently"
+            await recv_until_true(lambda: goals.grasps)
+            assert goals.grasps[0].prompt.text == "the red cup" and goals.grasps[0].profile == "fragile"
+            await commander.heard("u2", heard("stop", 0.95))
+            await asyncio.wait_for(goals.cancelled.wait(), 5)  # the goal voice started is cancelled
+            await recv_until_true(lambda: not commander.goals)  # and forgotten once it ended
 
 
 async def recv_until_true(predicate, timeout_s: float = 5.0) -> bool:
@@ -186,54 +191,65 @@ async def test_stop_publishes_the_estop_before_anything_else(bus):
 
 
 async def test_an_unsure_command_waits_for_yes(bus):
-    goals = Goals(bus)
-    prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
-    async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), now_ns, tasks)
-        await asyncio.sleep(0.3)
-        transcript = await commander.heard("u1", heard("grab the blue ball", 0.3))
-        assert transcript.needs_confirmation
-        asked = await prompts.recv(timeout_s=3)
-        assert asked.needs_confirmation and asked.prompt.text == "the blue ball" and asked.prompt_id == "u1"
-        await asyncio.sleep(0.5)
-        assert goals.grasps == []  # nothing moves before the yes
-        await commander.heard("u2", heard("yes", 0.9))
-        await recv_until_true(lambda: goals.grasps)
-        assert goals.grasps[0].prompt.text == "the blue ball"
-        acted = await recv_until(prompts, lambda p: p.intent == "grasp" and not p.needs_confirmation)
-        assert acted.prompt_id == "u1"
-        await commander.heard("u3", heard("cancel", 0.9))
-        await asyncio.wait_for(goals.cancelled.wait(), 5)
-    for server in goals.servers:
-        await server.close()
+    async with Goals(bus) as goals:
+        prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
+        async with asyncio.TaskGroup() as tasks:
+            commander = Commander(bus, settings(), now_ns, tasks)
+            await asyncio.sleep(0.3)
+            transcript = await commander.heard("u1", heard("grab the blue ball", 0.3))
+            assert transcript.needs_confirmation
+            asked = await prompts.recv(timeout_s=3)
+            assert asked.needs_confirmation and asked.prompt.text == "the blue ball" and asked.prompt_id == "u1"
+            await asyncio.sleep(0.5)
+            assert goals.grasps == []  # nothing moves before the yes
+            await commander.heard("u2", heard("yes", 0.9))
+            await recv_until_true(lambda: goals.grasps)
+            assert goals.grasps[0].prompt.text == "the blue ball"
+            acted = await recv_until(prompts, lambda p: p.intent == "grasp" and not p.needs_confirmation)
+            assert acted.prompt_id == "u1"
+            await commander.heard("u3", heard("cancel", 0.9))
+            await asyncio.wait_for(goals.cancelled.wait(), 5)
+
+
+async def test_a_cancel_heard_while_the_goal_is_on_its_way_still_cancels_it(bus):
+    """"Cancel" right after the command, before motion has accepted the goal (the voice goal
+    was not among the running goals yet): the goal is cancelled the moment it is accepted."""
+    async with Goals(bus) as goals:
+        async with asyncio.TaskGroup() as tasks:
+            commander = Commander(bus, settings(), now_ns, tasks)
+            await asyncio.sleep(0.3)
+            await commander.heard("u1", heard("grab the blue ball", 0.9))
+            assert commander.goals.running == {} and len(commander.goals.sending) == 1  # sent from its task, not yet accepted
+            await commander.heard("u2", heard("cancel", 0.9))
+            await asyncio.wait_for(goals.cancelled.wait(), 5)
+            assert [g.prompt.text for g in goals.grasps] == ["the blue ball"]
+            await recv_until_true(lambda: not commander.goals)
 
 
 async def test_no_or_a_late_yes_drops_the_unsure_command(bus):
-    goals = Goals(bus)
-    prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
-    now = [0]
-    async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(confirm_timeout_s=5.0), lambda: now[0], tasks)
-        await asyncio.sleep(0.3)
-        await commander.heard("u1", heard("take the egg", 0.3))
-        await commander.heard("u2", heard("no", 0.9))
-        dropped = await recv_until(prompts, lambda p: p.intent == "cancel")
-        assert dropped.prompt_id == "u1" and commander.pending is None
-        await commander.heard("u3", heard("take the egg", 0.3))
-        assert (await commander.heard("u4", heard("yes", 0.3))).needs_confirmation  # an unsure yes carries nothing out
-        assert commander.pending is not None and commander.pending.prompt_id == "u3"
-        now[0] = 6_000_000_000  # past the confirmation timeout
-        await commander.expire()
-        expired = await recv_until(prompts, lambda p: p.intent == "cancel")
-        assert expired.prompt_id == "u3" and commander.pending is None
-        await commander.heard("u5", heard("take the egg", 0.3))
-        now[0] = 12_000_000_000
-        assert not await commander.confirm(None)  # too late, even before expire() ran
-        await commander.heard("u6", heard("yes", 0.9))  # nothing pending: nothing happens
-        await asyncio.sleep(0.5)
-        assert goals.grasps == []
-    for server in goals.servers:
-        await server.close()
+    async with Goals(bus) as goals:
+        prompts = bus.subscribe(keys.OPERATOR_PROMPT, policy="fifo")
+        now = [0]
+        async with asyncio.TaskGroup() as tasks:
+            commander = Commander(bus, settings(confirm_timeout_s=5.0), lambda: now[0], tasks)
+            await asyncio.sleep(0.3)
+            await commander.heard("u1", heard("take the egg", 0.3))
+            await commander.heard("u2", heard("no", 0.9))
+            dropped = await recv_until(prompts, lambda p: p.intent == "cancel")
+            assert dropped.prompt_id == "u1" and commander.pending is None
+            await commander.heard("u3", heard("take the egg", 0.3))
+            assert (await commander.heard("u4", heard("yes", 0.3))).needs_confirmation  # an unsure yes carries nothing out
+            assert commander.pending is not None and commander.pending.prompt_id == "u3"
+            now[0] = 6_000_000_000  # past the confirmation timeout
+            await commander.expire()
+            expired = await recv_until(prompts, lambda p: p.intent == "cancel")
+            assert expired.prompt_id == "u3" and commander.pending is None
+            await commander.heard("u5", heard("take the egg", 0.3))
+            now[0] = 12_000_000_000
+            assert not await commander.confirm(None)  # too late, even before expire() ran
+            await commander.heard("u6", heard("yes", 0.9))  # nothing pending: nothing happens
+            await asyncio.sleep(0.5)
+            assert goals.grasps == []
 
 
 async def test_release_needs_more_confidence_and_opens_the_gripper(bus):
@@ -249,20 +265,18 @@ async def test_release_needs_more_confidence_and_opens_the_gripper(bus):
 
 
 async def test_go_to_a_place_sends_a_navigation_goal_and_unknown_words_do_nothing(bus):
-    goals = Goals(bus)
-    transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
-    async with asyncio.TaskGroup() as tasks:
-        commander = Commander(bus, settings(), now_ns, tasks)
-        await asyncio.sleep(0.3)
-        await commander.heard("u1", heard("go to the table", 0.9))
-        await recv_until_true(lambda: goals.navigations)
-        pose = goals.navigations[0].pose
-        assert goals.navigations[0].mode == "pose" and (pose.x_m, pose.y_m, pose.yaw_rad) == (1.5, 0.5, 1.57)
-        transcript = await commander.heard("u2", heard("and the you follow", 0.9))
-        assert transcript.intent is None and commander.counts["ignored"] == 1
-        assert [t.text for t in await drain(transcripts, 0.3)][-1] == "and the you follow"
-    for server in goals.servers:
-        await server.close()
+    async with Goals(bus) as goals:
+        transcripts = bus.subscribe(keys.VOICE_TRANSCRIPT, policy="fifo")
+        async with asyncio.TaskGroup() as tasks:
+            commander = Commander(bus, settings(), now_ns, tasks)
+            await asyncio.sleep(0.3)
+            await commander.heard("u1", heard("go to the table", 0.9))
+            await recv_until_true(lambda: goals.navigations)
+            pose = goals.navigations[0].pose
+            assert goals.navigations[0].mode == "pose" and (pose.x_m, pose.y_m, pose.yaw_rad) == (1.5, 0.5, 1.57)
+            transcript = await commander.heard("u2", heard("and the you follow", 0.9))
+            assert transcript.intent is None and commander.counts["ignored"] == 1
+            assert [t.text for t in await drain(transcripts, 0.3)][-1] == "and the you follow"
 
 
 # ------------------------------------------------------------------------------------ whisper

@@ -264,3 +264,52 @@ class ActionClient(Generic[G, F, R]):
             handle.close()
             raise GoalRejected(self.action.key(self._bus.robot), response.reason)
         return handle
+
+
+class StartedGoals:
+    """The goals one requester (the console, voice) started, from the moment each is reserved,
+    before it is sent. A cancel reaches a goal still on its way (sent, its acceptance not back
+    yet) the moment the server accepts it: an operator's "cancel" said right after "go" is never
+    lost to the round trip."""
+
+    def __init__(self) -> None:
+        self.sending: dict[str, str | None] = {}
+        """Goals reserved or sent and not yet accepted: the reason to cancel each one on
+        acceptance, else None."""
+        self.running: dict[str, GoalHandle] = {}
+        """Goals accepted and not yet forgotten (see :meth:`forget`)."""
+
+    def __bool__(self) -> bool:
+        return bool(self.sending or self.running)
+
+    def reserve(self, goal_id: str | None = None) -> str:
+        """Count a goal as started now, before its task runs; returns its id."""
+        goal_id = goal_id or uuid.uuid4().hex[:16]
+        self.sending[goal_id] = None
+        return goal_id
+
+    async def send(self, client: "ActionClient[G, F, R]", goal: G, goal_id: str, timeout_s: float = 2.0) -> GoalHandle[F, R]:
+        """Send a reserved goal (raises what :meth:`ActionClient.send_goal` raises). One that a
+        :meth:`cancel` reached on its way is cancelled as soon as it is accepted; a cancel that
+        gets no answer is logged, and the handle still returned."""
+        self.sending.setdefault(goal_id, None)
+        try:
+            handle = await client.send_goal(goal, goal_id=goal_id, timeout_s=timeout_s)
+        finally:
+            reason = self.sending.pop(goal_id, None)
+        self.running[goal_id] = handle
+        if reason is not None:
+            try:
+                await handle.cancel(reason)
+            except (BusError, TimeoutError) as exc:
+                log.warning("could not cancel a goal cancelled on its way", extra={"goal_id": goal_id, "reason": str(exc) or type(exc).__name__})
+        return handle
+
+    def cancel_sending(self, reason: str) -> None:
+        """Mark every goal still on its way to be cancelled on acceptance, with ``reason``."""
+        for goal_id in self.sending:
+            self.sending[goal_id] = reason
+
+    def forget(self, goal_id: str) -> None:
+        self.sending.pop(goal_id, None)
+        self.running.pop(goal_id, None)

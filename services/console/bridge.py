@@ -32,7 +32,7 @@ from pydantic import ValidationError
 
 from common.audio import audio_chunks
 from common.bus import Bus, keys
-from common.bus.action import ActionClient, GoalHandle
+from common.bus.action import ActionClient, GoalHandle, StartedGoals
 from common.bus.errors import BusError, RemoteError
 from common.errors import MobigraspError
 from common.robot.kinematics import odom_point
@@ -129,7 +129,8 @@ class Console:
         self.viewers: dict[str, Viewer] = {}
         self.operator: str | None = None
         self.health: dict[str, p.ServiceHealth] = {}
-        self.grasp: GoalHandle | None = None
+        self.grasps = StartedGoals()
+        """The grasp this console started (one at a time), from the moment it is confirmed."""
         self.last_prompt: SegmentationPrompt | None = None
         self.asking: dict | None = None
         """Voice's prompt waiting for a confirmation (its id, what was heard)."""
@@ -258,18 +259,19 @@ class Console:
         prompt = self.last_prompt
         if prompt is None:
             raise ViewerError("nothing to confirm: point out an object first")
-        if self.grasp is not None:
+        if self.grasps:
             raise ViewerError("a grasp is running: cancel it first")
         try:
             goal = GraspGoal(prompt=prompt, profile=message.profile)
         except ValidationError as exc:
             raise ViewerError(f"bad grasp: {exc.errors()[0]['msg']}") from None
+        goal_id = self.grasps.reserve()  # a cancel from now on reaches it, even before motion accepts it
         try:
-            self.grasp = await self._grasps.send_goal(goal)
+            handle = await self.grasps.send(self._grasps, goal, goal_id)
         except (MobigraspError, TimeoutError) as exc:
             raise ViewerError(f"motion did not take the grasp: {exc or type(exc).__name__}") from None
-        self.broadcast(p.Phase(phase="sent", detail=prompt.text or "", goal_id=self.grasp.goal_id))
-        self.tasks.create_task(self._follow(self.grasp), name=f"grasp-{self.grasp.goal_id}")
+        self.broadcast(p.Phase(phase="sent", detail=prompt.text or "", goal_id=goal_id))
+        self.tasks.create_task(self._follow(handle), name=f"grasp-{goal_id}")
 
     async def _follow(self, handle: GoalHandle) -> None:
         async def feedback() -> None:
@@ -286,15 +288,15 @@ class Console:
         finally:
             await asyncio.sleep(0.1)
             follower.cancel()
-            if self.grasp is handle:
-                self.grasp = None
+            self.grasps.forget(handle.goal_id)
 
     async def _cancel(self) -> None:
         await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=uuid.uuid4().hex[:12],
                                                                     source="click", intent="cancel"))
-        if self.grasp is not None:
+        self.grasps.cancel_sending("cancelled at the console")
+        for handle in list(self.grasps.running.values()):
             try:
-                await self.grasp.cancel("cancelled at the console")
+                await handle.cancel("cancelled at the console")
             except (BusError, TimeoutError) as exc:
                 raise ViewerError(f"the cancel was not answered: {exc}") from None
         self.last_prompt = None

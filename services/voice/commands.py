@@ -17,7 +17,8 @@
   (an ``OperatorPrompt`` ``cancel`` of its id).
 
 Stop and cancel never wait behind anything: the e-stop is published before any other message,
-and the goals voice started are sent and cancelled from their own tasks.
+and the goals voice started are sent and cancelled from their own tasks. A stop or cancel heard
+while a goal is still on its way (sent, not yet accepted) cancels it the moment it is accepted.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import uuid
 from dataclasses import dataclass
 
 from common.bus import Bus, Subscription, keys
-from common.bus.action import ActionClient, GoalHandle
+from common.bus.action import ActionClient, GoalHandle, StartedGoals
 from common.bus.errors import BusError
 from common.errors import MobigraspError
 from common.schemas import ArmCommand, EStop, FrameRef, GraspGoal, GripperCommand, NavigationGoal, OperatorPrompt, Pose2D, RGBDFrame, SegmentationPrompt, VoiceIntent, VoiceTranscript
@@ -59,8 +60,8 @@ class Commander:
         self.bus, self.s, self.now_ns, self.tasks = bus, settings, now_ns, tasks
         self.places = tuple(settings.places)
         self.pending: Pending | None = None
-        self.goals: dict[str, GoalHandle] = {}
-        """Goals voice started and not yet finished, by goal id."""
+        self.goals = StartedGoals()
+        """Goals voice started and not yet finished."""
         self.counts = {"heard": 0, "acted": 0, "asked": 0, "ignored": 0, "failed": 0}
         self._grasp = ActionClient(bus, keys.GRASP, clock_ns=now_ns)
         self._navigate = ActionClient(bus, keys.NAVIGATE, clock_ns=now_ns)
@@ -152,8 +153,10 @@ class Commander:
             await self._prompt(utterance_id, "cancel")
         self.pending = None
         self.counts["acted"] += 1
-        for goal_id, handle in list(self.goals.items()):
-            self.tasks.create_task(self._cancel(goal_id, handle, f"voice: {intent.action}"), name=f"cancel-{goal_id}")
+        reason = f"voice: {intent.action}"
+        for goal_id, handle in list(self.goals.running.items()):
+            self.tasks.create_task(self._cancel(goal_id, handle, reason), name=f"cancel-{goal_id}")
+        self.goals.cancel_sending(reason)  # those not accepted yet: cancelled as soon as they are
 
     async def _cancel(self, goal_id: str, handle: GoalHandle, reason: str) -> None:
         try:
@@ -167,7 +170,7 @@ class Commander:
             assert intent.object is not None
             await self._prompt(prompt_id, "grasp", intent)
             goal = GraspGoal(prompt=SegmentationPrompt(text=intent.object.phrase), profile=intent.profile)
-            self.tasks.create_task(self._run_goal(self._grasp, goal, prompt_id), name=f"grasp-{prompt_id}")
+            self._start(self._grasp, goal, prompt_id, "grasp")
         elif intent.action == "release":
             await self._prompt(prompt_id, "release", intent)
             await self.bus.publish(keys.GRIPPER_COMMAND, GripperCommand(stamp_ns=self.now_ns(), command_id=prompt_id, mode="release", source="voice"))
@@ -175,7 +178,7 @@ class Commander:
             x, y, yaw = self.s.places[intent.place]
             await self._prompt(prompt_id, "goto", intent)
             trip = NavigationGoal(mode="pose", pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw))
-            self.tasks.create_task(self._run_goal(self._navigate, trip, prompt_id), name=f"goto-{prompt_id}")
+            self._start(self._navigate, trip, prompt_id, "goto")
         elif intent.action == "goto" and intent.object is not None:
             ref = await self._wrist_frame()
             if ref is None:
@@ -185,7 +188,7 @@ class Commander:
             await self._prompt(prompt_id, "goto", intent)
             await self._prompt(prompt_id, "confirm", intent, frame_ref=ref)  # vision tracks it as track prompt_id
             trip = NavigationGoal(mode="approach", track_id=prompt_id)
-            self.tasks.create_task(self._run_goal(self._navigate, trip, prompt_id), name=f"goto-{prompt_id}")
+            self._start(self._navigate, trip, prompt_id, "goto")
 
     async def _wrist_frame(self) -> FrameRef | None:
         if self._wrist is None:
@@ -196,20 +199,23 @@ class Commander:
             return None
         return frame.ref()
 
-    async def _run_goal(self, client: ActionClient, goal, prompt_id: str) -> None:
-        goal_id = f"{prompt_id}-{uuid.uuid4().hex[:6]}"
+    def _start(self, client: ActionClient, goal, prompt_id: str, what: str) -> None:
+        """Send ``goal`` from its own task; from this moment a stop or cancel reaches it."""
+        goal_id = self.goals.reserve(f"{prompt_id}-{uuid.uuid4().hex[:6]}")
+        self.tasks.create_task(self._run_goal(client, goal, goal_id, prompt_id), name=f"{what}-{prompt_id}")
+
+    async def _run_goal(self, client: ActionClient, goal, goal_id: str, prompt_id: str) -> None:
         try:
-            handle = await client.send_goal(goal, goal_id=goal_id)
+            handle = await self.goals.send(client, goal, goal_id)
         except (MobigraspError, TimeoutError) as exc:
             self.counts["failed"] += 1
             log.warning("the goal was not accepted", extra={"prompt_id": prompt_id, "reason": str(exc) or type(exc).__name__})
             return
-        self.goals[goal_id] = handle
         try:
             result = await handle.result()
             log.info("voice goal finished", extra={"goal_id": goal_id, "result": result.model_dump(mode="json", exclude_none=True)})
         except (MobigraspError, TimeoutError) as exc:
             log.info("voice goal ended", extra={"goal_id": goal_id, "reason": str(exc) or type(exc).__name__})
         finally:
-            self.goals.pop(goal_id, None)
+            self.goals.forget(goal_id)
             handle.close()
