@@ -186,7 +186,7 @@ def _vision_samples(frame: RGBDFrame, rng: np.random.Generator) -> list[Message]
         TrackUpdate(
             stamp_ns=STAMP_NS + 33_000_000, track_id="track-7", frame_ref=ref, mask=masks[0].mask,
             box=boxes[0], point_camera_m=(-0.061, 0.048, 0.523), point_base_m=(0.412, 0.087, 0.035),
-            extent_m=(0.095, 0.082, 0.11), major_axis_base=(0.98, 0.199, 0.0), top_z_m=0.087, support_z_m=-0.024, clear_m=(0.052, 0.07),
+            extent_m=(0.095, 0.082, 0.11), major_axis_base=(0.98, 0.199, 0.0), top_z_m=0.087, support_z_m=-0.024, clear_m=(0.052, 0.07), clear_by_view=(False, True),
             surroundings=HeightMap(origin_m=(0.342, 0.017), cell_m=0.005, heights_mm=_heights()),
             confidence=0.87, age_ms=33.3, lost=False,
         ),

@@ -110,6 +110,26 @@ def test_the_width_and_the_finger_room_are_not_what_one_close_view_says():
     assert geometry.fingers == "across the long side"  # the fingers close along x: off the neighbour beside it in y
 
 
+def test_a_room_cut_by_the_image_edge_gives_way_to_a_view_that_showed_more():
+    """Views whose room along an axis ended at the image's edge (``clear_by_view``: at least that
+    much room) do not take from what the views that saw beside the object found; where every
+    view's ended at the edge, the room is theirs (nothing more is known)."""
+    from services.motion.track_filter import finger_room
+
+    def room(clear, by_view, seq):
+        return update(seq=seq).model_copy(update={"clear_m": clear, "clear_by_view": by_view})
+
+    far = [room((0.05, 0.06), (False, False), i) for i in range(3)]  # the look pose: the table beside it in view
+    near = [room((0.025, 0.06), (True, False), i) for i in range(3, 10)]  # close up: the view ends 25 mm out across it
+    assert finger_room(far + near) == pytest.approx((0.05, 0.06))
+    assert finger_room(near) == pytest.approx((0.025, 0.06))
+    seen_near = [room((0.03, 0.06), (False, False), 10)]  # a neighbour seen 30 mm out: that counts
+    assert finger_room(far + near + seen_near)[0] == pytest.approx(float(np.percentile([0.05] * 3 + [0.03], 20)))
+    assert finger_room([update(seq=0)]) is None
+    old = update(seq=0).model_copy(update={"clear_m": (0.04, 0.05)})  # no clear_by_view (from before it was sent): seen
+    assert finger_room([old, *near]) == pytest.approx((0.04, 0.06))
+
+
 def test_clear_forgets_the_views_before_a_drive(track):
     track.offer(update(x=0.30), 1.0)
     track.clear()

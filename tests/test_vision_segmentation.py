@@ -245,9 +245,10 @@ def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     assert room is not None
     gap = loc.point_base_m[1] - (y0 - half - 0.008)  # to the block's face, from the seen centre (the arm frame's y is the world's)
     axis_y = abs(loc.major_axis[1]) > 0.7  # which of the cube's axes points at the block
-    across_block, across_free = (room[1], room[0]) if axis_y else (room[0], room[1])
+    across_block, across_free = (room.clear_m[1], room.clear_m[0]) if axis_y else (room.clear_m[0], room.clear_m[1])
     assert across_block == pytest.approx(gap, abs=0.004), room
     assert across_free == pytest.approx(ROOM_M), room
+    assert room.by_view == (False, False)  # mid-view: both rooms end at what was seen (or as far as was looked)
     # what the palm would meet: the block as tall as it is over its footprint, the table elsewhere
     from common.robot.kinematics import T_base_arm
     from services.vision.localization import hand_room
@@ -262,4 +263,50 @@ def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     assert np.nanmax(over_block) == pytest.approx(block_top, abs=0.006), over_block
     fx, fy = (inv @ np.array([x0 - 0.05, y0 + 0.05, 0.0, 1.0]))[:2]  # bare table, nearer the camera, off to the side
     assert float(around.highest_m([fx], [fy])[0]) == pytest.approx(loc.support_z_m, abs=0.005)
+
+
+def test_a_room_that_ends_at_the_image_edge_is_marked_so():
+    """A cube alone on the table, near the image's right edge: the table beside it runs out of
+    the view before the room looked for does, so that room is as far as the view shows, marked
+    ``by_view``; the other axis, mid-view, is free and not marked."""
+    import dataclasses
+
+    from common.robot import ROBOT
+    from common.robot.kinematics import T_base_arm, T_flange_camera, fk
+    from services.sim.config import LOOK_POSE_RAD
+    from services.sim.scene import make_scene
+    from services.sim.sensors import WristCamera
+    from services.sim.truth import capture
+    from services.sim.twin import Twin
+    from services.vision.localization import finger_room
+    from services.vision.tracker import FINGER_STRIP_M
+
+    base = make_scene(0)
+    cube = base.objects[0]
+    z = cube.position_m[2]
+    T = T_base_arm() @ fk(np.array(LOOK_POSE_RAD)) @ T_flange_camera()  # the camera in the scene's world (the base frame)
+    k = ROBOT.camera.intrinsics()
+    def on_table(u: float, v: float) -> np.ndarray:
+        ray = T[:3, :3] @ np.array([(u - k.cx_px) / k.fx_px, (v - k.cy_px) / k.fy_px, 1.0])
+        return T[:3, 3] + ray * (z - T[2, 3]) / ray[2]
+
+    mid = on_table(k.cx_px, k.cy_px)
+    half_px = cube.half_size_m[0] * 1.5 * k.fx_px / float(np.linalg.norm(mid - T[:3, 3]))  # its half width (a diagonal's worth), in pixels
+    x, y, _ = on_table(k.width_px - 1 - half_px - 12, k.cy_px)  # its side 12 px or so in from the right edge: the room beyond, out of view
+    twin = Twin(dataclasses.replace(base, objects=(dataclasses.replace(cube, position_m=(float(x), float(y), z), yaw_rad=0.0, color="orange"),)))
+    twin.place_arm(LOOK_POSE_RAD)
+    twin.step(200)
+    camera = WristCamera(twin.model)
+    frame, _, geoms = capture(twin, camera, 1)
+    camera.close()
+    mask = geoms == twin.model.geom(cube.name).id
+    assert mask.any() and not mask[:, -1].any()  # whole in view
+    loc = localize(frame, mask)
+    room = finger_room(frame, mask, loc, FINGER_STRIP_M, room_m=0.1)  # looked for farther than the view shows beside it
+    assert room is not None
+    cam_x = T[:3, 0][:2] / np.linalg.norm(T[:3, 0][:2])
+    major = np.array(loc.major_axis[:2])
+    edge_axis = 1 if abs(float(major @ cam_x)) > 0.7 else 0  # the axis that points at the right edge: room index (minor, major)
+    assert room.by_view[edge_axis] and not room.by_view[1 - edge_axis], room
+    assert 0.03 < room.clear_m[edge_axis] < 0.08 and room.clear_m[1 - edge_axis] == pytest.approx(0.1), room
 

@@ -133,16 +133,19 @@ class TrackUpdate(Message):
     ``clear_m`` is the room beside it for a gripper's fingers (``(across_minor, across_major)``:
     from its centre to the nearest thing standing beside it along its minor and its major axis,
     in the strip the fingers go down in; as far as was looked where nothing is nearer), from the
-    depth around it in the frame it was last seen in; None where unknown.
+    depth around it in the frame it was last seen in; None where unknown. ``clear_by_view`` says,
+    for each of the two, whether that room ends at the image's edge rather than at something seen
+    (what lies beyond is unknown: the room is at least that, and a view that showed more says more).
     ``surroundings`` is what stands around it, arm base frame: a ``HeightMap`` centred on it, from
     the same depth (its own pixels left out; a pixel without depth counts where its ray crosses
     the height of the object's top), for what the hand beyond its fingers would meet (the palm).
     ``age_ms`` is how long ago the target was last seen; ``lost`` is set when the tracker gave up.
-    Version 2 added ``top_z_m`` and ``support_z_m``, version 3 ``clear_m``, version 4 ``surroundings``.
+    Version 2 added ``top_z_m`` and ``support_z_m``, version 3 ``clear_m``, version 4 ``surroundings``,
+    version 5 ``clear_by_view``.
     """
 
     SCHEMA = "TrackUpdate"
-    VERSION = 4
+    VERSION = 5
 
     stamp_ns: Stamp
     track_id: Identifier
@@ -161,6 +164,7 @@ class TrackUpdate(Message):
     top_z_m: float | None = None
     support_z_m: float | None = None
     clear_m: tuple[Annotated[float, Field(ge=0.0, le=10.0)], Annotated[float, Field(ge=0.0, le=10.0)]] | None = None
+    clear_by_view: tuple[bool, bool] | None = None
     surroundings: HeightMap | None = None
     confidence: Fraction
     age_ms: float = Field(ge=0.0)

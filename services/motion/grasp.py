@@ -6,7 +6,9 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   so a prompt that matches nothing fails at once with vision's reason) and confirmed
   (``operator/prompt``, intent ``confirm``, the goal id as the prompt id): vision tracks it as
   track ``<goal id>``. A goal with a ``track_id`` uses that track. Either way the first fresh
-  ``vision/track`` update with a 3D point locates the target.
+  ``vision/track`` update with a 3D point locates the target. Seen cut by the image's border,
+  or with the table beside it (the fingers' room) out of view, the camera is turned to it and
+  its views start over (``look_at_target``): the grasp is planned from a view of all of it.
 * ``ik``: the grasp pose from what the track says (``grasp_geometry``), solved with placo, and
   a straight approach line to it (``plan_grasp``). The goal's ``auto`` approach means top-down,
   else ``oblique`` (tilted 30 degrees outwards: it reaches a few centimetres farther, over a
@@ -86,6 +88,7 @@ from common.schemas import (
     RGBDFrame,
     SegmentationPrompt,
     SegmentationRequest,
+    TrackUpdate,
 )
 from common.schemas.camera import FrameRef
 from common.schemas.grasp import GraspPhase
@@ -171,6 +174,18 @@ class Arm(Protocol):
 
     def hold_measured(self, why: str) -> None:
         """Stop at once where the arm is measured to be (the servos stop pushing: a contact)."""
+
+
+def at_view_edge(update: TrackUpdate) -> str | None:
+    """Why a view of the target is not one to plan from (its box cut by the image's border, or
+    its finger room ending at the image's edge: ``clear_by_view``), or None."""
+    k = ROBOT.camera.color
+    box = update.box
+    if box is not None and (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= k.width_px - EDGE_PX or box.y1_px >= k.height_px - EDGE_PX):
+        return "seen cut by the image's border"
+    if update.clear_by_view is not None and any(update.clear_by_view):
+        return "the table beside it out of view"
+    return None
 
 
 def _mask_point(frame: RGBDFrame, mask: np.ndarray) -> np.ndarray:
@@ -321,12 +336,64 @@ class GraspRun:
                 found = await self.search(found)
             await self.confirm(found)
         await self.wait(lambda: len(self.track.updates) > 0, self.s.locate_timeout_s, f"a fresh 3D point for track {self.track_id}")
+        if (why := at_view_edge(self.track.updates[-1])) is not None:
+            await self.look_at_target(why)
         pan = float(self.arm.current_q()[0])
-        if abs(pan) > FACE_PAN_RAD and self.goal.allow_base_motion and self.alive["base"]:
+        if abs(pan) > FACE_PAN_RAD and self.goal.allow_base_motion and self.alive["base"] and not self.reaches():
             await self.face_target(pan)
 
+    def reaches(self) -> bool:
+        """Whether the grasp solves from where the base stands (top-down, else tilted), on the
+        views so far: a target to the side but in reach needs no turn of the base (one standing
+        at a table often cannot turn in place)."""
+        try:
+            target = self.estimate()
+            try:
+                self.solve(target)
+            except GraspStop as stop:
+                if stop.outcome != OUT_OF_REACH:
+                    raise
+                self.solve_tilted(target, stop)
+        except GraspStop:
+            return False
+        return True
+
+    async def look_at_target(self, why: str) -> None:
+        """Seen at the edge of the view (``at_view_edge``): the camera is turned to the target
+        (``gaze`` at its estimate) and its views start over from there, so that the grasp is
+        planned from a view that shows all of it and the table beside it. A retry looks from here."""
+        latest = self.track.updates[-1]
+        assert latest.point_base_m is not None
+        q = gaze(self.arm.current_q(), latest.point_base_m, pan=True)
+        log.info("grasp %s: %s: the camera turns to it", self.ctx.goal_id, why)
+        await self.feedback("locate", f"{why}: looking at it")
+        await self.move(q, self.scale, "the camera turned to the target")
+        self.look_q = q
+        await self.seen_again("the camera turned to it", REACQUIRE_S)
+
+    async def seen_again(self, after: str, timeout_s: float, search: bool = False) -> None:
+        """The track's views started over after the camera or the base moved: ``settle_updates``
+        fresh ones within ``timeout_s``; else the prompt segmented again from here (a text
+        prompt), else with ``search`` looked for all round, else ``GraspStop``."""
+        self.track.clear()
+        try:
+            await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, timeout_s, f"the track seen again after {after}")
+            return
+        except GraspStop as stop:
+            if stop.outcome != GraspOutcome.FAILED or "seen again" not in stop.reason:
+                raise
+        # a crawler's turn slips (the odometry that carried the track is off by degrees): the
+        # prompt is segmented again on the view from here, and the track starts over from it
+        if not await self.look_again():
+            if not search:
+                raise GraspStop(LOST, f"the target was not seen again after {after}")
+            self.track.clear()  # the turn was off: look around again from here (the base does not turn to it twice)
+            await self.confirm(await self.search(f"not in view after {after}"))
+        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+                        f"fresh views of the target after {after}")
+
     async def face_target(self, pan: float) -> None:
-        """Found with the arm turned ``pan`` to the side: the base turns that way (the track is
+        """Found with the arm turned ``pan`` to the side, out of reach: the base turns that way (the track is
         carried by its odometry meanwhile), the arm turns back to straight ahead, and the target
         is seen again there, so that a drive to it keeps it in view."""
         await self.turn_base(pan, f"found {math.degrees(pan):.0f} deg to the side")
@@ -336,20 +403,7 @@ class GraspRun:
             ahead = gaze(ahead, self.track.latest.point_base_m)  # carried through the turn: mid-view, not at its edge
         await self.move(ahead, self.scale, "straight ahead again")
         self.look_q = ahead
-        self.track.clear()
-        try:  # the track, carried through the turn by the base's odometry, seen again
-            await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, REACQUIRE_S, "the track seen again after the turn")
-            return
-        except GraspStop as stop:
-            if stop.outcome != GraspOutcome.FAILED or "seen again" not in stop.reason:
-                raise
-        # a crawler's turn slips (the odometry that carried the track is off by degrees): the
-        # prompt is segmented again on the view straight ahead, and the track starts over from it
-        if not await self.look_again():  # the turn was off: look around again from here (the base does not turn to it twice)
-            self.track.clear()
-            await self.confirm(await self.search("not in view after the base turned to it"))
-        await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
-                        "fresh views of the target after the base turned to it")
+        await self.seen_again("the base turned to it", REACQUIRE_S, search=True)  # carried through the turn by the base's odometry
 
     async def look_again(self) -> bool:
         """A text prompt segmented again on a fresh view from here, and the track started over

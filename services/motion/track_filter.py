@@ -15,7 +15,8 @@ tests drive it with synthetic updates.
   is the 80th percentile of every view's, and so is the width across the narrow side at least
   (close up, a view may show only part of it); the support is the 20th percentile of the
   surfaces seen (the surface does not rise: a close view's ring may lie on the object itself),
-  and so is the finger room (the neighbours stand still; a view may miss one); the surroundings
+  and so is the finger room (the neighbours stand still; a view may miss one), of the views whose
+  room did not end at the image's edge where there are any (``finger_room``); the surroundings
   are the highest any of the views used saw over each cell (``merged``).
 """
 
@@ -114,8 +115,7 @@ class TrackFilter:
         maps = [u.surroundings for u in recent if u.surroundings is not None]
         if len(maps) > 1:
             best = best.model_copy(update={"surroundings": merged(maps)})
-        clears = [u.clear_m for u in self.updates if u.clear_m is not None]
-        best = best.model_copy(update={"clear_m": tuple(np.percentile(clears, 20, axis=0).tolist()) if clears else None})
+        best = best.model_copy(update={"clear_m": finger_room(list(self.updates))})
         minors = [u.extent_m[1] for u in self.updates if u.extent_m is not None]
         if best.extent_m is not None and minors:  # close up, a view may show part of its width: not narrower than most views
             major, minor, vertical = best.extent_m
@@ -124,6 +124,22 @@ class TrackFilter:
         if supports:
             best = best.model_copy(update={"support_z_m": float(np.percentile(supports, 20))})
         return grasp_geometry(best, height, open_margin_m, avoid)
+
+
+def finger_room(updates: list[TrackUpdate]) -> tuple[float, float] | None:
+    """The room for the fingers along each axis from the views' ``clear_m``: the 20th percentile
+    of the views whose room along it ended at something seen (or as far as was looked); only
+    where every view's ended at the image's edge (``clear_by_view``), of those: a view that
+    showed less of the table beside the object does not take from the room one that showed more
+    found (close up, the view ends a few centimetres beside the object)."""
+    rooms = [(u.clear_m, u.clear_by_view or (False, False)) for u in updates if u.clear_m is not None]
+    if not rooms:
+        return None
+    out = []
+    for axis in (0, 1):
+        seen = [room[axis] for room, by_view in rooms if not by_view[axis]]
+        out.append(float(np.percentile(seen or [room[axis] for room, _ in rooms], 20)))
+    return out[0], out[1]
 
 
 def merged(maps: list[HeightMap]) -> HeightMap:

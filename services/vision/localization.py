@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -182,8 +183,18 @@ def _support(loc: Localization, support_z_m: float | None) -> float | None:
     return loc.support_z_m if loc.support_z_m is not None else support_z_m
 
 
+class Room(NamedTuple):
+    """``finger_room``'s answer: the room along the object's two axes (``(across_minor,
+    across_major)``, m) and, for each, whether it ends at the image's edge rather than at
+    something seen (``by_view``): there the room is only as far as the view showed, and a view
+    that showed more says more."""
+
+    clear_m: tuple[float, float]
+    by_view: tuple[bool, bool]
+
+
 def hand_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float,
-              support_z_m: float | None = None) -> tuple[tuple[float, float] | None, HeightMap | None]:
+              support_z_m: float | None = None) -> tuple[Room | None, HeightMap | None]:
     """``finger_room`` and ``surroundings`` from one read of the depth beside the object."""
     support = _support(loc, support_z_m)
     if frame.joint_state is None or loc.point_base_m is None or support is None:
@@ -194,7 +205,7 @@ def hand_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: fl
 
 
 def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: float, room_m: float = ROOM_M,
-                support_z_m: float | None = None, beside: np.ndarray | None = None) -> tuple[float, float] | None:
+                support_z_m: float | None = None, beside: np.ndarray | None = None) -> Room | None:
     """The free room beside the object for a parallel gripper's fingers, arm base frame:
     ``(across_minor, across_major)``, each the distance from the object's centre (``loc``'s
     point) to the nearest thing standing beside it along that axis, within a strip ``strip_m``
@@ -202,7 +213,8 @@ def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: 
     What stands beside it is ``_beside``'s; those between the object's own sides (nearer the
     centre along the axis than its half size) are not in a finger's way. The support is
     ``loc``'s, else ``support_z_m`` (seen before). Where the image ends nearer than that along
-    an axis, the room is as far as it shows (what stands beyond is unknown). None without a
+    an axis, the room is as far as it shows (what stands beyond is unknown), and that axis is
+    marked ``by_view`` (the ``Room``). None without a
     joint state or a support. ``beside``: ``_beside``'s points, where already read (out to
     ``room_m`` or farther)."""
     support = _support(loc, support_z_m)
@@ -235,12 +247,13 @@ def finger_room(frame: RGBDFrame, mask: np.ndarray, loc: Localization, strip_m: 
             with np.errstate(divide="ignore", invalid="ignore"):
                 u, v = k.fx_px * p[:, 0] / p[:, 2] + k.cx_px, k.fy_px * p[:, 1] / p[:, 2] + k.cy_px
             outside = ~((p[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))
-            if outside.any():
-                seen = min(seen, float(steps[int(np.argmax(outside))]))
+            if outside.any():  # as far as the last step in view
+                seen = min(seen, float(steps[max(int(np.argmax(outside)) - 1, 0)]))
         return seen
 
-    return (min(nearest(along_minor, along_major, half_minor), in_view(minor)),
-            min(nearest(along_major, along_minor, half_major), in_view(major)))
+    seen_minor, seen_major = nearest(along_minor, along_major, half_minor), nearest(along_major, along_minor, half_major)
+    view_minor, view_major = in_view(minor), in_view(major)
+    return Room((min(seen_minor, view_minor), min(seen_major, view_major)), (view_minor < seen_minor, view_major < seen_major))
 
 
 

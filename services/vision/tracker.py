@@ -27,7 +27,7 @@ import numpy as np
 from common.robot import ROBOT
 from common.robot.kinematics import fk
 from common.schemas import HeightMap, PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
-from services.vision.localization import LocalizationError, hand_room, localize
+from services.vision.localization import LocalizationError, Room, hand_room, localize
 from services.vision.segmentation import SegmentationError, Segmenter
 
 log = logging.getLogger("mobigrasp.vision.tracker")
@@ -65,7 +65,7 @@ class Track:
     axis: tuple[float, float, float] | None = None
     top_z: float | None = None
     support_z: float | None = None
-    clear: tuple[float, float] | None = None
+    clear: Room | None = None
     """The finger room beside it in the frame it was last seen in (``localization.finger_room``)."""
     around: HeightMap | None = None
     """What stands around it in that frame (``localization.surroundings``)."""
@@ -187,7 +187,8 @@ class Tracker:
             frame_ref=frame.ref(),
             mask=track.mask if seen else None, box=box, point_camera_m=point_camera,
             point_base_m=_point(track.point_arm), extent_m=track.extent, major_axis_base=track.axis,
-            top_z_m=track.top_z, support_z_m=track.support_z, clear_m=track.clear, surroundings=track.around,
+            top_z_m=track.top_z, support_z_m=track.support_z, clear_m=track.clear.clear_m if track.clear is not None else None,
+            clear_by_view=track.clear.by_view if track.clear is not None else None, surroundings=track.around,
             confidence=float(np.clip(track.confidence, 0.0, 1.0)), age_ms=max(0.0, (frame.stamp_ns - track.last_seen_ns) / 1e6),
             lost=track.lost,
         )
