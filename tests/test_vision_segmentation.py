@@ -211,6 +211,22 @@ def test_size_position_and_distance_words():
         g.ground("the green ball", regions)
 
 
+def _look_view(scene, name: str):
+    """The wrist frame of ``scene`` from the look pose, settled, and the mask of object ``name`` (the twin's truth)."""
+    from services.sim.config import LOOK_POSE_RAD
+    from services.sim.sensors import WristCamera
+    from services.sim.truth import capture
+    from services.sim.twin import Twin
+
+    twin = Twin(scene)
+    twin.place_arm(LOOK_POSE_RAD)
+    twin.step(200)
+    camera = WristCamera(twin.model)
+    frame, _, geoms = capture(twin, camera, 1)
+    camera.close()
+    return frame, geoms == twin.model.geom(name).id
+
+
 @pytest.mark.parametrize("colour", ["blue", "black"])
 def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     """How far from an object's centre the fingers may open, along its two axes, in the strip
@@ -219,11 +235,7 @@ def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     blank it leaves counts): the room across that face is the gap; across the other, free."""
     import dataclasses
 
-    from services.sim.config import LOOK_POSE_RAD
     from services.sim.scene import make_scene
-    from services.sim.sensors import WristCamera
-    from services.sim.truth import capture
-    from services.sim.twin import Twin
     from services.vision.localization import ROOM_M, finger_room
     from services.vision.tracker import FINGER_STRIP_M
 
@@ -233,13 +245,7 @@ def test_the_finger_room_beside_an_object_is_the_gap_to_its_neighbour(colour):
     half = cube.half_size_m[0]
     block = dataclasses.replace(cube, name="obj1_block", kind="block", color=colour, half_size_m=(0.02, 0.03, half),
                                 position_m=(x0, y0 - (half + 0.008 + 0.03), cube.position_m[2]))
-    twin = Twin(dataclasses.replace(base, objects=(cube, block)))
-    twin.place_arm(LOOK_POSE_RAD)
-    twin.step(200)
-    camera = WristCamera(twin.model)
-    frame, _, geoms = capture(twin, camera, 1)
-    camera.close()
-    mask = geoms == twin.model.geom(cube.name).id
+    frame, mask = _look_view(dataclasses.replace(base, objects=(cube, block)), cube.name)
     loc = localize(frame, mask)
     room = finger_room(frame, mask, loc, FINGER_STRIP_M)
     assert room is not None
@@ -275,9 +281,6 @@ def test_a_room_that_ends_at_the_image_edge_is_marked_so():
     from common.robot.kinematics import T_base_arm, T_flange_camera, fk
     from services.sim.config import LOOK_POSE_RAD
     from services.sim.scene import make_scene
-    from services.sim.sensors import WristCamera
-    from services.sim.truth import capture
-    from services.sim.twin import Twin
     from services.vision.localization import finger_room
     from services.vision.tracker import FINGER_STRIP_M
 
@@ -293,13 +296,7 @@ def test_a_room_that_ends_at_the_image_edge_is_marked_so():
     mid = on_table(k.cx_px, k.cy_px)
     half_px = cube.half_size_m[0] * 1.5 * k.fx_px / float(np.linalg.norm(mid - T[:3, 3]))  # its half width (a diagonal's worth), in pixels
     x, y, _ = on_table(k.width_px - 1 - half_px - 12, k.cy_px)  # its side 12 px or so in from the right edge: the room beyond, out of view
-    twin = Twin(dataclasses.replace(base, objects=(dataclasses.replace(cube, position_m=(float(x), float(y), z), yaw_rad=0.0, color="orange"),)))
-    twin.place_arm(LOOK_POSE_RAD)
-    twin.step(200)
-    camera = WristCamera(twin.model)
-    frame, _, geoms = capture(twin, camera, 1)
-    camera.close()
-    mask = geoms == twin.model.geom(cube.name).id
+    frame, mask = _look_view(dataclasses.replace(base, objects=(dataclasses.replace(cube, position_m=(float(x), float(y), z), yaw_rad=0.0, color="orange"),)), cube.name)
     assert mask.any() and not mask[:, -1].any()  # whole in view
     loc = localize(frame, mask)
     room = finger_room(frame, mask, loc, FINGER_STRIP_M, room_m=0.1)  # looked for farther than the view shows beside it
