@@ -375,6 +375,37 @@ def test_a_contact_is_the_tool_pressing_along_its_motion_not_the_model_error_acr
         assert (found[-1] is not None) == contact, (axis, push)
 
 
+def test_an_estimate_swinging_from_state_to_state_is_not_a_contact_and_a_growing_one_is_found_as_soon():
+    """The false contacts traced in bench/pick.py (no object touched): the estimate along the
+    motion swinging up and down on alternate states (7.1, -5, 6.3 N ...), which the median of
+    three took for a contact. A contact growing from state to state is found at the same state
+    as before; a single spike is still not one."""
+    from services.motion.contact import ContactWatch
+
+    class Sensor:
+        def __init__(self) -> None:
+            self.now = np.zeros(3)
+
+        def force(self, q, effort, acceleration=None):
+            return self.now
+
+    def first_contact(along: list[float]) -> int | None:
+        sensor = Sensor()
+        watch = ContactWatch(sensor, 6.0, axis=(0, 0, -1))  # type: ignore[arg-type]
+        for _ in range(3):
+            watch.check(None, None)
+        for i, f in enumerate(along):
+            sensor.now = np.array([0.0, 0.0, -f])
+            if watch.check(None, None) is not None:
+                return i
+        return None
+
+    assert first_contact([0.0, 7.1, -5.0, 6.3, -4.0, 6.8, -6.0, 6.6, -3.0]) is None  # swinging: no contact
+    assert first_contact([0.0, 0.0, 9.0, 0.0, 0.0, 0.0]) is None  # one state's spike
+    assert first_contact([0.0, 1.0, 3.0, 6.5, 9.0, 14.0]) == 4  # growing: when the median of three passes 6 N
+    assert first_contact([0.0, 6.1, -3.0, 22.3, 30.0]) == 3  # landing hard after a swing: at once
+
+
 def _pixel(q, point) -> tuple[float, float, float]:
     """(u, v, depth) of ``point`` (the arm's base frame) in the wrist camera at ``q``."""
     T = np.linalg.inv(fk(q, "camera"))

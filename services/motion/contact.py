@@ -87,8 +87,11 @@ class Contact:
 
 class ContactWatch:
     """Contact along one motion: ``check`` each new joint state; a ``Contact`` once the tool force
-    has changed by more than ``threshold_n`` (the median of the last three states) from the
-    reference: the mean of the first
+    has changed by more than ``threshold_n`` from the reference, both in the median of the last
+    three states' changes (one state's spike is not a contact) and in the mean of the last two
+    (an estimate that swings from state to state, up one and down the next, is not either: the
+    inertia taken out with the acceleration from jittered state stamps; a contact grows from
+    state to state, and is found at the same state by both). The reference is the mean of the first
     ``reference_states`` states it was given (the arm at rest: a servo still settling from the
     last move reads its own inertia and tracking error, not a contact). With ``axis`` (the
     motion's direction, base frame), what counts is the change along it: the tool pressing on
@@ -105,6 +108,7 @@ class ContactWatch:
         self._last: tuple[np.ndarray, float] | None = None
         self.history: list[float] = []
         """The last magnitudes (N), newest last: what a contact report shows."""
+        self._changes: list[np.ndarray] = []
 
     def check(self, q, effort, velocity=None, stamp_s: float | None = None) -> Contact | None:
         """One joint state: positions, efforts, and (where measured) velocities with the state's
@@ -121,13 +125,19 @@ class ContactWatch:
                 self.reference = np.mean(self._first, axis=0)
             return None
         change = force - self.reference
-        # the estimate is the force the tool applies: what it runs into pushes it along the motion
-        magnitude = float(np.linalg.norm(change)) if self.axis is None else max(0.0, float(change @ self.axis))
+        magnitude = self._along(change)
         self.peak_n = max(self.peak_n, magnitude)
         self.history.append(magnitude)
         del self.history[:-20]
+        self._changes.append(change)
+        del self._changes[:-2]
         # the median of the last three: one state's spike (a servo's step as a waypoint starts, a
-        # setpoint late on a loaded machine) is not a contact; a contact grows from state to state
-        steady = float(np.median(self.history[-3:]))
+        # setpoint late on a loaded machine) is not a contact; the mean of the last two: nor is an
+        # estimate swinging by several newtons each way from one state to the next
+        steady = min(float(np.median(self.history[-3:])), self._along(np.mean(self._changes, axis=0)))
         self.peak_steady_n = max(self.peak_steady_n, steady)
         return Contact(change, steady) if len(self.history) >= 3 and steady > self.threshold_n else None
+
+    def _along(self, change: np.ndarray) -> float:
+        """The force the tool applies: what it runs into pushes it along the motion (``axis``)."""
+        return float(np.linalg.norm(change)) if self.axis is None else max(0.0, float(change @ self.axis))
