@@ -37,15 +37,21 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
     handle = await ActionClient(bus, keys.GRASP).send_goal(GraspGoal(prompt=SegmentationPrompt(text="the purple block"), profile="normal"))
     phases = []
 
+    details = []
+
     async def follow() -> None:
         async for f in handle.feedback():
-            phases.append(f.phase)
+            if not phases or phases[-1] != f.phase:
+                phases.append(f.phase)
+            details.append((f.phase, f.detail))
     follower = asyncio.create_task(follow())
     result = await handle.result(timeout_s=90)
     await asyncio.sleep(0.3)
     follower.cancel()
     assert result.outcome == "succeeded" and result.held, (result.phase, result.reason, result.attempts)
-    assert phases == PHASES
+    assert phases == PHASES, details  # each phase once, in order; locate may report twice:
+    locates = [detail for phase, detail in details if phase == "locate"]
+    assert len(locates) == 1 or (len(locates) == 2 and "looking at it" in locates[1]), locates  # the camera turned to a target at the view's edge
     await asyncio.sleep(1.0)
     after = await object_truth(bus, "obj1_block")
     assert after.position_m[2] - before.position_m[2] > 0.07  # lifted 10 cm with the arm
@@ -130,7 +136,8 @@ async def test_an_object_out_of_reach_is_picked_up_after_the_base_brings_it_clos
 
     async def follow() -> None:
         async for f in handle.feedback():
-            phases.append(f.phase)
+            if not phases or phases[-1] != f.phase:  # a phase reported again (the camera turned to the target) counts once
+                phases.append(f.phase)
     follower = asyncio.create_task(follow())
     result = await handle.result(timeout_s=150)
     await asyncio.sleep(0.5)
