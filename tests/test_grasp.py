@@ -38,11 +38,15 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
     phases = []
 
     details = []
+    states = bus.subscribe(keys.JOINT_STATE, policy="latest")
+    closing_at = []  # the arm's fastest joint when the fingers start to close
 
     async def follow() -> None:
         async for f in handle.feedback():
             if not phases or phases[-1] != f.phase:
                 phases.append(f.phase)
+                if f.phase == "grasp":
+                    closing_at.append(max(map(abs, (await states.recv(timeout_s=2)).velocity[:5])))
             details.append((f.phase, f.detail))
     follower = asyncio.create_task(follow())
     result = await handle.result(timeout_s=90)
@@ -52,6 +56,7 @@ async def test_a_prompted_object_is_picked_up(bus, procs):
     assert phases == PHASES, details  # each phase once, in order; locate may report twice:
     locates = [detail for phase, detail in details if phase == "locate"]
     assert len(locates) == 1 or (len(locates) == 2 and "looking at it" in locates[1]), locates  # the camera turned to a target at the view's edge
+    assert closing_at and closing_at[0] < 0.1, closing_at  # the fingers close on an arm at rest (it trailed the approach at 0.2-0.4 rad/s)
     await asyncio.sleep(1.0)
     after = await object_truth(bus, "obj1_block")
     assert after.position_m[2] - before.position_m[2] > 0.07  # lifted 10 cm with the arm

@@ -904,6 +904,17 @@ class GraspRun:
         try:
             for q in line:
                 await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+            # the setpoints are through, the servos are not: capped, they trail them by a centimetre
+            # or two and go on down; the fingers close on an arm at rest, and until then it is capped
+            # and felt (closing on an arm still settling dragged an egg down into the table at 6-7 N)
+            deadline = time.monotonic() + REST_WAIT_S
+            while not at_rest():
+                self.watch()
+                feel()
+                if time.monotonic() > deadline:
+                    log.info("grasp %s: the arm not at rest %g s after the approach; closing as it is", self.ctx.goal_id, REST_WAIT_S)
+                    break
+                await asyncio.sleep(1.0 / self.s.control_hz)
         finally:
             self.arm.limit_effort(None)
         log.info("grasp %s: approach done, peak tool force change %.1f N (%.1f N steady; the limit %g N)", self.ctx.goal_id,
