@@ -32,7 +32,8 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
 * ``approach``: the straight line down to the grasp pose at ``approach_speed_scale`` (too close
   for the camera: the estimate is final), watching the tool force the joint torques give beyond
   gravity and inertia (``contact.py``): a contact on the way down (a finger on the object, the
-  table) holds the arm where it is measured, so the servos stop pressing. ``grasp``: ``grip``
+  table) holds the arm where it is measured, so the servos stop pressing; the setpoints through,
+  the arm settles at rest, still capped and watched, before the fingers close. ``grasp``: ``grip``
   with the goal's force profile. ``verify``: the gripper reports ``holding`` with the fingers
   apart (not closed on nothing). ``lift``: up ``lift_height_m``, and the hold verified again.
 
@@ -123,7 +124,8 @@ TILT_INSTEAD_M = 0.12  # out of the top-down reach by less than this drive: the 
 BASE_PROGRESS = 0.8  # a base approach that leaves the target more than this share of the last distance to go made no headway
 ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
-REST_WAIT_S = 2.0  # how long the approach waits for rest before it takes the reference anyway
+CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
+REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
 FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, GraspOutcome.OUT_OF_REACH
 T = TypeVar("T")
@@ -174,6 +176,10 @@ class Arm(Protocol):
 
     def hold_measured(self, why: str) -> None:
         """Stop at once where the arm is measured to be (the servos stop pushing: a contact)."""
+
+
+class _CloseHere(Exception):
+    """A contact at the bottom of the approach: the fingers are around the object; close there."""
 
 
 def at_view_edge(update: TrackUpdate) -> str | None:
@@ -861,7 +867,10 @@ class GraspRun:
     async def approach(self, line: list[np.ndarray]) -> None:
         """Down the approach line, watching the tool force the joint torques give: a contact on the
         way (a finger on the object, the table) holds the arm where it is measured (the servos stop
-        pressing at once) and ends the attempt, to be retried from a fresh view. The setpoints go
+        pressing at once) and ends the attempt, to be retried from a fresh view; one within
+        ``CLOSE_ON_CONTACT_M`` of the grasp pose (and under half the way down the object's side
+        from its top: not a finger on its top) is a pad on its side or the tips on something low,
+        and the fingers close there. The setpoints go
         out with torque caps (``compliant_limits``): until the contact is sensed, a finger that
         lands on something presses about ``COMPLIANT_FACTOR`` times the threshold, no harder."""
         watch = ContactWatch(self.arm.contact, self.contact_force_n, axis=self.axis)
@@ -887,6 +896,11 @@ class GraspRun:
                 self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
                                        f"(the last states: {', '.join(f'{f:.1f}' for f in watch.history)} N)")
                 above = float(self.arm.tcp_m()[2] - self.aim.grasp_m[2])
+                depth = self.aim.top_z_m - (self.aim.grasp_m[2] - ROBOT.gripper.finger_length_m / 2)  # the tips below the object's top at the grasp pose
+                if above < min(CLOSE_ON_CONTACT_M, depth / 2):
+                    log.info("grasp %s: contact %.0f mm above the grasp pose (%.1f N), the fingers most of the way down its sides: "
+                             "closing there", self.ctx.goal_id, above * 1000, contact.magnitude_n)
+                    raise _CloseHere
                 self.touched.append(self.aim.closing_yaw_rad)  # the next attempt closes another way
                 raise GraspStop(FAILED, f"contact on the way down, {above * 1000:.0f} mm above the grasp pose: {contact.magnitude_n:.1f} N "
                                         f"(limit {self.contact_force_n:g} N); the arm stopped where it was", retry=True)
@@ -902,23 +916,28 @@ class GraspRun:
             feel()
             await asyncio.sleep(1.0 / self.s.control_hz)
         try:
-            for q in line:
-                await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
-            # the setpoints are through, the servos are not: capped, they trail them by a centimetre
-            # or two and go on down; the fingers close on an arm at rest, and until then it is capped
-            # and felt (closing on an arm still settling dragged an egg down into the table at 6-7 N)
-            deadline = time.monotonic() + REST_WAIT_S
-            while not at_rest():
-                self.watch()
-                feel()
-                if time.monotonic() > deadline:
-                    log.info("grasp %s: the arm not at rest %g s after the approach; closing as it is", self.ctx.goal_id, REST_WAIT_S)
-                    break
-                await asyncio.sleep(1.0 / self.s.control_hz)
+            with contextlib.suppress(_CloseHere):  # a contact at the bottom: held where it is, and the fingers close there
+                await self._down(line, feel, at_rest)
         finally:
             self.arm.limit_effort(None)
         log.info("grasp %s: approach done, peak tool force change %.1f N (%.1f N steady; the limit %g N)", self.ctx.goal_id,
                  watch.peak_n, watch.peak_steady_n, self.contact_force_n)
+
+    async def _down(self, line: list[np.ndarray], feel: Callable[[], None], at_rest: Callable[[], JointState | None]) -> None:
+        """The approach's motion: the line, then the arm settling at rest (``approach``)."""
+        for q in line:
+            await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+        # the setpoints are through, the servos are not: capped, they trail them by a centimetre or
+        # two and go on down; the fingers close on an arm at rest, and until then it is capped and
+        # felt (closing on an arm still settling dragged an egg down into the table at 6-7 N)
+        deadline = time.monotonic() + REST_WAIT_S
+        while not at_rest():
+            self.watch()
+            feel()
+            if time.monotonic() > deadline:
+                log.info("grasp %s: the arm not at rest %g s after the approach; closing as it is", self.ctx.goal_id, REST_WAIT_S)
+                return
+            await asyncio.sleep(1.0 / self.s.control_hz)
 
     async def recover(self, why: str) -> None:
         """After a miss: the gripper opened, the arm up off the object and back to the look pose,
