@@ -455,3 +455,23 @@ def test_a_mask_seen_at_the_edge_is_placed_from_its_depth_and_the_capture_pose()
     truth = (fk(frame.joint_state.position, "camera") @ camera)[:3]
     assert _mask_point(frame, mask) == pytest.approx(truth, abs=1e-3)
     assert np.isnan(_mask_point(frame.model_copy(update={"depth": np.zeros_like(depth)}), mask)).all()  # no depth: nowhere
+
+
+def test_a_contact_at_the_bottom_of_the_approach_closes_there_and_one_above_is_retried():
+    """The pads brushing the object's side in the last centimetre are the fingers around it: the
+    grasp closes there. A finger on the object's top (as far above the grasp pose as the tips go
+    below the top) or on a neighbour higher up is a miss to retry; for a low object the bottom
+    centimetre shrinks to half the tips' depth."""
+    from services.motion.grasp import CLOSE_ON_CONTACT_M, closes_at_contact
+    from services.motion.grasp_plan import GraspGeometry
+
+    half = ROBOT.gripper.finger_length_m / 2
+
+    def aim(top_z: float, tips_z: float) -> GraspGeometry:
+        return GraspGeometry(grasp_m=np.array([0.5, 0.0, tips_z + half]), closing_yaw_rad=0.0, open_width_m=0.08, top_z_m=top_z, bottom_z_m=tips_z - 0.008)
+
+    egg = aim(top_z=0.432, tips_z=0.400)  # tips 32 mm below its top
+    assert closes_at_contact(egg, 0.004) and closes_at_contact(egg, CLOSE_ON_CONTACT_M - 1e-4)
+    assert not closes_at_contact(egg, CLOSE_ON_CONTACT_M + 1e-4) and not closes_at_contact(egg, 0.032)  # on its top
+    flat = aim(top_z=0.410, tips_z=0.400)  # tips only 10 mm below its top
+    assert closes_at_contact(flat, 0.004) and not closes_at_contact(flat, 0.006)

@@ -182,6 +182,15 @@ class _CloseHere(Exception):
     """A contact at the bottom of the approach: the fingers are around the object; close there."""
 
 
+def closes_at_contact(aim: GraspGeometry, above_m: float) -> bool:
+    """Whether a contact ``above_m`` above the grasp pose ``aim`` is the fingers around the object
+    (closed there) rather than one landing on it or beside it (retried): within
+    ``CLOSE_ON_CONTACT_M`` of the pose, and under half the tips' way down the object's side (a
+    finger on its top is as far above the pose as the tips go below the top)."""
+    depth = aim.top_z_m - (float(aim.grasp_m[2]) - ROBOT.gripper.finger_length_m / 2)  # the tips below the object's top at the grasp pose
+    return above_m < min(CLOSE_ON_CONTACT_M, depth / 2)
+
+
 def at_view_edge(update: TrackUpdate) -> str | None:
     """Why a view of the target is not one to plan from (its box cut by the image's border, or
     its finger room ending at the image's edge: ``clear_by_view``), or None."""
@@ -896,8 +905,7 @@ class GraspRun:
                 self.arm.hold_measured(f"contact on the approach: {contact.magnitude_n:.1f} N "
                                        f"(the last states: {', '.join(f'{f:.1f}' for f in watch.history)} N)")
                 above = float(self.arm.tcp_m()[2] - self.aim.grasp_m[2])
-                depth = self.aim.top_z_m - (self.aim.grasp_m[2] - ROBOT.gripper.finger_length_m / 2)  # the tips below the object's top at the grasp pose
-                if above < min(CLOSE_ON_CONTACT_M, depth / 2):
+                if closes_at_contact(self.aim, above):
                     log.info("grasp %s: contact %.0f mm above the grasp pose (%.1f N), the fingers most of the way down its sides: "
                              "closing there", self.ctx.goal_id, above * 1000, contact.magnitude_n)
                     raise _CloseHere
