@@ -842,6 +842,8 @@ class GraspRun:
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
         self.target = self.aimed(self.target)
+        log.info("grasp %s: the final estimate: grasp at %s, the object's top %.3f, bottom %.3f, open to %.0f mm", self.ctx.goal_id,
+                 np.round(self.target.grasp_m, 3).tolist(), self.target.top_z_m, self.target.bottom_z_m, self.target.open_width_m * 1000)
         self.precheck(pregrasp, line)
         await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
         self.grip("position", width_m=self.target.open_width_m)
