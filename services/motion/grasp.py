@@ -360,7 +360,7 @@ class GraspRun:
     def reaches(self) -> bool:
         """Whether the grasp solves from where the base stands (top-down, else tilted), on the
         views so far: a target to the side but in reach needs no turn of the base (one standing
-        at a table often cannot turn in place)."""
+        at a table often cannot turn in place). The plan it leaves is redone by ``attempt``."""
         try:
             target = self.estimate()
             try:
@@ -914,13 +914,7 @@ class GraspRun:
                 self.touched.append(self.aim.closing_yaw_rad)  # the next attempt closes another way
                 raise GraspStop(FAILED, f"contact on the way down, {above * 1000:.0f} mm above the grasp pose: {contact.magnitude_n:.1f} N "
                                         f"(limit {self.contact_force_n:g} N); the arm stopped where it was", retry=True)
-        deadline = time.monotonic() + REST_WAIT_S
-        while not at_rest():  # watched like any wait; not at rest in time, the reference is taken as it is
-            self.watch()
-            if time.monotonic() > deadline:
-                log.info("grasp %s: the arm not at rest after %g s: the contact reference from the states as they are", self.ctx.goal_id, REST_WAIT_S)
-                break
-            await asyncio.sleep(1.0 / self.s.control_hz)
+        await self._until_rest(at_rest, None, "the contact reference from the states as they are")
         while watch.reference is None:  # the reference from states at rest
             self.watch()
             feel()
@@ -940,12 +934,18 @@ class GraspRun:
         # the setpoints are through, the servos are not: capped, they trail them by a centimetre or
         # two and go on down; the fingers close on an arm at rest, and until then it is capped and
         # felt (closing on an arm still settling dragged an egg down into the table at 6-7 N)
+        await self._until_rest(at_rest, feel, "closing as it is")
+
+    async def _until_rest(self, at_rest: Callable[[], JointState | None], on_tick: Callable[[], None] | None, otherwise: str) -> None:
+        """Watched like any wait (and ``on_tick`` each period) until the arm is at rest; not at
+        rest within ``REST_WAIT_S``, logged (``otherwise``: what is done instead) and on."""
         deadline = time.monotonic() + REST_WAIT_S
         while not at_rest():
             self.watch()
-            feel()
+            if on_tick is not None:
+                on_tick()
             if time.monotonic() > deadline:
-                log.info("grasp %s: the arm not at rest %g s after the approach; closing as it is", self.ctx.goal_id, REST_WAIT_S)
+                log.info("grasp %s: the arm not at rest after %g s: %s", self.ctx.goal_id, REST_WAIT_S, otherwise)
                 return
             await asyncio.sleep(1.0 / self.s.control_hz)
 
