@@ -290,7 +290,7 @@ class StartedGoals:
 
     async def send(self, client: "ActionClient[G, F, R]", goal: G, goal_id: str, timeout_s: float = 2.0) -> GoalHandle[F, R]:
         """Send a reserved goal (raises what :meth:`ActionClient.send_goal` raises). One that a
-        :meth:`cancel` reached on its way is cancelled as soon as it is accepted; a cancel that
+        :meth:`cancel_sending` reached on its way is cancelled as soon as it is accepted; a cancel that
         gets no answer is logged, and the handle still returned."""
         self.sending.setdefault(goal_id, None)
         try:
