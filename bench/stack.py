@@ -71,7 +71,12 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
                 async for feedback in handle.feedback():
                     await on_feedback(feedback)
             follower = asyncio.ensure_future(follow())
-        result = await handle.result(timeout_s=timeout_s)
+        try:
+            result = await handle.result(timeout_s=timeout_s)
+        except TimeoutError:  # the pick's time is spent: the goal is canceled and waited for, so the next pick finds the arm free
+            await handle.cancel(f"the benchmark's {timeout_s:g} s for this pick are spent")
+            ended = await handle.result(timeout_s=60.0)
+            raise TimeoutError(f"no result in {timeout_s:g} s; canceled, it ended in {ended.phase}: {ended.reason}") from None
         outcome, phase, reason, held = str(result.outcome), str(result.phase), result.reason, result.held
         attempts = [f"{a.phase}: {a.reason}" for a in result.attempts]
     except Exception as exc:

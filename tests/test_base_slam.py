@@ -263,3 +263,43 @@ def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked(
             clock[0] += 0.05
     assert end.value.outcome == "blocked" and run.recoveries == 3
     assert ("recovering", True, False) in phases and ("recovering", False, True) in phases  # it backed off and turned
+
+
+def test_a_slow_turn_in_place_is_progress_and_a_base_that_does_not_turn_is_not():
+    """Turning to the goal's heading by a wall (the collision monitor lets it turn at a fraction
+    of the asked rate) moves the base nowhere, but closes the angle: no recovery while it does;
+    the same turn with the base not turning starts one after ``progress_timeout_s``."""
+    free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
+
+    def ticks(turn_rad_s: float) -> list[str]:
+        clock = [0.0]
+        run = _run(NavigationGoal(mode="pose", pose=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=3.0)), None, clock, progress_timeout_s=2.0)
+        pose, phases = np.zeros(3), []
+        for _ in range(300):  # 15 s: at 0.2 rad/s, the turn of 3 rad takes all of it
+            tick = run.tick(pose.copy(), (0.0, turn_rad_s), lambda: free, 0.05)
+            phases.append(tick.phase)
+            pose[2] += turn_rad_s * 0.05
+            clock[0] += 0.05
+        return phases
+
+    assert "recovering" not in ticks(0.2)
+    stuck = ticks(0.0)
+    assert "recovering" in stuck and stuck.index("recovering") == pytest.approx(2.0 / 0.05, abs=3)
+
+
+def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recoveries():
+    """The collision monitor holds the base a few centimetres from a table's edge, short of the
+    stand pose: backing off and creeping up again ends where it stopped, so the approach ends
+    ``blocked`` after ``progress_timeout_s``, saying how far short, with no recovery tried."""
+    clock = [0.0]
+    free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
+               progress_timeout_s=2.0)
+    phases = []
+    with pytest.raises(NavigationEnded) as end:
+        for _ in range(200):  # the base stays where it is: 0.3 m short of the stand pose, facing the target
+            phases.append(run.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).phase)
+            clock[0] += 0.05
+    assert end.value.outcome == "blocked" and "0.30 m short" in end.value.reason
+    assert "recovering" not in phases and run.recoveries == 0
+    assert len(phases) == pytest.approx(2.0 / 0.05, abs=3)

@@ -105,6 +105,20 @@ async def test_confirmed_prompt_is_tracked_until_canceled(bus, procs):
         while True:  # drain what was in flight, then silence
             await tracks.recv(timeout_s=1.0)
 
+    # a goal's track replaced by the next goal's: the first goal's end (a cancel with its id) stops nothing
+    frame = await frames.recv(timeout_s=20)
+    for track_id in ("g1", "g2"):
+        await bus.publish(keys.OPERATOR_PROMPT, confirm.model_copy(update={"prompt_id": track_id, "frame_ref": frame.ref(), "stamp_ns": now_ns()}))
+        while (await tracks.recv(timeout_s=10)).track_id != track_id:
+            pass
+    await bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=now_ns(), prompt_id="g1", source="click", intent="cancel"))
+    await asyncio.sleep(0.5)
+    assert all(u.track_id == "g2" for u in [await tracks.recv(timeout_s=10) for _ in range(5)])
+    await bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=now_ns(), prompt_id="g2", source="click", intent="cancel"))
+    with pytest.raises(TimeoutError):  # the second goal's end stops its own
+        while True:
+            await tracks.recv(timeout_s=1.0)
+
 
 async def test_text_prompts_through_the_clip_grounder(bus, procs, tmp_path):
     """vision with ``grounder=clip`` (random weights, official layout, merges file beside them):

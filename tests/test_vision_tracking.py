@@ -69,3 +69,44 @@ def test_odom_point_applies_the_base_pose():
     x, y, z = odom_point(odom, (0.5, 0.0, 0.1))
     mount = ROBOT.base.arm_mount_xyz_m
     assert (x, y, z) == pytest.approx((1.0, 2.0 + 0.5 + mount[0], 0.1 + mount[2]))
+
+
+def test_a_target_first_seen_cut_by_the_border_is_still_found_when_seen_whole():
+    """Seed 4's orange cup, the arm turned so that the image's border cuts it: the estimate from
+    the part in view is 6 cm from where the whole view puts it, more than the jump gate allows.
+    Turned back to where the camera sees it whole, the tracker takes the new view all the same
+    (the gate widens by the size seen after a cut view), and its point is over the cup's centre;
+    without the widening it is a miss."""
+    from services.sim.truth import LOOK_POSE_RAD, true_centre_arm
+    from services.vision.tracker import cut_by_border
+
+    _, _, _, twin = view(4)
+    camera = WristCamera(twin.model)
+    segmenter = RGBDSegmenter()
+    cup = twin.model.geom("obj1_cup").id
+    frames = {}
+    for seq, pan in enumerate((0.35, 0.0)):
+        q = np.array(LOOK_POSE_RAD, dtype=float)
+        q[0] += pan
+        twin.set_arm_target(q)
+        twin.step(400)
+        frame, _, geoms = capture(twin, camera, seq)
+        ys, xs = np.nonzero(geoms == cup)
+        frames[pan] = frame, (float(np.median(xs)), float(np.median(ys)))
+    camera.close()
+    centre = true_centre_arm(twin, "obj1_cup")
+    cut, (x, y) = frames[0.35]
+    mask = segmenter.predict(segmenter.set_image(cut), SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),)))[0].mask
+    assert cut_by_border(mask)
+    for widened in (True, False):
+        tracker = Tracker(segmenter)
+        start = tracker.start("cup", cut, mask)
+        assert tracker.track is not None and tracker.track.cut
+        tracker.track.cut = widened
+        update = tracker.update(frames[0.0][0])
+        if widened:
+            assert update.mask is not None and update.age_ms == 0 and not tracker.track.cut
+            assert np.linalg.norm(np.subtract(update.point_base_m, start.point_base_m)) > tracker.max_jump_m  # the jump it took
+            assert np.linalg.norm(np.subtract(update.point_base_m, centre)[:2]) < 0.01  # over the cup's centre
+        else:
+            assert update.mask is None and update.age_ms > 0

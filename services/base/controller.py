@@ -80,6 +80,8 @@ class ControlOutput:
     linear_m_s: float
     angular_rad_s: float
     status: ControlStatus
+    turn_left_rad: float = 0.0
+    """Turning in place (``rotating``, ``aligning``): the angle still to turn, rad (its size)."""
 
 
 wrap_angle = wrap  # an angle in (-pi, pi], rad (the base's one helper, frames.py)
@@ -139,7 +141,7 @@ class RegulatedPurePursuit:
         elif abs(heading_error) < p.rotate_to_heading_exit_angle_rad:
             self._rotating = False
         if self._rotating:
-            out = self._limited(0.0, self._turn_rate(heading_error), dt, "rotating")
+            out = self._limited(0.0, self._turn_rate(heading_error), dt, "rotating", abs(heading_error))
             self._check_collision(x, y, yaw, out, costmap, max_angle_rad=abs(heading_error))
             return out
 
@@ -184,8 +186,8 @@ class RegulatedPurePursuit:
         yaw_error = 0.0 if goal_yaw_rad is None else wrap_angle(goal_yaw_rad - yaw)
         # aim at half the tolerance, so that braking the turn does not end on the tolerance's edge
         if abs(yaw_error) > self.params.goal_yaw_tolerance_rad / 2:
-            return self._limited(0.0, self._turn_rate(yaw_error), dt, "aligning")
-        out = self._limited(0.0, 0.0, dt, "aligning")
+            return self._limited(0.0, self._turn_rate(yaw_error), dt, "aligning", abs(yaw_error))
+        out = self._limited(0.0, 0.0, dt, "aligning", abs(yaw_error))
         return out if (out.linear_m_s, out.angular_rad_s) != (0.0, 0.0) else ControlOutput(0.0, 0.0, "arrived")
 
     def _turn_rate(self, error_rad: float) -> float:
@@ -195,7 +197,7 @@ class RegulatedPurePursuit:
                    p.rotation_gain_per_s * abs(error_rad))
         return math.copysign(rate, error_rad)
 
-    def _limited(self, linear: float, angular: float, dt: float, status: ControlStatus) -> ControlOutput:
+    def _limited(self, linear: float, angular: float, dt: float, status: ControlStatus, turn_left_rad: float = 0.0) -> ControlOutput:
         """A command within the speed limits and reachable from the last one within ``dt``."""
         p = self.params
         last_linear, last_angular = self._last
@@ -203,7 +205,7 @@ class RegulatedPurePursuit:
         linear = min(max(linear, last_linear - dv, -p.max_linear_m_s), last_linear + dv, p.max_linear_m_s)
         angular = min(max(angular, last_angular - dw, -p.max_angular_rad_s), last_angular + dw, p.max_angular_rad_s)
         self._last = (linear, angular)
-        return ControlOutput(linear, angular, status)
+        return ControlOutput(linear, angular, status, turn_left_rad)
 
     def _check_collision(self, x: float, y: float, yaw: float, out: ControlOutput, costmap: Costmap | None,
                          max_distance_m: float = math.inf, max_angle_rad: float = math.inf) -> None:

@@ -11,10 +11,12 @@ keeps it in view. A target the tracker reports lost stops the base until it is s
 tracker searches wider meanwhile); not found within ``track_stale_s`` of standing, the goal ends
 ``lost_target``.
 
-No progress along the path for ``progress_timeout_s`` (blocked by the collision monitor, or
-circling), no plan, or a command the controller finds would touch something starts a recovery:
+No progress along the path (nor in a turn in place) for ``progress_timeout_s`` (blocked by the
+collision monitor, or circling), no plan, or a command the controller finds would touch something starts a recovery:
 stop, then back off (0.3 m), or turn in place, in turn, each followed by a fresh plan; after
-``max_recoveries`` the goal ends ``blocked``. Nothing here touches the bus or the motors: ``tick`` returns the
+``max_recoveries`` the goal ends ``blocked``. An approach stopped on its last straight line
+(within ``direct_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at once,
+saying how far short: backing off and creeping up again ends where it stopped. Nothing here touches the bus or the motors: ``tick`` returns the
 command, and the collision monitor has the last word on it.
 """
 
@@ -56,6 +58,8 @@ class NavigationParams:
     direct_m: float = 0.6
     """Approach: this close to the stand pose, drive the straight line instead of a plan, m."""
     progress_m: float = 0.05
+    progress_rad: float = 0.1
+    """A turn in place (to face the path, or to the goal's heading) closing the angle left by this is progress too, rad."""
     progress_timeout_s: float = 6.0
     max_recoveries: int = 3
     backoff_m_s: float = 0.1
@@ -109,6 +113,8 @@ class NavigationRun:
         self._planned_goal: np.ndarray | None = None
         self._best = math.inf
         self._best_at = clock()
+        self._turn_best = math.inf
+        """The least angle left of the present turn in place (``progress_rad``): a base turning slowly by a wall is not stuck."""
         self.recoveries = 0
         self._recovery: tuple[str, float | None, float] | None = None  # (kind, until, stop waiting for stillness at)
         self._still_since: float | None = None
@@ -173,8 +179,10 @@ class NavigationRun:
     def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
         """The line of approach (the direction from the stand pose to the target): ``heading``
         (from where the base is) if the footprint has room on it (``STAND_SLACK_M``); else the
-        line last chosen, if it still has; else the free one nearest ``heading``, in steps of
-        ``STAND_STEP_RAD`` either way (nowhere free: ``heading``, and the goal ends as it would have)."""
+        line last chosen, if it still has; else the free one nearest the line last chosen (or
+        ``heading``, the first time), in steps of ``STAND_STEP_RAD`` either way: a line that the
+        live scan closes moves to its neighbour, not to the far side of the target (nowhere free:
+        ``heading``, and the goal ends as it would have)."""
         def free(h: float) -> bool:  # room to stand on the line STAND_SLACK_M back from the stand pose
             x, y, yaw = self._stand_at(target, h)
             return not costmap.pose_collides(x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw)
@@ -184,9 +192,10 @@ class NavigationRun:
         if self._line is not None and free(self._line):
             return self._line
         steps = int(round(math.pi / STAND_STEP_RAD))
+        centre = heading if self._line is None else self._line
         for k in range(1, steps + 1):
             for side in (1.0, -1.0):
-                h = wrap(heading + side * k * STAND_STEP_RAD)
+                h = wrap(centre + side * k * STAND_STEP_RAD)
                 if free(h):
                     if self._line is None or abs(wrap(h - self._line)) > 1e-6:
                         log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead",
@@ -232,11 +241,21 @@ class NavigationRun:
         elif to_go > self._best + 2 * self.p.progress_m and now - self._planned_at < 1e-6:
             self._best, self._best_at = to_go, now  # a longer way round was just planned
         elif now - self._best_at > self.p.progress_timeout_s:
+            if direct:  # creeping up to the target, stopped: as near as it gets (a table's edge); going round does not bring it nearer
+                raise NavigationEnded("blocked", f"stopped {remaining:.2f} m short of the stand pose, no progress for "
+                                                 f"{self.p.progress_timeout_s:g} s on the straight line to it")
             return self._start_recovery(now, remaining, f"no progress for {self.p.progress_timeout_s:g} s")
         try:
             out = self.controller.compute(tuple(pose), tuple(velocity), self.path, None if direct else costmap(), dt)  # type: ignore[arg-type]
         except CollisionAheadError as exc:
             return self._start_recovery(now, remaining, str(exc))
+        if out.status in ("rotating", "aligning"):
+            if self._turn_best == math.inf:
+                self._turn_best = out.turn_left_rad
+            elif out.turn_left_rad < self._turn_best - self.p.progress_rad:
+                self._turn_best, self._best_at = out.turn_left_rad, now
+        else:
+            self._turn_best = math.inf
         if out.status == "arrived":
             v = abs(float(velocity[0])) + abs(float(velocity[1]))
             if v < 0.02:

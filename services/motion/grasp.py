@@ -578,9 +578,9 @@ class GraspRun:
         base creeping up to a table often stops short. Else the base brings the target into reach
         (``approach_base``: the base's Approach action on this track, as often as
         ``max_base_approaches``, while each brings it nearer) and the grasp is solved again from
-        views taken after the base stopped; where the base cannot (not allowed, none alive, or
-        stopped short), the tilted grasp once more."""
-        left = -1.0
+        views taken after the base stopped; where the base cannot (not allowed, none alive,
+        stopped short, or blocked where it stands: the table's edge), the tilted grasp once more."""
+        left, blocked = -1.0, False
         for attempt in range(self.s.max_base_approaches + 1):
             try:
                 return self.solve(target)
@@ -592,10 +592,10 @@ class GraspRun:
                     with contextlib.suppress(GraspStop):
                         return self.solve_tilted(target, stop)
                 if (stop.standoff is None or not self.goal.allow_base_motion or attempt == self.s.max_base_approaches
-                        or not self.alive["base"] or (left >= 0 and far > BASE_PROGRESS * left)):
+                        or not self.alive["base"] or (left >= 0 and far > BASE_PROGRESS * left) or blocked):
                     return self.solve_tilted(target, stop)
                 left = far
-                await self.approach_base(target, stop.standoff)
+                blocked = await self.approach_base(target, stop.standoff)
                 await self.feedback("ik", "from views after the base stopped")
                 self.target = target = self.estimate()
         raise AssertionError("unreachable")  # the loop returns or raises
@@ -612,13 +612,14 @@ class GraspRun:
         log.info("grasp %s: out of the top-down reach; tilted %.0f deg outwards", self.ctx.goal_id, math.degrees(OBLIQUE_TILT_RAD))
         return planned
 
-    async def approach_base(self, target: GraspGeometry, stand: Standoff) -> None:
+    async def approach_base(self, target: GraspGeometry, stand: Standoff) -> bool:
         """Drive the base until the target is ``stand`` away (the standoff ``ik.standoff`` gave, in
         the arm's base frame), guided by the track, the target kept where the camera looks (the
         arm's base yaw as the goal's bearing); then wait for fresh views from there. A target
         farther than ``far_view_m`` is first driven to that far (the camera keeps it in view from
         the pose it was found from), then looked at from the near look pose, and the grasp is
-        solved again from there (the next approach brings it into reach)."""
+        solved again from there (the next approach brings it into reach). True if the base ended
+        blocked where it stands (not from far: the next approach would stop there too)."""
         grasp = target.grasp_m
         standoff_m = math.hypot(grasp[0] - stand.x_m, grasp[1] - stand.y_m) + ROBOT.base.arm_mount_xyz_m[0]
         distance_m = math.hypot(grasp[0], grasp[1])
@@ -633,7 +634,7 @@ class GraspRun:
                               position_tolerance_m=0.02, yaw_tolerance_rad=APPROACH_YAW_TOL_RAD, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
         self._gazed_at = -math.inf
-        await self.navigate(goal, "-base", OUT_OF_REACH, on_tick=self.keep_in_view)
+        outcome = await self.navigate(goal, "-base", OUT_OF_REACH, on_tick=self.keep_in_view)
         await self.wait(lambda: not self.arm.moving, self.s.move_timeout_s, "the look settling after the drive")
         # the points so far are in the arm's frame as it stood before the drive; the base reports
         # success only after standing still, so the views from here on are from where it stopped
@@ -647,6 +648,7 @@ class GraspRun:
             self.track.clear()
         await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
                         "fresh views of the target after the base stopped")
+        return outcome == "blocked" and not far
 
     async def keep_in_view(self) -> None:
         """While the base drives up to the target: the arm turned and the wrist pitched to keep it
@@ -672,7 +674,7 @@ class GraspRun:
             log.info("grasp %s: the look kept as it is: %s", self.ctx.goal_id, exc)
 
     async def navigate(self, goal: NavigationGoal, suffix: str, failed: GraspOutcome,
-                       on_tick: Callable[[], Awaitable[None]] | None = None) -> None:
+                       on_tick: Callable[[], Awaitable[None]] | None = None) -> str:
         """Run a base navigation goal under the grasp's watch (a stop cancels it); a goal that ends
         without a result is ``failed``; one that lost the target, ``lost_target``; one canceled by
         someone else, ``failed``; one that stopped short (blocked, out of time) is logged, and
@@ -709,6 +711,7 @@ class GraspRun:
             raise GraspStop(FAILED, f"the base's goal was canceled: {outcome.reason}")
         if outcome.outcome != "succeeded":
             log.info("grasp %s: the base's goal %s (%s); going on from where it stopped", self.ctx.goal_id, outcome.outcome, outcome.reason)
+        return outcome.outcome
 
     def precheck(self, pregrasp: np.ndarray, line: list[np.ndarray]) -> None:
         support = (self.target.support,) if self.target is not None else ()
@@ -814,6 +817,16 @@ class GraspRun:
         finally:
             tracker.cancel()
             gripper.cancel()
+            await self.stop_tracking()
+
+    async def stop_tracking(self) -> None:
+        """The goal over: the track it started (not one it was given) is stopped, so that vision
+        does not go on following, or searching ever wider for, an object nobody waits for."""
+        if self.track_id != self.ctx.goal_id or self.goal.prompt is None:
+            return
+        with contextlib.suppress(BusError):  # the bus closing at shutdown: vision's track goes with it
+            await self.bus.publish(keys.OPERATOR_PROMPT, OperatorPrompt(stamp_ns=self.now_ns(), prompt_id=self.ctx.goal_id,
+                                                                        source=self._prompt_kind(), intent="cancel"))
 
     async def attempt(self) -> None:
         """One attempt, from a located target to the object held and lifted (``GraspStop`` else)."""

@@ -87,9 +87,15 @@ class VisionService(Service[VisionSettings]):
         return load_driver(SEGMENTERS, s.segmenter, grounder=grounder)
 
     async def _operator(self, prompts) -> None:
-        """``confirm`` starts tracking the prompt's object on the prompt's frame; ``cancel`` stops."""
+        """``confirm`` starts tracking the prompt's object on the prompt's frame; ``cancel`` stops
+        it: an operator's (any id but an earlier track's), or the end of the goal that tracked it
+        (its id). A cancel naming a track that another has replaced since stops nothing."""
+        started: deque[str] = deque(maxlen=64)  # the tracks started, newest last
         async for prompt in prompts:
             if prompt.intent == "cancel":
+                track = self.tracker.track
+                if track is None or (prompt.prompt_id != track.track_id and prompt.prompt_id in started):
+                    continue
                 async with self._tracker_lock:
                     self.tracker.stop()
                 log.info("tracking stopped", extra={"prompt_id": prompt.prompt_id})
@@ -101,6 +107,7 @@ class VisionService(Service[VisionSettings]):
                     async with self._tracker_lock:
                         await asyncio.to_thread(self.tracker.start, prompt.prompt_id, frame, mask,
                                                 self._T_odom_arm(frame.stamp_ns))
+                    started.append(prompt.prompt_id)
                     log.info("tracking started", extra={"prompt_id": prompt.prompt_id})
                 except MobigraspError as exc:  # a confirm that cannot be tracked moves nothing: say why
                     log.warning("cannot track the confirmed prompt", extra={"prompt_id": prompt.prompt_id, "reason": str(exc)})

@@ -4,7 +4,8 @@ on it) moves.
 Each frame: the last 3D estimate (arm base frame, which does not move with the arm) is projected
 into the new frame with FK at that frame's capture joint state; the segmenter is re-prompted
 there (a click, then a small ring of clicks if that misses); the new mask is localized, and
-accepted only if its 3D point is near the prediction and its colour matches the target's. A miss
+accepted only if its 3D point is near the prediction (farther, by the size seen, after a view cut
+by the image's border) and its colour matches the target's. A miss
 lowers the confidence; after ``lost_after`` misses in a row the track is reported lost, and the
 tracker keeps searching a wider ring until the target is seen again.
 
@@ -36,6 +37,16 @@ FINGER_STRIP_M = ROBOT.gripper.finger_depth_m + 0.01
 ODOMETRY_SLIP = 0.15
 """What share of the motion odometry reports a crawler may not have made (its tracks slip, turning
 most): an estimate carried by odometry is that uncertain, and the jump gate widens by as much."""
+CUT_PX = 2
+"""A mask this near the image's border is cut off by it: its point is the visible part's, off the
+object's by up to the part hidden, and the jump gate widens by the size seen (``cut_by_border``)."""
+
+
+def cut_by_border(mask: np.ndarray) -> bool:
+    """Whether ``mask`` reaches the image's border (within ``CUT_PX``): the object goes on beyond it."""
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    return bool(len(xs)) and (xs.min() <= CUT_PX or ys.min() <= CUT_PX or xs.max() >= w - 1 - CUT_PX or ys.max() >= h - 1 - CUT_PX)
 
 
 def _point(v: np.ndarray) -> tuple[float, float, float]:
@@ -69,6 +80,8 @@ class Track:
     """The finger room beside it in the frame it was last seen in (``localization.finger_room``)."""
     around: HeightMap | None = None
     """What stands around it in that frame (``localization.surroundings``)."""
+    cut: bool = False
+    """Last seen cut by the image's border (``cut_by_border``): the next view seen whole may place it farther off."""
     history: list[float] = field(default_factory=list)
     T_odom_arm: np.ndarray | None = None
     carried_m: float = 0.0
@@ -96,7 +109,7 @@ class Tracker:
         clear, around = hand_room(frame, mask, loc, FINGER_STRIP_M)
         self.track = Track(track_id, np.array(loc.point_base_m), colour_signature(frame.color, mask), frame.stamp_ns,
                            mask=mask, extent=loc.extent_m, axis=loc.major_axis, top_z=loc.top_z_m, support_z=loc.support_z_m,
-                           clear=clear, around=around, T_odom_arm=T_odom_arm)
+                           clear=clear, around=around, T_odom_arm=T_odom_arm, cut=cut_by_border(mask))
         return self._update_message(frame, loc.point_camera_m, seen=True)
 
     def stop(self) -> None:
@@ -133,6 +146,7 @@ class Tracker:
             track.clear, track.around = hand_room(frame, mask, loc, FINGER_STRIP_M, support_z_m=track.support_z)
             track.signature = 0.8 * track.signature + 0.2 * colour_signature(frame.color, mask)
             track.last_seen_ns, track.misses, track.lost, track.carried_m = frame.stamp_ns, 0, False, 0.0
+            track.cut = cut_by_border(mask)
             track.confidence = min(1.0, 0.5 + 0.5 * loc.quality)
             return self._update_message(frame, loc.point_camera_m, seen=True)
         track.misses += 1
@@ -170,6 +184,8 @@ class Tracker:
         assert track is not None  # only called while tracking
         jump = float(np.linalg.norm(point - track.point_arm))
         limit = (3 * self.max_jump_m if wide else self.max_jump_m) + track.carried_m
+        if track.cut and track.extent is not None:  # seen in part: the whole may lie up to its seen size farther on
+            limit += max(track.extent[0], track.extent[1])
         if jump > limit:
             return f"{jump * 1000:.0f} mm from the prediction (limit {limit * 1000:.0f})"
         similarity = float(cv2.compareHist(track.signature.astype(np.float32), colour_signature(frame.color, mask), cv2.HISTCMP_CORREL))
