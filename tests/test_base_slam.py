@@ -303,3 +303,23 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     assert end.value.outcome == "blocked" and "0.30 m short" in end.value.reason
     assert "recovering" not in phases and run.recoveries == 0
     assert len(phases) == pytest.approx(2.0 / 0.05, abs=3)
+
+    def held(pose) -> tuple[list[str], NavigationEnded | None]:
+        clock[0] = 0.0
+        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
+                   progress_timeout_s=2.0, track_stale_s=100.0)
+        phases = []
+        try:
+            for _ in range(80):
+                phases.append(run.tick(np.array(pose), (0.0, 0.0), lambda: free, 0.05).phase)
+                clock[0] += 0.05
+        except NavigationEnded as exc:
+            return phases, exc
+        return phases, None
+
+    # at the stand pose, 0.5 rad off its heading, the turn held: as near as it gets, the arm turns the rest
+    phases, end = held([0.3, 0.0, 0.5])
+    assert end is not None and end.outcome == "blocked" and "at the stand pose" in end.reason and "recovering" not in phases
+    # on the way, facing away from the target, the turn held (its corners by a table): it backs off to turn
+    phases, end = held([0.0, 0.0, 2.0])
+    assert end is None and "recovering" in phases

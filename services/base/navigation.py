@@ -14,9 +14,11 @@ tracker searches wider meanwhile); not found within ``track_stale_s`` of standin
 No progress along the path (nor in a turn in place) for ``progress_timeout_s`` (blocked by the
 collision monitor, or circling), no plan, or a command the controller finds would touch something starts a recovery:
 stop, then back off (0.3 m), or turn in place, in turn, each followed by a fresh plan; after
-``max_recoveries`` the goal ends ``blocked``. An approach stopped on its last straight line
-(within ``direct_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at once,
-saying how far short: backing off and creeping up again ends where it stopped. Nothing here touches the bus or the motors: ``tick`` returns the
+``max_recoveries`` the goal ends ``blocked``. An approach held while it drives its last straight
+line (within ``direct_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at
+once, saying how far short: backing off and creeping up again ends where it stopped; so does one
+at its stand pose whose last turn to the heading is held (the arm turns the rest). One held while
+it turns in place on the way (its corners would sweep the table) backs off first, to turn. Nothing here touches the bus or the motors: ``tick`` returns the
 command, and the collision monitor has the last word on it.
 """
 
@@ -115,6 +117,8 @@ class NavigationRun:
         self._best_at = clock()
         self._turn_best = math.inf
         """The least angle left of the present turn in place (``progress_rad``): a base turning slowly by a wall is not stuck."""
+        self._status = "driving"
+        """What the last command did (the controller's ``ControlStatus``): a held approach ends by it."""
         self.recoveries = 0
         self._recovery: tuple[str, float | None, float] | None = None  # (kind, until, stop waiting for stillness at)
         self._still_since: float | None = None
@@ -241,14 +245,18 @@ class NavigationRun:
         elif to_go > self._best + 2 * self.p.progress_m and now - self._planned_at < 1e-6:
             self._best, self._best_at = to_go, now  # a longer way round was just planned
         elif now - self._best_at > self.p.progress_timeout_s:
-            if direct:  # creeping up to the target, stopped: as near as it gets (a table's edge); going round does not bring it nearer
+            if direct and self._status == "driving":  # creeping up to the target, held: as near as it gets (a table's edge)
                 raise NavigationEnded("blocked", f"stopped {remaining:.2f} m short of the stand pose, no progress for "
                                                  f"{self.p.progress_timeout_s:g} s on the straight line to it")
+            if direct and self._status == "aligning":  # there, its turn to the heading held: the arm's yaw makes up the rest
+                raise NavigationEnded("blocked", f"at the stand pose ({remaining:.2f} m), {abs(wrap(goal[2] - pose[2])):.2f} rad off its "
+                                                 f"heading: the turn to it is held")
             return self._start_recovery(now, remaining, f"no progress for {self.p.progress_timeout_s:g} s")
         try:
             out = self.controller.compute(tuple(pose), tuple(velocity), self.path, None if direct else costmap(), dt)  # type: ignore[arg-type]
         except CollisionAheadError as exc:
             return self._start_recovery(now, remaining, str(exc))
+        self._status = out.status
         if out.status in ("rotating", "aligning"):
             if self._turn_best == math.inf:
                 self._turn_best = out.turn_left_rad
