@@ -293,20 +293,20 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     ``blocked`` after ``progress_timeout_s``, saying how far short, with no recovery tried."""
     clock = [0.0]
     free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
-    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.55), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
                progress_timeout_s=2.0)
     phases = []
     with pytest.raises(NavigationEnded) as end:
-        for _ in range(200):  # the base stays where it is: 0.3 m short of the stand pose, facing the target
+        for _ in range(200):  # the base stays where it is: 0.25 m short of the stand pose, facing the target
             phases.append(run.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).phase)
             clock[0] += 0.05
-    assert end.value.outcome == "blocked" and "0.30 m short" in end.value.reason
+    assert end.value.outcome == "blocked" and "0.25 m short" in end.value.reason
     assert "recovering" not in phases and run.recoveries == 0
     assert len(phases) == pytest.approx(2.0 / 0.05, abs=3)
 
-    def held(pose) -> tuple[list[str], NavigationEnded | None]:
+    def held(pose, standoff_m: float = 0.5) -> tuple[list[str], NavigationEnded | None]:
         clock[0] = 0.0
-        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
+        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=standoff_m), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
                    progress_timeout_s=2.0, track_stale_s=100.0)
         phases = []
         try:
@@ -323,3 +323,24 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     # on the way, facing away from the target, the turn held (its corners by a table): it backs off to turn
     phases, end = held([0.0, 0.0, 2.0])
     assert end is None and "recovering" in phases
+    # held 0.45 m short: farther than ``held_near_m``, something on the way, not the table it stands at: recoveries
+    phases, end = held([0.0, 0.0, 0.0], standoff_m=0.35)
+    assert end is None and "recovering" in phases
+
+
+def test_an_approach_round_a_corner_plans_instead_of_driving_the_straight_line_through_it():
+    """Within ``direct_m`` of the stand pose the base drives the straight line, unless the
+    footprint would meet something on it (a post by the way, a table's corner): then it plans."""
+    g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
+    x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
+    post = Costmap(g, (x >= 0.15) & (x <= 0.25) & (y >= 0.4) & (y <= 0.5))
+    clock = [0.0]
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.3), lambda: (np.array([0.6, 0.6]), 0.0, False), clock)
+    start = np.array([0.0, 0.0, math.pi / 4])
+    run.tick(start, (0.0, 0.0), lambda: post, 0.05)
+    stand, path = run.stand, run.path
+    assert stand is not None and path is not None
+    straight = math.hypot(stand[0], stand[1])
+    assert straight < run.p.direct_m and not run._line_free(start, stand, lambda: post)  # near, but the line meets the post
+    assert len(path) > 2 and path.length_m > straight + 0.05  # a plan round it, not the two-point line
+    assert not post.lethal_at(path.points_xy_m[:, 0], path.points_xy_m[:, 1]).any()

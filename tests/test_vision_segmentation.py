@@ -192,6 +192,33 @@ def test_colour_and_kind_find_each_object_from_a_metre_back():
     assert total >= 25 and hits / total >= 0.9, f"{hits}/{total}; missed {missed}"
 
 
+def test_cube_and_block_tell_a_cube_from_a_block_standing_up(views):
+    """Seed 1 has a yellow cube and a yellow block (a box half again as tall as wide): colour
+    alone cannot tell them apart, the depth's height over width does. Over seeds 0-5, every cube
+    or block seen whole (600 px, not at the image's border) measures on its side of ``CUBE_RATIO``."""
+    from services.vision.grounding import CUBE_RATIO
+
+    segmenter = RGBDSegmenter()
+    frame, _, geoms, twin = views[1]
+    emb = segmenter.set_image(frame)
+    truth = {obj.name: mask for obj, mask, _ in visible_objects(twin, geoms, 400)}
+    assert iou(segmenter.predict(emb, SegmentationPrompt(text="the yellow cube"))[0].mask, truth["obj0_cube"]) > 0.7
+    assert iou(segmenter.predict(emb, SegmentationPrompt(text="the yellow block"))[0].mask, truth["obj2_block"]) > 0.7
+    measured = []
+    for frame, _, geoms, twin in views:
+        emb = segmenter.set_image(frame)
+        masks = segmenter.objects(emb)
+        for obj, mask, _ in visible_objects(twin, geoms, 600):
+            ys, xs = np.nonzero(mask)
+            if obj.kind not in ("cube", "block") or xs.min() <= 2 or ys.min() <= 2 or xs.max() >= 637 or ys.max() >= 477:
+                continue
+            found = max(masks, key=lambda m: iou(m, mask))
+            ratio = segmenter._shape_ratio(emb, found)
+            assert ratio is not None and (ratio < CUBE_RATIO) == (obj.kind == "cube"), (twin.spec.seed, obj.name, ratio)
+            measured.append(obj.kind)
+    assert measured.count("cube") >= 4 and measured.count("block") >= 2  # seeds 0-5 show 4 cubes and 2 blocks whole
+
+
 def test_size_position_and_distance_words():
     from services.vision.grounding import Region, WordGrounder
 

@@ -6,8 +6,8 @@ stand pose is computed from the target's latest position in the map (median of t
 views) at every tick, so the goal moves with the track; it lies on the line from the base to the
 target, or, where the footprint has no room at its end (a table's side too near the target), on
 the nearest line round the target where it has. Far from it the base plans there, close to it
-(within ``direct_m``) it drives the straight line, slowly, facing the target, so the wrist camera
-keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
+(within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
+facing the target, so the wrist camera keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
 tracker searches wider meanwhile); not found within ``track_stale_s`` of standing, the goal ends
 ``lost_target``.
 
@@ -15,7 +15,7 @@ No progress along the path (nor in a turn in place) for ``progress_timeout_s`` (
 collision monitor, or circling), no plan, or a command the controller finds would touch something starts a recovery:
 stop, then back off (0.3 m), or turn in place, in turn, each followed by a fresh plan; after
 ``max_recoveries`` the goal ends ``blocked``. An approach held while it drives its last straight
-line (within ``direct_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at
+line (within ``held_near_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at
 once, saying how far short: backing off and creeping up again ends where it stopped; so does one
 at its stand pose whose last turn to the heading is held (the arm turns the rest). One held while
 it turns in place on the way (its corners would sweep the table) backs off first, to turn. Nothing here touches the bus or the motors: ``tick`` returns the
@@ -58,7 +58,9 @@ class NavigationParams:
     approach_speed_m_s: float = 0.2
     replan_s: float = 1.0
     direct_m: float = 0.6
-    """Approach: this close to the stand pose, drive the straight line instead of a plan, m."""
+    """Approach: this close to the stand pose, drive the straight line instead of a plan (where it is free), m."""
+    held_near_m: float = 0.3
+    """Approach: held on the straight line this near the stand pose, it ends ``blocked`` (no recoveries), m."""
     progress_m: float = 0.05
     progress_rad: float = 0.1
     """A turn in place (to face the path, or to the goal's heading) closing the angle left by this is progress too, rad."""
@@ -228,7 +230,7 @@ class NavigationRun:
                                             f"the time budget for this goal is spent")
         if self._recovery is not None:
             return self._recover(now, remaining, velocity)
-        direct = self.goal.mode == "approach" and remaining < self.p.direct_m
+        direct = self.goal.mode == "approach" and remaining < self.p.direct_m and self._line_free(pose, goal, costmap)
         if direct:
             if self.path is None or self._planned_goal is None or self._distance(goal, self._planned_goal) > 0.005 \
                     or abs(wrap(goal[2] - self._planned_goal[2])) > 0.01 or len(self.path) < 2:
@@ -245,10 +247,11 @@ class NavigationRun:
         elif to_go > self._best + 2 * self.p.progress_m and now - self._planned_at < 1e-6:
             self._best, self._best_at = to_go, now  # a longer way round was just planned
         elif now - self._best_at > self.p.progress_timeout_s:
-            if direct and self._status == "driving":  # creeping up to the target, held: as near as it gets (a table's edge)
+            near = direct and remaining < self.p.held_near_m
+            if near and self._status == "driving":  # creeping up to the target, held: as near as it gets (a table's edge)
                 raise NavigationEnded("blocked", f"stopped {remaining:.2f} m short of the stand pose, no progress for "
                                                  f"{self.p.progress_timeout_s:g} s on the straight line to it")
-            if direct and self._status == "aligning":  # there, its turn to the heading held: the arm's yaw makes up the rest
+            if near and self._status == "aligning":  # there, its turn to the heading held: the arm's yaw makes up the rest
                 raise NavigationEnded("blocked", f"at the stand pose ({remaining:.2f} m), {abs(wrap(goal[2] - pose[2])):.2f} rad off its "
                                                  f"heading: the turn to it is held")
             return self._start_recovery(now, remaining, f"no progress for {self.p.progress_timeout_s:g} s")
@@ -290,6 +293,18 @@ class NavigationRun:
                 return
         self.path = path
         self._planned_at, self._planned_goal = self.clock(), goal.copy()
+
+    def _line_free(self, pose, goal, costmap: Callable[[], Costmap]) -> bool:
+        """Whether the footprint, facing along it, is free on the straight line from ``pose`` to
+        ``goal`` (but its last ``STAND_SLACK_M``, where the stand meets the table's edge): a stand
+        round a table's corner is planned to, not driven at through the corner."""
+        length = self._distance(pose, goal) - STAND_SLACK_M
+        if length <= 0.0:
+            return True
+        heading = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+        grid = costmap()
+        c, s = math.cos(heading), math.sin(heading)
+        return not any(grid.pose_collides(pose[0] + d * c, pose[1] + d * s, heading) for d in np.arange(0.05, length + 1e-9, 0.05))
 
     def _straight(self, pose, goal) -> None:
         n = max(2, int(self._distance(pose, goal) / 0.05) + 1)

@@ -1,8 +1,9 @@
 """Text grounding: pick, among candidate segments, the one a phrase describes.
 
 ``WordGrounder`` is the embedded default: it understands colour words ("the red cup"), size words
-("the biggest box"), position words ("on the left", "the nearest object") and tall/flat shape
-words, over the candidates' mean colour, pixel area, image position and depth. Open-vocabulary
+("the biggest box"), position words ("on the left", "the nearest object"), tall/flat shape words
+and "cube" against "block" (the depth's height over width), over the candidates' mean colour,
+pixel area, image position and depth. Open-vocabulary
 models (weights by path) plug in behind the same ``Grounder`` interface: ``clip``
 (``services/vision/clip/grounder.py``) ranks the candidates by CLIP's image-text similarity and
 keeps this module's ordering words (biggest, leftmost, nearest...), which CLIP does not resolve.
@@ -29,7 +30,12 @@ LEFT, RIGHT = {"left", "leftmost"}, {"right", "rightmost"}
 NEAR, FAR = {"near", "nearest", "closest", "close"}, {"far", "farthest", "furthest"}
 MIDDLE = {"middle", "centre", "center", "central"}
 TALL = {"tall", "cup", "mug", "can", "bottle", "glass"}
-FLAT = {"flat", "box", "block", "cube", "brick"}
+FLAT = {"flat", "box", "cube", "brick"}
+"""A block stands taller than wide (``BLOCK``), and its image is as tall as a cup's: not here."""
+CUBE, BLOCK = {"cube", "cubes"}, {"block", "blocks"}
+CUBE_RATIO = 1.35
+"""A box this much taller than its narrow side (``Region.shape_ratio``, from the depth) or more
+reads as a block standing up; less, as a cube (a whole view of a cube measures 1.0-1.15, a block 1.5-2.5)."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +48,9 @@ class Region:
     centre_x_px: float
     depth_m: float
     aspect: float  # image height / width of the segment: > 1.3 reads as tall
+    shape_ratio: float | None = None
+    """Its height above the support over the narrow side of its footprint, from the depth (None:
+    not measured): a cube's is about 1, a block standing up's more (``CUBE_RATIO``)."""
 
 
 class Grounder(Protocol):
@@ -80,6 +89,19 @@ def order(words: set[str], regions: list[Region], keep: list[int]) -> list[int] 
     return None
 
 
+def by_shape(words: set[str], regions: list[Region], keep: list[int]) -> list[int]:
+    """``keep`` narrowed by "cube" (about as tall as wide) or "block" (standing taller than its
+    narrow side), where the depth measured the shape (``Region.shape_ratio``); all of ``keep``
+    where none matches (a cube seen only in part measures tall)."""
+    def ratio(i: int) -> float | None:
+        return regions[i].shape_ratio
+    if words & CUBE and not words & BLOCK:
+        return [i for i in keep if (r := ratio(i)) is not None and r < CUBE_RATIO] or keep
+    if words & BLOCK and not words & CUBE:
+        return [i for i in keep if (r := ratio(i)) is not None and r >= CUBE_RATIO] or keep
+    return keep
+
+
 def colour_name(rgb: np.ndarray, mask: np.ndarray) -> str:
     """The colour word for the median colour under ``mask``."""
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[mask]
@@ -95,13 +117,32 @@ def colour_name(rgb: np.ndarray, mask: np.ndarray) -> str:
     return "red"
 
 
-def describe(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray) -> Region:
+def describe(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, shape_ratio: float | None = None) -> Region:
     ys, xs = np.nonzero(mask)
     z = depth_m[mask]
     z = z[z > 0]
     height, width = ys.max() - ys.min() + 1, xs.max() - xs.min() + 1
     return Region(mask, colour_name(rgb, mask), int(mask.sum()), float(xs.mean()), float(np.median(z)) if len(z) else np.inf,
-                  float(height / max(width, 1)))
+                  float(height / max(width, 1)), shape_ratio)
+
+
+def shape_ratio(points: np.ndarray, height_m: np.ndarray, normal: np.ndarray) -> float | None:
+    """An object's height over the narrow side of its footprint, from its measured ``points``
+    (camera frame, N x 3), their ``height_m`` above the support plane and the plane's unit
+    ``normal``: the 95th percentile height over the 5-95 percentile extent of the points, in the
+    plane, across their principal axis. None from under 30 points."""
+    if len(points) < 30:
+        return None
+    n = np.asarray(normal, dtype=np.float64)
+    u = np.cross(n, [0.0, 1.0, 0.0])
+    u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    v = np.cross(n, u)
+    flat = np.stack([points @ u, points @ v], axis=1)
+    flat = flat - flat.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov(flat.T))
+    along = flat @ axes
+    narrow = float((np.percentile(along, 95, axis=0) - np.percentile(along, 5, axis=0)).min())
+    return float(np.percentile(height_m, 95)) / max(narrow, 1e-3)
 
 
 class WordGrounder:
@@ -121,6 +162,7 @@ class WordGrounder:
             keep = [i for i in keep if regions[i].aspect > 1.1] or keep
         elif words & FLAT and not words & TALL:
             keep = [i for i in keep if regions[i].aspect <= 1.3] or keep
+        keep = by_shape(words, regions, keep)
         if not keep:
             raise SegmentationError(f"no object matches {text!r}")
         ordered = order(words, regions, keep)

@@ -18,7 +18,7 @@ import numpy as np
 
 from common.robot import ROBOT
 from common.schemas import RGBDFrame, SegmentationPrompt
-from services.vision.grounding import Grounder, WordGrounder, describe
+from services.vision.grounding import Grounder, WordGrounder, describe, shape_ratio
 from services.vision.segmentation import Candidate, SegmentationError, check_prompt, stroke_mask
 
 MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
@@ -48,6 +48,7 @@ class RGBDEmbedding:
     rgb: np.ndarray
     labels: np.ndarray  # connected pieces above the plane (0 = none)
     areas: np.ndarray
+    normal: np.ndarray | None = None  # the support plane's unit normal (camera frame, towards the camera)
 
 
 def _object_sized(emb, mask: np.ndarray) -> bool:
@@ -149,7 +150,7 @@ class RGBDSegmenter:
         above = valid & (height > np.maximum(np.float32(MIN_HEIGHT_M), np.float32(NOISE_SIGMAS) * sigma)) & ~edges
         count, labels, stats, _ = cv2.connectedComponentsWithStats(above.astype(np.uint8), connectivity=4)
         lab = cv2.cvtColor(frame.color, cv2.COLOR_RGB2LAB).astype(np.float32)
-        return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, frame.color, labels, stats[:, cv2.CC_STAT_AREA])
+        return RGBDEmbedding((h, w), z, points, valid, edges, height, inliers, lab, frame.color, labels, stats[:, cv2.CC_STAT_AREA], n)
 
     # ------------------------------------------------------------------------------------ prompts
     def predict(self, emb: RGBDEmbedding, prompt: SegmentationPrompt, multimask: bool = False) -> list[Candidate]:
@@ -195,11 +196,19 @@ class RGBDSegmenter:
         masks = self.objects(emb)
         if not masks:
             raise SegmentationError("no object stands on the support plane in view")
-        regions = [describe(emb.rgb, emb.z, m) for m in masks]
+        regions = [describe(emb.rgb, emb.z, m, self._shape_ratio(emb, m)) for m in masks]
         order = self.grounder.ground(text, regions, emb.rgb)
         scores = np.linspace(0.9, 0.5, num=len(order)) if len(order) > 1 else [0.9]
         chosen = [Candidate(masks[i], float(score)) for i, score in zip(order, scores)]
         return chosen if multimask else chosen[:1]
+
+    @staticmethod
+    def _shape_ratio(emb: RGBDEmbedding, mask: np.ndarray) -> float | None:
+        """``grounding.shape_ratio`` of the measured points under ``mask``."""
+        if emb.normal is None:
+            return None
+        seen = mask & emb.valid & np.isfinite(emb.height)
+        return shape_ratio(emb.points[seen].astype(np.float64), emb.height[seen], emb.normal)
 
     def objects(self, emb: RGBDEmbedding) -> list[np.ndarray]:
         """Every object on the support plane, as a mask: pieces a few pixels apart are joined
