@@ -345,13 +345,13 @@ def test_monitor_stops_for_an_obstacle_appearing_close_ahead():
 def test_monitor_slows_in_the_slow_zone():
     gate = monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.2, 0.1, 10 * S)
     assert gate.action == "slow" and gate.reason == "slow-down zone"
-    assert (gate.linear_m_s, gate.angular_rad_s) == (pytest.approx(0.08), pytest.approx(0.04))
+    assert (gate.linear_m_s, gate.angular_rad_s) == (pytest.approx(0.1), pytest.approx(0.05))  # to the 10 cm/s creep, not 0.4 of it
     beside = monitor_with([[0.1, HALF_W + 0.2]]).gate(0.3, 0.0, 10 * S)
-    assert beside.action == "slow" and beside.linear_m_s == pytest.approx(0.12)
+    assert beside.action == "slow" and beside.linear_m_s == pytest.approx(0.12)  # 0.4 of it
     assert monitor_with([[5.0, 0.0]]).gate(-0.5, 0.0, 10 * S).linear_m_s == pytest.approx(-0.2)  # blind rear
-    creep = monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.06, 0.0, 10 * S)  # a creep is slowed to 5 cm/s, no lower
-    assert creep.action == "slow" and creep.linear_m_s == pytest.approx(0.05)
-    assert monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.04, 0.0, 10 * S) == Gate(0.04, 0.0, "pass", "clear")
+    creep = monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.15, 0.0, 10 * S)  # a creep is slowed to 10 cm/s, no lower
+    assert creep.action == "slow" and creep.linear_m_s == pytest.approx(0.1)
+    assert monitor_with([[HALF_L + 0.25, 0.0]]).gate(0.08, 0.0, 10 * S) == Gate(0.08, 0.0, "pass", "clear")
 
 
 def test_monitor_lets_the_base_back_away_from_what_is_in_front():

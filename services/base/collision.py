@@ -38,10 +38,11 @@ class CollisionMonitorParams(Params):
     """Slow-down zone: the footprint grown by this, ahead in the direction of travel."""
     slow_ratio: Annotated[float, Field(gt=0.0, le=1.0)] = 0.4
     """Speeds are scaled by this while a point is in the slow-down zone."""
-    slow_min_linear_m_s: NonNegative = 0.05
-    """...but a command is not slowed below this creep by it (the controller already creeps up to
-    a goal: slowed again, 2 cm/s made a table's last 20 cm take 10 s); the approach check and
-    the stop zone still hold near contact."""
+    slow_min_linear_m_s: NonNegative = 0.1
+    """...but a command is not slowed below this creep by it: the controller already slows near
+    obstacles (to its own 0.1 m/s floor), and slowed again, to 5 cm/s, a drive along a table's
+    side took 40 s a metre; the approach check and the stop zone still hold near contact
+    (braking from 0.1 m/s takes 6 mm, and 1 cm of reaction, inside the 3 cm stop margin)."""
     rotation_margin_m: NonNegative = 0.03
     """A rotation in place stops when a point is within the circumscribed radius plus this."""
     time_before_collision_s: Positive = 1.0
