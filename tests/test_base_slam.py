@@ -320,6 +320,9 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     # at the stand pose, 0.5 rad off its heading, the turn held: as near as it gets, the arm turns the rest
     phases, end = held([0.3, 0.0, 0.5])
     assert end is not None and end.outcome == "blocked" and "at the stand pose" in end.reason and "recovering" not in phases
+    # 3 cm short of it, turned 1.2 rad away (turning in place to face the last 3 cm), held: the same
+    phases, end = held([0.27, 0.0, 1.2])
+    assert end is not None and end.outcome == "blocked" and "at the stand pose (0.03 m)" in end.reason and "recovering" not in phases
     # on the way, facing away from the target, the turn held (its corners by a table): it backs off to turn
     phases, end = held([0.0, 0.0, 2.0])
     assert end is None and "recovering" in phases

@@ -17,7 +17,7 @@ stop, then back off (0.3 m), or turn in place, in turn, each followed by a fresh
 ``max_recoveries`` the goal ends ``blocked``. An approach held while it drives its last straight
 line (within ``held_near_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at
 once, saying how far short: backing off and creeping up again ends where it stopped; so does one
-at its stand pose whose last turn to the heading is held (the arm turns the rest). One held while
+within ``AT_STAND_M`` of its stand pose whose turn in place is held (the arm turns the rest). One held while
 it turns in place on the way (its corners would sweep the table) backs off first, to turn. Nothing here touches the bus or the motors: ``tick`` returns the
 command, and the collision monitor has the last word on it.
 """
@@ -47,6 +47,9 @@ STAND_SLACK_M = 0.08
 back along it from the stand pose: the cells (5 cm) and the collision monitor's stop zone make a
 stand a few centimetres from a table edge look blocked, and the base creeps up as far as it can;
 a table's side 20 cm into the stand is what rules a line out."""
+AT_STAND_M = 0.1
+"""An approach this near its stand pose whose turn in place is held (its corners would sweep the
+table) is as near as it gets: it ends ``blocked`` there, and the arm turns the rest."""
 STAND_STEP_RAD = math.radians(10.0)
 """The lines of approach tried round the target where the one from the base has no room."""
 
@@ -251,7 +254,7 @@ class NavigationRun:
             if near and self._status == "driving":  # creeping up to the target, held: as near as it gets (a table's edge)
                 raise NavigationEnded("blocked", f"stopped {remaining:.2f} m short of the stand pose, no progress for "
                                                  f"{self.p.progress_timeout_s:g} s on the straight line to it")
-            if near and self._status == "aligning":  # there, its turn to the heading held: the arm's yaw makes up the rest
+            if near and self._status in ("aligning", "rotating") and remaining < AT_STAND_M:  # there, its last turn held: the arm's yaw makes up the rest
                 raise NavigationEnded("blocked", f"at the stand pose ({remaining:.2f} m), {abs(wrap(goal[2] - pose[2])):.2f} rad off its "
                                                  f"heading: the turn to it is held")
             return self._start_recovery(now, remaining, f"no progress for {self.p.progress_timeout_s:g} s")
