@@ -237,3 +237,28 @@ async def test_what_is_found_where_the_target_was_last_seen_must_be_near_it():
     assert not await run_with(point + (0.07, 0.0, 0.0))  # the neighbour beside it
     assert not await run_with(np.full(3, np.nan))  # no depth there to tell
     assert confirmed == ["ref"]
+
+
+def test_the_speed_of_a_pushed_target_from_its_newest_views(track):
+    """A target pushed at 3 cm/s along y, seen at 30 frames a second with 2 mm of jitter: the
+    speed over the newest 0.6 s is 3 cm/s; at rest (the same jitter) under the 1 cm/s that
+    counts as moving; from too few views, or views spanning too little time, none."""
+    from services.motion.grasp import MOVING_M_S, STILL_WINDOW_S
+
+    rng = np.random.default_rng(0)
+    assert track.speed_m_s(STILL_WINDOW_S) is None
+    frame_ns = 33_333_333
+    for i in range(30):  # a second of the push
+        jitter = rng.normal(0.0, 0.002, 2)
+        view = update(0.3 + jitter[0], 0.03 * i * frame_ns / 1e9 + jitter[1], seq=1 + i * frame_ns)
+        assert track.offer(view, i / 30)
+    assert track.speed_m_s(STILL_WINDOW_S) == pytest.approx(0.03, abs=0.006)
+    for i in range(30, 60):  # then at rest where the push left it
+        jitter = rng.normal(0.0, 0.002, 2)
+        track.offer(update(0.3 + jitter[0], 0.03 + jitter[1], seq=1 + i * frame_ns), i / 30)
+    speed = track.speed_m_s(STILL_WINDOW_S)
+    assert speed is not None and speed < MOVING_M_S
+    few = TrackFilter("t", min_confidence=0.5, max_jump_m=0.05)
+    for i in range(5):  # five views 10 ms apart: too short a time to tell
+        few.offer(update(0.3, 0.01 * i, seq=1 + i * 10_000_000), i / 100)
+    assert few.speed_m_s(STILL_WINDOW_S) is None

@@ -124,6 +124,8 @@ TILT_INSTEAD_M = 0.12  # out of the top-down reach by less than this drive: the 
 BASE_PROGRESS = 0.8  # a base approach that leaves the target more than this share of the last distance to go made no headway
 ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
+MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
+STILL_WINDOW_S = 0.6  # ... over this much of them
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -843,6 +845,7 @@ class GraspRun:
         await self.feedback("execute", "tracking the target while reaching the pre-grasp pose")
         await self.execute(pregrasp)
         self.tracking_required = False
+        await self.until_still()
         await self.feedback("pregrasp", f"the final estimate from {self.s.settle_updates} of the newest views")
         self.target = self.estimate(self.s.settle_updates)
         try:
@@ -887,6 +890,23 @@ class GraspRun:
         await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
         await asyncio.sleep(self.s.settle_s)
         self.verify(self.gripper, "after the lift: it slipped")
+
+    async def until_still(self) -> None:
+        """At the pre-grasp pose, a target the newest views show moving (``MOVING_M_S``: pushed,
+        carried on by a conveyor) is waited for, at most ``still_timeout_s``, to come to rest: an
+        estimate of where it was when the fingers go down misses it. One still moving then is
+        grasped where it is seen last (a miss is retried from a fresh view)."""
+        speed = self.track.speed_m_s(STILL_WINDOW_S)
+        if speed is None or speed <= MOVING_M_S or self.s.still_timeout_s <= 0.0:
+            return
+        await self.feedback("pregrasp", f"the target moves at {speed * 100:.1f} cm/s: waiting for it to come to rest")
+        try:
+            await self.wait(lambda: True if (v := self.track.speed_m_s(STILL_WINDOW_S)) is None or v <= MOVING_M_S else None,
+                            self.s.still_timeout_s, "the target coming to rest")
+        except GraspStop as stop:
+            if stop.outcome != FAILED or "coming to rest" not in stop.reason:
+                raise
+            log.info("grasp %s: the target still moves after %.0f s: grasped where it was seen last", self.ctx.goal_id, self.s.still_timeout_s)
 
     async def approach(self, line: list[np.ndarray]) -> None:
         """Down the approach line, watching the tool force the joint torques give: a contact on the

@@ -9,6 +9,8 @@ tests drive it with synthetic updates.
   aside once or twice (a partial view, a wrong match); ``jumps_to_accept`` in a row mean the
   object moved, and the last of them is accepted.
 * **Lost**: a ``lost`` update marks the target lost until the next fresh update.
+* **Moving**: the slope of the newest fresh views' positions over their capture time
+  (``speed_m_s``): a target pushed or carried on is waited for before the final estimate.
 * **The estimate**: the median of the ``last`` most confident of the newest ``3 * last`` fresh
   views (confidence in steps of 0.1, the newer first among equals): close up, a dark object's
   depth thins out and its views lose confidence, and the better views before count. The height
@@ -94,6 +96,21 @@ class TrackFilter:
         self.updates.clear()
         self._jumps = 0
         self.set_aside = dict.fromkeys(self.set_aside, 0)
+
+    def speed_m_s(self, window_s: float) -> float | None:
+        """How fast the target moves across the table, m/s: the least-squares slope of the fresh
+        views' x and y over their stamps, those of the newest ``window_s`` (their capture clock);
+        None from fewer than 3 views, or ones spanning under half of it."""
+        newest = self.updates[-1].stamp_ns if self.updates else 0
+        recent = [u for u in self.updates if newest - u.stamp_ns <= window_s * 1e9 and u.point_base_m is not None]
+        if len(recent) < 3:
+            return None
+        t = np.array([(u.stamp_ns - recent[0].stamp_ns) / 1e9 for u in recent])
+        if t[-1] < window_s / 2:
+            return None
+        xy = np.array([u.point_base_m[:2] for u in recent])  # type: ignore[index]
+        slopes = np.polyfit(t, xy, 1)[0]
+        return float(math.hypot(slopes[0], slopes[1]))
 
     def estimate(self, open_margin_m: float, last: int = 1, avoid: tuple[float, ...] = ()) -> GraspGeometry:
         """The grasp from the median of the ``last`` best of the newest views (see the module);
