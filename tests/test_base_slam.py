@@ -293,14 +293,14 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     ``blocked`` after ``progress_timeout_s``, saying how far short, with no recovery tried."""
     clock = [0.0]
     free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
-    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.55), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.68), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
                progress_timeout_s=2.0)
     phases = []
     with pytest.raises(NavigationEnded) as end:
-        for _ in range(200):  # the base stays where it is: 0.25 m short of the stand pose, facing the target
+        for _ in range(200):  # the base stays where it is: 0.12 m short of the stand pose, facing the target
             phases.append(run.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).phase)
             clock[0] += 0.05
-    assert end.value.outcome == "blocked" and "0.25 m short" in end.value.reason
+    assert end.value.outcome == "blocked" and "0.12 m short" in end.value.reason
     assert "recovering" not in phases and run.recoveries == 0
     assert len(phases) == pytest.approx(2.0 / 0.05, abs=3)
 
@@ -326,8 +326,8 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     # on the way, facing away from the target, the turn held (its corners by a table): it backs off to turn
     phases, end = held([0.0, 0.0, 2.0])
     assert end is None and "recovering" in phases
-    # held 0.45 m short: farther than ``held_near_m``, something on the way, not the table it stands at: recoveries
-    phases, end = held([0.0, 0.0, 0.0], standoff_m=0.35)
+    # held 0.25 m short: farther than ``held_near_m``, something on the way (a table's corner), not the edge it stands at: recoveries
+    phases, end = held([0.0, 0.0, 0.0], standoff_m=0.55)
     assert end is None and "recovering" in phases
 
 

@@ -15,7 +15,7 @@ No progress along the path (nor in a turn in place) for ``progress_timeout_s`` (
 collision monitor, or circling), no plan, or a command the controller finds would touch something starts a recovery:
 stop, then back off (0.3 m), or turn in place, in turn, each followed by a fresh plan; after
 ``max_recoveries`` the goal ends ``blocked``. An approach held while it drives its last straight
-line (within ``held_near_m``: the collision monitor holds it at a table's edge) ends ``blocked`` at
+line (within ``held_near_m``, 15 cm: the collision monitor holds it at a table's edge) ends ``blocked`` at
 once, saying how far short: backing off and creeping up again ends where it stopped; so does one
 within ``AT_STAND_M`` of its stand pose whose turn in place is held (the arm turns the rest). One held while
 it turns in place on the way (its corners would sweep the table) backs off first, to turn. Nothing here touches the bus or the motors: ``tick`` returns the
@@ -62,7 +62,7 @@ class NavigationParams:
     replan_s: float = 1.0
     direct_m: float = 0.6
     """Approach: this close to the stand pose, drive the straight line instead of a plan (where it is free), m."""
-    held_near_m: float = 0.3
+    held_near_m: float = 0.15
     """Approach: held on the straight line this near the stand pose, it ends ``blocked`` (no recoveries), m."""
     progress_m: float = 0.05
     progress_rad: float = 0.1
