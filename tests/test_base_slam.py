@@ -221,7 +221,7 @@ def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked(
     goal = NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5)
     free = Costmap(GridGeometry(0.05, -2.0, -2.0, 80, 80), np.zeros((80, 80), bool))
     seen = [(np.array([2.0, 0.0]), 0.0, False)]
-    lost = _run(goal, lambda: seen[0], clock, track_stale_s=1.0)
+    lost = _run(goal, lambda: seen[0], clock, track_stale_s=1.0, lost_wait_s=1.0)
     assert lost.tick(np.zeros(3), (0.0, 0.0), lambda: free, 0.05).linear_m_s > 0.0  # seen: it drives
     seen[0] = (np.array([2.0, 0.0]), 0.2, True)  # the tracker lost it: the base stands while it searches
     for _ in range(19):
@@ -307,7 +307,7 @@ def test_an_approach_held_short_on_its_last_straight_ends_blocked_without_recove
     def held(pose, standoff_m: float = 0.5) -> tuple[list[str], NavigationEnded | None]:
         clock[0] = 0.0
         run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=standoff_m), lambda: (np.array([0.8, 0.0]), 0.0, False), clock,
-                   progress_timeout_s=2.0, track_stale_s=100.0)
+                   progress_timeout_s=2.0, track_stale_s=100.0, lost_wait_s=100.0)
         phases = []
         try:
             for _ in range(80):

@@ -52,5 +52,7 @@ class BaseSettings(ServiceSettings):
     slow_margin_m: float = Field(default=0.25, ge=0.0, le=2.0, description="collision monitor: within this of the footprint the base slows down, m")
     approach_speed_m_s: float = Field(default=0.2, gt=0.0, le=1.0, description="approach: speed limit near a target, m/s")
     approach_track_stale_s: float = Field(default=1.5, gt=0.0, description="approach: no fresh view of the target for this long while still far: lost_target, s")
+    approach_lost_wait_s: float = Field(default=4.0, gt=0.0, description="approach: a target the tracker reports lost is waited for this long, the base "
+                                        "standing, while the tracker searches wider: then lost_target, s")
     progress_timeout_s: float = Field(default=6.0, gt=0.0, description="no progress for this long: a recovery (replan, back off, turn), s")
     max_recoveries: int = Field(default=3, ge=0, le=10, description="recoveries before a goal ends blocked")

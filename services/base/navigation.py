@@ -8,7 +8,7 @@ target, or, where the footprint has no room at its end (a table's side too near 
 the nearest line round the target where it has. Far from it the base plans there, close to it
 (within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
 facing the target, so the wrist camera keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
-tracker searches wider meanwhile); not found within ``track_stale_s`` of standing, the goal ends
+tracker searches wider meanwhile); not found within ``lost_wait_s`` of standing, the goal ends
 ``lost_target``.
 
 No progress along the path (nor in a turn in place) for ``progress_timeout_s`` (blocked by the
@@ -76,6 +76,10 @@ class NavigationParams:
     turn_rad_s: float = 0.6
     turn_s: float = 2.0
     track_stale_s: float = 3.0
+    """Approach: no fresh view for this long while driving (still 0.3 m or more from the stand): ``lost_target``, s."""
+    lost_wait_s: float = 4.0
+    """Approach: the tracker reports the target lost: the base stands this long while it searches
+    wider (a wide search of a dark object takes about a second a frame), then ``lost_target``, s."""
     time_budget_s: float = 40.0
     time_per_m_s: float = 8.0
     """A goal ends ``failed`` when it has taken ``time_budget_s`` plus this per metre of the
@@ -155,7 +159,7 @@ class NavigationRun:
                 self._lost_at = now
             self.target_lost = lost
             if lost:  # the base holds while the tracker searches wider; it ends only if that does not find it
-                if now - self._lost_at > self.p.track_stale_s:
+                if now - self._lost_at > self.p.lost_wait_s:
                     raise NavigationEnded("lost_target", f"the tracker lost {g.track_id} and did not find it again "
                                                          f"in {now - self._lost_at:.1f} s with the base standing")
                 return self.stand if self.stand is not None else np.asarray(pose, dtype=float)
