@@ -126,6 +126,7 @@ ONSET_M = 0.01  # contact sensing starts once the tool is this far down the appr
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
 MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
 STILL_WINDOW_S = 0.6  # ... over this much of them
+UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -894,15 +895,23 @@ class GraspRun:
     async def until_still(self) -> None:
         """At the pre-grasp pose, a target the newest views show moving (``MOVING_M_S``: pushed,
         carried on by a conveyor) is waited for, at most ``still_timeout_s``, to come to rest: an
-        estimate of where it was when the fingers go down misses it. One still moving then is
-        grasped where it is seen last (a miss is retried from a fresh view)."""
+        estimate of where it was when the fingers go down misses it. One the camera stops seeing
+        meanwhile (``UNSEEN_MOVING_S``: pushed out of the view, or the tracker lost it) is looked
+        for again (a retry), not grasped where it was; one still moving at the end is grasped
+        where it is seen last (a miss is retried from a fresh view)."""
         speed = self.track.speed_m_s(STILL_WINDOW_S)
         if speed is None or speed <= MOVING_M_S or self.s.still_timeout_s <= 0.0:
             return
         await self.feedback("pregrasp", f"the target moves at {speed * 100:.1f} cm/s: waiting for it to come to rest")
+
+        def at_rest() -> bool | None:
+            if time.monotonic() - self.track.fresh_at > UNSEEN_MOVING_S:  # moved on out of the view: where it was is no aim
+                raise GraspStop(LOST, f"the target moved on out of the camera's view at the pre-grasp pose (no fresh view for "
+                                      f"{UNSEEN_MOVING_S:g} s)", retry=True)
+            v = self.track.speed_m_s(STILL_WINDOW_S)
+            return True if v is None or v <= MOVING_M_S else None
         try:
-            await self.wait(lambda: True if (v := self.track.speed_m_s(STILL_WINDOW_S)) is None or v <= MOVING_M_S else None,
-                            self.s.still_timeout_s, "the target coming to rest")
+            await self.wait(at_rest, self.s.still_timeout_s, "the target coming to rest")
         except GraspStop as stop:
             if stop.outcome != FAILED or "coming to rest" not in stop.reason:
                 raise
