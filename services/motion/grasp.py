@@ -114,6 +114,7 @@ APPROACH_YAW_TOL_RAD = 0.25
 and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
+LOOK_AGAIN_M = 0.15  # a text prompt looked for again picks the match this near the track's estimate over vision's first
 REFIND_M = 0.03  # a target looked for where it was last seen is what is found there within this of that point
 MAX_EDGE_LOOKS = 3  # a search turns to at most this many of the matches it saw cut by the border
 GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
@@ -204,6 +205,13 @@ def at_view_edge(update: TrackUpdate) -> str | None:
     if update.clear_by_view is not None and any(update.clear_by_view):
         return "the table beside it out of view"
     return None
+
+
+def interior_click(mask: np.ndarray) -> SegmentationPrompt:
+    """A click on ``mask``: its pixel nearest the mask's centroid (on it, even where the outline is not convex)."""
+    ys, xs = np.nonzero(mask)
+    i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
+    return SegmentationPrompt(points=(PromptPoint(x_px=float(xs[i]), y_px=float(ys[i])),))
 
 
 def _mask_point(frame: RGBDFrame, mask: np.ndarray) -> np.ndarray:
@@ -425,17 +433,38 @@ class GraspRun:
 
     async def look_again(self) -> bool:
         """A text prompt segmented again on a fresh view from here, and the track started over
-        from it (after a turn or a drive, the track's carried estimate may be off); whether it was
-        found (a prompt of another kind, or one not found, leaves the track as it is)."""
+        from it (after a turn or a drive, the track's carried estimate may be off): of the
+        matches, the one nearest the track's estimate where that is within ``LOOK_AGAIN_M``
+        (confirmed by a click inside it), else vision's first; whether it was found (a prompt of
+        another kind, or one not found, leaves the track as it is)."""
         if self.goal.prompt is None or not self.goal.prompt.text:
             return False
         await asyncio.sleep(self.s.search_settle_s)
-        found = await self.segment_prompt()
-        if isinstance(found, str):
-            log.info("grasp %s: looking again: %s", self.ctx.goal_id, found)
+        latest = self.track.latest
+        if latest is None or latest.point_base_m is None:
+            found = await self.segment_prompt()
+            if isinstance(found, str):
+                log.info("grasp %s: looking again: %s", self.ctx.goal_id, found)
+                return False
+            self.track.clear()
+            await self.confirm(found)
+            return True
+        # the match nearest where the track placed it: two objects the words fit ("the yellow
+        # cube" beside a yellow block seen in part) are told apart by where the target was
+        segmented = await self._segmented(multimask=True)
+        if isinstance(segmented, str):
+            log.info("grasp %s: looking again: %s", self.ctx.goal_id, segmented)
             return False
+        frame, masks = segmented
+        offs = [float(np.linalg.norm(_mask_point(frame, m.mask) - np.asarray(latest.point_base_m))) for m in masks]
+        near = min(range(len(masks)), key=lambda i: offs[i] if math.isfinite(offs[i]) else math.inf)
         self.track.clear()
-        await self.confirm(found)
+        if near == 0 or not offs[near] <= LOOK_AGAIN_M:
+            await self.confirm(frame.ref())
+            return True
+        log.info("grasp %s: looking again: the match %.0f mm from where the track placed it, not the first (%s)", self.ctx.goal_id,
+                 offs[near] * 1000, f"{offs[0] * 1000:.0f} mm" if math.isfinite(offs[0]) else "at no depth")
+        await self.confirm(frame.ref(), interior_click(masks[near].mask))
         return True
 
     async def confirm(self, ref: FrameRef, prompt: SegmentationPrompt | None = None) -> None:
@@ -462,6 +491,19 @@ class GraspRun:
         whole), where it is (the arm's base frame, from the frame's depth inside the mask; NaN
         where the depth has none); None if it is whole (``where``: where it is, whole or not). Or
         why nothing was found."""
+        found = await self._segmented(prompt)
+        if isinstance(found, str):
+            return found
+        frame, masks = found
+        best, (h, w) = masks[0], frame.depth.shape
+        box = best.box
+        if not where and not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
+            return frame.ref(), None
+        return frame.ref(), _mask_point(frame, best.mask)
+
+    async def _segmented(self, prompt: SegmentationPrompt | None = None, multimask: bool = False) -> tuple[RGBDFrame, list[Any]] | str:
+        """The goal's prompt (or ``prompt``) segmented by vision on the newest wrist frame: the
+        frame and its masks, best first (``multimask``: every candidate); or why nothing was found."""
         prompt = prompt or self.goal.prompt
         assert prompt is not None
         frames = self.bus.subscribe(keys.CAMERA_RGBD, camera="wrist", policy="latest")
@@ -471,19 +513,14 @@ class GraspRun:
             raise GraspStop(LOST, f"no wrist camera frame within {self.s.locate_timeout_s:g} s") from None
         finally:
             frames.close()
-        ref = frame.ref()
-        request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=ref, prompt=prompt)
+        request = SegmentationRequest(request_id=self.ctx.goal_id, frame_ref=frame.ref(), prompt=prompt, multimask=multimask)
         try:
             result = await self.bus.query(keys.SEGMENT, request)
         except (RemoteError, BusError) as exc:
             return f"vision could not segment the prompt: {exc}"
         if not result.masks:
             return "vision found nothing for the prompt"
-        best, (h, w) = result.masks[0], frame.depth.shape
-        box = best.box
-        if not where and not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
-            return ref, None
-        return ref, _mask_point(frame, best.mask)
+        return frame, list(result.masks)
 
     def search_poses(self) -> list[np.ndarray]:
         """Where the wrist camera looks for a target not in view: the far look pose straight
