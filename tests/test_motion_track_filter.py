@@ -262,3 +262,34 @@ def test_the_speed_of_a_pushed_target_from_its_newest_views(track):
     for i in range(5):  # five views 10 ms apart: too short a time to tell
         few.offer(update(0.3, 0.01 * i, seq=1 + i * 10_000_000), i / 100)
     assert few.speed_m_s(STILL_WINDOW_S) is None
+
+
+async def test_only_views_taken_at_the_pregrasp_pose_say_the_target_moves(track):
+    """Views drifting 3 cm/s on the way in (the camera closing in sees more of the object's side)
+    whose newest is older than ``UNSEEN_MOVING_S`` on arriving (the camera too close to see it
+    now): the views so far are final, nothing is waited for. The same views fresh: the target is
+    waited for to come to rest, and the operator is told."""
+    import time
+    from types import SimpleNamespace
+
+    from services.motion.grasp import UNSEEN_MOVING_S, GraspRun
+
+    frame_ns = 33_333_333
+    arrived = time.monotonic()
+    for i in range(30):
+        track.offer(update(0.3, 0.03 * i / 30, seq=1 + i * frame_ns), arrived - 2 * UNSEEN_MOVING_S - (29 - i) / 30)
+    said: list[str] = []
+    waited: list[str] = []
+
+    async def feedback(phase: str, detail: str = "") -> None:
+        said.append(detail)
+
+    async def wait(condition, timeout_s: float, what: str) -> None:
+        waited.append(what)
+
+    run = SimpleNamespace(track=track, s=SimpleNamespace(still_timeout_s=6.0), feedback=feedback, wait=wait, ctx=SimpleNamespace(goal_id="g"))
+    await GraspRun.until_still(run)
+    assert said == [] and waited == []
+    track.fresh_at = time.monotonic()  # the camera still sees it here
+    await GraspRun.until_still(run)
+    assert waited == ["the target coming to rest"] and "waiting for it to come to rest" in said[0], said

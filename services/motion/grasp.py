@@ -935,7 +935,12 @@ class GraspRun:
         estimate of where it was when the fingers go down misses it. One the camera stops seeing
         meanwhile (``UNSEEN_MOVING_S``: pushed out of the view, or the tracker lost it) is looked
         for again (a retry), not grasped where it was; one still moving at the end is grasped
-        where it is seen last (a miss is retried from a fresh view)."""
+        where it is seen last (a miss is retried from a fresh view). Only views the camera still
+        takes here decide: with none for ``UNSEEN_MOVING_S`` on arriving (the camera too close, the
+        tracking handed off), the views so far are final, and their drift (the camera closing in
+        sees more or less of the object's side) is no motion of the target."""
+        if time.monotonic() - self.track.fresh_at > UNSEEN_MOVING_S:
+            return
         speed = self.track.speed_m_s(STILL_WINDOW_S)
         if speed is None or speed <= MOVING_M_S or self.s.still_timeout_s <= 0.0:
             return
