@@ -293,3 +293,82 @@ async def test_only_views_taken_at_the_pregrasp_pose_say_the_target_moves(track)
     track.fresh_at = time.monotonic()  # the camera still sees it here
     await GraspRun.until_still(run)
     assert waited == ["the target coming to rest"] and "waiting for it to come to rest" in said[0], said
+
+
+def test_a_look_pose_that_no_longer_shows_the_estimate_is_turned_to_it():
+    """A retry goes back to the look pose; one set before the base moved on may not show where the
+    track places the target now (the click at the estimate falls off its image): turned to that
+    place (``gaze``), the estimate is near the image's middle."""
+    from types import SimpleNamespace
+
+    from common.robot import ROBOT
+    from common.robot.description import LOOK_NEAR_RAD
+    from common.robot.kinematics import fk
+    from services.motion.grasp import GraspRun
+    from services.motion.grasp_plan import gaze
+
+    q = np.array(LOOK_NEAR_RAD)
+    T = fk(q, "camera")
+    point = T[:3, :3] @ np.array([0.0, 0.0, 0.4]) + T[:3, 3]
+    track = TrackFilter("t", 0.5, 0.05)
+    track.offer(update(*point), 0.0)
+    run = SimpleNamespace(track=track, arm=SimpleNamespace(current_q=lambda: q))
+    away = q.copy()
+    away[0] += 1.0  # the base turned the target 57 degrees out of this pose's view
+    assert GraspRun.click_at_estimate(run, away) is None
+    click = GraspRun.click_at_estimate(run, gaze(away, point, pan=True))
+    k = ROBOT.camera.intrinsics()
+    assert click is not None and abs(click.points[0].x_px - k.cx_px) < 0.15 * k.width_px and abs(click.points[0].y_px - k.cy_px) < 0.25 * k.height_px
+
+
+async def test_a_clicked_target_is_looked_for_again_by_its_looks_only_where_the_track_places_it(monkeypatch):
+    """A click's track lost after a drive: the target is segmented again by what vision said it
+    looks like ("the black object") and, of the matches, only one within ``APPEARANCE_M`` of the
+    track's estimate is taken, confirmed by a click inside it; another black object farther off
+    is not the target. While the tracker still follows it, nothing is looked for."""
+    import time
+    from types import SimpleNamespace
+
+    from common.schemas import PromptPoint, SegmentationPrompt
+    from services.motion import grasp
+    from services.motion.grasp import APPEARANCE_M, GraspRun
+
+    track = TrackFilter("t", 0.5, 0.05)
+    track.offer(update(0.5, 0.1, -0.1), time.monotonic() - 5.0)  # last seen 5 s ago
+    estimate = np.array(track.latest.point_base_m)
+    near, far = np.zeros((48, 64), bool), np.zeros((48, 64), bool)
+    near[10:20, 10:20], far[30:40, 40:50] = True, True
+    where = {id(near): estimate + (0.0, 0.5 * APPEARANCE_M, 0.0), id(far): estimate + (0.0, 2 * APPEARANCE_M, 0.0)}
+    monkeypatch.setattr(grasp, "_mask_point", lambda frame, mask: where[id(mask)])
+    asked: list = []
+    confirmed: list = []
+
+    async def segmented(prompt=None, multimask=False):
+        asked.append((prompt, multimask))
+        return SimpleNamespace(ref=lambda: "ref"), [SimpleNamespace(mask=m) for m in masks]
+
+    async def nothing(*args, **kwargs):
+        return None
+
+    async def confirm(ref, prompt=None):
+        confirmed.append((ref, prompt))
+
+    click = SegmentationPrompt(points=(PromptPoint(x_px=20.0, y_px=20.0),))
+    run = SimpleNamespace(goal=SimpleNamespace(prompt=click), appearance="the black object", track=track, s=SimpleNamespace(search_settle_s=0.0),
+                          _segmented=segmented, feedback=nothing, confirm=confirm, ctx=SimpleNamespace(goal_id="g"))
+    masks = [far, near]  # vision's first is the other black object
+    assert await GraspRun.look_again(run)
+    assert asked == [(SegmentationPrompt(text="the black object"), True)]
+    (ref, prompt), = confirmed
+    x, y = prompt.points[0].x_px, prompt.points[0].y_px
+    assert ref == "ref" and near[int(y), int(x)] and not track.updates  # the track starts over from the match near the estimate
+    confirmed.clear()
+    track.offer(update(0.5, 0.1, -0.1, seq=2), time.monotonic() - 5.0)
+    masks = [far]  # only the other one in view
+    assert not await GraspRun.look_again(run) and not confirmed and track.updates
+    track.offer(update(0.5, 0.1, -0.1, seq=3), time.monotonic())  # the tracker follows it
+    asked.clear()
+    assert not await GraspRun.look_again(run) and asked == []
+    run.appearance = None  # nothing said what it looks like: nothing to look for it by
+    track.fresh_at -= 5.0
+    assert not await GraspRun.look_again(run) and asked == []

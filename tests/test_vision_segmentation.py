@@ -117,12 +117,17 @@ async def test_server_caches_the_embedding_and_serves_frames_by_reference(views)
     cache.add_frame(frame)
     server = SegmentationServer(RGBDSegmenter(), cache)
     _, _, geoms, twin = views[2]
-    _, truth, (x, y) = next(visible_objects(twin, geoms))
+    obj, truth, (x, y) = next(visible_objects(twin, geoms))
     ref = frame.ref()
     first = await server.handle(SegmentationRequest(request_id="r1", frame_ref=ref, prompt=click(x, y)))
     second = await server.handle(SegmentationRequest(request_id="r2", frame_ref=ref, prompt=click(x, y), multimask=True))
     assert not first.embedding_cached and first.encoder_ms > 0 and second.embedding_cached and second.encoder_ms == 0
     assert iou(first.masks[0].mask, truth) > 0.85 and len(second.masks) == 2 and first.backend == "rgbd"
+    # each mask says what it looks like, in words the text grounding finds it by again
+    assert first.masks[0].looks == f"the {obj.color} object", first.masks[0].looks
+    again = await server.handle(SegmentationRequest(request_id="r1b", frame_ref=ref, prompt=SegmentationPrompt(text=first.masks[0].looks),
+                                                    multimask=True))
+    assert max(iou(m.mask, truth) for m in again.masks) > 0.85
     other, _, other_geoms, other_twin = views[3]
     _, _, (x3, y3) = next(visible_objects(other_twin, other_geoms))
     inline = await server.handle(SegmentationRequest(request_id="r3", frame=other, prompt=click(x3, y3)))

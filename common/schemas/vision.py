@@ -72,6 +72,9 @@ class SegmentMask(Struct):
     score: float
     box: PixelBox
     area_px: int = Field(ge=0)
+    looks: ShortText | None = None
+    """What it looks like, as a text prompt vision's grounding resolves ("the black object": its
+    colour): a clicked object lost from view is looked for again by it. None from older peers."""
 
 
 class SegmentationResult(Message):

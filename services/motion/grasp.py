@@ -115,6 +115,8 @@ and a base a few centimetres from a table may not turn in place (its corners swe
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
 LOOK_AGAIN_M = 0.15  # a text prompt looked for again picks the match this near the track's estimate over vision's first
+TRACKED_S = 0.5  # a clicked target with a fresh view this recent is followed by the tracker, not looked for by its looks
+APPEARANCE_M = 0.25  # a clicked target looked for again by its looks is only the match this near where the track places it
 REFIND_M = 0.03  # a target looked for where it was last seen is what is found there within this of that point
 MAX_EDGE_LOOKS = 3  # a search turns to at most this many of the matches it saw cut by the border
 GAZE_PERIOD_S = 0.5  # while the base drives up to the target, the look is corrected this often
@@ -252,6 +254,11 @@ class GraspRun:
         self.look_q: np.ndarray | None = None
         self._gazed_at = -math.inf
         """When ``keep_in_view`` last corrected the look (monotonic, s)."""
+        self._looks: str | None = None
+        """The newest segmentation's best mask as vision described it (``_segmented``)."""
+        self.appearance: str | None = None
+        """What a clicked (boxed, drawn) target looks like, as vision described its mask when the goal
+        began (``SegmentMask.looks``): it is looked for again by it where the track places it."""
         self.base_moved = False
         """A navigation goal was sent: a click, box or drawing from before no longer points where it did."""
         self.touched: list[float] = []
@@ -356,6 +363,8 @@ class GraspRun:
         goal = self.goal
         if goal.prompt is not None:
             found = await self.segment_prompt()
+            if not isinstance(found, str) and not goal.prompt.text and self.appearance is None:
+                self.appearance = self._looks
             if isinstance(found, str):
                 if not goal.prompt.text or not self.s.search:
                     raise GraspStop(LOST, found)
@@ -435,12 +444,19 @@ class GraspRun:
         """A text prompt segmented again on a fresh view from here, and the track started over
         from it (after a turn or a drive, the track's carried estimate may be off): of the
         matches, the one nearest the track's estimate where that is within ``LOOK_AGAIN_M``
-        (confirmed by a click inside it), else vision's first; whether it was found (a prompt of
-        another kind, or one not found, leaves the track as it is)."""
-        if self.goal.prompt is None or not self.goal.prompt.text:
+        (confirmed by a click inside it), else vision's first. A clicked (boxed, drawn) target
+        is looked for by its looks (``appearance``), and only the match within ``APPEARANCE_M``
+        of the track's estimate is taken (another object of its colour is not it). Whether it
+        was found (not found, or nothing to look for it by, leaves the track as it is)."""
+        prompt = self.goal.prompt
+        words = prompt.text or self.appearance if prompt is not None else None
+        if prompt is None or not words:
             return False
+        by_looks = not prompt.text
         await asyncio.sleep(self.s.search_settle_s)
         latest = self.track.latest
+        if by_looks and (latest is None or latest.point_base_m is None or time.monotonic() - self.track.fresh_at < TRACKED_S):
+            return False  # nowhere to look, or the tracker follows it still: its track is surer than its colour
         if latest is None or latest.point_base_m is None:
             found = await self.segment_prompt()
             if isinstance(found, str):
@@ -451,13 +467,24 @@ class GraspRun:
             return True
         # the match nearest where the track placed it: two objects the words fit ("the yellow
         # cube" beside a yellow block seen in part) are told apart by where the target was
-        segmented = await self._segmented(multimask=True)
+        if by_looks:
+            await self.feedback("locate", f"looking for the clicked target by its looks ({words}) where the track places it")
+        segmented = await self._segmented(SegmentationPrompt(text=words) if by_looks else None, multimask=True)
         if isinstance(segmented, str):
             log.info("grasp %s: looking again: %s", self.ctx.goal_id, segmented)
             return False
         frame, masks = segmented
         offs = [float(np.linalg.norm(_mask_point(frame, m.mask) - np.asarray(latest.point_base_m))) for m in masks]
         near = min(range(len(masks)), key=lambda i: offs[i] if math.isfinite(offs[i]) else math.inf)
+        if by_looks:
+            if not offs[near] <= APPEARANCE_M:
+                log.info("grasp %s: looking again by its looks: no match within %.0f mm of where the track places it (nearest %s)", self.ctx.goal_id,
+                         APPEARANCE_M * 1000, f"{offs[near] * 1000:.0f} mm" if math.isfinite(offs[near]) else "at no depth")
+                return False
+            log.info("grasp %s: found again by its looks, %.0f mm from where the track placed it", self.ctx.goal_id, offs[near] * 1000)
+            self.track.clear()
+            await self.confirm(frame.ref(), interior_click(masks[near].mask))
+            return True
         self.track.clear()
         if near == 0 or not offs[near] <= LOOK_AGAIN_M:
             await self.confirm(frame.ref())
@@ -520,6 +547,7 @@ class GraspRun:
             return f"vision could not segment the prompt: {exc}"
         if not result.masks:
             return "vision found nothing for the prompt"
+        self._looks = result.masks[0].looks
         return frame, list(result.masks)
 
     def search_poses(self) -> list[np.ndarray]:
@@ -1050,6 +1078,12 @@ class GraspRun:
                                 tolerance_m=WAYPOINT_TOL_M).q
             await self.move(q_up, self.scale * self.s.approach_speed_scale, "backing off")
         if self.look_q is not None:
+            if self.click_at_estimate(self.look_q) is None and (latest := self.track.latest) is not None and latest.point_base_m is not None:
+                # the look pose does not show where the track places the target (the base moved on
+                # since it was set, round a table's corner): the camera is turned to that place
+                self.look_q = gaze(self.look_q, latest.point_base_m, pan=True)
+                log.info("grasp %s: the look pose turned to where the track places the target (q %s)", self.ctx.goal_id,
+                         np.round(self.look_q, 2).tolist())
             await self.move(self.look_q, self.scale, "back to the look pose")
         self.tracking_required = True
         self.track.clear()
@@ -1060,6 +1094,10 @@ class GraspRun:
                 raise
             if not self.goal.prompt.text:  # a click, box or drawing: where the target was last seen, not where it was given
                 if await self.click_where_last_seen():
+                    return
+                if await self.look_again():  # by its looks, near where the track places it
+                    await self.wait(lambda: len(self.track.updates) >= self.s.settle_updates, self.s.locate_timeout_s,
+                                    "fresh views of the target found again by its looks")
                     return
                 if self.base_moved:  # its pixels point elsewhere from here: another object, or none
                     raise GraspStop(LOST, f"the track did not come back, nor was it found where it was last seen, and the "
@@ -1095,13 +1133,14 @@ class GraspRun:
                         "fresh views of the target where it was last seen")
         return True
 
-    def click_at_estimate(self) -> SegmentationPrompt | None:
+    def click_at_estimate(self, q: np.ndarray | None = None) -> SegmentationPrompt | None:
         """The track's newest estimate as a click in the wrist camera's image at the arm's present
-        joints (the robot description's intrinsics); None without one, or where it falls off the image."""
+        joints (or ``q``; the robot description's intrinsics); None without one, or where it
+        falls off the image (within ``EDGE_PX`` of its border)."""
         latest = self.track.latest
         if latest is None or latest.point_base_m is None:
             return None
-        T = np.linalg.inv(fk(self.arm.current_q(), "camera"))
+        T = np.linalg.inv(fk(self.arm.current_q() if q is None else q, "camera"))
         p = T[:3, :3] @ np.asarray(latest.point_base_m) + T[:3, 3]
         k = ROBOT.camera.intrinsics()
         if p[2] < 0.05:

@@ -103,8 +103,8 @@ def by_shape(words: set[str], regions: list[Region], keep: list[int]) -> list[in
 
 
 def colour_name(rgb: np.ndarray, mask: np.ndarray) -> str:
-    """The colour word for the median colour under ``mask``."""
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[mask]
+    """The colour word for the median colour under ``mask`` (only its pixels are converted)."""
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb[mask])[None], cv2.COLOR_RGB2HSV)[0]
     h, s, v = (float(np.median(hsv[:, i])) for i in range(3))
     if v < 60:
         return "black"
@@ -115,6 +115,14 @@ def colour_name(rgb: np.ndarray, mask: np.ndarray) -> str:
         if hue < upper:
             return name
     return "red"
+
+
+def looks(rgb: np.ndarray, mask: np.ndarray) -> str:
+    """What the object under ``mask`` looks like, as a text prompt this module grounds: its colour
+    ("the black object"; the colour is what the embedded grounder and CLIP both resolve, shape
+    words measured on a view cut by the border mislead). Nearness to where it was decides among
+    objects of one colour (the grasp's ``look_again``)."""
+    return f"the {colour_name(rgb, mask)} object"
 
 
 def describe(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, shape_ratio: float | None = None) -> Region:

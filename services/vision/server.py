@@ -13,6 +13,7 @@ from typing import Any
 from common.bus.channel import RawSample
 from common.schemas import FrameRef, RGBDFrame, SegmentationRequest, SegmentationResult, SegmentMask
 from common.schemas.codec import decode
+from services.vision.grounding import looks
 from services.vision.segmentation import SegmentationError, Segmenter
 
 
@@ -81,7 +82,8 @@ class SegmentationServer:
         return SegmentationResult(
             request_id=request.request_id,
             frame_ref=frame.ref(),
-            masks=tuple(SegmentMask(mask=c.mask, score=c.score, box=c.box, area_px=c.area_px) for c in candidates),
+            masks=tuple(SegmentMask(mask=c.mask, score=c.score, box=c.box, area_px=c.area_px, looks=looks(frame.color, c.mask) if c.area_px else None)
+                        for c in candidates),
             backend=self.segmenter.name, embedding_cached=cached,
             encoder_ms=0.0 if cached else (t1 - t0) * 1e3, decoder_ms=(t2 - t1) * 1e3,
         )
