@@ -243,6 +243,40 @@ def test_size_position_and_distance_words():
         g.ground("the green ball", regions)
 
 
+def test_a_ball_or_an_egg_is_told_from_a_box_of_its_colour_by_its_round_outline(views):
+    """Measured on the twin's views of seeds 0-5: every ball and egg seen whole (not at the
+    image's border) fills its fitted ellipse to ``ROUND_FILL`` or more, every cube, block, can
+    and cup less. Grounded: "the black egg" beside a black block is the round one; with only the
+    block in view, seen whole, nothing (the search looks on), seen cut by the border, it stays a
+    candidate (looked at whole before it is taken)."""
+    from services.vision.grounding import ROUND_FILL, Region, WordGrounder, roundness
+
+    segmenter = RGBDSegmenter()
+    measured = []
+    for frame, _, geoms, twin in views:
+        masks = segmenter.objects(segmenter.set_image(frame))
+        for obj, mask, _ in visible_objects(twin, geoms, 600):
+            found = max(masks, key=lambda m: iou(m, mask))
+            r = roundness(found)
+            if iou(found, mask) < 0.7 or r is None:
+                continue  # cut by the border, or not found whole
+            assert (r >= ROUND_FILL) == (obj.kind in ("ball", "egg")), (twin.spec.seed, obj.name, r)
+            measured.append(obj.kind)
+    assert sum(k in ("ball", "egg") for k in measured) >= 3 and len(measured) >= 12, measured  # 3 round of 13 whole in seeds 0-5
+
+    def region(roundness: float | None, area: int) -> Region:
+        return Region(np.zeros((2, 2), bool), "black", area, 320.0, 0.6, 1.0, 1.5, roundness)
+
+    g = WordGrounder()
+    egg, block = region(0.99, 900), region(0.85, 2500)
+    assert g.ground("the black egg", [block, egg]) == [1]
+    assert g.ground("the black block", [block, egg])[0] == 0
+    assert g.ground("the black ball", [region(None, 2500), egg]) == [0, 1]  # the biggest first, as ever
+    with pytest.raises(SegmentationError, match="no object matches"):
+        g.ground("the black egg", [block])
+    assert g.ground("the black egg", [region(None, 2500)]) == [0]
+
+
 def _look_view(scene, name: str):
     """The wrist frame of ``scene`` from the look pose, settled, and the mask of object ``name`` (the twin's truth)."""
     from services.sim.config import LOOK_POSE_RAD

@@ -78,7 +78,7 @@ def test_a_target_first_seen_cut_by_the_border_is_still_found_when_seen_whole():
     (the gate widens by the size seen after a cut view), and its point is over the cup's centre;
     without the widening it is a miss."""
     from services.sim.truth import LOOK_POSE_RAD, true_centre_arm
-    from services.vision.tracker import cut_by_border
+    from services.vision.segmentation import cut_by_border
 
     _, _, _, twin = view(4)
     camera = WristCamera(twin.model)

@@ -100,7 +100,7 @@ def test_the_object_words_are_the_ones_vision_grounds():
     assert set(COLOURS) <= set(grounding.COLOUR_WORDS)
     assert set(SIZES) <= grounding.SMALL | grounding.BIG
     assert set(POSITIONS_BEFORE) <= grounding.ORDERING
-    assert set(KINDS) - (grounding.TALL | grounding.FLAT | grounding.BLOCK) <= {"ball", "egg", "object", "thing"}
+    assert set(KINDS) - (grounding.TALL | grounding.FLAT | grounding.BLOCK | grounding.ROUND) <= {"object", "thing"}
     assert ObjectDescription(kind="cup", colour="red", position="left").phrase == "the red cup on the left"
     assert ObjectDescription(kind="block", position="nearest").phrase == "the nearest block"
 

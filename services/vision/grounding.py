@@ -1,8 +1,9 @@
 """Text grounding: pick, among candidate segments, the one a phrase describes.
 
 ``WordGrounder`` is the embedded default: it understands colour words ("the red cup"), size words
-("the biggest box"), position words ("on the left", "the nearest object"), tall/flat shape words
-and "cube" against "block" (the depth's height over width), over the candidates' mean colour,
+("the biggest box"), position words ("on the left", "the nearest object"), tall/flat shape words,
+"cube" against "block" (the depth's height over width) and round things ("ball", "egg": the
+outline's fill of its fitted ellipse), over the candidates' mean colour,
 pixel area, image position and depth. Open-vocabulary
 models (weights by path) plug in behind the same ``Grounder`` interface: ``clip``
 (``services/vision/clip/grounder.py``) ranks the candidates by CLIP's image-text similarity and
@@ -18,7 +19,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from services.vision.segmentation import SegmentationError
+from services.vision.segmentation import SegmentationError, cut_by_border
 
 COLOUR_WORDS = {
     "red": "red", "crimson": "red", "green": "green", "blue": "blue", "navy": "blue", "yellow": "yellow",
@@ -33,6 +34,11 @@ TALL = {"tall", "cup", "mug", "can", "bottle", "glass"}
 FLAT = {"flat", "box", "cube", "brick"}
 """A block stands taller than wide (``BLOCK``), and its image is as tall as a cup's: not here."""
 CUBE, BLOCK = {"cube", "cubes"}, {"block", "blocks"}
+ROUND = {"ball", "balls", "egg", "eggs", "sphere", "round"}
+ROUND_FILL = 0.96
+"""A silhouette filling this much of the ellipse fitted to it (``roundness``) or more reads as
+round: every ball and egg seen whole from the start pose of seeds 0-19 measures 0.988-0.994,
+every cube, block, can and cup 0.68-0.92 (a box's outline is a hexagon or a square)."""
 CUBE_RATIO = 1.35
 """A box this much taller than its narrow side (``Region.shape_ratio``, from the depth) or more
 reads as a block standing up; less, as a cube (a whole view of a cube measures 1.0-1.15, a block 1.5-2.5)."""
@@ -51,6 +57,9 @@ class Region:
     shape_ratio: float | None = None
     """Its height above the support over the narrow side of its footprint, from the depth (None:
     not measured): a cube's is about 1, a block standing up's more (``CUBE_RATIO``)."""
+    roundness: float | None = None
+    """How much of the ellipse fitted to its outline the outline fills (``roundness``; None: not
+    measured): a ball's or an egg's about 0.99, anything with corners or flat sides less (``ROUND_FILL``)."""
 
 
 class Grounder(Protocol):
@@ -90,11 +99,24 @@ def order(words: set[str], regions: list[Region], keep: list[int]) -> list[int] 
 
 
 def by_shape(words: set[str], regions: list[Region], keep: list[int]) -> list[int]:
-    """``keep`` narrowed by "cube" (about as tall as wide) or "block" (standing taller than its
-    narrow side), where the depth measured the shape (``Region.shape_ratio``); all of ``keep``
-    where none matches (a cube seen only in part measures tall)."""
+    """``keep`` narrowed by "ball" or "egg" (a round outline, ``Region.roundness``; those seen
+    whole and not round are left out even if none is left: the search looks on), by any other
+    kind (not round: a can seen from above is), and by "cube" (about as tall as wide) or "block" (standing taller than its
+    narrow side), where the depth measured the shape (``Region.shape_ratio``); at each step all
+    of it where none matches (a cube seen only in part measures tall, a ball cut by the image's
+    border has no round outline)."""
     def ratio(i: int) -> float | None:
         return regions[i].shape_ratio
+
+    def rounded(i: int) -> bool | None:
+        r = regions[i].roundness
+        return None if r is None else r >= ROUND_FILL
+    if words & ROUND:  # a ball or an egg seen whole is round from any side: one that is not, is not it
+        keep = [i for i in keep if rounded(i) is not False]
+        if not keep:
+            return []
+    elif words & (CUBE | BLOCK | TALL | FLAT):
+        keep = [i for i in keep if rounded(i) is False] or keep
     if words & CUBE and not words & BLOCK:
         return [i for i in keep if (r := ratio(i)) is not None and r < CUBE_RATIO] or keep
     if words & BLOCK and not words & CUBE:
@@ -125,13 +147,30 @@ def looks(rgb: np.ndarray, mask: np.ndarray) -> str:
     return f"the {colour_name(rgb, mask)} object"
 
 
+def roundness(mask: np.ndarray) -> float | None:
+    """The area of the convex hull of ``mask``'s largest outline over that of the ellipse fitted
+    to the hull: about 0.99 for a ball's or an egg's silhouette, at most 0.92 for a box's, a
+    can's or a cup's (``ROUND_FILL``). None where the outline is too small to fit, or cut by the
+    image's border (``cut_by_border``: the outline there is the border's)."""
+    if not mask.any() or cut_by_border(mask):
+        return None
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    hull = cv2.convexHull(max(contours, key=cv2.contourArea))
+    if len(hull) < 5:
+        return None
+    _, (a, b), _ = cv2.fitEllipse(hull)
+    return float(cv2.contourArea(hull) / (np.pi * a * b / 4)) if a * b > 0 else None
+
+
 def describe(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, shape_ratio: float | None = None) -> Region:
     ys, xs = np.nonzero(mask)
     z = depth_m[mask]
     z = z[z > 0]
     height, width = ys.max() - ys.min() + 1, xs.max() - xs.min() + 1
     return Region(mask, colour_name(rgb, mask), int(mask.sum()), float(xs.mean()), float(np.median(z)) if len(z) else np.inf,
-                  float(height / max(width, 1)), shape_ratio)
+                  float(height / max(width, 1)), shape_ratio, roundness(mask))
 
 
 def shape_ratio(points: np.ndarray, height_m: np.ndarray, normal: np.ndarray) -> float | None:

@@ -60,6 +60,18 @@ class Segmenter(Protocol):
         """Candidate masks for ``prompt``, best first (cheap, per prompt)."""
 
 
+CUT_PX = 2
+"""A mask this near the image's border is cut off by it: the object goes on beyond it (the
+tracker's point is the visible part's, grounding's outline there is the border's)."""
+
+
+def cut_by_border(mask: np.ndarray) -> bool:
+    """Whether ``mask`` reaches the image's border (within ``CUT_PX``): the object goes on beyond it."""
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    return bool(len(xs)) and (xs.min() <= CUT_PX or ys.min() <= CUT_PX or xs.max() >= w - 1 - CUT_PX or ys.max() >= h - 1 - CUT_PX)
+
+
 def check_prompt(prompt: SegmentationPrompt, width: int, height: int) -> None:
     """Reject prompts that fall outside the image, naming the part."""
     for i, p in enumerate(prompt.points):

@@ -29,7 +29,7 @@ from common.robot import ROBOT
 from common.robot.kinematics import fk
 from common.schemas import HeightMap, PixelBox, PromptPoint, RGBDFrame, SegmentationPrompt, TrackUpdate
 from services.vision.localization import LocalizationError, Room, hand_room, localize
-from services.vision.segmentation import SegmentationError, Segmenter
+from services.vision.segmentation import SegmentationError, Segmenter, cut_by_border
 
 log = logging.getLogger("mobigrasp.vision.tracker")
 FINGER_STRIP_M = ROBOT.gripper.finger_depth_m + 0.01
@@ -37,16 +37,6 @@ FINGER_STRIP_M = ROBOT.gripper.finger_depth_m + 0.01
 ODOMETRY_SLIP = 0.15
 """What share of the motion odometry reports a crawler may not have made (its tracks slip, turning
 most): an estimate carried by odometry is that uncertain, and the jump gate widens by as much."""
-CUT_PX = 2
-"""A mask this near the image's border is cut off by it: its point is the visible part's, off the
-object's by up to the part hidden, and the jump gate widens by the size seen (``cut_by_border``)."""
-
-
-def cut_by_border(mask: np.ndarray) -> bool:
-    """Whether ``mask`` reaches the image's border (within ``CUT_PX``): the object goes on beyond it."""
-    ys, xs = np.nonzero(mask)
-    h, w = mask.shape
-    return bool(len(xs)) and (xs.min() <= CUT_PX or ys.min() <= CUT_PX or xs.max() >= w - 1 - CUT_PX or ys.max() >= h - 1 - CUT_PX)
 
 
 def _point(v: np.ndarray) -> tuple[float, float, float]:
