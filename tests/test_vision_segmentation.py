@@ -277,6 +277,19 @@ def test_a_ball_or_an_egg_is_told_from_a_box_of_its_colour_by_its_round_outline(
     assert g.ground("the black egg", [region(None, 2500)]) == [0]
 
 
+def test_an_object_at_the_tables_far_edge_is_one_though_its_outline_carries_the_floors_depth():
+    """Seed 2 seen from 1.2 m off the table's side (a far pick's start, the arm turned 80
+    degrees): the yellow block stands at the table's far edge, and the pixels grown onto its
+    outline by colour carry the floor's depth a metre behind it. It is still an object (measured
+    on what the depth puts above the table), and "the yellow block" is it."""
+    segmenter = RGBDSegmenter()
+    frame, _, geoms, twin = view(2, pose=np.array([1.4, -0.2, 0.9, 1.2, 0.0]), base_pose=(0.228, 0.993, -2.629))
+    truth = geoms == twin.model.geom("obj2_block").id
+    emb = segmenter.set_image(frame)
+    assert max(iou(m, truth) for m in segmenter.objects(emb)) > 0.8
+    assert iou(segmenter.predict(emb, SegmentationPrompt(text="the yellow block"))[0].mask, truth) > 0.8
+
+
 def _look_view(scene, name: str):
     """The wrist frame of ``scene`` from the look pose, settled, and the mask of object ``name`` (the twin's truth)."""
     from services.sim.config import LOOK_POSE_RAD

@@ -19,7 +19,7 @@ import numpy as np
 from common.robot import ROBOT
 from common.schemas import RGBDFrame, SegmentationPrompt
 from services.vision.grounding import Grounder, WordGrounder, describe, shape_ratio
-from services.vision.segmentation import Candidate, SegmentationError, check_prompt, stroke_mask
+from services.vision.segmentation import Candidate, SegmentationError, check_prompt, cut_by_border, stroke_mask
 
 MIN_HEIGHT_M = 0.008  # above the support plane: depth noise at 1 m is ~2.5 mm
 NOISE_SIGMAS = 3.5
@@ -51,16 +51,24 @@ class RGBDEmbedding:
     normal: np.ndarray | None = None  # the support plane's unit normal (camera frame, towards the camera)
 
 
-def _object_sized(emb, mask: np.ndarray) -> bool:
+def _object_sized(emb, mask: np.ndarray, piece: np.ndarray) -> bool:
     """Whether ``mask`` could be one graspable object: under a quarter of the image, and its
-    points (5th to 95th percentile) within ``MAX_OBJECT_SPAN_M`` every way."""
+    points (5th to 95th percentile) within ``MAX_OBJECT_SPAN_M`` every way. The pixels grown onto
+    its outline by colour may carry the depth behind it (the floor a metre beyond the table's
+    edge it stands at): one seen whole (not cut by the image's border: furniture is) is measured
+    on ``piece`` too, what of it the depth puts above the support plane."""
     if mask.sum() > 0.25 * mask.size:
         return False
     points = emb.points[mask & emb.valid]
     if len(points) < 10:
         return True  # too few to say (a dark object's depth): the grounder decides
-    span = np.percentile(points, 95, axis=0) - np.percentile(points, 5, axis=0)
-    return bool(span.max() <= MAX_OBJECT_SPAN_M)
+
+    def within(p: np.ndarray) -> bool:
+        return bool((np.percentile(p, 95, axis=0) - np.percentile(p, 5, axis=0)).max() <= MAX_OBJECT_SPAN_M)
+    if within(points):
+        return True
+    own = emb.points[piece & emb.valid]
+    return len(own) >= 10 and not cut_by_border(mask) and within(own)
 
 
 def _plane_span(points: np.ndarray, normal: np.ndarray) -> np.ndarray:
@@ -228,7 +236,7 @@ class RGBDSegmenter:
                 if int(piece.sum()) < 4 * MIN_AREA_PX:
                     continue
                 mask = self._close_holes(emb, piece)
-                if not _object_sized(emb, mask):
+                if not _object_sized(emb, mask, piece):
                     continue  # a wall, a cabinet, the floor seen as "above" a wrong plane: nothing a hand picks up
                 masks.append(mask)
         return masks
