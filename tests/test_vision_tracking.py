@@ -71,6 +71,44 @@ def test_odom_point_applies_the_base_pose():
     assert (x, y, z) == pytest.approx((1.0, 2.0 + 0.5 + mount[0], 0.1 + mount[2]))
 
 
+async def test_a_track_is_carried_in_the_map_where_slam_corrects_the_odometry():
+    """The base's map pose at a scan and the odometry at the scan's stamp give the odometry frame
+    in the map; a track started with that known is carried in the map (the odometry at each
+    frame's time, corrected): after a turn whose odometry says 60 degrees where SLAM saw 51 (a
+    crawler's slip), the arm's frame is where the map says. One started before is carried in the
+    odometry frame for its life (a switch would jump it)."""
+    import math
+    from types import SimpleNamespace
+
+    from common.robot.kinematics import T_odom_arm
+    from common.robot.pose_history import PoseHistory
+    from common.schemas import Odometry, Pose2D
+    from services.vision.service import VisionService
+
+    def odometry(stamp_ns: int, x: float, y: float, yaw: float, frame: str = "odom") -> Odometry:
+        return Odometry(stamp_ns=stamp_ns, frame_id=frame, pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw), linear_m_s=0.0, angular_rad_s=0.0)
+
+    history = PoseHistory()
+    history.append(0, (0.0, 0.0, 0.0))
+    history.append(100, (0.0, 0.0, math.radians(60)))  # what the tracks turned
+
+    class Poses:
+        def __aiter__(self):
+            async def gen():
+                yield odometry(100, 0.02, -0.01, math.radians(51), "map")  # what the scan matching saw
+            return gen()
+
+    vision = SimpleNamespace(odom_history=history, T_map_odom=None, _carry_in_map=False,
+                             bus=SimpleNamespace(subscribe=lambda key, policy: Poses()))
+    assert np.allclose(VisionService._T_world_arm(vision, 100), T_odom_arm((0.0, 0.0, math.radians(60))))  # no map pose yet
+    await VisionService._follow_map(vision)
+    assert vision.T_map_odom is not None
+    assert np.allclose(VisionService._T_world_arm(vision, 100), T_odom_arm((0.0, 0.0, math.radians(60))))  # a track of before: odometry
+    vision._carry_in_map = True
+    assert np.allclose(VisionService._T_world_arm(vision, 100), T_odom_arm((0.02, -0.01, math.radians(51))))
+    assert VisionService._T_world_arm(SimpleNamespace(odom_history=PoseHistory(), T_map_odom=None, _carry_in_map=True), 5) is None
+
+
 def test_a_target_first_seen_cut_by_the_border_is_still_found_when_seen_whole():
     """Seed 4's orange cup, the arm turned so that the image's border cuts it: the estimate from
     the part in view is 6 cm from where the whole view puts it, more than the jump gate allows.

@@ -67,6 +67,10 @@ class VisionService(Service[VisionSettings]):
     # made in run() (segment role), used by the tasks it starts
     tracker: Tracker
     _tracker_lock: asyncio.Lock
+    T_map_odom: np.ndarray | None = None
+    """The odometry frame in the map (``_follow_map``; None without a base pose in the map)."""
+    _carry_in_map = False
+    """The present track is carried in the map frame (``_T_world_arm``)."""
     _track_pub: Publisher[TrackUpdate]
     last_track: TrackUpdate | None
 
@@ -105,17 +109,34 @@ class VisionService(Service[VisionSettings]):
                     request = SegmentationRequest(request_id=prompt.prompt_id, frame_ref=prompt.frame_ref, prompt=prompt.prompt)
                     mask = (await self.server.handle(request)).masks[0].mask
                     async with self._tracker_lock:
+                        self._carry_in_map = self.T_map_odom is not None  # one frame for a track's life: a switch would jump it
                         await asyncio.to_thread(self.tracker.start, prompt.prompt_id, frame, mask,
-                                                self._T_odom_arm(frame.stamp_ns))
+                                                self._T_world_arm(frame.stamp_ns))
                     started.append(prompt.prompt_id)
                     log.info("tracking started", extra={"prompt_id": prompt.prompt_id})
                 except MobigraspError as exc:  # a confirm that cannot be tracked moves nothing: say why
                     log.warning("cannot track the confirmed prompt", extra={"prompt_id": prompt.prompt_id, "reason": str(exc)})
 
-    def _T_odom_arm(self, stamp_ns: int) -> np.ndarray | None:
-        """The arm base frame in the odometry frame at ``stamp_ns`` (None before any odometry)."""
+    def _T_world_arm(self, stamp_ns: int) -> np.ndarray | None:
+        """The arm base frame at ``stamp_ns`` in the frame the track is carried in (None before
+        any odometry): the map, where the base's SLAM gave a pose when the track started (the
+        odometry at the frame's time, corrected by the newest ``T_map_odom``), else the odometry
+        frame. Odometry alone turns by what the tracks turned, and a crawler's tracks slip (15 %
+        of a turn in the twin: 8 cm at half a metre after a 60 degree turn); the scan matching
+        sees the turn the base made."""
         pose = self.odom_history.at(stamp_ns)
-        return None if pose is None else T_odom_arm(pose)
+        if pose is None:
+            return None
+        T = T_odom_arm(pose)
+        return self.T_map_odom @ T if self._carry_in_map and self.T_map_odom is not None else T
+
+    async def _follow_map(self) -> None:
+        """``T_map_odom`` from each base pose in the map (``base/pose``, per scan) and the
+        odometry at its stamp."""
+        async for pose in self.bus.subscribe(keys.BASE_POSE, policy="latest"):
+            odom = self.odom_history.at(pose.stamp_ns)
+            if odom is not None:
+                self.T_map_odom = T_odom_arm(pose) @ np.linalg.inv(T_odom_arm(odom))
 
     async def _track(self, frames_in) -> None:
         """Each newest frame while a target is tracked: one ``vision/track`` update."""
@@ -128,6 +149,7 @@ class VisionService(Service[VisionSettings]):
                 history.append(odom.stamp_ns, (odom.pose.x_m, odom.pose.y_m, odom.pose.yaw_rad))
 
         self.tasks.create_task(follow_odometry(), name="odometry")
+        self.tasks.create_task(self._follow_map(), name="map-pose")
         async for sample in frames_in:
             if self.tracker.track is None:
                 continue
@@ -136,7 +158,7 @@ class VisionService(Service[VisionSettings]):
                 async with self._tracker_lock:
                     if self.tracker.track is None:
                         continue
-                    update = await asyncio.to_thread(self.tracker.update, frame, self._T_odom_arm(frame.stamp_ns))
+                    update = await asyncio.to_thread(self.tracker.update, frame, self._T_world_arm(frame.stamp_ns))
             except MobigraspError as exc:
                 log.warning("tracking skipped a frame", extra={"reason": str(exc)})
                 continue
@@ -166,6 +188,8 @@ class VisionService(Service[VisionSettings]):
         self.odom_history = PoseHistory()
         """The base's odometry (empty until the base publishes): carries tracks along as it drives,
         each frame with the pose of its own capture time."""
+        self.T_map_odom = None
+        self._carry_in_map = False
         self.camera_frozen = False
         """The camera repeats itself (``camera_frozen_s``): its frames are not published, the track is lost."""
         self.last_track = None

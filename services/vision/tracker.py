@@ -9,11 +9,12 @@ by the image's border) and its colour matches the target's. A miss
 lowers the confidence; after ``lost_after`` misses in a row the track is reported lost, and the
 tracker keeps searching a wider ring until the target is seen again.
 
-When the base drives, the arm base frame moves with it: given the base's odometry pose at each
-frame (``T_odom_arm``), the estimate is carried along (the target stays put in the odometry frame)
-before it is projected, so a target tracked while the base approaches it is not lost. Tracks slip
-(a crawler's turn most): the jump gate widens by ``ODOMETRY_SLIP`` of how far the estimate was
-carried since the target was last seen.
+When the base drives, the arm base frame moves with it: given the base's pose at each frame in a
+frame fixed to the world (``T_odom_arm``: the odometry frame, or the map where the base's SLAM
+corrects the odometry; the vision service says which), the estimate is carried along (the target
+stays put there) before it is projected, so a target tracked while the base approaches it is not
+lost. Odometry slips (a crawler's turn most): the jump gate widens by ``ODOMETRY_SLIP`` of how
+far the estimate was carried since the target was last seen.
 """
 
 from __future__ import annotations
