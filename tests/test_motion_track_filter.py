@@ -372,3 +372,42 @@ async def test_a_clicked_target_is_looked_for_again_by_its_looks_only_where_the_
     run.appearance = None  # nothing said what it looks like: nothing to look for it by
     track.fresh_at -= 5.0
     assert not await GraspRun.look_again(run) and asked == []
+
+
+async def test_a_text_prompt_looked_for_again_does_not_jump_to_an_object_across_the_room(monkeypatch):
+    """Looked for again by the operator's words after a drive: the match within ``LOOK_AGAIN_M``
+    of the track's estimate is taken; with none that near, vision's first if it is within
+    ``ELSEWHERE_M`` (the drive carried the estimate off); one a metre off is another object the
+    words fit ("the black block" across the room), and the track goes on as it is."""
+    import time
+    from types import SimpleNamespace
+
+    from common.schemas import SegmentationPrompt
+    from services.motion import grasp
+    from services.motion.grasp import ELSEWHERE_M, LOOK_AGAIN_M, GraspRun
+
+    track = TrackFilter("t", 0.5, 0.05)
+    track.offer(update(0.5, 0.1, -0.1), time.monotonic() - 5.0)
+    estimate = np.array(track.latest.point_base_m)
+    a, b = np.zeros((48, 64), bool), np.zeros((48, 64), bool)
+    a[10:20, 10:20], b[30:40, 40:50] = True, True
+    where: dict = {}
+    monkeypatch.setattr(grasp, "_mask_point", lambda frame, mask: where[id(mask)])
+    confirmed: list = []
+
+    async def segmented(prompt=None, multimask=False):
+        assert prompt is None and multimask  # the goal's own words
+        return SimpleNamespace(ref=lambda: "ref"), [SimpleNamespace(mask=a), SimpleNamespace(mask=b)]
+
+    async def confirm(ref, prompt=None):
+        confirmed.append(prompt)
+
+    run = SimpleNamespace(goal=SimpleNamespace(prompt=SegmentationPrompt(text="the black block")), appearance=None, track=track,
+                          s=SimpleNamespace(search_settle_s=0.0), _segmented=segmented, confirm=confirm, ctx=SimpleNamespace(goal_id="g"))
+    where.update({id(a): estimate + (1.0, 0.0, 0.0), id(b): estimate + (0.0, 1.2, 0.0)})
+    assert not await GraspRun.look_again(run) and confirmed == [] and track.updates  # both across the room
+    where.update({id(a): estimate + (0.5 * (LOOK_AGAIN_M + ELSEWHERE_M), 0.0, 0.0)})
+    assert await GraspRun.look_again(run) and confirmed == [None]  # vision's first, carried off by the drive
+    track.offer(update(0.5, 0.1, -0.1, seq=2), time.monotonic() - 5.0)
+    where.update({id(b): estimate + (0.0, 0.5 * LOOK_AGAIN_M, 0.0)})
+    assert await GraspRun.look_again(run) and confirmed[-1] is not None and b[int(confirmed[-1].points[0].y_px), int(confirmed[-1].points[0].x_px)]

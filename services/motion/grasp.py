@@ -114,6 +114,7 @@ APPROACH_YAW_TOL_RAD = 0.25
 and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
 EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
+ELSEWHERE_M = 0.4  # a text prompt looked for again whose match is this far from the track's estimate found another object
 LOOK_AGAIN_M = 0.15  # a text prompt looked for again picks the match this near the track's estimate over vision's first
 TRACKED_S = 0.5  # a clicked target with a fresh view this recent is followed by the tracker, not looked for by its looks
 APPEARANCE_M = 0.25  # a clicked target looked for again by its looks is only the match this near where the track places it
@@ -444,7 +445,8 @@ class GraspRun:
         """A text prompt segmented again on a fresh view from here, and the track started over
         from it (after a turn or a drive, the track's carried estimate may be off): of the
         matches, the one nearest the track's estimate where that is within ``LOOK_AGAIN_M``
-        (confirmed by a click inside it), else vision's first. A clicked (boxed, drawn) target
+        (confirmed by a click inside it), else vision's first unless that is ``ELSEWHERE_M`` or
+        more from it (another object the words fit: the track goes on as it is). A clicked (boxed, drawn) target
         is looked for by its looks (``appearance``), and only the match within ``APPEARANCE_M``
         of the track's estimate is taken (another object of its colour is not it). Whether it
         was found (not found, or nothing to look for it by, leaves the track as it is)."""
@@ -485,8 +487,15 @@ class GraspRun:
             self.track.clear()
             await self.confirm(frame.ref(), interior_click(masks[near].mask))
             return True
+        if not offs[near] <= LOOK_AGAIN_M:
+            near = 0
+            if not offs[0] <= ELSEWHERE_M:  # another object the words fit, across the room: not what the track followed
+                log.info("grasp %s: looking again: vision's match is %s from where the track places it (limit %.0f mm): the track goes "
+                         "on as it is", self.ctx.goal_id, f"{offs[0] * 1000:.0f} mm" if math.isfinite(offs[0]) else "at no depth",
+                         ELSEWHERE_M * 1000)
+                return False
         self.track.clear()
-        if near == 0 or not offs[near] <= LOOK_AGAIN_M:
+        if near == 0:
             await self.confirm(frame.ref())
             return True
         log.info("grasp %s: looking again: the match %.0f mm from where the track placed it, not the first (%s)", self.ctx.goal_id,
