@@ -365,13 +365,24 @@ def test_monitor_lets_the_base_back_away_from_what_is_in_front():
     assert contact.gate(-0.1, 0.0, 10 * S).action == "stop" and contact.gate(-0.1, 0.0, 10 * S).reason.startswith("contact")
 
 
-def test_monitor_rotation_in_place_needs_the_swept_circle_clear():
+def test_monitor_rotation_in_place_needs_the_swept_circle_clear_or_this_turn_clear():
+    """A return inside the circle the corners sweep: the turn is simulated for a second at its
+    rate (the footprint grown by the margin); one it meets stops it, one it does not meet in that
+    turn lets it go on, slowed (the next command is checked again, a corner nearer)."""
     radius = circumscribed_radius_m()
     inside_circle = monitor_with([[0.0, HALF_W + 0.08]])  # 0.31 m from the centre: the corners sweep it
     assert HALF_W + 0.08 < radius
-    stop = inside_circle.gate(0.0, 0.5, 10 * S)
-    assert (stop.action, stop.angular_rad_s) == ("stop", 0.0) and stop.reason.startswith("rotation")
+    stop = inside_circle.gate(0.0, 1.0, 10 * S)  # a front corner reaches it 0.93 rad into the turn
+    assert (stop.action, stop.angular_rad_s) == ("stop", 0.0) and stop.reason.startswith("rotation") and "into this turn" in stop.reason
+    small = inside_circle.gate(0.0, 0.5, 10 * S)  # half a radian in the second: clear of it
+    assert small.action == "slow" and small.angular_rad_s == pytest.approx(0.2), small
     assert inside_circle.gate(0.3, 0.0, 10 * S).action != "stop"  # driving straight past it is fine
+    # just off the front-left corner (a table's corner): turning into it stops, turning away goes on
+    corner = math.atan2(HALF_W, HALF_L)
+    by_corner = monitor_with([[(radius + 0.02) * math.cos(corner + 0.1), (radius + 0.02) * math.sin(corner + 0.1)]])
+    assert by_corner.gate(0.0, 0.3, 10 * S).action == "stop"
+    assert by_corner.gate(0.0, -0.3, 10 * S).action == "slow"
+    assert monitor_with([[HALF_L + 0.02, 0.0]]).gate(0.0, 0.3, 10 * S).action == "stop"  # within the margin of the front: no turn
     slow = monitor_with([[0.0, radius + 0.1]]).gate(0.0, 0.5, 10 * S)
     assert slow.action == "slow" and slow.angular_rad_s == pytest.approx(0.2)
     assert monitor_with([[0.0, radius + 0.5]]).gate(0.0, -0.5, 10 * S) == Gate(0.0, -0.5, "pass", "clear")

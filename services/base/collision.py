@@ -5,7 +5,11 @@ Zones, for a command moving the base: contact (a point inside the footprint), st
 plus ``stop_margin_m``) and slow-down (plus ``slow_margin_m``), both only in the half of the
 footprint ahead in the direction of travel, so the base may always back away from what is in front;
 and an approach check that simulates the command and keeps the base able to brake before contact.
-A rotation in place sweeps the circumscribed circle, so it needs that circle (plus a margin) empty.
+A rotation in place sweeps the circumscribed circle: with that circle (plus a margin) empty it
+passes; with a return inside it, the turn is simulated as the approach check does (the footprint
+plus the margin turning at the command's rate for ``time_before_collision_s``, at least
+``rotation_lookahead_rad``), and passes slowed if that turn meets nothing: a base square to a
+table's edge 5 cm off may turn a little, and its corner is stopped before it reaches the edge.
 Metres, seconds, nanosecond stamps of one clock.
 """
 
@@ -44,7 +48,11 @@ class CollisionMonitorParams(Params):
     side took 40 s a metre; the approach check and the stop zone still hold near contact
     (braking from 0.1 m/s takes 6 mm, and 1 cm of reaction, inside the 3 cm stop margin)."""
     rotation_margin_m: NonNegative = 0.03
-    """A rotation in place stops when a point is within the circumscribed radius plus this."""
+    """A rotation in place is checked turn by turn when a point is within the circumscribed radius
+    plus this, and stops if the footprint grown by this would meet it."""
+    rotation_lookahead_rad: Positive = 0.1
+    """The least turn simulated for that check (a slow turn's second is a small angle; braking
+    from 1 rad/s at 2 rad/s2 takes 0.25 rad, within the second's 1 rad)."""
     time_before_collision_s: Positive = 1.0
     """Approach check: the command is simulated this far ahead; speed is cut so contact stays at
     least this far off (Nav2 approach), and to zero when the base could not brake in time."""
@@ -126,9 +134,14 @@ class CollisionMonitor:
             return Gate(v, w, "pass", "clear")
         nearest_m = float(np.hypot(pts[:, 0], pts[:, 1]).min())
         swept_m = circumscribed_radius_m()
-        if nearest_m <= swept_m + p.rotation_margin_m:
-            return Gate(0.0, 0.0, "stop", f"rotation: a return {nearest_m:.3f} m from the centre, inside the swept "
-                                          f"circle {swept_m:.3f} m + {p.rotation_margin_m} m")
+        if nearest_m <= swept_m + p.rotation_margin_m:  # inside the swept circle: does this turn meet it?
+            horizon_s = max(p.time_before_collision_s, p.rotation_lookahead_rad / abs(w))
+            t_contact_s = simulate_collision((0.0, 0.0, 0.0), 0.0, w, horizon_s, pts, padding_m=p.rotation_margin_m)
+            if t_contact_s < math.inf:
+                return Gate(0.0, 0.0, "stop", f"rotation: a return {nearest_m:.3f} m from the centre, inside the swept circle "
+                                              f"{swept_m:.3f} m + {p.rotation_margin_m} m, met {abs(w) * t_contact_s:.2f} rad into this turn")
+            return Gate(v, w * p.slow_ratio, "slow", f"rotation: a return {nearest_m:.3f} m from the centre, inside the swept circle, "
+                                                     f"clear of this turn's next {abs(w) * horizon_s:.2f} rad")
         if nearest_m <= swept_m + p.slow_margin_m:
             return Gate(v, w * p.slow_ratio, "slow", f"rotation: a return {nearest_m:.3f} m from the centre")
         return Gate(v, w, "pass", "clear")
