@@ -54,8 +54,10 @@ class MotionSettings(ServiceSettings):
     approach_steps: int = Field(default=4, ge=1, le=20, description="waypoints of the straight approach from the pre-grasp pose")
     approach_speed_scale: float = Field(default=0.3, gt=0.0, le=1.0, description="the approach and the lift at this share of the goal's speed")
     settle_s: float = Field(default=0.3, ge=0.0, description="after the lift, wait this long before the hold is verified again, s")
-    still_timeout_s: float = Field(default=6.0, ge=0.0, description="a target seen moving at the pre-grasp pose is waited for this long to come to rest "
-                                   "before the final estimate (a push of 10 cm at 2 cm/s takes 5 s; 0: never waited for), s")
+    still_timeout_s: float = Field(default=0.0, ge=0.0, description="a target seen moving at the pre-grasp pose is waited for this long to come to rest "
+                                   "before the final estimate (a push of 10 cm at 2 cm/s takes 5 s), s; 0, the default: never waited for "
+                                   "(measured at 6 s: bench/pick.py --moving no better, 0.917 either way, and in reach 0.833 against 1.0: "
+                                   "the views' drift as the camera closes in reads as motion, and the close camera then loses the target)")
     settle_updates: int = Field(default=5, ge=1, le=30, description="fresh track updates (the most confident of the newest) for the final estimate")
     open_margin_m: float = Field(default=0.04, ge=0.0, description="the gripper opens to the object's width plus this (the estimate's error on both sides), m")
     grip_timeout_s: float = Field(default=6.0, gt=0.0, description="the gripper must open, or hold, within this, s")
