@@ -77,11 +77,11 @@ def test_the_gpu_node_reads_frames_and_answers_segmentation_and_tracking_only():
                              *(f"mg/{ROBOT}/health/{s}/*" for s in ("vision", "supervisor")),
                              *(keys.PROBE_PONG.key(ROBOT, service=s) for s in ("vision", "supervisor"))}
     assert g["ask"] == ()
-    # what it reads: frames, and where the camera was for each (the arm's joints and the base's
-    # odometry: the tracker carries a target across the robot's own motion), and the prompts
-    # it segments; beyond those only what every process reads (the stop's state, the clock,
-    # health and liveliness, the probes about itself)
-    own = {keys.CAMERA_RGBD, keys.JOINT_STATE, keys.ODOMETRY, keys.OPERATOR_PROMPT}
+    # what it reads: frames, and where the camera was for each (the arm's joints, the base's
+    # odometry and its pose in the map: the tracker carries a target across the robot's own
+    # motion), and the prompts it segments; beyond those only what every process reads (the
+    # stop's state, the clock, health and liveliness, the probes about itself)
+    own = {keys.CAMERA_RGBD, keys.JOINT_STATE, keys.ODOMETRY, keys.BASE_POSE, keys.OPERATOR_PROMPT}
     everyones = {keys.SAFETY_STATE, keys.SIM_CLOCK, keys.HEARTBEAT}
     assert {row.key for row in TABLE if isinstance(row.key, keys.Topic)
             and allowed(GPU_NODE, "subscribe", _wild(row.key.pattern, None, None), ROBOT)} == own | everyones

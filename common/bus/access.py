@@ -109,7 +109,7 @@ TABLE: tuple[Row, ...] = (
     Row(keys.ODOMETRY, pub=(B, REPLAY), sub=(V, GPU_NODE, SA, C, *PEOPLE)),
     Row(keys.LIDAR_SCAN, pub=(B, REPLAY), sub=(C, *PEOPLE)),
     Row(keys.CMD_VEL, pub=(C, *PEOPLE), sub=(B, SA)),
-    Row(keys.BASE_POSE, pub=(B, REPLAY), sub=(MO, C, *PEOPLE)),
+    Row(keys.BASE_POSE, pub=(B, REPLAY), sub=(V, GPU_NODE, MO, C, *PEOPLE)),
     Row(keys.BASE_MAP, ask=(C, *PEOPLE), serve=(B,)),
     Row(keys.BASE_LOCALIZE, ask=(S, *PEOPLE), serve=(B,)),
     Row(keys.NAVIGATE, ask=(MO, *COMMANDERS), serve=(B,)),
