@@ -976,10 +976,10 @@ class GraspRun:
         takes here decide: with none for ``UNSEEN_MOVING_S`` on arriving (the camera too close, the
         tracking handed off), the views so far are final, and their drift (the camera closing in
         sees more or less of the object's side) is no motion of the target."""
-        if time.monotonic() - self.track.fresh_at > UNSEEN_MOVING_S:
-            return
+        if self.s.still_timeout_s <= 0.0 or time.monotonic() - self.track.fresh_at > UNSEEN_MOVING_S:
+            return  # never waited for (the default), or not seen from here
         speed = self.track.speed_m_s(STILL_WINDOW_S)
-        if speed is None or speed <= MOVING_M_S or self.s.still_timeout_s <= 0.0:
+        if speed is None or speed <= MOVING_M_S:
             return
         await self.feedback("pregrasp", f"the target moves at {speed * 100:.1f} cm/s: waiting for it to come to rest")
 

@@ -10,7 +10,8 @@ tests drive it with synthetic updates.
   object moved, and the last of them is accepted.
 * **Lost**: a ``lost`` update marks the target lost until the next fresh update.
 * **Moving**: the slope of the newest fresh views' positions over their capture time
-  (``speed_m_s``): a target pushed or carried on is waited for before the final estimate.
+  (``speed_m_s``): with ``still_timeout_s`` set (off by default), a target pushed or carried on
+  is waited for before the final estimate.
 * **The estimate**: the median of the ``last`` most confident of the newest ``3 * last`` fresh
   views (confidence in steps of 0.1, the newer first among equals): close up, a dark object's
   depth thins out and its views lose confidence, and the better views before count. The height
