@@ -19,7 +19,7 @@ with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, ``a
 (a miss is retried by the motion service), ``neighbours_moved`` (the share of picks that moved
 another object more than 2 cm), ``wrong_object_lifted`` (picks that brought up another object
 than the one pointed at: the twin's truth, each trial's ``lifted_object``), ``peak_press_n_max``
-(the hardest the robot pressed on a target), and every trial. ``--moving``: each object is
+(the hardest the robot pressed on a target), ``peak_squeeze_n_max`` (the hardest one pad squeezed one), and every trial. ``--moving``: each object is
 pushed 3-10 cm at 2-5 cm/s in a random direction, starting at a random phase between locate and
 approach (``push_for``: reproducible per object);
 then ``moving_success_rate`` (target >= 0.85). ``--clutter``: the scenes' cluttered layout (6-10
@@ -163,7 +163,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                     except Exception as exc:  # the twin did not rebuild, or gave no truth: a failed pick, recorded, and on to the next
                         pick = {"success": False, "outcome": "error", "phase": "", "reason": f"{type(exc).__name__}: {exc}"[:160],
                                 "held": False, "lifted_m": 0.0, "crushed": False, "seconds": 0.0, "attempts": 1, "attempt_ends": [],
-                                "peak_press_n": 0.0, "moved_m": 0.0, "neighbours_moved_m": 0.0, "lifted_object": None}
+                                "peak_press_n": 0.0, "peak_squeeze_n": 0.0, "moved_m": 0.0, "neighbours_moved_m": 0.0, "lifted_object": None}
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
@@ -211,6 +211,7 @@ def main() -> int:
         "neighbours_moved": round(sum(t["neighbours_moved_m"] > 0.02 for t in trials) / len(trials), 3) if trials else None,
         "wrong_object_lifted": sum(t["lifted_object"] not in (None, t["object"]) for t in trials),
         "peak_press_n_max": max((t["peak_press_n"] for t in trials), default=None),
+        "peak_squeeze_n_max": max((t["peak_squeeze_n"] for t in trials), default=None),
         "seconds_per_pick_p50": float(np.median([t["seconds"] for t in trials])) if trials else None,
         "seeds": args.seeds, "objects": args.objects, "trials": trials,
         "targets": {"pick_success_rate": 0.9, "in_reach_success_rate": 0.97, "moving_success_rate": 0.85, "clutter_success_rate": 0.85, "far_success_rate": 0.9, "crushed": 0, "dropped": 0,

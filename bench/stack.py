@@ -95,6 +95,6 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     return {"success": bool(outcome == "succeeded" and held and lifted > 0.05 and not after.crushed), "outcome": outcome,
             "phase": phase, "reason": reason[:160], "held": bool(held), "lifted_m": round(lifted, 3), "crushed": bool(after.crushed),
             "seconds": round(seconds, 1), "attempts": len(attempts) or 1, "attempt_ends": [a[:120] for a in attempts],
-            "peak_press_n": round(after.peak_press_n, 1), "moved_m": round(after.moved_m, 3),
+            "peak_press_n": round(after.peak_press_n, 1), "peak_squeeze_n": round(after.peak_squeeze_n, 1), "moved_m": round(after.moved_m, 3),
             "neighbours_moved_m": round(max(neighbours, default=0.0), 3),
             "lifted_object": taken if taken is not None and rises[taken] > 0.05 else None}

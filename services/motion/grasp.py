@@ -35,7 +35,9 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   table) holds the arm where it is measured, so the servos stop pressing; the setpoints through,
   the arm settles at rest, still capped and watched, before the fingers close. ``grasp``: ``grip``
   with the goal's force profile. ``verify``: the gripper reports ``holding`` with the fingers
-  apart (not closed on nothing). ``lift``: up ``lift_height_m``, and the hold verified again.
+  apart (not closed on nothing). ``lift``: straight up ``lift_height_m`` with the hand as it
+  grasped (less, down to half, where the arm cannot reach that high so: never turning the hand
+  while the object still stands), and the hold verified again.
 
 Retry: a miss (an empty grip, a slip in the lift, a contact on the way down, the track lost or
 stale while reaching, the final estimate out of reach) ends the attempt, not the goal: the
@@ -131,12 +133,28 @@ REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference fo
 MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
 STILL_WINDOW_S = 0.6  # ... over this much of them
 UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
+LIFT_SHARES = (1.0, 0.8, 0.6, 0.5)  # the lift's height, as a share of the goal's, tried in turn with the hand as it grasped
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
 FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, GraspOutcome.OUT_OF_REACH
 T = TypeVar("T")
 
+
+
+def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float) -> tuple[np.ndarray, float]:
+    """Joint positions ``height_m`` straight above the TCP with the hand as it grasped (``mode``,
+    ``closing_yaw_rad``), else as high as the arm reaches so (``LIFT_SHARES``, down to half), and
+    the height it gives; ``IKError`` if not even half. Never another approach: a hand that turns
+    while the object still stands on its support wedges it there (a can pressed into the table at
+    58 N and crushed, in a traced run, when the lift fell back to a front approach)."""
+    why = ""
+    for share in LIFT_SHARES:
+        try:
+            return ik.solve(np.asarray(tcp_m, dtype=float) + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed).q, share * height_m
+        except IKError as exc:
+            why = str(exc)
+    raise IKError(why)
 
 class Arm(Protocol):
     """What a grasp needs of the arm: the motion service's streamer and joint state (the service
@@ -952,15 +970,12 @@ class GraspRun:
         await self.feedback("verify")
         self.verify(grip)
         await self.feedback("lift")
-        q_lift = None
-        for height, mode in ((self.goal.lift_height_m, self.mode), (self.goal.lift_height_m, "auto"), (self.goal.lift_height_m / 2, self.mode)):
-            try:  # straight up as it was grasped, else as the arm reaches (top-down, else front), else half as high
-                q_lift = arm.ik.solve(arm.tcp_m() + (0.0, 0.0, height), mode, self.target.closing_yaw_rad, seed=arm.current_q()).q
-                break
-            except IKError as exc:
-                why = str(exc)
-        if q_lift is None:
-            raise GraspStop(FAILED, f"cannot lift: {why}")
+        try:
+            q_lift, height = straight_lift(arm.ik, arm.tcp_m(), self.mode, self.target.closing_yaw_rad, arm.current_q(), self.goal.lift_height_m)
+        except IKError as exc:
+            raise GraspStop(FAILED, f"cannot lift straight up: {exc}") from None
+        if height < self.goal.lift_height_m:
+            log.info("grasp %s: the lift %.0f mm up, as high as the arm reaches with the hand as it grasped", self.ctx.goal_id, height * 1000)
         self.target = None  # the object goes up with the fingers: no support surface under them now
         await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
         await asyncio.sleep(self.s.settle_s)

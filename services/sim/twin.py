@@ -14,6 +14,7 @@ Devices, as the real ones behave:
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -23,6 +24,8 @@ import numpy as np
 from common.errors import MobigraspError
 from common.robot import ROBOT
 from services.sim.scene import PROP_HALF_M, PROP_PARKED_M, ROBOT_GROUP, SceneSpec, build_mjcf
+
+log = logging.getLogger("mobigrasp.sim")
 
 
 class UnknownObject(MobigraspError, KeyError):
@@ -328,7 +331,7 @@ class Twin:
             for obj, force in enumerate(means):
                 self.peak_press_n[obj] = max(self.peak_press_n[obj], float(force))
                 if force > self.spec.objects[obj].crush_force_n:
-                    self._crush(obj)
+                    self._crush(obj, f"pressed down with {force:.1f} N")
         for obj, force in enumerate(squeeze):
             if force <= 0.0:
                 continue
@@ -336,10 +339,11 @@ class Twin:
             per_side = force / 2
             self.peak_squeeze_n[obj] = max(self.peak_squeeze_n[obj], per_side)
             if per_side > self.spec.objects[obj].crush_force_n:
-                self._crush(obj)
+                self._crush(obj, f"squeezed with {per_side:.1f} N a side")
 
-    def _crush(self, obj: int) -> None:
+    def _crush(self, obj: int, how: str) -> None:
         if not self.crushed[obj]:
+            log.warning("twin: %s crushed: %s (it gives at %.0f N)", self.object_names[obj], how, self.spec.objects[obj].crush_force_n)
             self.crushed[obj] = True
             self.model.geom_rgba[self.model.geom(self.object_names[obj]).id] = (0.25, 0.2, 0.15, 1.0)
 
