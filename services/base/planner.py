@@ -333,6 +333,36 @@ def plan_path(costmap: Costmap, start_xy: tuple[float, float], goal_xy: tuple[fl
     return Path(resample_path(points, resample_step_m), goal_yaw_rad)
 
 
+
+def travel_m(costmap: Costmap, start_xy: tuple[float, float], start_escape_radius_m: float = 0.5, max_iterations: int = 600) -> np.ndarray:
+    """The length of the shortest 8-connected way (m) from ``start_xy`` to every cell over the
+    cells where the base's centre may be ((height, width); inf where no way leads): what reaching
+    each of several goals costs, from one sweep instead of a plan to each. A lethal start leaves
+    by the nearest free cell within ``start_escape_radius_m`` (as ``plan_path``); none, or a start
+    off the map: inf everywhere. A chamfer relaxation (steps of 1 and sqrt 2 cells) repeated until
+    nothing changes: about as many sweeps as the longest way is long in cells."""
+    g = costmap.geometry
+    out = np.full(g.shape, np.inf)
+    cell = _cell_of(g, float(start_xy[0]), float(start_xy[1]))
+    if cell is not None and costmap.lethal[cell]:
+        cell = _nearest_free_cell(costmap, float(start_xy[0]), float(start_xy[1]), start_escape_radius_m)
+    if cell is None:
+        return out
+    free = ~costmap.lethal
+    out[cell] = 0.0
+    height, width = g.shape
+    steps = [(dr, dc, math.hypot(dr, dc)) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+    for _ in range(max_iterations):
+        before = out.copy()
+        for dr, dc, w in steps:
+            dst = out[max(dr, 0):height + min(dr, 0), max(dc, 0):width + min(dc, 0)]
+            src = out[max(-dr, 0):height + min(-dr, 0), max(-dc, 0):width + min(-dc, 0)]
+            np.minimum(dst, src + w, out=dst)
+        out[~free] = np.inf
+        if np.array_equal(out, before):
+            break
+    return out * g.resolution_m
+
 def _cell_of(g: GridGeometry, x: float, y: float) -> tuple[int, int] | None:
     row, col = g.world_to_cell(x, y)
     return (int(row), int(col)) if bool(g.contains(row, col)) else None
