@@ -402,3 +402,6 @@ def test_travel_follows_the_free_cells_round_a_wall():
     assert round_wall > math.dist((0.5, 0.5), (2.5, 1.5)) + 0.3  # round the wall's end
     assert math.isinf(d[cell(2.6, 0.4)])  # inside the closed pen
     assert np.isinf(travel_m(costmap, (-5.0, 0.5))).all()
+    near = travel_m(costmap, (0.5, 0.5), within=(0.0, 0.0, 1.2, 1.2))  # a window: ways within it only, inf outside
+    assert near[cell(1.0, 0.5)] == d[cell(1.0, 0.5)] and np.isinf(near[cell(2.5, 1.5)]) and np.isinf(near[cell(1.0, 1.5)])
+    assert np.isinf(travel_m(costmap, (0.5, 0.5), within=(2.0, 2.0, 2.9, 2.9))).all()  # a start outside its window

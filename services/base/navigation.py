@@ -58,6 +58,10 @@ NO_TURN_ROOM_M = 1.0
 """Choosing a line round the target: a stand whose swept circle (``STAND_SLACK_M`` back) meets
 something counts as this much farther to drive: the base arriving there from round a corner must
 turn in place to it, and a traced approach that stood in a table's corner had its turn held."""
+TRAVEL_MARGIN_M = 1.0
+"""The ways to the lines round the target are looked for within this (plus the standoff) of the base and the target, m."""
+TRAVEL_KEEP_S = 1.0
+"""A sweep of the ways to the lines round the target serves this long, s."""
 ROUND_M_PER_RAD = 0.2
 """Choosing a line round the target: each radian from the line last chosen (or the base's) counts as this much farther."""
 
@@ -149,6 +153,8 @@ class NavigationRun:
         self.target_lost = False
         """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
         self._lost_at = -math.inf
+        self._travel_field: tuple[float, np.ndarray] | None = None
+        """When ``_travel`` last swept, and what it found."""
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray, costmap: Callable[[], Costmap] | None = None) -> np.ndarray:
@@ -240,7 +246,7 @@ class NavigationRun:
         roomy = [h for h in lines if self._room(target, h, costmap)]
         if not roomy:
             return None
-        travel = travel_m(costmap, (float(pose[0]), float(pose[1])))
+        travel = self._travel(costmap, pose, target)
         g = costmap.geometry
         turn = circumscribed_radius_m()
 
@@ -255,6 +261,18 @@ class NavigationRun:
         scores = [score(h) for h in roomy]
         best = int(np.argmin(scores))
         return roomy[best] if math.isfinite(scores[best]) else roomy[0]
+
+    def _travel(self, costmap: Costmap, pose: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """``travel_m`` from the base, within ``TRAVEL_MARGIN_M`` of the base and the target (a
+        sweep of the whole map stalls the control loop), kept for ``TRAVEL_KEEP_S`` (the base's
+        line flickering between room and none would sweep every tick)."""
+        now = self.clock()
+        if self._travel_field is None or now - self._travel_field[0] > TRAVEL_KEEP_S:
+            margin = self.goal.standoff_m + TRAVEL_MARGIN_M
+            window = (min(pose[0], target[0]) - margin, min(pose[1], target[1]) - margin,
+                      max(pose[0], target[0]) + margin, max(pose[1], target[1]) + margin)
+            self._travel_field = (now, travel_m(costmap, (float(pose[0]), float(pose[1])), window))
+        return self._travel_field[1]
 
     @staticmethod
     def _distance(pose, goal) -> float:

@@ -133,7 +133,8 @@ REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference fo
 MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
 STILL_WINDOW_S = 0.6  # ... over this much of them
 UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
-LIFT_SHARES = (1.0, 0.8, 0.6, 0.5)  # the lift's height, as a share of the goal's, tried in turn with the hand as it grasped
+LIFT_SHARES = (1.0, 0.8, 0.6, 0.5)  # the lift's height, as a share of the goal's, tried in turn with the hand as it grasped...
+CLEAR_SHARES = (0.4, 0.3, 0.2)  # ...then this far with it (off the support), and the rest as the arm reaches
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -141,20 +142,31 @@ FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, Gras
 T = TypeVar("T")
 
 
-
-def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float) -> tuple[np.ndarray, float]:
-    """Joint positions ``height_m`` straight above the TCP with the hand as it grasped (``mode``,
-    ``closing_yaw_rad``), else as high as the arm reaches so (``LIFT_SHARES``, down to half), and
-    the height it gives; ``IKError`` if not even half. Never another approach: a hand that turns
-    while the object still stands on its support wedges it there (a can pressed into the table at
-    58 N and crushed, in a traced run, when the lift fell back to a front approach)."""
+def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float) -> list[tuple[np.ndarray, float]]:
+    """The lift's waypoints, (joint positions, height above the TCP): ``height_m`` straight up
+    with the hand as it grasped (``mode``, ``closing_yaw_rad``), else as high as the arm reaches so
+    (``LIFT_SHARES``, down to half); where not even half, first straight up as far as it reaches so
+    (``CLEAR_SHARES``: the object off its support), then on up to ``height_m`` as the arm reaches
+    (top-down, else front), or only that far if it cannot. ``IKError`` if it cannot go straight
+    up even that far. The hand never turns while the object still stands on its support: that
+    wedges it there (a can pressed into the table at 58 N and crushed, in a traced run, when the
+    lift turned to a front approach from the start)."""
+    tcp = np.asarray(tcp_m, dtype=float)
     why = ""
-    for share in LIFT_SHARES:
+    for share in LIFT_SHARES + CLEAR_SHARES:
         try:
-            return ik.solve(np.asarray(tcp_m, dtype=float) + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed).q, share * height_m
+            q = ik.solve(tcp + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed).q
         except IKError as exc:
             why = str(exc)
+            continue
+        if share in LIFT_SHARES:
+            return [(q, share * height_m)]
+        try:  # off the support: the rest as the arm reaches
+            return [(q, share * height_m), (ik.solve(tcp + (0.0, 0.0, height_m), "auto", closing_yaw_rad, seed=q).q, height_m)]
+        except IKError:
+            return [(q, share * height_m)]
     raise IKError(why)
+
 
 class Arm(Protocol):
     """What a grasp needs of the arm: the motion service's streamer and joint state (the service
@@ -971,13 +983,15 @@ class GraspRun:
         self.verify(grip)
         await self.feedback("lift")
         try:
-            q_lift, height = straight_lift(arm.ik, arm.tcp_m(), self.mode, self.target.closing_yaw_rad, arm.current_q(), self.goal.lift_height_m)
+            lift = straight_lift(arm.ik, arm.tcp_m(), self.mode, self.target.closing_yaw_rad, arm.current_q(), self.goal.lift_height_m)
         except IKError as exc:
             raise GraspStop(FAILED, f"cannot lift straight up: {exc}") from None
-        if height < self.goal.lift_height_m:
-            log.info("grasp %s: the lift %.0f mm up, as high as the arm reaches with the hand as it grasped", self.ctx.goal_id, height * 1000)
+        if len(lift) > 1 or lift[-1][1] < self.goal.lift_height_m:
+            log.info("grasp %s: the lift %s", self.ctx.goal_id, ", then ".join(
+                f"{h * 1000:.0f} mm up" + (" with the hand as it grasped" if i == 0 else " as the arm reaches") for i, (_, h) in enumerate(lift)))
         self.target = None  # the object goes up with the fingers: no support surface under them now
-        await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
+        for q_lift, _ in lift:
+            await self.move(q_lift, self.scale * self.s.approach_speed_scale, "the lift")
         await asyncio.sleep(self.s.settle_s)
         self.verify(self.gripper, "after the lift: it slipped")
 
