@@ -336,11 +336,9 @@ def test_an_approach_round_a_corner_plans_instead_of_driving_the_straight_line_t
     footprint would meet something on it (a post by the way, a table's corner): then it plans."""
     g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
     x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
-    # a block to the right of the target and a post by the way: the stand goes round to the
-    # target's upper left, whose straight line from the base passes the post
-    post = Costmap(g, ((x >= 0.15) & (x <= 0.25) & (y >= 0.4) & (y <= 0.5)) | ((x >= 0.45) & (y <= 0.35)))
+    post = Costmap(g, (x >= 0.15) & (x <= 0.25) & (y >= 0.4) & (y <= 0.5))
     clock = [0.0]
-    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.3), lambda: (np.array([0.6, 0.6]), 0.0, False), clock, direct_m=1.0)
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.3), lambda: (np.array([0.6, 0.6]), 0.0, False), clock)
     start = np.array([0.0, 0.0, math.pi / 4])
     run.tick(start, (0.0, 0.0), lambda: post, 0.05)
     stand, path = run.stand, run.path
@@ -349,59 +347,3 @@ def test_an_approach_round_a_corner_plans_instead_of_driving_the_straight_line_t
     assert straight < run.p.direct_m and not run._line_free(start, stand, lambda: post)  # near, but the line meets the post
     assert len(path) > 2 and path.length_m > straight + 0.05  # a plan round it, not the two-point line
     assert not post.lethal_at(path.points_xy_m[:, 0], path.points_xy_m[:, 1]).any()
-
-
-def test_the_line_round_a_table_corner_is_the_one_reached_soonest_with_room_to_turn():
-    """The target 15 cm inside a table's near edge and 10 cm from its side (scene 0's orange cube),
-    the base beside the table: the line from the base would stand on the table. The line chosen
-    round the target leaves the base room to turn in place 8 cm back from the stand (a stand in
-    the table's corner had its turn held in a traced run), and it is the one the base reaches by
-    the shortest way: the table's near side from beside its near corner, its side from past its
-    far corner."""
-    from services.base.footprint import circumscribed_radius_m
-    from services.base.planner import travel_m
-
-    g = GridGeometry(0.05, -2.0, -3.0, 120, 100)
-    x, y = g.cell_to_world(*np.mgrid[0:100, 0:120])
-    table = Costmap(g, (x >= 0.38) & (x <= 0.87) & (y >= -0.49) & (y <= 0.31))
-    target = np.array([0.526, 0.212])
-    clock = [0.0]
-    # beside the table's near left corner (where the traced approaches stood in the corner), and
-    # past its far right corner
-    for base, front in ((np.array([0.68, -1.0, 1.5]), True), (np.array([0.015, -0.337, 0.8]), True), (np.array([1.4, -0.9, 2.5]), False)):
-        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.49), lambda: (target, 0.0, False), clock)
-        stand = run.goal_pose(base, lambda: table)
-        line = math.atan2(target[1] - stand[1], target[0] - stand[0])
-        back = stand[:2] - 0.08 * np.array([math.cos(line), math.sin(line)])
-        assert not table.pose_collides(back[0], back[1], stand[2])
-        assert table.distance_to_obstacle_m(*back) >= circumscribed_radius_m()  # room to turn in place there
-        if front:  # in front of the table's near edge, facing it
-            assert stand[0] < 0.38 - 0.25 and abs(line) < math.radians(40), (base, stand)
-        else:  # round the far corner to its side, as short a way
-            assert stand[1] > 0.31 + 0.25 and abs(line + math.pi / 2) < math.radians(40), (base, stand)
-        travel = travel_m(table, (base[0], base[1]))
-        row, col = g.world_to_cell(*back)
-        assert math.isfinite(travel[int(row), int(col)])  # a way leads there
-
-
-def test_travel_follows_the_free_cells_round_a_wall():
-    """``travel_m``: the way's length over the free cells, round an obstacle, not through it; inf
-    where no way leads, and everywhere from a start off the map."""
-    from services.base.planner import travel_m
-
-    g = GridGeometry(0.05, 0.0, 0.0, 60, 60)
-    x, y = g.cell_to_world(*np.mgrid[0:60, 0:60])
-    wall = (x >= 1.4) & (x <= 1.6) & (y <= 2.2)  # a wall from the bottom up to y = 2.2
-    pen = (x >= 2.3) & (x <= 2.9) & (y >= 0.1) & (y <= 0.7) & ~((x >= 2.45) & (x <= 2.75) & (y >= 0.25) & (y <= 0.55))
-    costmap = Costmap(g, wall | pen)
-    d = travel_m(costmap, (0.5, 0.5))
-    cell = lambda px, py: tuple(int(v) for v in g.world_to_cell(px, py))  # noqa: E731
-    assert d[cell(0.5, 0.5)] == 0.0
-    assert d[cell(1.0, 0.5)] == pytest.approx(0.5, abs=0.03)  # straight, in the open
-    round_wall = d[cell(2.5, 1.5)]
-    assert round_wall > math.dist((0.5, 0.5), (2.5, 1.5)) + 0.3  # round the wall's end
-    assert math.isinf(d[cell(2.6, 0.4)])  # inside the closed pen
-    assert np.isinf(travel_m(costmap, (-5.0, 0.5))).all()
-    near = travel_m(costmap, (0.5, 0.5), within=(0.0, 0.0, 1.2, 1.2))  # a window: ways within it only, inf outside
-    assert near[cell(1.0, 0.5)] == d[cell(1.0, 0.5)] and np.isinf(near[cell(2.5, 1.5)]) and np.isinf(near[cell(1.0, 1.5)])
-    assert np.isinf(travel_m(costmap, (0.5, 0.5), within=(2.0, 2.0, 2.9, 2.9))).all()  # a start outside its window

@@ -479,29 +479,26 @@ def test_a_contact_at_the_bottom_of_the_approach_closes_there_and_one_above_is_r
 
 def test_the_lift_goes_straight_up_with_the_hand_as_it_grasped(ik):
     """Where the arm cannot lift the whole way top-down (the black can of scene 2, grasped at
-    0.49 m ahead), it lifts less but top-down: a lift that turned to a front approach wedged the
-    can against the table and crushed it. Where not even half is, it goes straight up off the
-    table first, and the rest as the arm reaches."""
+    0.49 m ahead), it goes straight up top-down as far as it reaches so, and only then on up as the
+    arm reaches: a lift that turned to a front approach from the start wedged the can against the
+    table and crushed it."""
     from services.motion.grasp import straight_lift
 
-    grasp = ik.solve(np.array([0.49, -0.041, 0.411]), "top", closing_yaw_rad=0.0)
-    tcp = ik.tcp(grasp.q)[:3, 3]
-    with pytest.raises(IKError):  # the whole lift is out of the top-down reach here...
-        ik.solve(tcp + (0.0, 0.0, 0.10), "top", 0.0, seed=grasp.q)
-    (q, height), = straight_lift(ik, tcp, "top", 0.0, grasp.q, 0.10)
-    assert 0.05 <= height < 0.10
-    lifted = T_base_arm() @ fk(q, "tcp")  # our DH model
-    assert np.linalg.norm(lifted[:3, 3] - (tcp + (0.0, 0.0, height))) < 0.002
-    assert math.degrees(math.acos(np.clip(-lifted[2, 2], -1, 1))) < 5.0  # ...so it goes up as far as it can, still pointing down
-    for q_way in np.linspace(grasp.q, q, 6):  # and the joint-space move keeps the hand pointing down on the way
-        assert math.degrees(math.acos(np.clip(-(T_base_arm() @ fk(q_way, "tcp"))[2, 2], -1, 1))) < 5.0
-    # high up at 0.4 m ahead, not even 5 cm more top-down: first straight up off the table, then the rest as the arm reaches
-    high = ik.solve(np.array([0.40, 0.25, 0.48]), "top", closing_yaw_rad=0.0)
-    tcp = ik.tcp(high.q)[:3, 3]
-    (q_off, off), (q_up, up) = straight_lift(ik, tcp, "top", 0.0, high.q, 0.10)
-    assert 0.02 <= off < 0.05 and up == 0.10
-    T_off, T_up = T_base_arm() @ fk(q_off, "tcp"), T_base_arm() @ fk(q_up, "tcp")
-    assert math.degrees(math.acos(np.clip(-T_off[2, 2], -1, 1))) < 5.0 and np.linalg.norm(T_off[:3, 3] - tcp - (0, 0, off)) < 0.002
-    assert np.linalg.norm(T_up[:3, 3] - tcp - (0, 0, 0.10)) < 0.002
+    for grasped, least in (([0.49, -0.041, 0.411], 0.05), ([0.40, 0.25, 0.48], 0.02)):  # then high up at 0.4 m ahead: 2-4 cm
+        grasp = ik.solve(np.array(grasped), "top", closing_yaw_rad=0.0)
+        tcp = ik.tcp(grasp.q)[:3, 3]
+        with pytest.raises(IKError):  # the whole lift is out of the top-down reach here...
+            ik.solve(tcp + (0.0, 0.0, 0.10), "top", 0.0, seed=grasp.q)
+        (q_off, off), (q_up, up) = straight_lift(ik, tcp, "top", 0.0, grasp.q, 0.10)
+        assert least <= off < 0.10 and up == 0.10
+        T_off, T_up = T_base_arm() @ fk(q_off, "tcp"), T_base_arm() @ fk(q_up, "tcp")  # our DH model
+        assert np.linalg.norm(T_off[:3, 3] - (tcp + (0.0, 0.0, off))) < 0.002
+        assert math.degrees(math.acos(np.clip(-T_off[2, 2], -1, 1))) < 5.0  # ...so first straight up, still pointing down
+        for q_way in np.linspace(grasp.q, q_off, 6):  # (the joint-space move keeps the hand pointing down on the way)
+            assert math.degrees(math.acos(np.clip(-(T_base_arm() @ fk(q_way, "tcp"))[2, 2], -1, 1))) < 5.0
+        assert np.linalg.norm(T_up[:3, 3] - tcp - (0, 0, 0.10)) < 0.002  # then the rest of the way
+    reachable = ik.solve(np.array([0.45, 0.0, 0.30]), "top", closing_yaw_rad=0.0)  # in the open: one straight lift
+    (q, up), = straight_lift(ik, ik.tcp(reachable.q)[:3, 3], "top", 0.0, reachable.q, 0.10)
+    assert up == 0.10 and math.degrees(math.acos(np.clip(-(T_base_arm() @ fk(q, "tcp"))[2, 2], -1, 1))) < 5.0
     with pytest.raises(IKError):  # nowhere near straight up that way: refused, not turned
         straight_lift(ik, np.array([0.62, 0.0, 0.55]), "top", 0.0, None, 0.10)

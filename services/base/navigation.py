@@ -5,8 +5,7 @@ pure pursuit and replan every ``replan_s``. ``approach`` goals stand off a track
 stand pose is computed from the target's latest position in the map (median of the newest fresh
 views) at every tick, so the goal moves with the track; it lies on the line from the base to the
 target, or, where the footprint has no room at its end (a table's side too near the target), on
-the line round the target with room that the base reaches by the shortest way over the costmap,
-one with room to turn in place at its end preferred (``_round_line``). Far from it the base plans there, close to it
+the nearest line round the target where it has. Far from it the base plans there, close to it
 (within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
 facing the target, so the wrist camera keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
 tracker searches wider meanwhile); not found within ``lost_wait_s`` of standing, the goal ends
@@ -36,10 +35,9 @@ import numpy as np
 
 from common.schemas import NavigationGoal
 from services.base.controller import CollisionAheadError, PurePursuitParams, RegulatedPurePursuit
-from services.base.footprint import circumscribed_radius_m
 from services.base.frames import wrap
 from services.base.path import Path
-from services.base.planner import Costmap, PlanningError, plan_path, travel_m
+from services.base.planner import Costmap, PlanningError, plan_path
 
 log = logging.getLogger("mobigrasp.base.navigation")
 
@@ -54,16 +52,6 @@ AT_STAND_M = 0.1
 table) is as near as it gets: it ends ``blocked`` there, and the arm turns the rest."""
 STAND_STEP_RAD = math.radians(10.0)
 """The lines of approach tried round the target where the one from the base has no room."""
-NO_TURN_ROOM_M = 1.0
-"""Choosing a line round the target: a stand whose swept circle (``STAND_SLACK_M`` back) meets
-something counts as this much farther to drive: the base arriving there from round a corner must
-turn in place to it, and a traced approach that stood in a table's corner had its turn held."""
-TRAVEL_MARGIN_M = 1.0
-"""The ways to the lines round the target are looked for within this (plus the standoff) of the base and the target, m."""
-TRAVEL_KEEP_S = 1.0
-"""A sweep of the ways to the lines round the target serves this long, s."""
-ROUND_M_PER_RAD = 0.2
-"""Choosing a line round the target: each radian from the line last chosen (or the base's) counts as this much farther."""
 
 
 @dataclass(frozen=True)
@@ -153,8 +141,6 @@ class NavigationRun:
         self.target_lost = False
         """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
         self._lost_at = -math.inf
-        self._travel_field: tuple[float, np.ndarray] | None = None
-        """When ``_travel`` last swept, and what it found."""
 
     # ------------------------------------------------------------------------ the goal pose
     def goal_pose(self, pose: np.ndarray, costmap: Callable[[], Costmap] | None = None) -> np.ndarray:
@@ -192,7 +178,7 @@ class NavigationRun:
         if self.stand is not None and self._distance(pose, self.stand) < 0.15:
             heading = float(self.stand[2]) + g.standoff_bearing_rad  # close in: the line of approach stands
         elif costmap is not None:
-            heading = self._free_heading(target, heading, costmap(), pose)
+            heading = self._free_heading(target, heading, costmap())
         stand = np.array(self._stand_at(target, heading))
         self.stand = stand
         return stand
@@ -203,76 +189,33 @@ class NavigationRun:
         return (float(target[0] - g.standoff_m * math.cos(heading)), float(target[1] - g.standoff_m * math.sin(heading)),
                 wrap(heading - g.standoff_bearing_rad))
 
-    def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap, pose: np.ndarray) -> float:
+    def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
         """The line of approach (the direction from the stand pose to the target): ``heading``
         (from where the base is) if the footprint has room on it (``STAND_SLACK_M``); else the
-        line last chosen, if it still has; else the best of the lines round the target with room
-        (``_round_line``), kept while it has room: a line that the live scan closes moves to the
-        best of the others, not back and forth (nowhere free: ``heading``, and the goal ends as
-        it would have)."""
-        if self._room(target, heading, costmap):
+        line last chosen, if it still has; else the free one nearest the line last chosen (or
+        ``heading``, the first time), in steps of ``STAND_STEP_RAD`` either way: a line that the
+        live scan closes moves to its neighbour, not to the far side of the target (nowhere free:
+        ``heading``, and the goal ends as it would have)."""
+        def free(h: float) -> bool:  # room to stand on the line STAND_SLACK_M back from the stand pose
+            x, y, yaw = self._stand_at(target, h)
+            return not costmap.pose_collides(x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw)
+        if free(heading):
             self._line = None
             return heading
-        if self._line is not None and self._room(target, self._line, costmap):
+        if self._line is not None and free(self._line):
             return self._line
-        h = self._round_line(target, heading if self._line is None else self._line, costmap, pose)
-        if h is None:
-            return heading
-        if self._line is None or abs(wrap(h - self._line)) > 1e-6:
-            log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead",
-                     self.goal.track_id, math.degrees(wrap(h - heading)))
-        self._line = h
-        return h
-
-    def _back(self, target: np.ndarray, h: float) -> tuple[float, float, float]:
-        """The stand pose on the line ``h``, ``STAND_SLACK_M`` back along it."""
-        x, y, yaw = self._stand_at(target, h)
-        return x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw
-
-    def _room(self, target: np.ndarray, h: float, costmap: Costmap) -> bool:
-        """Room to stand on the line ``h``: the footprint free ``STAND_SLACK_M`` back from the stand pose."""
-        return not costmap.pose_collides(*self._back(target, h))
-
-    def _round_line(self, target: np.ndarray, centre: float, costmap: Costmap, pose: np.ndarray) -> float | None:
-        """The line round the target (every ``STAND_STEP_RAD``) with room to stand on that the base
-        reaches by the shortest way over the costmap (``travel_m``), one whose stand leaves no room
-        to turn in place counting ``NO_TURN_ROOM_M`` farther (the base arriving round a corner must
-        turn there; the footprint of a stand in a table's corner is free, and the turn to it is
-        held), and ``ROUND_M_PER_RAD`` farther per radian from ``centre`` (a tie goes to the
-        neighbour). None where no line has room; where none with room is reached, the nearest to
-        ``centre``, either way."""
         steps = int(round(math.pi / STAND_STEP_RAD))
-        lines = [wrap(centre + side * k * STAND_STEP_RAD) for k in range(1, steps + 1) for side in (1.0, -1.0)][:2 * steps - 1]
-        roomy = [h for h in lines if self._room(target, h, costmap)]
-        if not roomy:
-            return None
-        travel = self._travel(costmap, pose, target)
-        g = costmap.geometry
-        turn = circumscribed_radius_m()
-
-        def score(h: float) -> float:
-            x, y, _ = self._back(target, h)
-            row, col = (int(v) for v in g.world_to_cell(x, y))
-            r0, c0 = max(row - 2, 0), max(col - 2, 0)  # a stand at a table's edge may be just inside its inflation
-            window = travel[r0:row + 3, c0:col + 3]
-            reach = float(window.min()) if window.size else math.inf
-            cramped = float(costmap.distance_to_obstacle_m(x, y)) < turn
-            return reach + NO_TURN_ROOM_M * cramped + ROUND_M_PER_RAD * abs(wrap(h - centre))
-        scores = [score(h) for h in roomy]
-        best = int(np.argmin(scores))
-        return roomy[best] if math.isfinite(scores[best]) else roomy[0]
-
-    def _travel(self, costmap: Costmap, pose: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """``travel_m`` from the base, within ``TRAVEL_MARGIN_M`` of the base and the target (a
-        sweep of the whole map stalls the control loop), kept for ``TRAVEL_KEEP_S`` (the base's
-        line flickering between room and none would sweep every tick)."""
-        now = self.clock()
-        if self._travel_field is None or now - self._travel_field[0] > TRAVEL_KEEP_S:
-            margin = self.goal.standoff_m + TRAVEL_MARGIN_M
-            window = (min(pose[0], target[0]) - margin, min(pose[1], target[1]) - margin,
-                      max(pose[0], target[0]) + margin, max(pose[1], target[1]) + margin)
-            self._travel_field = (now, travel_m(costmap, (float(pose[0]), float(pose[1])), window))
-        return self._travel_field[1]
+        centre = heading if self._line is None else self._line
+        for k in range(1, steps + 1):
+            for side in (1.0, -1.0):
+                h = wrap(centre + side * k * STAND_STEP_RAD)
+                if free(h):
+                    if self._line is None or abs(wrap(h - self._line)) > 1e-6:
+                        log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead",
+                                 self.goal.track_id, math.degrees(wrap(h - heading)))
+                    self._line = h
+                    return h
+        return heading
 
     @staticmethod
     def _distance(pose, goal) -> float:

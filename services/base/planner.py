@@ -333,50 +333,6 @@ def plan_path(costmap: Costmap, start_xy: tuple[float, float], goal_xy: tuple[fl
     return Path(resample_path(points, resample_step_m), goal_yaw_rad)
 
 
-
-def travel_m(costmap: Costmap, start_xy: tuple[float, float], within: tuple[float, float, float, float] | None = None,
-             start_escape_radius_m: float = 0.5, max_iterations: int = 400) -> np.ndarray:
-    """The length of the shortest 8-connected way (m) from ``start_xy`` to every cell over the
-    cells where the base's centre may be ((height, width); inf where no way leads): what reaching
-    each of several goals costs, from one sweep instead of a plan to each. ``within`` (x0, y0,
-    x1, y1, m) bounds the ways to that window of the grid (inf outside it): a sweep of a whole
-    20 m map takes seconds, one of the few metres round a base and its target milliseconds.
-    A lethal start leaves by the nearest free cell within ``start_escape_radius_m`` (as
-    ``plan_path``); none, or a start off the map or the window: inf everywhere. A chamfer
-    relaxation (steps of 1 and sqrt 2 cells) repeated until nothing changes: about as many sweeps
-    as the longest way is long in cells."""
-    g = costmap.geometry
-    out = np.full(g.shape, np.inf)
-    cell = _cell_of(g, float(start_xy[0]), float(start_xy[1]))
-    if cell is not None and costmap.lethal[cell]:
-        cell = _nearest_free_cell(costmap, float(start_xy[0]), float(start_xy[1]), start_escape_radius_m)
-    if cell is None:
-        return out
-    r0, c0, r1, c1 = 0, 0, g.shape[0], g.shape[1]
-    if within is not None:
-        rows, cols = g.world_to_cell(np.array([within[0], within[2]]), np.array([within[1], within[3]]))
-        r0, r1 = max(int(rows.min()), 0), min(int(rows.max()) + 1, g.shape[0])
-        c0, c1 = max(int(cols.min()), 0), min(int(cols.max()) + 1, g.shape[1])
-        if not (r0 <= cell[0] < r1 and c0 <= cell[1] < c1):
-            return out
-    free = ~costmap.lethal[r0:r1, c0:c1]
-    d = np.full(free.shape, np.inf)
-    d[cell[0] - r0, cell[1] - c0] = 0.0
-    height, width = free.shape
-    steps = [(dr, dc, math.hypot(dr, dc)) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
-    for _ in range(max_iterations):
-        before = d.copy()
-        for dr, dc, w in steps:
-            dst = d[max(dr, 0):height + min(dr, 0), max(dc, 0):width + min(dc, 0)]
-            src = d[max(-dr, 0):height + min(-dr, 0), max(-dc, 0):width + min(-dc, 0)]
-            np.minimum(dst, src + w, out=dst)
-        d[~free] = np.inf
-        if np.array_equal(d, before):
-            break
-    out[r0:r1, c0:c1] = d * g.resolution_m
-    return out
-
-
 def _cell_of(g: GridGeometry, x: float, y: float) -> tuple[int, int] | None:
     row, col = g.world_to_cell(x, y)
     return (int(row), int(col)) if bool(g.contains(row, col)) else None

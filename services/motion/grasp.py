@@ -36,8 +36,8 @@ Phases (each reported as ``GraspFeedback``, with how far the TCP is from the tar
   the arm settles at rest, still capped and watched, before the fingers close. ``grasp``: ``grip``
   with the goal's force profile. ``verify``: the gripper reports ``holding`` with the fingers
   apart (not closed on nothing). ``lift``: straight up ``lift_height_m`` with the hand as it
-  grasped (less, down to half, where the arm cannot reach that high so: never turning the hand
-  while the object still stands), and the hold verified again.
+  grasped, as high as the arm reaches so (the object off the table), the rest as it reaches (never
+  turning the hand while the object still stands), and the hold verified again.
 
 Retry: a miss (an empty grip, a slip in the lift, a contact on the way down, the track lost or
 stale while reaching, the final estimate out of reach) ends the attempt, not the goal: the
@@ -133,8 +133,7 @@ REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference fo
 MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
 STILL_WINDOW_S = 0.6  # ... over this much of them
 UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
-LIFT_SHARES = (1.0, 0.8, 0.6, 0.5)  # the lift's height, as a share of the goal's, tried in turn with the hand as it grasped...
-CLEAR_SHARES = (0.4, 0.3, 0.2)  # ...then this far with it (off the support), and the rest as the arm reaches
+LIFT_SHARES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2)  # the lift straight up with the hand as it grasped, as a share of the goal's height, tried in turn
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -143,24 +142,23 @@ T = TypeVar("T")
 
 
 def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float) -> list[tuple[np.ndarray, float]]:
-    """The lift's waypoints, (joint positions, height above the TCP): ``height_m`` straight up
-    with the hand as it grasped (``mode``, ``closing_yaw_rad``), else as high as the arm reaches so
-    (``LIFT_SHARES``, down to half); where not even half, first straight up as far as it reaches so
-    (``CLEAR_SHARES``: the object off its support), then on up to ``height_m`` as the arm reaches
-    (top-down, else front), or only that far if it cannot. ``IKError`` if it cannot go straight
-    up even that far. The hand never turns while the object still stands on its support: that
-    wedges it there (a can pressed into the table at 58 N and crushed, in a traced run, when the
-    lift turned to a front approach from the start)."""
+    """The lift's waypoints, (joint positions, height above the TCP): straight up with the hand as
+    it grasped (``mode``, ``closing_yaw_rad``), ``height_m`` or as high as the arm reaches so
+    (``LIFT_SHARES``, down to a fifth: the object off its support); from there, short of
+    ``height_m``, on up to it as the arm reaches (top-down, else front), or not if it cannot.
+    ``IKError`` if it cannot go straight up even a fifth of the way. The hand never turns while
+    the object still stands on its support: that wedges it there (a can pressed into the table at
+    58 N and crushed, in a traced run, when the lift turned to a front approach from the start)."""
     tcp = np.asarray(tcp_m, dtype=float)
     why = ""
-    for share in LIFT_SHARES + CLEAR_SHARES:
+    for share in LIFT_SHARES:
         try:
             q = ik.solve(tcp + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed).q
         except IKError as exc:
             why = str(exc)
             continue
-        if share in LIFT_SHARES:
-            return [(q, share * height_m)]
+        if share == 1.0:
+            return [(q, height_m)]
         try:  # off the support: the rest as the arm reaches
             return [(q, share * height_m), (ik.solve(tcp + (0.0, 0.0, height_m), "auto", closing_yaw_rad, seed=q).q, height_m)]
         except IKError:
