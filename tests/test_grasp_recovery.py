@@ -22,12 +22,12 @@ pytestmark = pytest.mark.slow
 SEED, OBJECT, PROMPT = 3, "obj1_block", "the purple block"  # in reach from the start pose
 
 
-async def _grasp_with(bus, client, on_phase: str, move) -> tuple:
+async def _grasp_with(bus, client, on_phase: str, move, profile: str = "normal") -> tuple:
     """A grasp of the block; when the goal reports ``on_phase``, ``move(bus)`` runs once."""
     await bus.query(keys.SIM_RESET, SimReset(seed=SEED))
     await asyncio.sleep(1.5)
     before = await object_truth(bus, OBJECT)
-    handle = await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text=PROMPT), profile="normal"))
+    handle = await client.send_goal(GraspGoal(prompt=SegmentationPrompt(text=PROMPT), profile=profile))
     phases: list[str] = []
 
     async def follow() -> None:
@@ -72,17 +72,18 @@ async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovere
 
     # 2. moved under a finger as the approach starts: the finger lands on it, the joint torques
     #    say so within a joint-state period or two, the arm holds where it is measured (it stops
-    #    pressing) and backs off
+    #    pressing) and backs off; with the fragile profile the fingers go down past its top slowly
     async def under_a_finger(bus) -> None:
         axis = await _closing_axis_world(bus)
         axis = axis if axis[1] < 0 else -axis  # to the right: the black block stands 2.5 cm to its left
         await bus.query(keys.SIM_OBJECT_MOTION, SimObjectMotion(name=OBJECT, velocity_m_s=tuple((0.1 * axis[:2]).tolist()), duration_s=0.4))
-    result, before, after, _ = await _grasp_with(bus, client, "pregrasp", under_a_finger)
+    result, before, after, _ = await _grasp_with(bus, client, "pregrasp", under_a_finger, profile="fragile")
     _held(result, before, after)
     assert any("contact on the way down" in a.reason for a in result.attempts[:-1]), result.attempts
-    # compliant (torque caps) while sensing: ~30 N at the impact (the 10 ms mean), against ~52 N
-    # from the stiff servos before; what is held after it is the caps' few newtons
-    assert after.peak_press_n < 40.0, after.peak_press_n
+    # compliant (torque caps) while sensing, and slow (the fragile profile's fragile_approach_scale):
+    # 10-12 N at the impact (the 10 ms mean), against 29-32 N at the approach's full speed and
+    # ~52 N from the stiff servos before; what is held after it is the caps' few newtons
+    assert after.peak_press_n < 20.0, after.peak_press_n
 
     # 3. pushed 4 cm at 4 cm/s while the arm reaches the pre-grasp pose: tracked, and held
     async def push(bus) -> None:

@@ -53,6 +53,9 @@ class MotionSettings(ServiceSettings):
     handoff_m: float = Field(default=0.05, ge=0.0, description="this close to the pre-grasp pose the wrist camera is too near the object (D415: 0.16 m): the estimate is final, s")
     approach_steps: int = Field(default=4, ge=1, le=20, description="waypoints of the straight approach from the pre-grasp pose")
     approach_speed_scale: float = Field(default=0.3, gt=0.0, le=1.0, description="the approach and the lift at this share of the goal's speed")
+    fragile_approach_scale: float = Field(default=0.2, gt=0.0, le=1.0, description="with the fragile profile, the approach where the finger "
+                                          "tips go down past the object's top at this share of its speed: a finger landing on an object pressed it "
+                                          "30 N at full speed (the impact, as a 10 ms mean; cups give at 15 N), 18 N at 0.4 and 11 N at 0.2")
     settle_s: float = Field(default=0.3, ge=0.0, description="after the lift, wait this long before the hold is verified again, s")
     still_timeout_s: float = Field(default=0.0, ge=0.0, description="a target seen moving at the pre-grasp pose is waited for this long to come to rest "
                                    "before the final estimate (a push of 10 cm at 2 cm/s takes 5 s), s; 0, the default: never waited for "

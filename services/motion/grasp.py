@@ -74,7 +74,7 @@ from common.bus.action import ActionClient, GoalFailed
 from common.bus.errors import BusError, GoalRejected, RemoteError
 from common.robot import ROBOT
 from common.robot.description import LOOK_FAR_RAD, LOOK_NEAR_RAD
-from common.robot.kinematics import fk
+from common.robot.kinematics import T_base_arm, fk
 from common.runtime.liveness import HeartbeatWatch, instance_of
 from common.schemas import (
     GraspAttempt,
@@ -134,6 +134,7 @@ MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving
 STILL_WINDOW_S = 0.6  # ... over this much of them
 UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
 LIFT_SHARES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2)  # the lift straight up with the hand as it grasped, as a share of the goal's height, tried in turn
+SLOW_ABOVE_TOP_M = 0.01  # the fragile profile's approach slows where the waypoint puts the finger tips this far above the object's top, or lower
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -1076,9 +1077,17 @@ class GraspRun:
                  watch.peak_n, watch.peak_steady_n, self.contact_force_n)
 
     async def _down(self, line: list[np.ndarray], feel: Callable[[], None], at_rest: Callable[[], JointState | None]) -> None:
-        """The approach's motion: the line, then the arm settling at rest (``approach``)."""
+        """The approach's motion: the line, then the arm settling at rest (``approach``). With
+        the fragile profile, the part where the finger tips go down past the object's top (from
+        ``SLOW_ABOVE_TOP_M`` above it) is at ``fragile_approach_scale`` of the approach's speed:
+        a finger landing on a fragile object that moved (pushed after the final estimate) presses
+        it harder the faster it comes down, before the contact is sensed."""
         for q in line:
-            await self.move(q, self.scale * self.s.approach_speed_scale, "the approach", on_tick=feel)
+            scale = self.scale * self.s.approach_speed_scale
+            tips_z = float((T_base_arm() @ fk(q, "tcp"))[2, 3]) - ROBOT.gripper.finger_length_m / 2
+            if self.goal.profile == "fragile" and tips_z < self.aim.top_z_m + SLOW_ABOVE_TOP_M:
+                scale *= self.s.fragile_approach_scale
+            await self.move(q, scale, "the approach", on_tick=feel)
         # the setpoints are through, the servos are not: capped, they trail them by a centimetre or
         # two and go on down; the fingers close on an arm at rest, and until then it is capped and
         # felt (closing on an arm still settling dragged an egg down into the table at 6-7 N)
