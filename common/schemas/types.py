@@ -96,6 +96,11 @@ class Pose3D(Struct):
     orientation_wxyz: Quaternion = (1.0, 0.0, 0.0, 0.0)
 
 
+BORDER_PX = 2
+"""A mask or box this near an image's border is cut off by it: the object goes on beyond it (its
+point is the visible part's, its outline there is the border's)."""
+
+
 class PixelBox(Struct):
     """An axis-aligned box in image pixels, (x0, y0) top-left inclusive, (x1, y1) exclusive."""
 
@@ -103,5 +108,10 @@ class PixelBox(Struct):
     y0_px: float
     x1_px: float
     y1_px: float
+
+    def at_border(self, width_px: int, height_px: int) -> bool:
+        """Whether the box reaches within ``BORDER_PX`` of the border of a ``width_px`` x ``height_px`` image."""
+        return (self.x0_px <= BORDER_PX or self.y0_px <= BORDER_PX or self.x1_px >= width_px - BORDER_PX
+                or self.y1_px >= height_px - BORDER_PX)
 
 

@@ -95,7 +95,7 @@ from common.schemas import (
 )
 from common.schemas.camera import FrameRef
 from common.schemas.grasp import GraspPhase
-from common.schemas.types import Pose2D, clip
+from common.schemas.types import BORDER_PX, Pose2D, clip
 from services.motion.check import Box, PlanRejected, check_motion
 from services.motion.config import MotionSettings
 from services.motion.contact import ContactSensor, ContactWatch
@@ -115,7 +115,6 @@ APPROACH_YAW_TOL_RAD = 0.25
 """The base's approach ends this near the line facing the target: the arm's yaw makes up the rest,
 and a base a few centimetres from a table may not turn in place (its corners sweep the table: the
 collision monitor stops the turn, and a 0.05 rad tolerance spent the goal's time there)."""
-EDGE_PX = 2  # a mask's box this near the image's border is cut off by it
 ELSEWHERE_M = 0.4  # a text prompt looked for again whose match is this far from the track's estimate found another object
 LOOK_AGAIN_M = 0.15  # a text prompt looked for again picks the match this near the track's estimate over vision's first
 TRACKED_S = 0.5  # a clicked target with a fresh view this recent is followed by the tracker, not looked for by its looks
@@ -232,7 +231,7 @@ def at_view_edge(update: TrackUpdate) -> str | None:
     its finger room ending at the image's edge: ``clear_by_view``), or None."""
     k = ROBOT.camera.color
     box = update.box
-    if box is not None and (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= k.width_px - EDGE_PX or box.y1_px >= k.height_px - EDGE_PX):
+    if box is not None and box.at_border(k.width_px, k.height_px):
         return "seen cut by the image's border"
     if update.clear_by_view is not None and any(update.clear_by_view):
         return "the table beside it out of view"
@@ -562,7 +561,7 @@ class GraspRun:
         frame, masks = found
         best, (h, w) = masks[0], frame.depth.shape
         box = best.box
-        if not where and not (box.x0_px <= EDGE_PX or box.y0_px <= EDGE_PX or box.x1_px >= w - EDGE_PX or box.y1_px >= h - EDGE_PX):
+        if not where and not box.at_border(w, h):
             return frame.ref(), None
         return frame.ref(), _mask_point(frame, best.mask)
 
@@ -1181,7 +1180,7 @@ class GraspRun:
     def click_at_estimate(self, q: np.ndarray | None = None) -> SegmentationPrompt | None:
         """The track's newest estimate as a click in the wrist camera's image at the arm's present
         joints (or ``q``; the robot description's intrinsics); None without one, or where it
-        falls off the image (within ``EDGE_PX`` of its border)."""
+        falls off the image (within ``BORDER_PX`` of its border)."""
         latest = self.track.latest
         if latest is None or latest.point_base_m is None:
             return None
@@ -1191,7 +1190,7 @@ class GraspRun:
         if p[2] < 0.05:
             return None
         u, v = k.fx_px * p[0] / p[2] + k.cx_px, k.fy_px * p[1] / p[2] + k.cy_px
-        if not (EDGE_PX <= u < k.width_px - EDGE_PX and EDGE_PX <= v < k.height_px - EDGE_PX):
+        if not (BORDER_PX <= u < k.width_px - BORDER_PX and BORDER_PX <= v < k.height_px - BORDER_PX):
             return None
         return SegmentationPrompt(points=(PromptPoint(x_px=float(u), y_px=float(v)),))
 

@@ -42,8 +42,7 @@ class Candidate:
 
     @property
     def box(self) -> PixelBox:
-        ys, xs = np.nonzero(self.mask)
-        return PixelBox(x0_px=float(xs.min()), y0_px=float(ys.min()), x1_px=float(xs.max() + 1), y1_px=float(ys.max() + 1))
+        return mask_box(self.mask)
 
     @property
     def area_px(self) -> int:
@@ -60,16 +59,15 @@ class Segmenter(Protocol):
         """Candidate masks for ``prompt``, best first (cheap, per prompt)."""
 
 
-CUT_PX = 2
-"""A mask this near the image's border is cut off by it: the object goes on beyond it (the
-tracker's point is the visible part's, grounding's outline there is the border's)."""
+def mask_box(mask: np.ndarray) -> PixelBox:
+    """The box round a non-empty mask's pixels."""
+    ys, xs = np.nonzero(mask)
+    return PixelBox(x0_px=float(xs.min()), y0_px=float(ys.min()), x1_px=float(xs.max() + 1), y1_px=float(ys.max() + 1))
 
 
 def cut_by_border(mask: np.ndarray) -> bool:
-    """Whether ``mask`` reaches the image's border (within ``CUT_PX``): the object goes on beyond it."""
-    ys, xs = np.nonzero(mask)
-    h, w = mask.shape
-    return bool(len(xs)) and (xs.min() <= CUT_PX or ys.min() <= CUT_PX or xs.max() >= w - 1 - CUT_PX or ys.max() >= h - 1 - CUT_PX)
+    """Whether ``mask`` reaches the image's border (within ``BORDER_PX``, ``PixelBox.at_border``): the object goes on beyond it."""
+    return bool(mask.any()) and mask_box(mask).at_border(mask.shape[1], mask.shape[0])
 
 
 def check_prompt(prompt: SegmentationPrompt, width: int, height: int) -> None:
