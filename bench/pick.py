@@ -15,7 +15,8 @@ Last line, one JSON object: ``pick_success_rate`` over the counted objects (targ
 category: ``in_reach_success_rate`` (in the arm's reach band from the start pose, by the judge's
 geometry; target >= 0.97), ``needs_base``, ``dark`` (black), ``small`` (narrow side under 45 mm),
 ``fragile`` (the fragile profile), ``clicked`` and ``text`` (how it was pointed out); ``excluded``
-with ``excluded_count``, ``crushed``, ``dropped``, ``seconds_per_pick`` p50, ``attempts_mean``
+with ``excluded_count``, ``crushed`` (targets and the neighbours a pick crushed: each trial's
+``neighbours_crushed``), ``dropped``, ``seconds_per_pick`` p50, ``attempts_mean``
 (a miss is retried by the motion service), ``neighbours_moved`` (the share of picks that moved
 another object more than 2 cm), ``wrong_object_lifted`` (picks that brought up another object
 than the one pointed at: the twin's truth, each trial's ``lifted_object``), ``peak_press_n_max``
@@ -163,7 +164,8 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
                     except Exception as exc:  # the twin did not rebuild, or gave no truth: a failed pick, recorded, and on to the next
                         pick = {"success": False, "outcome": "error", "phase": "", "reason": f"{type(exc).__name__}: {exc}"[:160],
                                 "held": False, "lifted_m": 0.0, "crushed": False, "seconds": 0.0, "attempts": 1, "attempt_ends": [],
-                                "peak_press_n": 0.0, "peak_squeeze_n": 0.0, "moved_m": 0.0, "neighbours_moved_m": 0.0, "lifted_object": None}
+                                "peak_press_n": 0.0, "peak_squeeze_n": 0.0, "moved_m": 0.0, "neighbours_moved_m": 0.0, "neighbours_crushed": [],
+                                "lifted_object": None}
                     hx, hy, _ = obj.half_size_m
                     trials.append({
                         "seed": seed, "object": obj.name, "what": f"{obj.color} {obj.kind}", "how": how,
@@ -205,7 +207,7 @@ def main() -> int:
         "far_success_rate": rate(trials) if args.far else None,
         "far_in_view_success_rate": rate(trials, "how", "clicked") if args.far else None,
         "far_out_of_view_success_rate": rate(trials, "how", "text") if args.far else None,
-        "crushed": sum(t["crushed"] for t in trials), "dropped": sum(t["dropped"] for t in trials),
+        "crushed": sum(t["crushed"] + len(t["neighbours_crushed"]) for t in trials), "dropped": sum(t["dropped"] for t in trials),
         "attempts_mean": round(float(np.mean([t["attempts"] for t in trials])), 2) if trials else None,
         "retried_successes": sum(t["success"] and t["attempts"] > 1 for t in trials),
         "neighbours_moved": round(sum(t["neighbours_moved_m"] > 0.02 for t in trials) / len(trials), 3) if trials else None,

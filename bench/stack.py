@@ -37,7 +37,8 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
     the origin after each rebuild, as the robot does (a real robot is not teleported: without this,
     its odometry would jump back, and the tracked target with it). A goal that is refused or lost is a failed pick, recorded with its
     error. The trial also reports the attempts, the peak press on the object and how far every
-    other object moved (``neighbours_moved_m``, the largest), and which object rose 5 cm or more
+    other object moved (``neighbours_moved_m``, the largest), the others it crushed
+    (``neighbours_crushed``: a finger or the palm landing on one), and which object rose 5 cm or more
     (``lifted_object``: the target, another, or none). ``base_pose`` (x, y, yaw; world):
     where the rebuilt world puts the robot (the base's map starts over there)."""
     import asyncio
@@ -97,4 +98,5 @@ async def pick_once(bus, client, truth, seed: int, name: str, prompt, profile: s
             "seconds": round(seconds, 1), "attempts": len(attempts) or 1, "attempt_ends": [a[:120] for a in attempts],
             "peak_press_n": round(after.peak_press_n, 1), "peak_squeeze_n": round(after.peak_squeeze_n, 1), "moved_m": round(after.moved_m, 3),
             "neighbours_moved_m": round(max(neighbours, default=0.0), 3),
+            "neighbours_crushed": sorted(n for n, o in now.items() if n != name and o.crushed and not start[n].crushed) if name in start else [],
             "lifted_object": taken if taken is not None and rises[taken] > 0.05 else None}

@@ -6,6 +6,7 @@ every limit, a target moved mid-motion followed without a stop, a halt that stop
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
 from services.motion.ik import ArmIK, IKError
+from services.motion.service import frozen
 from services.motion.trajectory import JointStreamer, TrajectoryError
 from services.sim.truth import reachable_grasp_targets
 
@@ -244,10 +246,11 @@ def _around(centre_arm, cell=0.005, half=0.07, support_z=0.0, stands=()):
 
 def test_the_fingers_close_the_way_that_keeps_the_palm_clear_of_a_taller_neighbour():
     """What stands beside the object under the palm's outline (the track's surroundings): the
-    fingers close the other way where the palm clears it there; where neither way does, as deep
-    as before (a shallow grip slips), the plan saying the palm may meet it; with nothing beside
-    it, across the narrow side as deep as the fingers go."""
-    from services.motion.grasp_plan import PALM_SPARE_M, grasp_geometry, palm_depth
+    fingers close the other way where the palm clears it there; where neither way does, shallower
+    by as much if enough of the object stays between the fingers, else as deep as before (too
+    shallow a grip slips), the plan saying the palm may meet it; with nothing beside it, across
+    the narrow side as deep as the fingers go."""
+    from services.motion.grasp_plan import MIN_GRIP_DEPTH_M, PALM_SPARE_M, SHALLOW_GRIP_SHARE, grasp_geometry, palm_depth
 
     g = ROBOT.gripper
     full = g.finger_length_m - 0.005
@@ -274,6 +277,13 @@ def test_the_fingers_close_the_way_that_keeps_the_palm_clear_of_a_taller_neighbo
     clear_depth = top_base + g.finger_length_m - can_base - PALM_SPARE_M  # the palm's underside 5 mm over the can
     assert f"{(full - clear_depth) * 1000:.0f} mm before the grasp pose" in kept.fingers, kept.fingers
     assert palm_depth(_around(centre, stands=(can,)), T, kept.grasp_m[:2], math.pi / 2, top_base, 0.05) == pytest.approx(clear_depth, abs=0.001)
+    # a 9 cm one: shallower by as much keeps the palm over it and 3 cm of the block between the
+    # fingers (over the share of its height a grip needs): so, not into it
+    lower = ((centre[0] + 0.026, -0.027, centre[0] + 0.08, 0.027), 0.09)
+    shallow = grasp_geometry(block.model_copy(update={"surroundings": _around(centre, stands=(lower,))}), 0.07, 0.04)
+    low_base = (T @ np.array([0.0, 0.0, 0.09, 1.0]))[2]
+    assert depth(shallow) == pytest.approx(top_base + g.finger_length_m - low_base - PALM_SPARE_M, abs=0.001) and depth(shallow) < full
+    assert depth(shallow) >= max(MIN_GRIP_DEPTH_M, SHALLOW_GRIP_SHARE * 0.07) and "less deep" in shallow.fingers, shallow.fingers
 
 
 def test_a_grasp_plan_is_a_straight_checked_line_or_a_standoff(ik):
@@ -305,7 +315,7 @@ def test_beyond_the_top_down_reach_the_grasp_tilts_outwards_and_keeps_the_finger
     over the arm reaches farther); the fingers closing along the tilt, the lower pad's tip stays
     no lower than a top-down grasp's tips would be (the grasp raised)."""
     from services.motion.grasp_plan import GraspStop, grasp_geometry, plan_grasp
-    from services.motion.ik import OBLIQUE_TILT_RAD
+    from services.motion.ik import OBLIQUE_TILT_RAD, OBLIQUE_TILTS_RAD
 
     g = ROBOT.gripper
 
@@ -322,13 +332,25 @@ def test_beyond_the_top_down_reach_the_grasp_tilts_outwards_and_keeps_the_finger
     far = geometry(top_reach + 0.03)
     with pytest.raises(GraspStop):
         plan_grasp(ik, far)  # auto: top-down only
-    plan = plan_grasp(ik, far, "oblique")
-    assert plan.mode == "oblique"
-    assert math.acos(-plan.axis[2]) == pytest.approx(OBLIQUE_TILT_RAD, abs=1e-6) and plan.axis[0] > 0  # tilted outwards
-    T = T_base_arm() @ fk(plan.line[-1], "tcp")
-    tips = [T[:3, 3] + side * far.open_width_m / 2 * T[:3, 0] + g.finger_length_m / 2 * T[:3, 2] for side in (1.0, -1.0)]
-    assert min(t[2] for t in tips) >= far.grasp_m[2] - g.finger_length_m / 2 - 0.002, tips
-    assert np.linalg.norm(T[:3, 3][:2] - far.grasp_m[:2]) < 0.001  # over the object's centre
+    reached = [tilt for tilt in OBLIQUE_TILTS_RAD if _plans(ik, far, "oblique", tilt)]
+    assert reached
+    for tilt in reached:
+        plan = plan_grasp(ik, far, "oblique", tilt_rad=tilt)
+        assert plan.mode == "oblique" and plan.tilt_rad == tilt
+        assert math.acos(-plan.axis[2]) == pytest.approx(tilt, abs=1e-6) and plan.axis[0] > 0  # tilted outwards
+        T = T_base_arm() @ fk(plan.line[-1], "tcp")
+        tips = [T[:3, 3] + side * far.open_width_m / 2 * T[:3, 0] + g.finger_length_m / 2 * T[:3, 2] for side in (1.0, -1.0)]
+        assert min(t[2] for t in tips) >= far.grasp_m[2] - g.finger_length_m / 2 - 0.002, tips
+        assert np.linalg.norm(T[:3, 3][:2] - far.grasp_m[:2]) < 0.001  # over the object's centre
+    # of the tilts, the least that reaches: farther out, more
+    assert plan_grasp(ik, far, "oblique").tilt_rad == reached[0]
+    farthest = None
+    for r in np.arange(top_reach, top_reach + 0.2, 0.01):
+        try:
+            farthest = plan_grasp(ik, geometry(float(r)), "oblique")
+        except GraspStop:
+            break
+    assert farthest is not None and farthest.tilt_rad == OBLIQUE_TILT_RAD
 
 
 def test_collaborative_mode_keeps_the_tool_under_its_speed_cap():
@@ -502,3 +524,79 @@ def test_the_lift_goes_straight_up_with_the_hand_as_it_grasped(ik):
     assert up == 0.10 and math.degrees(math.acos(np.clip(-(T_base_arm() @ fk(q, "tcp"))[2, 2], -1, 1))) < 5.0
     with pytest.raises(IKError):  # nowhere near straight up that way: refused, not turned
         straight_lift(ik, np.array([0.62, 0.0, 0.55]), "top", 0.0, None, 0.10)
+
+
+def test_a_stall_is_the_process_not_running_not_a_grasp_planning_on_a_loaded_machine():
+    """The control loop's gap (``frozen``): a grasp's IK search (``computing``) holds the loop
+    while the arm stands; on a loaded machine it takes longer and gets a share of the CPU. That
+    ended grasps as "control loop stalled 0.66 s" in a cluttered bench run; a freeze or a
+    starvation beyond the computation still ends them."""
+    stall = 0.5
+    assert not frozen(0.66, 0.12, 0.45, stall)  # the planning, starved by the other services
+    assert not frozen(0.01, 0.0, 0.0, stall)  # a cycle
+    assert frozen(1.2, 0.0, 0.0, stall)  # SIGSTOP: no CPU, nothing computed
+    assert frozen(1.2, 0.1, 0.45, stall)  # starved well beyond the planning
+    assert not frozen(1.2, 0.9, 0.0, stall)  # its own thread busy (a long decode): it ran
+
+
+def test_a_tilted_approach_closes_the_way_whose_fingers_do_not_sweep_through_a_taller_neighbour(ik):
+    """Beyond the top-down reach the approach tilts outwards, so the fingers come down from nearer
+    the arm and shift outwards as they go: a finger clear of a taller neighbour at the grasp pose
+    (nearer the arm than the object) lands on it on the way (seen in cluttered bench runs: the
+    can beside a block, 26 mm taller). The sweep (``approach_sweep``, against the track's
+    surroundings) passes that closing over for one whose fingers and palm stay clear; with
+    nothing beside the object, the first choice stands; where no way clears, the first all the
+    same, the plan saying what it may meet."""
+    from services.motion.grasp_plan import approach_sweep, grasp_geometry, plan_grasp
+    from services.motion.ik import OBLIQUE_TILT_RAD
+
+    def update(r: float, stands=()):  # the major axis across the line from the arm: the fingers close along the tilt
+        u = _update((r, 0.0, 0.025), (0.05, 0.03, 0.05), (0.0, 1.0, 0.0)).model_copy(update={"top_z_m": 0.05, "support_z_m": 0.0})
+        return u.model_copy(update={"surroundings": _around((r, 0.0), stands=stands)})
+
+    top_reach = next(float(r) for r in np.arange(0.40, 0.70, 0.01)
+                     if not _plans(ik, grasp_geometry(update(r), 0.05, 0.03), "top"))
+    r = top_reach + 0.03
+    free = grasp_geometry(update(r), 0.05, 0.03)
+    assert abs(math.cos(free.closing_yaw_rad)) == pytest.approx(1.0) and free.others  # along the tilt; the long side next
+    plan = plan_grasp(ik, free, "oblique")
+    assert plan.mode == "oblique" and not plan.swept and not plan.sweep
+    assert plan.geometry is not None and plan.geometry.closing_yaw_rad == pytest.approx(free.closing_yaw_rad)
+    # a post 3.5 cm taller than the object, 2 cm beyond the near finger's outer face at the grasp pose
+    g = ROBOT.gripper
+    near = r - free.open_width_m / 2 - g.finger_thickness_m - 0.02
+    post = ((near - 0.03, -0.02, near, 0.02), 0.085)
+    crowded = grasp_geometry(update(r, (post,)), 0.05, 0.03)
+    assert crowded.closing_yaw_rad == pytest.approx(free.closing_yaw_rad)  # nothing in the way at the grasp pose itself
+    least = plan_grasp(ik, crowded, "oblique")  # tilted less, the fingers shift less: clear of it as they are
+    assert least.tilt_rad < OBLIQUE_TILT_RAD and not least.swept and not least.sweep
+    first = plan_grasp(ik, crowded, "oblique", tilt_rad=OBLIQUE_TILT_RAD)  # tilted fully, the first choice's finger lands on it
+    assert first.swept and _avoided_yaw(first.swept[0], free.closing_yaw_rad)
+    assert first.geometry is not None and abs(math.sin(first.geometry.closing_yaw_rad)) == pytest.approx(1.0)  # across the long side
+    assert not first.sweep
+    full = plan_grasp(ik, free, "oblique", tilt_rad=OBLIQUE_TILT_RAD)
+    assert full.geometry is not None
+    T = T_base_arm() @ fk(full.line[-1], "tcp")
+    hit = approach_sweep(replace(full.geometry, around=crowded.around), T[:3, :3], full.axis, full.distance_m, T_base_arm())
+    assert hit is not None and "a finger" in hit and "beside it" in hit, hit  # the first choice's finger, on the post
+    # a 15 cm wall along the near side, 1 cm from the object: every way and every tilt meets it
+    walled = grasp_geometry(update(r, (((r - 0.09, -0.07, r - 0.035, 0.07), 0.15),)), 0.05, 0.03)
+    blocked = plan_grasp(ik, walled, "oblique")
+    assert "would pass" in blocked.sweep and blocked.geometry is not None and blocked.tilt_rad == least.tilt_rad  # the least tilt
+    assert blocked.geometry.closing_yaw_rad == pytest.approx(walled.closing_yaw_rad)  # the first choice all the same
+    # top-down, the fingers' path is where they end: the room beside the object says all
+    assert approach_sweep(crowded, np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, -1.0]), 0.12, T_base_arm()) is None
+
+
+def _plans(ik, geometry, approach, tilt_rad=None) -> bool:
+    from services.motion.grasp_plan import GraspStop, plan_grasp
+
+    try:
+        plan_grasp(ik, geometry, approach, tilt_rad=tilt_rad)
+        return True
+    except GraspStop:
+        return False
+
+
+def _avoided_yaw(a: float, b: float) -> bool:
+    return abs((a - b + math.pi / 2) % math.pi - math.pi / 2) < 1e-6

@@ -141,9 +141,10 @@ FAILED, LOST, OUT_OF_REACH = GraspOutcome.FAILED, GraspOutcome.LOST_TARGET, Gras
 T = TypeVar("T")
 
 
-def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float) -> list[tuple[np.ndarray, float]]:
+def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed, height_m: float,
+                  tilt_rad: float = OBLIQUE_TILT_RAD) -> list[tuple[np.ndarray, float]]:
     """The lift's waypoints, (joint positions, height above the TCP): straight up with the hand as
-    it grasped (``mode``, ``closing_yaw_rad``), ``height_m`` or as high as the arm reaches so
+    it grasped (``mode``, ``closing_yaw_rad``, ``tilt_rad`` for ``oblique``), ``height_m`` or as high as the arm reaches so
     (``LIFT_SHARES``, down to a fifth: the object off its support); from there, short of
     ``height_m``, on up to it as the arm reaches (top-down, else front), or not if it cannot.
     ``IKError`` if it cannot go straight up even a fifth of the way. The hand never turns while
@@ -153,7 +154,7 @@ def straight_lift(ik: ArmIK, tcp_m, mode: Approach, closing_yaw_rad: float, seed
     why = ""
     for share in LIFT_SHARES:
         try:
-            q = ik.solve(tcp + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed).q
+            q = ik.solve(tcp + (0.0, 0.0, share * height_m), mode, closing_yaw_rad, seed=seed, tilt_rad=tilt_rad).q
         except IKError as exc:
             why = str(exc)
             continue
@@ -197,6 +198,10 @@ class Arm(Protocol):
     def speed_scale(self, wanted: float) -> float: ...
 
     async def fresh_state(self) -> None: ...
+
+    def computing(self) -> contextlib.AbstractContextManager[None]:
+        """Around the grasp's own long computations on the control loop's thread (IK, the
+        pre-execution check): not a stall of the process."""
 
     def start_move(self, q: Any, scale: float, support: Box | None = None) -> None:
         """Check the motion to ``q`` (``PlanRejected``) and start streaming to it."""
@@ -293,6 +298,16 @@ class GraspRun:
         self.touched: list[float] = []
         """The closing directions (yaw, ``base_link``) whose fingers met something on the way down:
         the next attempts close another way (``grasp_plan.fit_fingers``); emptied when the base moves."""
+        self.swept: list[float] = []
+        """And those whose tilted fingers would sweep through something on the way down, as the
+        depth shows it (``grasp_plan.approach_sweep``): passed over by the plans from then on, so
+        that the estimates on the way close the way planned; emptied when the base moves."""
+        self.planned: GraspGeometry | None = None
+        """The grasp the newest plan is for (``solve``: the closing it took, raised for ``oblique``)."""
+        self.sweep_note = ""
+        self.tilt_rad = OBLIQUE_TILT_RAD
+        """The present plan's tilt, for an ``oblique`` one (``grasp_plan.plan_grasp``)."""
+        """What the newest plan's sweep check said (``grasp_plan.approach_sweep``), for the plan's feedback."""
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 
@@ -381,7 +396,7 @@ class GraspRun:
         """The grasp from the track's ``last`` best newest views (``TrackFilter.estimate``); with
         no fresh view since the track was last cleared, the attempt ends (lost, to retry)."""
         try:
-            return self.track.estimate(self.s.open_margin_m, last, tuple(self.touched))
+            return self.track.estimate(self.s.open_margin_m, last, (*self.touched, *self.swept))
         except ValueError as exc:
             raise GraspStop(LOST, str(exc), retry=True) from None
 
@@ -668,14 +683,23 @@ class GraspRun:
         GraspStop if out of reach."""
         if approach is None:
             approach = self.mode if keep_mode and self.goal.approach == "auto" else self.goal.approach
-        plan = plan_grasp(self.arm.ik, geometry, approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed)
-        self.axis, self.pregrasp_distance_m, self.mode = plan.axis, plan.distance_m, plan.mode
+        keep_tilt = self.tilt_rad if keep_mode and approach == "oblique" else None  # the arm stands at the pre-grasp pose of that tilt
+        with self.arm.computing():
+            plan = plan_grasp(self.arm.ik, geometry, approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed, keep_tilt)
+        self.axis, self.pregrasp_distance_m, self.mode, self.tilt_rad = plan.axis, plan.distance_m, plan.mode, plan.tilt_rad
+        self.planned = plan.geometry
+        self.swept.extend(plan.swept)
+        self.sweep_note = (f"; {len(plan.swept)} other closing way(s) passed over: the tilted fingers would sweep through something on the way down"
+                           if plan.swept else "") + (f"; no closing clears the tilted approach: {plan.sweep}" if plan.sweep else "")
         return plan.pregrasp, plan.line
 
     def aimed(self, geometry: GraspGeometry) -> GraspGeometry:
         """``geometry`` as the present approach mode grasps it (an ``oblique`` grasp is raised:
         ``oblique_grasp``)."""
-        return oblique_grasp(self.arm.ik, geometry) if self.mode == "oblique" else geometry
+        if self.mode != "oblique":
+            return geometry
+        with self.arm.computing():
+            return oblique_grasp(self.arm.ik, geometry, self.tilt_rad)
 
     async def solve_or_approach(self, target: GraspGeometry) -> tuple[np.ndarray, list[np.ndarray]]:
         """``solve``; out of the top-down reach by a few centimetres (the base would stand under
@@ -714,7 +738,7 @@ class GraspRun:
             planned = self.solve(target, approach="oblique")
         except GraspStop:
             raise stop from None
-        log.info("grasp %s: out of the top-down reach; tilted %.0f deg outwards", self.ctx.goal_id, math.degrees(OBLIQUE_TILT_RAD))
+        log.info("grasp %s: out of the top-down reach; tilted %.0f deg outwards", self.ctx.goal_id, math.degrees(self.tilt_rad))
         return planned
 
     async def approach_base(self, target: GraspGeometry, stand: Standoff) -> bool:
@@ -787,6 +811,7 @@ class GraspRun:
         client = ActionClient(self.bus, keys.NAVIGATE, clock_ns=self.now_ns)
         self.base_moved = True
         self.touched.clear()  # the directions were the base's before it moved
+        self.swept.clear()
         try:
             handle = await client.send_goal(goal, goal_id=f"{self.ctx.goal_id}{suffix}")
         except (GoalRejected, BusError) as exc:
@@ -821,11 +846,19 @@ class GraspRun:
     def precheck(self, pregrasp: np.ndarray, line: list[np.ndarray]) -> None:
         support = (self.target.support,) if self.target is not None else ()
         try:
-            check_motion(self.arm.current_q(), pregrasp, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale)
-            for a, b in zip([pregrasp, *line[:-1]], line):
-                check_motion(a, b, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale * self.s.approach_speed_scale)
+            with self.arm.computing():
+                check_motion(self.arm.current_q(), pregrasp, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale)
+                for a, b in zip([pregrasp, *line[:-1]], line):
+                    check_motion(a, b, support, dt_s=1.0 / self.s.control_hz, speed_scale=self.scale * self.s.approach_speed_scale)
         except PlanRejected as exc:
             raise GraspStop(FAILED, f"the pre-execution check rejected the plan: {exc}") from None
+
+    @property
+    def aim_planned(self) -> GraspGeometry:
+        """The grasp the newest plan is for (``planned``)."""
+        if self.planned is None:  # a bug: the goal fails, nothing crashes
+            raise GraspStop(FAILED, f"no grasp planned in {self.phase}")
+        return self.planned
 
     @property
     def aim(self) -> GraspGeometry:
@@ -864,7 +897,8 @@ class GraspRun:
                 pre = self.target.grasp_m - self.axis * self.pregrasp_distance_m
                 if np.linalg.norm(pre - aimed[0]) < RETARGET_DEADBAND_M:
                     return  # the same target, give or take the views' jitter
-                q = self.arm.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M).q
+                q = self.arm.ik.solve(pre, self.mode, self.target.closing_yaw_rad, seed=target[0], tolerance_m=WAYPOINT_TOL_M,
+                                      tilt_rad=self.tilt_rad).q
             except (GraspStop, IKError) as exc:
                 log.info("retarget skipped: %s", exc)
                 return
@@ -939,9 +973,9 @@ class GraspRun:
         await self.feedback("ik")
         self.target = self.estimate()
         pregrasp, line = await self.solve_or_approach(self.target)
-        self.target = self.aimed(self.target)
+        self.target = self.aim_planned
         await self.feedback("plan", f"grasp at {np.round(self.target.grasp_m, 3).tolist()}, open to {self.target.open_width_m * 1000:.0f} mm, "
-                                    f"{self.target.fingers}")
+                                    f"{self.target.fingers}{self.sweep_note}")
         await self.feedback("precheck")
         self.precheck(pregrasp, line)
         self.grip("position", width_m=self.target.open_width_m)
@@ -960,10 +994,14 @@ class GraspRun:
                 pregrasp, line = self.solve_tilted(self.target, stop)
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None
-        self.target = self.aimed(self.target)
-        log.info("grasp %s: the final estimate: grasp at %s, the object's top %.3f, bottom %.3f, open to %.0f mm", self.ctx.goal_id,
-                 np.round(self.target.grasp_m, 3).tolist(), self.target.top_z_m, self.target.bottom_z_m, self.target.open_width_m * 1000)
-        self.precheck(pregrasp, line)
+        self.target = self.aim_planned
+        log.info("grasp %s: the final estimate: grasp at %s, the object's top %.3f, bottom %.3f, open to %.0f mm, %s%s", self.ctx.goal_id,
+                 np.round(self.target.grasp_m, 3).tolist(), self.target.top_z_m, self.target.bottom_z_m, self.target.open_width_m * 1000,
+                 self.target.fingers, self.sweep_note)
+        try:
+            self.precheck(pregrasp, line)
+        except GraspStop as stop:  # the plan from the final estimate: another attempt plans from a fresh view
+            raise GraspStop(stop.outcome, stop.reason, retry=True) from None
         await self.move(pregrasp, self.scale, "the corrected pre-grasp pose")
         self.grip("position", width_m=self.target.open_width_m)
         width = self.target.open_width_m
@@ -981,7 +1019,8 @@ class GraspRun:
         self.verify(grip)
         await self.feedback("lift")
         try:
-            lift = straight_lift(arm.ik, arm.tcp_m(), self.mode, self.target.closing_yaw_rad, arm.current_q(), self.goal.lift_height_m)
+            lift = straight_lift(arm.ik, arm.tcp_m(), self.mode, self.target.closing_yaw_rad, arm.current_q(), self.goal.lift_height_m,
+                                 self.tilt_rad)
         except IKError as exc:
             raise GraspStop(FAILED, f"cannot lift straight up: {exc}") from None
         if len(lift) > 1 or lift[-1][1] < self.goal.lift_height_m:
@@ -1119,7 +1158,7 @@ class GraspRun:
         with contextlib.suppress(IKError):  # straight up first: the fingers may be around or on the object
             up = arm.tcp_m() + (0.0, 0.0, self.s.pregrasp_distance_m)
             q_up = arm.ik.solve(up, self.mode if self.mode in ("top", "oblique") else "top", None, seed=arm.current_q(),
-                                tolerance_m=WAYPOINT_TOL_M).q
+                                tolerance_m=WAYPOINT_TOL_M, tilt_rad=self.tilt_rad).q
             await self.move(q_up, self.scale * self.s.approach_speed_scale, "backing off")
         if self.look_q is not None:
             if self.click_at_estimate(self.look_q) is None and (latest := self.track.latest) is not None and latest.point_base_m is not None:

@@ -15,7 +15,7 @@ from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, fk
 from common.schemas import GraspOutcome, HeightMap, TrackUpdate
 from services.motion.check import Box
-from services.motion.ik import Approach, ArmIK, IKError, Standoff
+from services.motion.ik import OBLIQUE_TILT_RAD, OBLIQUE_TILTS_RAD, Approach, ArmIK, IKError, Standoff
 
 TIP_CLEARANCE_M = 0.008  # finger tips above the object's estimated bottom
 MIN_HEIGHT_M = 0.02  # an object is assumed at least this tall
@@ -28,6 +28,10 @@ FINGER_SPARE_M = 0.008  # the least room an open finger leaves beside the object
 ROOM_SAFETY_M = 0.005  # kept between an open finger's outer face and the nearest thing beside the object
 FINGER_MIN_SLACK_M = 0.004  # a gap narrower than a finger and this is taken as no gap
 PALM_SPARE_M = 0.005  # kept between the palm's underside (and outline) and what stands beside the object
+MIN_GRIP_DEPTH_M = 0.018  # a grasp made shallower to keep the palm clear still closes this far below the object's top
+SHALLOW_GRIP_SHARE = 0.4  # and over at least this share of its height
+SWEEP_STEP_M = 0.005  # the approach line's samples for ``approach_sweep``, and the fingers' and palm's points
+SWEEP_TOL_M = 0.002  # a point this little below the height seen over its cell is not taken for a hit (the depth's noise)
 AVOID_RAD = math.radians(30)  # a closing direction within this of one that met a contact is not taken again
 GAZE_PITCH_RAD = (1.0, 1.8)  # the wrist pitches a look may take (``gaze``): from far out to looking down by the base
 GAZE_STEP_RAD = 0.02
@@ -57,6 +61,14 @@ class GraspGeometry:
     top_z_m: float
     bottom_z_m: float
     fingers: str = ""
+    around: HeightMap | None = None
+    """What stands beside the object (the track's ``surroundings``, the arm base frame), for
+    ``approach_sweep``."""
+    outline: tuple[float, float, float] | None = None
+    """The object's footprint as a box: its major axis's yaw and its major and minor size (rad, m)."""
+    others: tuple[GraspGeometry, ...] = ()
+    """The grasps closing the other ways ``fit_fingers`` would take next, in its order: where a
+    tilted approach's fingers would sweep through something, ``plan_grasp`` takes the first clear."""
 
     @property
     def support(self) -> Box:
@@ -72,9 +84,12 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
     from the visible points' centroid and spread, and the object ``height_m`` tall (the
     tallest its views have shown it). ``avoid``: closing directions that met a contact on the
     way down (``fit_fingers``). With the track's ``surroundings``, where the palm would meet what
-    stands beside the object before the grasp pose (``palm_depth``), the fingers close the other
-    way if the palm clears it there; else as deep all the same (in the twin, grasps made shallow
-    to clear the palm slipped in the lift), the plan's text saying so."""
+    stands beside the object before the grasp pose (``palm_depth``), the fingers close the first
+    other way (of ``fit_fingers``'s) whose palm clears it there; where none does, the grasp is
+    made shallower to keep the palm clear, if the fingers still close ``MIN_GRIP_DEPTH_M`` and
+    ``SHALLOW_GRIP_SHARE`` of its height below its top (an object against a taller one); else as
+    deep all the same, the plan's text saying the palm may meet it (contact sensing stops it).
+    The other ways go into ``others``, for a tilted approach's sweep (``plan_grasp``)."""
     if update.point_base_m is None or update.extent_m is None:
         raise GraspStop(GraspOutcome.LOST_TARGET, f"track {update.track_id} gives no 3D point in the arm frame")
     g = ROBOT.gripper
@@ -95,18 +110,99 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
     depth = min(height - TIP_CLEARANCE_M, g.finger_length_m - 0.005)  # how far the tips go below the top
     major = update.major_axis_base or (1.0, 0.0, 0.0)
     major_yaw = math.atan2(major[1], major[0])
-    closing, open_width, fingers = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, avoid)
-    if update.surroundings is not None:  # the palm over what stands beside it: the other way where that clears it
-        palm = palm_depth(update.surroundings, T, p[:2], closing, top, depth)
-        if palm < depth - 0.001:
-            other = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, (*avoid, closing))
-            if other[0] != closing and palm_depth(update.surroundings, T, p[:2], other[0], top, depth) >= depth - 0.001:
-                closing, open_width, fingers = other
-                fingers += ", turned: the palm clears what stands beside it that way"
-            else:  # as deep all the same: a shallow grip slips, and contact sensing stops a palm that lands
-                fingers += f", the palm may meet something beside it {(depth - palm) * 1000:.0f} mm before the grasp pose"
-    tcp_z = top - depth + g.finger_length_m / 2
-    return GraspGeometry(np.array([p[0], p[1], tcp_z]), closing, open_width, top, top - height, fingers)
+    outline = (major_yaw, float(update.extent_m[0]), float(minor))
+    ways: list[tuple[float, float, str]] = []  # fit_fingers' choices in its order: (closing, opening, why)
+    while len(ways) < 4:
+        way = fit_fingers(major_yaw, update.extent_m[0], minor, update.clear_m, open_margin_m, (*avoid, *(w[0] for w in ways)))
+        if ways and _avoided(way[0], tuple(w[0] for w in ways)):
+            break  # no other way left
+        ways.append(way)
+        if update.surroundings is None:
+            break  # one way: the others are for the palm and a tilted approach's sweep, which need the surroundings
+
+    def grasp(way: tuple[float, float, str], tips_depth: float, how: str = "") -> GraspGeometry:
+        tcp = np.array([p[0], p[1], top - tips_depth + g.finger_length_m / 2])
+        return GraspGeometry(tcp, way[0], way[1], top, top - height, way[2] + how, update.surroundings, outline)
+
+    if update.surroundings is None:
+        return grasp(ways[0], depth)
+    # the palm over what stands beside the object: the first way whose palm clears it, else
+    # shallower where enough of the object stays between the fingers, else as deep all the same
+    palms = [palm_depth(update.surroundings, T, p[:2], way[0], top, depth) for way in ways]
+    clear = [i for i, palm in enumerate(palms) if palm >= depth - 0.001]
+    if clear:
+        order = clear + [i for i in range(len(ways)) if i not in clear]
+        first = grasp(ways[order[0]], depth, ", turned: the palm clears what stands beside it that way" if order[0] else "")
+    else:
+        order = sorted(range(len(ways)), key=lambda i: -palms[i])
+        best = order[0]
+        if palms[best] >= max(MIN_GRIP_DEPTH_M, SHALLOW_GRIP_SHARE * height):
+            first = grasp(ways[best], palms[best], f", {(depth - palms[best]) * 1000:.0f} mm less deep: the palm clears what stands beside it so")
+        else:  # as deep: too little would stay between the fingers, and contact sensing stops a palm that lands
+            first = grasp(ways[0], depth, f", the palm may meet something beside it {(depth - palms[0]) * 1000:.0f} mm before the grasp pose")
+            order = list(range(len(ways)))
+    others = tuple(grasp(ways[i], depth) for i in order[1:])
+    return replace(first, others=others)
+
+
+def approach_sweep(geometry: GraspGeometry, tcp_rotation: np.ndarray, axis: np.ndarray, distance_m: float,
+                   T_base_arm: np.ndarray) -> str | None:
+    """Where the open fingers or the palm, coming down the approach line (``distance_m`` along
+    ``axis`` to ``geometry.grasp_m``, the hand turned as ``tcp_rotation``, all ``base_link``), pass
+    through something: what ``geometry.around`` shows standing beside the object, or the object's
+    own footprint box (``outline``) below its top (a finger landing on it). None where nothing is met (or nothing is known
+    of the surroundings). A tilted line shifts the fingers sideways as they come down, so that a
+    finger clear of everything at the grasp pose may land on a taller neighbour or on the object's
+    top on the way; the points within one cell sideways of where they end are the room's
+    (``fit_fingers``, from the depth at full resolution, not this map's cells), and are left
+    out, as are the points within half a cell of a finger's or the palm's side (the map's
+    cells hold the highest point anywhere over them). The text says which part, how deep, and
+    how far up the line."""
+    around = geometry.around
+    if around is None:
+        return None
+    g = ROBOT.gripper
+    inset = around.cell_m / 2
+    axis = np.asarray(axis, dtype=float) / max(float(np.linalg.norm(axis)), 1e-9)
+    horizontal = math.hypot(axis[0], axis[1])
+    if horizontal * distance_m < around.cell_m:
+        return None  # a straight-down line: the room beside the object says all (``fit_fingers``, ``palm_depth``)
+
+    def box(x0: float, x1: float, y: float, z0: float, z1: float) -> np.ndarray:
+        xs = np.linspace(x0 + inset, x1 - inset, max(2, int(math.ceil((x1 - x0 - 2 * inset) / SWEEP_STEP_M)) + 1))
+        ys = np.linspace(-y + inset, y - inset, max(2, int(math.ceil((2 * y - 2 * inset) / SWEEP_STEP_M)) + 1))
+        zs = np.linspace(z0, z1, max(2, int(math.ceil((z1 - z0) / SWEEP_STEP_M)) + 1))
+        return np.stack(np.meshgrid(xs, ys, zs), axis=-1).reshape(-1, 3)
+
+    half_open, half_l = geometry.open_width_m / 2, g.finger_length_m / 2
+    parts = {  # in the TCP frame: x the closing direction, z along the fingers to their tips
+        "a finger": np.concatenate([box(half_open, half_open + g.finger_thickness_m, g.finger_depth_m / 2, -half_l, half_l),
+                                    box(-half_open - g.finger_thickness_m, -half_open, g.finger_depth_m / 2, -half_l, half_l)]),
+        "the palm": box(-g.palm_width_m / 2, g.palm_width_m / 2, g.palm_depth_m / 2, -half_l - g.palm_length_m, -half_l),
+    }
+    back = np.arange(distance_m, -1e-9, -SWEEP_STEP_M)  # how far back along the line each sample is
+    back = back[back * horizontal >= around.cell_m]
+    if not len(back):
+        return None
+    to_arm = np.linalg.inv(T_base_arm)
+    yaw, major, minor = geometry.outline if geometry.outline is not None else (0.0, 0.0, 0.0)
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    for name, local in parts.items():
+        rotated = local @ np.asarray(tcp_rotation, dtype=float).T
+        pts = (geometry.grasp_m[None, None, :] - back[:, None, None] * axis[None, None, :] + rotated[None, :, :]).reshape(-1, 3)
+        arm = np.column_stack([pts, np.ones(len(pts))]) @ to_arm.T
+        seen = around.highest_m(arm[:, 0], arm[:, 1])
+        # the map's heights are in the arm frame; so are the points' (z up in both)
+        depth_in = np.where(np.isfinite(seen), seen - arm[:, 2], -np.inf)
+        rel = pts[:, :2] - geometry.grasp_m[:2]
+        inside = (np.abs(rel @ u) < major / 2) & (np.abs(rel @ np.array([-u[1], u[0]])) < minor / 2) & (pts[:, 2] < geometry.top_z_m)
+        own = np.where(inside, geometry.top_z_m - pts[:, 2], -np.inf)
+        for what, into in (("something beside it", depth_in), ("the object itself", own)):
+            if float(into.max()) > SWEEP_TOL_M:
+                k = int(np.argmax(into))
+                up = float(back[k // len(local)])
+                return f"{name} would pass {into[k] * 1000:.0f} mm into {what} {up * 1000:.0f} mm up the approach line"
+    return None
 
 
 def palm_depth(around: HeightMap, T_base_arm: np.ndarray, centre_m, closing_yaw_rad: float, top_z_m: float, depth_m: float) -> float:
@@ -218,22 +314,44 @@ class GraspPlan:
     axis: np.ndarray  # the approach direction (base_link)
     distance_m: float  # the approach line's length
     mode: Approach  # top, oblique or front
+    geometry: GraspGeometry | None = None  # the grasp it is planned for (of the candidates, raised for ``oblique``)
+    swept: tuple[float, ...] = ()  # closing directions passed over: their tilted fingers would sweep through something
+    sweep: str = ""  # what the planned approach's fingers may meet on the way (``approach_sweep``), where no way clears
+    tilt_rad: float = 0.0  # an ``oblique`` approach's tilt (``ik.OBLIQUE_TILTS_RAD``)
 
 
 def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", distance_m: float = 0.12, steps: int = 4,
-               seed: np.ndarray | None = None) -> GraspPlan:
+               seed: np.ndarray | None = None, tilt_rad: float | None = None) -> GraspPlan:
     """The grasp pose and a straight approach line to it, from ``distance_m`` back along the
     approach or as far back as the arm reaches (down to ``MIN_PREGRASP_M``); ``auto``: top-down;
     ``oblique``: tilted outwards (it reaches farther; the grasp raised by as much as the tilt
     lowers a finger, ``oblique_grasp``), what the grasp takes where the base cannot bring a
-    target into the top-down reach. ``GraspStop`` (``out_of_reach``, with the standoff
+    target into the top-down reach: the least of ``OBLIQUE_TILTS_RAD`` (or ``tilt_rad``) that
+    reaches and whose fingers sweep clear of what stands beside the object (``_clear_sweep``),
+    else the least that reaches. A tilted approach's closing is the first of the geometry's
+    (``others``) whose fingers sweep clear. ``GraspStop`` (``out_of_reach``, with the standoff
     pose where the base should stand for a top-down grasp) if there is none: a standoff for the
     grasp pose, or, where the grasp pose reaches and the line does not, for the shortest line's
     start (higher up, so nearer)."""
     mode: Approach = "top" if approach == "auto" else approach
-    plan, why, hardest = _plan_line(ik, oblique_grasp(ik, geometry) if mode == "oblique" else geometry, mode, distance_m, steps, seed)
-    if plan is not None:
-        return plan
+    if mode == "top":
+        plan, why, hardest = _plan_line(ik, geometry, mode, distance_m, steps, seed)
+        if plan is not None:
+            return replace(plan, geometry=geometry)
+    else:
+        first: GraspPlan | None = None
+        tilts = (OBLIQUE_TILTS_RAD if tilt_rad is None else (tilt_rad,)) if mode == "oblique" else (0.0,)
+        for tilt in tilts:  # the least tilt that reaches and sweeps clear
+            aimed = oblique_grasp(ik, geometry, tilt) if mode == "oblique" else geometry
+            plan, why, hardest = _plan_line(ik, aimed, mode, distance_m, steps, seed, tilt)
+            if plan is None:
+                continue
+            plan = _clear_sweep(ik, plan, aimed, geometry, steps, seed)
+            if not plan.sweep:
+                return plan
+            first = first or plan
+        if first is not None:  # none sweeps clear: the least tilt that reaches
+            return first
     try:
         stand = ik.standoff(hardest, "top" if mode == "oblique" else mode)
     except IKError:
@@ -241,11 +359,38 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
     raise GraspStop(GraspOutcome.OUT_OF_REACH, why, stand)
 
 
-def oblique_grasp(ik: ArmIK, geometry: GraspGeometry) -> GraspGeometry:
-    """``geometry`` for the ``oblique`` approach: the tilted fingers closing along a direction
-    that leans with the tilt put one pad lower by up to half the opening times the tilt's sine;
-    the grasp is raised by that, so that the lower finger tip stays where a top-down one would."""
-    axis = ik.approach_axis(geometry.grasp_m, "oblique")
+def _clear_sweep(ik: ArmIK, plan: GraspPlan, aimed: GraspGeometry, geometry: GraspGeometry, steps: int,
+                 seed: np.ndarray | None) -> GraspPlan:
+    """A tilted ``plan`` whose fingers would sweep through something on the way down
+    (``approach_sweep``) is planned again for the next of ``geometry.others`` (closing another
+    way), until one is clear; where none is, the first, its ``sweep`` saying what it may meet
+    (contact sensing stops the arm there)."""
+    swept: list[float] = []
+    first: GraspPlan | None = None
+    for candidate in (geometry, *geometry.others):
+        if candidate is not geometry:
+            aimed = oblique_grasp(ik, candidate, plan.tilt_rad) if plan.mode == "oblique" else candidate
+            found, _, _ = _plan_line(ik, aimed, plan.mode, plan.distance_m, steps, seed, plan.tilt_rad)
+            if found is None:
+                continue
+        else:
+            found = plan
+        hit = approach_sweep(aimed, (T_base_arm() @ fk(found.line[-1], "tcp"))[:3, :3], found.axis, found.distance_m, T_base_arm())
+        if hit is None:
+            return replace(found, geometry=aimed, swept=tuple(swept))
+        if first is None:
+            first = replace(found, geometry=aimed, sweep=hit)
+        swept.append(candidate.closing_yaw_rad)
+    assert first is not None  # the first candidate is the plan given
+    return first
+
+
+def oblique_grasp(ik: ArmIK, geometry: GraspGeometry, tilt_rad: float = OBLIQUE_TILT_RAD) -> GraspGeometry:
+    """``geometry`` for the ``oblique`` approach tilted ``tilt_rad``: the tilted fingers closing
+    along a direction that leans with the tilt put one pad lower by up to half the opening times
+    the tilt's sine; the grasp is raised by that, so that the lower finger tip stays where a
+    top-down one would."""
+    axis = ik.approach_axis(geometry.grasp_m, "oblique", tilt_rad)
     c = np.array([math.cos(geometry.closing_yaw_rad), math.sin(geometry.closing_yaw_rad), 0.0])
     tilted = c - (c @ axis) * axis
     drop = geometry.open_width_m / 2 * abs(tilted[2]) / float(np.linalg.norm(tilted))
@@ -253,13 +398,14 @@ def oblique_grasp(ik: ArmIK, geometry: GraspGeometry) -> GraspGeometry:
 
 
 def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: float, steps: int,
-               seed: np.ndarray | None) -> tuple[GraspPlan | None, str, np.ndarray]:
-    """One approach mode's plan, or None with why and the point the base must bring into reach
-    (the grasp, or the line's start where the grasp reaches and the line does not)."""
+               seed: np.ndarray | None, tilt_rad: float = 0.0) -> tuple[GraspPlan | None, str, np.ndarray]:
+    """One approach mode's plan (``oblique``: tilted ``tilt_rad``), or None with why and the point
+    the base must bring into reach (the grasp, or the line's start where the grasp reaches and
+    the line does not)."""
     hardest = geometry.grasp_m
     try:
-        grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed)
-        axis = ik.approach_axis(geometry.grasp_m, grasp.approach)
+        grasp = ik.solve(geometry.grasp_m, mode, geometry.closing_yaw_rad, seed=seed, tilt_rad=tilt_rad)
+        axis = ik.approach_axis(geometry.grasp_m, grasp.approach, tilt_rad)
         hardest = geometry.grasp_m - axis * MIN_PREGRASP_M
         why = ""
         for distance in np.arange(distance_m, MIN_PREGRASP_M - 1e-9, -0.02):
@@ -268,12 +414,12 @@ def _plan_line(ik: ArmIK, geometry: GraspGeometry, mode: Approach, distance_m: f
                 for f in np.linspace(0.0, 1.0, steps + 1)[1:]:  # from the grasp back along the approach
                     point = geometry.grasp_m - axis * distance * f
                     line.append(ik.solve(point, mode, geometry.closing_yaw_rad, seed=line[-1] if line else grasp.q,
-                                         tolerance_m=WAYPOINT_TOL_M).q)
+                                         tolerance_m=WAYPOINT_TOL_M, tilt_rad=tilt_rad).q)
             except IKError as exc:
                 why = f"no {mode} approach line to the grasp: {exc}"
                 continue
             line.reverse()
-            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode), "", hardest
+            return GraspPlan(line[0], [*line[1:], grasp.q], axis, float(distance), mode, tilt_rad=tilt_rad if mode == "oblique" else 0.0), "", hardest
     except IKError as exc:
         why = str(exc)
     return None, why, hardest

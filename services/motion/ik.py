@@ -33,7 +33,10 @@ POSITION_TOL_M = 0.001
 APPROACH_TOL_RAD = math.radians(5.0)
 Approach = Literal["top", "oblique", "front", "auto"]
 OBLIQUE_TILT_RAD = math.radians(30.0)
-"""The ``oblique`` approach's tilt from straight down, outwards."""
+"""The ``oblique`` approach's tilt from straight down, outwards: the most a grasp takes."""
+OBLIQUE_TILTS_RAD = (math.radians(10.0), math.radians(20.0), OBLIQUE_TILT_RAD)
+"""The tilts a grasp plan tries in turn, the least first: the more the hand tilts, the farther
+its fingers shift sideways as they come down (``grasp_plan.approach_sweep``)."""
 SEEDS = ((0.0, 0.6, 1.0, 1.5, 0.0), (0.0, 0.2, 1.4, 1.5, 0.0), (0.0, 0.9, 0.5, 1.7, 0.0), (0.0, 0.4, 0.4, 0.8, 0.0),
          (0.0, -0.2, 0.9, 1.6, 0.0))
 
@@ -101,16 +104,16 @@ class ArmIK:
         return np.array(self.robot.get_T_world_frame("tcp"))
 
     # --------------------------------------------------------------------------------- solve
-    def approach_axis(self, target: np.ndarray, approach: str) -> np.ndarray:
+    def approach_axis(self, target: np.ndarray, approach: str, tilt_rad: float = OBLIQUE_TILT_RAD) -> np.ndarray:
         """The direction the tool moves in along the approach (``top``: down; ``front``: away
-        from the shoulder; ``oblique``: down, tilted ``OBLIQUE_TILT_RAD`` away from the shoulder)."""
+        from the shoulder; ``oblique``: down, tilted ``tilt_rad`` away from the shoulder)."""
         if approach == "top":
             return np.array([0.0, 0.0, -1.0])
         horizontal = target[:2] - self._shoulder[:2]
         n = np.linalg.norm(horizontal)
         out = np.array([*(horizontal / n), 0.0]) if n > 1e-6 else np.array([1.0, 0.0, 0.0])
         if approach == "oblique":
-            return out * math.sin(OBLIQUE_TILT_RAD) + np.array([0.0, 0.0, -math.cos(OBLIQUE_TILT_RAD)])
+            return out * math.sin(tilt_rad) + np.array([0.0, 0.0, -math.cos(tilt_rad)])
         return out
 
     def _solve_from(self, target: np.ndarray, axis: np.ndarray, closing: np.ndarray | None, seed, aim: bool = True) -> IKResult:
@@ -143,18 +146,19 @@ class ArmIK:
         return IKResult(self.q(), "", float(np.linalg.norm(T[:3, 3] - target)), approach_err, closing_err, n)
 
     def solve(self, target_base_m, approach: Approach = "auto", closing_yaw_rad: float | None = None, seed=None,
-              tolerance_m: float = POSITION_TOL_M) -> IKResult:
+              tolerance_m: float = POSITION_TOL_M, tilt_rad: float = OBLIQUE_TILT_RAD) -> IKResult:
         """Joint positions putting the TCP at ``target_base_m`` (``base_link`` frame) with the given
         approach; raises ``IKError`` when no seed reaches it. ``seed`` (joint positions, such as
         the previous waypoint's) is tried first, so that a path's solutions stay on one branch.
-        ``tolerance_m`` loosens the position for poses on the way (a pre-grasp pose)."""
+        ``tolerance_m`` loosens the position for poses on the way (a pre-grasp pose);
+        ``tilt_rad``: the ``oblique`` approach's tilt."""
         target = np.asarray(target_base_m, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise IKError(f"IK target must be three finite coordinates, got {target_base_m!r}")
         best: IKResult | None = None
         best_ok = False
         for mode in (("top", "front") if approach == "auto" else (approach,)):
-            axis = self.approach_axis(target, mode)
+            axis = self.approach_axis(target, mode, tilt_rad)
             closing = None
             if closing_yaw_rad is not None:
                 closing = np.array([math.cos(closing_yaw_rad), math.sin(closing_yaw_rad), 0.0])

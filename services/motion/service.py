@@ -24,6 +24,7 @@ and their heartbeats (silent for ``heartbeat_timeout_s``: frozen).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 
@@ -50,6 +51,14 @@ from services.motion.trajectory import JointStreamer, TrajectoryError
 log = logging.getLogger("mobigrasp.motion")
 
 
+def frozen(gap_s: float, cpu_s: float, computed_s: float, stall_s: float) -> bool:
+    """Whether a gap of ``gap_s`` between two control cycles was this process not running (frozen,
+    starved: its thread got under a quarter of the time, ``cpu_s``) for longer than ``stall_s``,
+    rather than busy with a grasp's own computation (``computed_s`` of it in ``computing``: the
+    arm stands meanwhile, and on a loaded machine the planning gets only a share of the time)."""
+    return cpu_s < 0.25 * gap_s and gap_s - computed_s > stall_s
+
+
 class MotionService(Service[MotionSettings]):
     """Motion control: IK, reachability, streamed jerk-limited motion, the grasp action."""
 
@@ -69,6 +78,7 @@ class MotionService(Service[MotionSettings]):
         self._state_at = 0.0  # when the newest state arrived (monotonic)
         self._live_at = 0.0  # states that arrive before this are the backlog of a stall (monotonic)
         self._control_at = time.monotonic()  # the control loop's last cycle
+        self._computed_s = 0.0  # spent in ``computing`` since that cycle
         self.moving = False
         self.refused = 0
         self._command_ids = RecentIds()
@@ -177,6 +187,18 @@ class MotionService(Service[MotionSettings]):
             if waited > self.settings.stale_state_s:
                 raise PlanRejected(f"no fresh joint state within {self.settings.stale_state_s:g} s ({self._state_problem() or 'none came'})")
             await asyncio.sleep(0.002)
+
+    @contextlib.contextmanager
+    def computing(self):
+        """A grasp's own computation on this loop (IK, the pre-execution check): the control loop
+        waits meanwhile and the arm stands; that time is not taken for a stall of this process
+        (a grasp started on a loaded machine ended so, the planning alone past ``stall_stop_s``).
+        A motion under way stops on a stall all the same."""
+        start = time.monotonic()
+        try:
+            yield
+        finally:
+            self._computed_s += time.monotonic() - start
 
     def start_move(self, q, scale: float, support=None) -> None:
         """Stream to ``q`` after the pre-execution check (``PlanRejected`` says why not)."""
@@ -329,9 +351,8 @@ class MotionService(Service[MotionSettings]):
         while True:
             now, cpu = time.monotonic(), time.thread_time()
             gap = now - last_t
-            # not run at all (frozen, starved: this thread got under a quarter of the time), not
-            # busy with its own long computation (a grasp's planning: the arm stands meanwhile)
-            not_run = cpu - last_cpu < 0.25 * gap
+            computed, self._computed_s = self._computed_s, 0.0
+            not_run = frozen(gap, cpu - last_cpu, computed, s.stall_stop_s)
             last_cpu = cpu
             if gap > s.stale_state_s:
                 # this process stalled: the states queued meanwhile (in the sockets, in the

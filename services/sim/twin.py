@@ -37,7 +37,8 @@ class UnknownObject(MobigraspError, KeyError):
 
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
 GRIPPER_COMMAND_TIMEOUT_S = 0.5
-PRESS_WINDOW_S = 0.01  # a press is the robot's downward force on an object averaged over this  # the gripper controller's watchdog: no command -> hold where it is, no squeeze
+PRESS_WINDOW_S = 0.01  # a press is the robot's downward force on an object averaged over this
+TOUCH_QUIET_S = 0.5  # a contact of the hand with an object is logged again after this long apart (sim s)
 
 
 @dataclass
@@ -90,6 +91,7 @@ class Twin:
         self._world_geoms = {i for i in range(m.ngeom) if m.geom_bodyid[i] == 0 and m.geom(i).name != "floor"} | {m.geom("prop").id}
         self._prop = int(m.body("prop").mocapid[0])
         self._touching: set[tuple[int, int]] = set()
+        self._handled_at: dict[tuple[int, int], float] = {}  # (robot geom, object) pairs: when last in contact (sim s)
         self.collisions = 0
         """Contacts of the robot (base, arm, gripper) with walls, furniture or tables begun since
         the world was built (a contact lasting many steps counts once; objects and the floor are not
@@ -304,11 +306,16 @@ class Twin:
                 touching.add((min(g1, g2), max(g1, g2)))
                 continue
             if g1 in self._robot_geoms and g2 in self._object_geom:
-                obj, sign = self._object_geom[g2], 1.0
+                obj, sign, robot = self._object_geom[g2], 1.0, g1
             elif g2 in self._robot_geoms and g1 in self._object_geom:
-                obj, sign = self._object_geom[g1], -1.0
+                obj, sign, robot = self._object_geom[g1], -1.0, g2
             else:
                 continue
+            if d.time - self._handled_at.get((robot, obj), -math.inf) > TOUCH_QUIET_S:
+                # the trace of what the hand met: a finger landing on a neighbour, the palm on a tall one
+                log.debug("twin: %s touches %s at [%.3f, %.3f, %.3f] (world)", self.model.geom(robot).name,
+                          self.object_names[obj], *c.pos)
+            self._handled_at[(robot, obj)] = float(d.time)
             mujoco.mj_contactForce(self.model, d, i, self._contact_force)
             # the contact's force on the object, in the world (the frame's rows: the normal, from
             # geom1 to geom2, and the two tangents; the force is geom1's on geom2)
