@@ -13,6 +13,11 @@ queries by frame reference (the first click on a frame includes the per-frame em
 ones reuse it). The last line is one JSON object. Usage:
 ``.venv/bin/python bench/vision.py [--seeds 0-9]``.
 
+Clutter: the same clicks on each seed's cluttered table (6-10 objects, about half in contact with
+another): ``clutter_median_iou``, ``clutter_iou_p10`` and ``clutter_merged`` (clicks whose mask
+covers 30 % or more of another object: two taken for one), with the depth-only baseline in the
+same run (the colour part off: ``clutter_depth_only_*``, ``clutter_merged_ratio`` the first over it).
+
 Tracking: on the first five seeds, the arm sways (all joints) for 40 frames while the tracker
 follows the first visible object: ``track_lost_rate`` over the frames where it is in view,
 ``track_error_m`` its point against the object's true centre (x, y), ``track_hz`` from the update time on this CPU.
@@ -60,6 +65,26 @@ def seeds(text: str) -> list[int]:
 
 def click(x: float, y: float) -> SegmentationPrompt:
     return SegmentationPrompt(points=(PromptPoint(x_px=x, y_px=y),))
+
+
+def clutter_quality(views: list, part_by_colour: bool) -> dict:
+    """A click on each visible object of the cluttered tables (about half of them in contact
+    with another): IoU against the twin's segmentation, and ``merged``, the clicks whose mask
+    covers 30 % or more of another object's true pixels (two objects taken for one)."""
+    segmenter = RGBDSegmenter(part_by_colour=part_by_colour)
+    ious, merged = [], 0
+    for frame, _, geoms, twin in views:
+        emb = segmenter.set_image(frame)
+        seen = list(visible_objects(twin, geoms))
+        for obj, truth, (x, y) in seen:
+            try:
+                mask = segmenter.predict(emb, click(x, y))[0].mask
+            except ValueError:
+                ious.append(0.0)
+                continue
+            ious.append(iou(mask, truth))
+            merged += any((mask & other).sum() >= 0.3 * other.sum() for o, other, _ in seen if o is not obj)
+    return {"median_iou": float(np.median(ious)), "iou_p10": float(np.percentile(ious, 10)), "objects": len(ious), "merged": merged}
 
 
 def local_quality(views: list) -> dict:
@@ -253,6 +278,13 @@ def main() -> int:
     seed_list = seeds(args.seeds)
     views = [view(seed) for seed in seed_list]
     quality = local_quality(views)
+    print("bench/vision: clutter", file=sys.stderr, flush=True)
+    cluttered = [view(seed, layout="clutter") for seed in seed_list]
+    parted, depth_only = clutter_quality(cluttered, True), clutter_quality(cluttered, False)
+    clutter = {"clutter_median_iou": parted["median_iou"], "clutter_iou_p10": parted["iou_p10"], "clutter_objects": parted["objects"],
+               "clutter_merged": parted["merged"], "clutter_depth_only_iou_p10": depth_only["iou_p10"],
+               "clutter_depth_only_merged": depth_only["merged"],
+               "clutter_merged_ratio": parted["merged"] / depth_only["merged"] if depth_only["merged"] else None}
     with router_and(["services.vision", "--set", "role=segment"]) as (port, _):
         latency = asyncio.run(bus_latency(port, views))
     tracked = tracking(seed_list[:5])
@@ -260,7 +292,7 @@ def main() -> int:
     vit_b = sam_timing(views[0][0], "vit_b", repeats=1)
     backends = {"rgbd": {**latency, "track_update_ms": tracked["track_update_ms"], "track_hz": tracked["track_hz"]},
                 "mobilesam": mobilesam_over_the_bus(views, seed_list, args.sam_frames, mobile)}
-    report = rounded({**quality, **latency, **tracked, **mobile, "sam_vit_b_encoder_ms": vit_b["encoder_ms"],
+    report = rounded({**quality, **clutter, **latency, **tracked, **mobile, "sam_vit_b_encoder_ms": vit_b["encoder_ms"],
                       "sam_vit_b_decoder_ms": vit_b["decoder_ms"], "backends": backends})
     report.update(backend="rgbd", seeds=args.seeds,
                   targets_met={"median_iou>=0.90": quality["median_iou"] >= 0.90, "centroid_error_m<=0.01": quality["centroid_error_m"] <= 0.01,

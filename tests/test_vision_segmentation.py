@@ -386,3 +386,23 @@ def test_a_room_that_ends_at_the_image_edge_is_marked_so():
     assert room.by_view[edge_axis] and not room.by_view[1 - edge_axis], room
     assert 0.03 < room.clear_m[edge_axis] < 0.08 and room.clear_m[1 - edge_axis] == pytest.approx(0.1), room
 
+
+
+@pytest.mark.parametrize("seed, clicked, neighbour", [(2, "obj2_cube", "obj1_cup"), (3, "obj0_cube", "obj2_can"),
+                                                      (8, "obj1_block", "obj0_cube")])
+def test_objects_in_contact_are_parted_by_colour(seed, clicked, neighbour):
+    """On a cluttered table two objects in contact can make one depth piece (an orange cube
+    against a purple cup's side, seen from above: a bench pick lifted the cup); the click's piece
+    is cut to the clicked colour, so the mask is the object alone. Seed 8's block is dark (its
+    mask is grown by colour) and at the image's edge, where the neighbour between it and the
+    border is no hole to fill."""
+    frame, _, geoms, twin = view(seed, layout="clutter")
+    seen = {obj.name: (truth, at) for obj, truth, at in visible_objects(twin, geoms)}
+    truth, (x, y) = seen[clicked]
+    other = seen[neighbour][0]
+    depth_only = RGBDSegmenter(part_by_colour=False)
+    joined = depth_only.predict(depth_only.set_image(frame), click(x, y))[0].mask
+    assert (joined & other).sum() > 0.3 * other.sum()  # the depth alone takes both for one
+    segmenter = RGBDSegmenter()
+    mask = segmenter.predict(segmenter.set_image(frame), click(x, y))[0].mask
+    assert (mask & other).sum() < 0.05 * other.sum() and iou(mask, truth) > 0.85, (int((mask & other).sum()), iou(mask, truth))

@@ -6,11 +6,15 @@ Per prompt (``predict``): the objects are what stands above the plane, split fro
 depth discontinuities; the prompt picks among those connected pieces (the one under a click, the
 one filling a box, the ones a scribble crosses, the one inside a lasso), negative clicks remove
 pieces, and the mask is closed over depth holes (dark surfaces, edges) by colour similarity.
-Good on uncluttered tabletops; SAM/MobileSAM are for the rest.
+Objects in contact whose depths run into each other (a cube against a cup's side, seen from
+above) make one piece: a click's piece that holds two clearly different colours is cut to the
+clicked one (``_part_by_colour``). Good on tabletops of one-coloured objects; SAM/MobileSAM are
+for the rest (a printed label is a second colour to it).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -33,6 +37,10 @@ MAX_OBJECT_SPAN_M = 0.35  # an object on the support that spans more than this i
 MIN_SUPPORT_SHARE = 0.05  # a second support plane is looked for when this share of the points lies above the first
 MIN_TOP_SHARE = 0.05  # ... and this share of those is at one height (a table top), over the span below
 MIN_SUPPORT_SPAN_M = 0.2  # a second support plane (a table seen over the floor) spans more than this both ways
+GREY_CHROMA = 12.0  # LAB chroma (8-bit a, b about 128) under this: no hue (white, grey, black)
+HUE_APART_DEG = 25.0  # two hues this far apart are two colours (the twin's red, orange and yellow are 30-35 apart)
+COLOUR_PART_SHARE = 0.05  # a depth piece under a click is cut to the clicked colour where this share of it is another
+COLOUR_PART_MIN_PX = 4 * MIN_AREA_PX  # ... and at least this many pixels (an object's worth, not a highlight)
 
 
 @dataclass
@@ -114,9 +122,12 @@ class RGBDSegmenter:
 
     name = "rgbd"
 
-    def __init__(self, seed: int = 0, grounder: Grounder | None = None) -> None:
+    def __init__(self, seed: int = 0, grounder: Grounder | None = None, part_by_colour: bool = True) -> None:
         self._rng = np.random.default_rng(seed)
         self.grounder: Grounder = grounder or WordGrounder()
+        self.part_by_colour = part_by_colour
+        """Whether a click's depth piece is cut to the clicked colour (``_part_by_colour``); off,
+        the depth alone parts objects (the benchmark's baseline)."""
 
     def set_image(self, frame: RGBDFrame) -> RGBDEmbedding:
         k = frame.intrinsics
@@ -174,6 +185,9 @@ class RGBDSegmenter:
             dark = emb.lab[y, x, 0] < 50  # where stereo depth fails most (L* below ~20)
             if p.positive and (not emb.labels[y, x] or sparse or dark):
                 raw |= self._grow_by_colour(emb, x, y)
+        clicks = [p for p in prompt.points if p.positive]
+        if self.part_by_colour and raw.any() and len(clicks) == 1 and prompt.box is None and not prompt.strokes:
+            raw = self._part_by_colour(emb, raw, int(clicks[0].x_px), int(clicks[0].y_px))
         if not raw.any():
             raise SegmentationError("nothing stands out from the support plane where the prompt points")
         for p in prompt.points:
@@ -307,6 +321,44 @@ class RGBDSegmenter:
         return {i for i in chosen if emb.areas[i] >= MIN_AREA_PX}
 
     @staticmethod
+    def _part_by_colour(emb: RGBDEmbedding, piece: np.ndarray, x: int, y: int) -> np.ndarray:
+        """The part of ``piece`` (what the depth joined under a click at ``x, y``) of the clicked
+        colour, where ``COLOUR_PART_SHARE`` of it (and ``COLOUR_PART_MIN_PX``) or more is clearly another colour (a hue
+        ``HUE_APART_DEG`` away, or grey against a colour, or a colour against grey): the connected
+        part of the clicked colour holding the click (or nearest it). Colours by hue and chroma
+        (LAB a, b), not brightness: a box's shaded side faces are its colour. Else ``piece``."""
+        h, w = emb.shape
+        a = emb.lab[..., 1] - 128.0
+        b = emb.lab[..., 2] - 128.0
+        y0, y1, x0, x1 = max(0, y - 3), min(h, y + 4), max(0, x - 3), min(w, x + 4)
+        near = piece[y0:y1, x0:x1]
+        if not near.any():
+            return piece
+        ca, cb = float(np.median(a[y0:y1, x0:x1][near])), float(np.median(b[y0:y1, x0:x1][near]))
+        grey = math.hypot(ca, cb) < GREY_CHROMA
+        chroma = np.hypot(a, b)
+        if grey:  # the click on white, grey or black: a colour is another (well saturated: not a tinted shade)
+            other = chroma > 2 * GREY_CHROMA
+            same = chroma < GREY_CHROMA * 1.5
+        else:
+            turn = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(b, a) - math.atan2(cb, ca))))))
+            other = (chroma < GREY_CHROMA) | (turn > HUE_APART_DEG)
+            same = (chroma >= GREY_CHROMA) & (turn <= HUE_APART_DEG)
+        if (piece & other).sum() < max(COLOUR_PART_SHARE * piece.sum(), COLOUR_PART_MIN_PX):
+            return piece
+        count, parts = cv2.connectedComponents((piece & same).astype(np.uint8), connectivity=4)
+        if count < 2:
+            return piece
+        if parts[y, x]:
+            k = int(parts[y, x])
+        else:
+            ys, xs = np.nonzero(parts)
+            nearest = int(np.argmin((ys - y) ** 2 + (xs - x) ** 2))
+            k = int(parts[ys[nearest], xs[nearest]])
+        part = parts == k
+        return part if part.sum() >= MIN_AREA_PX else piece
+
+    @staticmethod
     def _grow_by_colour(emb: RGBDEmbedding, x: int, y: int) -> np.ndarray:
         """A colour-similar region from the click over pixels not known to be the support plane,
         with the depth pieces it touches (for objects whose depth is mostly missing). Two floods,
@@ -350,7 +402,8 @@ class RGBDSegmenter:
     @staticmethod
     def _close_holes(emb: RGBDEmbedding, mask: np.ndarray) -> np.ndarray:
         """Add the pixels the depth missed (edges, dark spots) that touch the mask and look like it,
-        then fill enclosed holes."""
+        then fill enclosed holes (not what lies between the mask and the image's border: the
+        neighbour beside an object at the edge of the view)."""
         m8 = mask.astype(np.uint8)
         ring = cv2.dilate(m8, np.ones((7, 7), np.uint8)).astype(bool) & ~mask
         unknown = ring & (~emb.valid | emb.edges | (emb.height > MIN_HEIGHT_M / 2))
@@ -363,7 +416,7 @@ class RGBDSegmenter:
         else:
             grown = mask.copy()
         grown = np.asarray(cv2.morphologyEx(grown.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)), np.uint8)
-        filled = grown.copy()
+        filled = np.pad(grown, 1)  # a frame of background all round: the flood reaches whatever touches the border
         flood = np.zeros((filled.shape[0] + 2, filled.shape[1] + 2), np.uint8)
         cv2.floodFill(filled, flood, (0, 0), 1)
-        return (grown | (1 - filled)).astype(bool)
+        return (grown | (1 - filled[1:-1, 1:-1])).astype(bool)
