@@ -276,6 +276,7 @@ def test_the_fingers_close_the_way_that_keeps_the_palm_clear_of_a_taller_neighbo
     top_base, can_base = ((T @ np.array([0.0, 0.0, z, 1.0]))[2] for z in (0.07, 0.10))
     clear_depth = top_base + g.finger_length_m - can_base - PALM_SPARE_M  # the palm's underside 5 mm over the can
     assert f"{(full - clear_depth) * 1000:.0f} mm before the grasp pose" in kept.fingers, kept.fingers
+    assert kept.palm_meets_m == pytest.approx(full - clear_depth, abs=0.001)  # the approach slows before it
     assert palm_depth(_around(centre, stands=(can,)), T, kept.grasp_m[:2], math.pi / 2, top_base, 0.05) == pytest.approx(clear_depth, abs=0.001)
     # a 9 cm one: shallower by as much keeps the palm over it and 3 cm of the block between the
     # fingers (over the share of its height a grip needs): so, not into it
@@ -578,11 +579,13 @@ def test_a_tilted_approach_closes_the_way_whose_fingers_do_not_sweep_through_a_t
     assert full.geometry is not None
     T = T_base_arm() @ fk(full.line[-1], "tcp")
     hit = approach_sweep(replace(full.geometry, around=crowded.around), T[:3, :3], full.axis, full.distance_m, T_base_arm())
-    assert hit is not None and "a finger" in hit and "beside it" in hit, hit  # the first choice's finger, on the post
+    assert hit is not None and "a finger" in hit.what and "beside it" in hit.what, hit  # the first choice's finger, on the post
+    assert 0.0 < hit.up_m <= full.distance_m
     # a 15 cm wall along the near side, 1 cm from the object: every way and every tilt meets it
     walled = grasp_geometry(update(r, (((r - 0.09, -0.07, r - 0.035, 0.07), 0.15),)), 0.05, 0.03)
     blocked = plan_grasp(ik, walled, "oblique")
     assert "would pass" in blocked.sweep and blocked.geometry is not None and blocked.tilt_rad == least.tilt_rad  # the least tilt
+    assert 0.0 < blocked.sweep_up_m <= blocked.distance_m  # where: the approach slows before it
     assert blocked.geometry.closing_yaw_rad == pytest.approx(walled.closing_yaw_rad)  # the first choice all the same
     # top-down, the fingers' path is where they end: the room beside the object says all
     assert approach_sweep(crowded, np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, -1.0]), 0.12, T_base_arm()) is None

@@ -134,6 +134,7 @@ STILL_WINDOW_S = 0.6  # ... over this much of them
 UNSEEN_MOVING_S = 0.5  # a moving target with no fresh view for this long, waited for at the pre-grasp pose, is looked for again
 LIFT_SHARES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2)  # the lift straight up with the hand as it grasped, as a share of the goal's height, tried in turn
 SLOW_ABOVE_TOP_M = 0.01  # the fragile profile's approach slows where the waypoint puts the finger tips this far above the object's top, or lower
+SLOW_BEFORE_MEET_M = 0.02  # an approach whose plan says the hand may meet something slows this far before the place
 CLOSE_ON_CONTACT_M = 0.01  # a contact this near the grasp pose (and under half the tips' depth below the top): closed there, not retried
 REST_WAIT_S = 2.0  # how long the approach waits for rest, before its reference and before the fingers close, before it goes on anyway
 RETARGET_DEADBAND_M = 0.003  # a track update moving the pre-grasp point less than this leaves the target
@@ -305,6 +306,9 @@ class GraspRun:
         self.planned: GraspGeometry | None = None
         """The grasp the newest plan is for (``solve``: the closing it took, raised for ``oblique``)."""
         self.sweep_note = ""
+        self.meets_up_m = 0.0
+        """How far up the approach line from the grasp pose the newest plan says the hand may meet
+        something (a neighbour no closing clears: ``approach_sweep``, ``palm_depth``); 0: nothing."""
         self.tilt_rad = OBLIQUE_TILT_RAD
         """The present plan's tilt, for an ``oblique`` one (``grasp_plan.plan_grasp``)."""
         """What the newest plan's sweep check said (``grasp_plan.approach_sweep``), for the plan's feedback."""
@@ -688,6 +692,7 @@ class GraspRun:
             plan = plan_grasp(self.arm.ik, geometry, approach, self.s.pregrasp_distance_m, self.s.approach_steps, seed, keep_tilt)
         self.axis, self.pregrasp_distance_m, self.mode, self.tilt_rad = plan.axis, plan.distance_m, plan.mode, plan.tilt_rad
         self.planned = plan.geometry
+        self.meets_up_m = max(plan.sweep_up_m, plan.geometry.palm_meets_m if plan.geometry is not None else 0.0)
         self.swept.extend(plan.swept)
         self.sweep_note = (f"; {len(plan.swept)} other closing way(s) passed over: the tilted fingers would sweep through something on the way down"
                            if plan.swept else "") + (f"; no closing clears the tilted approach: {plan.sweep}" if plan.sweep else "")
@@ -1119,11 +1124,16 @@ class GraspRun:
         the fragile profile, the part where the finger tips go down past the object's top (from
         ``SLOW_ABOVE_TOP_M`` above it) is at ``fragile_approach_scale`` of the approach's speed:
         a finger landing on a fragile object that moved (pushed after the final estimate) presses
-        it harder the faster it comes down, before the contact is sensed."""
-        for q in line:
+        it harder the faster it comes down, before the contact is sensed. So is the part from
+        ``SLOW_BEFORE_MEET_M`` before where the plan says the hand may meet a neighbour
+        (``meets_up_m``), whatever the profile: the neighbour's fragility is not known (a cup
+        beside a block was crushed at 15 N so)."""
+        for q in line:  # each move is slowed where it ends in the slow part
             scale = self.scale * self.s.approach_speed_scale
-            tips_z = float((T_base_arm() @ fk(q, "tcp"))[2, 3]) - ROBOT.gripper.finger_length_m / 2
-            if self.goal.profile == "fragile" and tips_z < self.aim.top_z_m + SLOW_ABOVE_TOP_M:
+            tcp = (T_base_arm() @ fk(q, "tcp"))[:3, 3]
+            tips_z = float(tcp[2]) - ROBOT.gripper.finger_length_m / 2
+            meets = self.meets_up_m > 0.0 and float(np.linalg.norm(tcp - self.aim.grasp_m)) < self.meets_up_m + SLOW_BEFORE_MEET_M
+            if meets or (self.goal.profile == "fragile" and tips_z < self.aim.top_z_m + SLOW_ABOVE_TOP_M):
                 scale *= self.s.fragile_approach_scale
             await self.move(q, scale, "the approach", on_tick=feel)
         # the setpoints are through, the servos are not: capped, they trail them by a centimetre or

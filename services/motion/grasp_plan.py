@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -69,6 +70,9 @@ class GraspGeometry:
     others: tuple[GraspGeometry, ...] = ()
     """The grasps closing the other ways ``fit_fingers`` would take next, in its order: where a
     tilted approach's fingers would sweep through something, ``plan_grasp`` takes the first clear."""
+    palm_meets_m: float = 0.0
+    """How far before the grasp pose the palm may meet what stands beside the object (a grasp
+    that goes as deep all the same, ``palm_depth``), m; 0: nothing seen in its way."""
 
     @property
     def support(self) -> Box:
@@ -139,14 +143,23 @@ def grasp_geometry(update: TrackUpdate, height_m: float, open_margin_m: float, a
         if palms[best] >= max(MIN_GRIP_DEPTH_M, SHALLOW_GRIP_SHARE * height):
             first = grasp(ways[best], palms[best], f", {(depth - palms[best]) * 1000:.0f} mm less deep: the palm clears what stands beside it so")
         else:  # as deep: too little would stay between the fingers, and contact sensing stops a palm that lands
-            first = grasp(ways[0], depth, f", the palm may meet something beside it {(depth - palms[0]) * 1000:.0f} mm before the grasp pose")
+            first = replace(grasp(ways[0], depth, f", the palm may meet something beside it {(depth - palms[0]) * 1000:.0f} mm before the grasp pose"),
+                            palm_meets_m=depth - palms[0])
             order = list(range(len(ways)))
     others = tuple(grasp(ways[i], depth) for i in order[1:])
     return replace(first, others=others)
 
 
+class SweepHit(NamedTuple):
+    """What ``approach_sweep`` found in the way: which part meets what, how deep (``what``), and
+    how far up the approach line from the grasp pose (``up_m``)."""
+
+    what: str
+    up_m: float
+
+
 def approach_sweep(geometry: GraspGeometry, tcp_rotation: np.ndarray, axis: np.ndarray, distance_m: float,
-                   T_base_arm: np.ndarray) -> str | None:
+                   T_base_arm: np.ndarray) -> SweepHit | None:
     """Where the open fingers or the palm, coming down the approach line (``distance_m`` along
     ``axis`` to ``geometry.grasp_m``, the hand turned as ``tcp_rotation``, all ``base_link``), pass
     through something: what ``geometry.around`` shows standing beside the object, or the object's
@@ -156,8 +169,8 @@ def approach_sweep(geometry: GraspGeometry, tcp_rotation: np.ndarray, axis: np.n
     top on the way; the points within one cell sideways of where they end are the room's
     (``fit_fingers``, from the depth at full resolution, not this map's cells), and are left
     out, as are the points within half a cell of a finger's or the palm's side (the map's
-    cells hold the highest point anywhere over them). The text says which part, how deep, and
-    how far up the line."""
+    cells hold the highest point anywhere over them). The hit (``SweepHit``) says which part, how
+    deep, and how far up the line."""
     around = geometry.around
     if around is None:
         return None
@@ -201,7 +214,7 @@ def approach_sweep(geometry: GraspGeometry, tcp_rotation: np.ndarray, axis: np.n
             if float(into.max()) > SWEEP_TOL_M:
                 k = int(np.argmax(into))
                 up = float(back[k // len(local)])
-                return f"{name} would pass {into[k] * 1000:.0f} mm into {what} {up * 1000:.0f} mm up the approach line"
+                return SweepHit(f"{name} would pass {into[k] * 1000:.0f} mm into {what} {up * 1000:.0f} mm up the approach line", up)
     return None
 
 
@@ -317,6 +330,7 @@ class GraspPlan:
     geometry: GraspGeometry | None = None  # the grasp it is planned for (of the candidates, raised for ``oblique``)
     swept: tuple[float, ...] = ()  # closing directions passed over: their tilted fingers would sweep through something
     sweep: str = ""  # what the planned approach's fingers may meet on the way (``approach_sweep``), where no way clears
+    sweep_up_m: float = 0.0  # ... and how far up the line from the grasp pose
     tilt_rad: float = 0.0  # an ``oblique`` approach's tilt (``ik.OBLIQUE_TILTS_RAD``)
 
 
@@ -379,7 +393,7 @@ def _clear_sweep(ik: ArmIK, plan: GraspPlan, aimed: GraspGeometry, geometry: Gra
         if hit is None:
             return replace(found, geometry=aimed, swept=tuple(swept))
         if first is None:
-            first = replace(found, geometry=aimed, sweep=hit)
+            first = replace(found, geometry=aimed, sweep=hit.what, sweep_up_m=hit.up_m)
         swept.append(candidate.closing_yaw_rad)
     assert first is not None  # the first candidate is the plan given
     return first

@@ -327,35 +327,40 @@ class RGBDSegmenter:
         ``HUE_APART_DEG`` away, or grey against a colour, or a colour against grey): the connected
         part of the clicked colour holding the click (or nearest it). Colours by hue and chroma
         (LAB a, b), not brightness: a box's shaded side faces are its colour. Else ``piece``."""
-        h, w = emb.shape
-        a = emb.lab[..., 1] - 128.0
-        b = emb.lab[..., 2] - 128.0
-        y0, y1, x0, x1 = max(0, y - 3), min(h, y + 4), max(0, x - 3), min(w, x + 4)
-        near = piece[y0:y1, x0:x1]
+        ys, xs = np.nonzero(piece)
+        if not len(ys) or not (ys.min() <= y <= ys.max() and xs.min() <= x <= xs.max()):
+            return piece
+        top, left = int(ys.min()), int(xs.min())
+        box = piece[top:int(ys.max()) + 1, left:int(xs.max()) + 1]  # the piece's bounding box: the colours are read there only
+        lab = emb.lab[top:top + box.shape[0], left:left + box.shape[1]]
+        a, b = lab[..., 1] - 128.0, lab[..., 2] - 128.0
+        cy, cx = y - top, x - left
+        y0, y1, x0, x1 = max(0, cy - 3), cy + 4, max(0, cx - 3), cx + 4
+        near = box[y0:y1, x0:x1]
         if not near.any():
             return piece
         ca, cb = float(np.median(a[y0:y1, x0:x1][near])), float(np.median(b[y0:y1, x0:x1][near]))
-        grey = math.hypot(ca, cb) < GREY_CHROMA
         chroma = np.hypot(a, b)
-        if grey:  # the click on white, grey or black: a colour is another (well saturated: not a tinted shade)
+        if math.hypot(ca, cb) < GREY_CHROMA:  # the click on white, grey or black: a colour is another (well saturated: not a tinted shade)
             other = chroma > 2 * GREY_CHROMA
             same = chroma < GREY_CHROMA * 1.5
         else:
             turn = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(b, a) - math.atan2(cb, ca))))))
             other = (chroma < GREY_CHROMA) | (turn > HUE_APART_DEG)
             same = (chroma >= GREY_CHROMA) & (turn <= HUE_APART_DEG)
-        if (piece & other).sum() < max(COLOUR_PART_SHARE * piece.sum(), COLOUR_PART_MIN_PX):
+        if (box & other).sum() < max(COLOUR_PART_SHARE * box.sum(), COLOUR_PART_MIN_PX):
             return piece
-        count, parts = cv2.connectedComponents((piece & same).astype(np.uint8), connectivity=4)
+        count, parts = cv2.connectedComponents((box & same).astype(np.uint8), connectivity=4)
         if count < 2:
             return piece
-        if parts[y, x]:
-            k = int(parts[y, x])
+        if parts[cy, cx]:
+            k = int(parts[cy, cx])
         else:
-            ys, xs = np.nonzero(parts)
-            nearest = int(np.argmin((ys - y) ** 2 + (xs - x) ** 2))
-            k = int(parts[ys[nearest], xs[nearest]])
-        part = parts == k
+            py, px = np.nonzero(parts)
+            nearest = int(np.argmin((py - cy) ** 2 + (px - cx) ** 2))
+            k = int(parts[py[nearest], px[nearest]])
+        part = np.zeros_like(piece)
+        part[top:top + box.shape[0], left:left + box.shape[1]] = parts == k
         return part if part.sum() >= MIN_AREA_PX else piece
 
     @staticmethod
