@@ -306,12 +306,12 @@ class GraspRun:
         self.planned: GraspGeometry | None = None
         """The grasp the newest plan is for (``solve``: the closing it took, raised for ``oblique``)."""
         self.sweep_note = ""
+        """What the newest plan's sweep check said (``grasp_plan.approach_sweep``), for the plan's feedback."""
         self.meets_up_m = 0.0
         """How far up the approach line from the grasp pose the newest plan says the hand may meet
         something (a neighbour no closing clears: ``approach_sweep``, ``palm_depth``); 0: nothing."""
         self.tilt_rad = OBLIQUE_TILT_RAD
         """The present plan's tilt, for an ``oblique`` one (``grasp_plan.plan_grasp``)."""
-        """What the newest plan's sweep check said (``grasp_plan.approach_sweep``), for the plan's feedback."""
         self.t_phase = time.monotonic()
         self.phase_s: dict[str, float] = {}
 

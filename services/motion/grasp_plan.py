@@ -348,24 +348,22 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
     grasp pose, or, where the grasp pose reaches and the line does not, for the shortest line's
     start (higher up, so nearer)."""
     mode: Approach = "top" if approach == "auto" else approach
-    if mode == "top":
-        plan, why, hardest = _plan_line(ik, geometry, mode, distance_m, steps, seed)
-        if plan is not None:
-            return replace(plan, geometry=geometry)
-    else:
-        first: GraspPlan | None = None
-        tilts = (OBLIQUE_TILTS_RAD if tilt_rad is None else (tilt_rad,)) if mode == "oblique" else (0.0,)
-        for tilt in tilts:  # the least tilt that reaches and sweeps clear
-            aimed = oblique_grasp(ik, geometry, tilt) if mode == "oblique" else geometry
-            plan, why, hardest = _plan_line(ik, aimed, mode, distance_m, steps, seed, tilt)
-            if plan is None:
-                continue
-            plan = _clear_sweep(ik, plan, aimed, geometry, steps, seed)
-            if not plan.sweep:
-                return plan
-            first = first or plan
-        if first is not None:  # none sweeps clear: the least tilt that reaches
-            return first
+    tilts = (OBLIQUE_TILTS_RAD if tilt_rad is None else (tilt_rad,)) if mode == "oblique" else (0.0,)
+    first: GraspPlan | None = None
+    why, hardest = "", geometry.grasp_m
+    for tilt in tilts:  # the least tilt that reaches and sweeps clear
+        aimed = oblique_grasp(ik, geometry, tilt) if mode == "oblique" else geometry
+        plan, why, hardest = _plan_line(ik, aimed, mode, distance_m, steps, seed, tilt)
+        if plan is None:
+            continue
+        if mode != "oblique":  # top-down or front: the sweep is a tilted line's (its fingers shift as they come down)
+            return replace(plan, geometry=aimed)
+        plan = _clear_sweep(ik, plan, aimed, geometry, steps, seed)
+        if not plan.sweep:
+            return plan
+        first = first or plan
+    if first is not None:  # none sweeps clear: the least tilt that reaches
+        return first
     try:
         stand = ik.standoff(hardest, "top" if mode == "oblique" else mode)
     except IKError:
@@ -375,7 +373,7 @@ def plan_grasp(ik: ArmIK, geometry: GraspGeometry, approach: Approach = "auto", 
 
 def _clear_sweep(ik: ArmIK, plan: GraspPlan, aimed: GraspGeometry, geometry: GraspGeometry, steps: int,
                  seed: np.ndarray | None) -> GraspPlan:
-    """A tilted ``plan`` whose fingers would sweep through something on the way down
+    """An ``oblique`` ``plan`` whose fingers would sweep through something on the way down
     (``approach_sweep``) is planned again for the next of ``geometry.others`` (closing another
     way), until one is clear; where none is, the first, its ``sweep`` saying what it may meet
     (contact sensing stops the arm there)."""
@@ -383,7 +381,7 @@ def _clear_sweep(ik: ArmIK, plan: GraspPlan, aimed: GraspGeometry, geometry: Gra
     first: GraspPlan | None = None
     for candidate in (geometry, *geometry.others):
         if candidate is not geometry:
-            aimed = oblique_grasp(ik, candidate, plan.tilt_rad) if plan.mode == "oblique" else candidate
+            aimed = oblique_grasp(ik, candidate, plan.tilt_rad)
             found, _, _ = _plan_line(ik, aimed, plan.mode, plan.distance_m, steps, seed, plan.tilt_rad)
             if found is None:
                 continue
