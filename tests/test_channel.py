@@ -147,3 +147,41 @@ async def test_a_spurious_wake_up_waits_again():
     assert not consumer.done()
     channel.push_threadsafe(1)
     assert await consumer == 1
+
+
+async def test_a_fifo_holds_at_most_its_bytes_and_always_the_newest_item():
+    loop = asyncio.get_running_loop()
+    channel: Channel[bytes] = Channel(loop, "fifo", depth=1024, max_bytes=10, size=len)
+    for item in (b"aaaa", b"bbbb"):
+        channel.push_threadsafe(item)
+    assert (len(channel), channel.nbytes, channel.dropped) == (2, 8, 0)
+    channel.push_threadsafe(b"cccc")  # 12 bytes would be over: the oldest goes
+    assert (len(channel), channel.nbytes, channel.dropped) == (2, 8, 1)
+    channel.push_threadsafe(b"x" * 50)  # larger than the budget alone: it is kept, everything older goes
+    assert (len(channel), channel.nbytes, channel.dropped) == (1, 50, 3)
+    assert channel.get_nowait() == b"x" * 50 and channel.nbytes == 0
+    channel.push_threadsafe(b"dd")
+    assert await channel.get(timeout_s=1) == b"dd" and channel.nbytes == 0  # what is taken leaves the count
+    assert channel.received == 5
+
+
+async def test_a_flood_of_large_items_on_a_deep_fifo_is_bounded_by_bytes_not_depth():
+    # PROBE_PING's subscribers are 1024 deep: a flood of 1 MB samples held 1 GB before the byte bound.
+    loop = asyncio.get_running_loop()
+    channel: Channel[bytes] = Channel(loop, "fifo", depth=1024, max_bytes=4 << 20, size=len)
+    big = bytes(1 << 20)
+    thread = threading.Thread(target=lambda: [channel.push_threadsafe(big) for _ in range(500)])
+    thread.start()
+    thread.join()
+    assert len(channel) == 4 and channel.nbytes == 4 << 20 and channel.dropped == 496
+    for _ in range(1000):  # small ones again: one big sample makes room for them, none of them is lost
+        channel.push_threadsafe(b"ping")
+    assert len(channel) == 1003 and channel.nbytes == (3 << 20) + 4000 and channel.dropped == 497
+    for _ in range(100):  # the depth is the bound again
+        channel.push_threadsafe(b"ping")
+    assert len(channel) == 1024 and channel.get_nowait() == b"ping"
+
+
+def test_a_channel_rejects_a_byte_budget_below_one():
+    with pytest.raises(ValueError, match="max_bytes"):
+        Channel(asyncio.new_event_loop(), "fifo", max_bytes=0)

@@ -180,7 +180,8 @@ class VisionService(Service[VisionSettings]):
             log.warning("track reported lost: the camera is frozen", extra={"track_id": last.track_id, "reason": detail})
 
     async def _cache_frames(self) -> None:
-        async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8):
+        async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8,
+                                                    max_bytes=keys.CAMERA_RGBD.max_bytes):
             self.frames.add_raw(sample)
 
     async def run(self) -> None:
