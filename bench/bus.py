@@ -129,7 +129,7 @@ def run_pong(port: int, mode: str, ready, stop, tls_dir: str | None = None) -> N
             tasks = [
                 asyncio.ensure_future(typed(bus.subscribe(keys.PROBE_PING, policy="fifo", service="bench"),
                                             bus.publisher(keys.PROBE_PONG, service="bench"))),
-                asyncio.ensure_future(relay(bus.subscribe_raw(keys.CAMERA_RGBD.key(ROBOT, camera=CAMERA["ours"][0]), max_bytes=keys.CAMERA_RGBD.max_bytes),
+                asyncio.ensure_future(relay(bus.subscribe_raw(keys.CAMERA_RGBD.key(ROBOT, camera=CAMERA["ours"][0])),
                                             bus.publisher(keys.CAMERA_RGBD, camera=CAMERA["ours"][1]))),
                 asyncio.ensure_future(typed(bus.subscribe(keys.CAMERA_RGBD, policy="fifo", camera=CAMERA["typed"][0]),
                                             bus.publisher(keys.CAMERA_RGBD, camera=CAMERA["typed"][1]))),

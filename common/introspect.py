@@ -24,9 +24,6 @@ from common.schemas.codec import decode, schema_of_encoding
 
 T = TypeVar("T")
 
-HZ_MAX_BYTES = 256 << 20
-"""What ``hz`` buffers at most between its reads (it counts every sample: camera frames included)."""
-
 
 def full_key(bus_robot: str, key: str) -> str:
     """``arm/joint_state`` -> ``mg/<robot>/arm/joint_state``; full keys pass through."""
@@ -96,7 +93,7 @@ async def hz(config: BusConfig, key: str, *, duration_s: float | None, as_json: 
         sizes: dict[str, int] = {}
         start = time.monotonic()
         next_report = start + 1.0
-        with bus.subscribe_raw(keyexpr, depth=100_000, max_bytes=HZ_MAX_BYTES) as sub:
+        with bus.subscribe_raw(keyexpr, depth=100_000) as sub:
             while duration_s is None or time.monotonic() - start < duration_s:
                 try:
                     raw = await sub.next_raw(0.1)

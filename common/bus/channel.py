@@ -5,8 +5,6 @@ put the sample into the channel's bounded buffer and, only when the consumer wai
 is pending yet, schedule one ``call_soon_threadsafe``. A channel is either ``latest`` (one slot,
 newer replaces older: streams and setpoints) or ``fifo`` (bounded queue that drops the oldest when
 full and counts it: commands and events), zenoh-python's RingChannel vs FifoChannel, but awaitable.
-A fifo is bounded in bytes too (``max_bytes``): a queue deep enough for a burst of small commands
-must not hold that many megabyte samples when someone floods its key.
 """
 
 from __future__ import annotations
@@ -14,13 +12,9 @@ from __future__ import annotations
 import asyncio
 import threading
 from collections import deque
-from typing import Any, Callable, Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
 T = TypeVar("T")
-
-FIFO_MAX_BYTES = 4 << 20
-"""The bytes a fifo channel holds at most by default (its items' ``size``): thousands of the
-commands and events it is meant for, four samples of a 1 MB flood."""
 
 
 class RawSample:
@@ -55,11 +49,6 @@ class RawSample:
             self._payload = self._sample.payload.to_bytes()
         return self._payload
 
-    @property
-    def nbytes(self) -> int:
-        """The payload's length (read without copying it: any thread)."""
-        return len(self._sample.payload) if self._payload is None else len(self._payload)
-
 
 class ChannelClosed(Exception):
     """The channel was closed while waiting (the subscription was undeclared)."""
@@ -77,28 +66,19 @@ class Channel(Generic[T]):
     """An awaitable buffer filled from foreign threads, bounded on the pushing side.
 
     ``push_threadsafe`` appends under a lock into the bounded deque itself (``latest``: the one
-    slot is replaced; ``fifo``: the oldest go while it holds ``depth`` items, or more than
-    ``max_bytes`` by ``size``, counted in ``dropped``; the newest always stays), and asks the loop
+    slot is replaced; ``fifo``: the oldest goes when full, counted in ``dropped``), and asks the loop
     for a wake-up only when a consumer is waiting in ``get`` and no wake-up is already on its way.
-    So whatever the rate and the size, a channel holds at most ``depth`` items and ``max_bytes``
-    (or its one newest item) and has at most one callback pending on the loop: a flood costs its
-    own buffer, not the loop's ready queue and the latency of everything else on it. One consumer
-    per channel."""
+    So whatever the rate, a channel holds at most ``depth`` items and has at most one callback
+    pending on the loop: a flood costs its own buffer, not the loop's ready queue and the latency
+    of everything else on it. One consumer per channel."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, policy: Literal["latest", "fifo"], depth: int = 16,
-                 max_bytes: int = FIFO_MAX_BYTES, size: Callable[[T], int] | None = None) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, policy: Literal["latest", "fifo"], depth: int = 16) -> None:
         if depth < 1:
             raise ValueError("depth must be >= 1")
-        if max_bytes < 1:
-            raise ValueError("max_bytes must be >= 1")
         self._loop = loop
         self._lock = threading.Lock()  # guards everything below that both sides touch
         self._items: deque[T] = deque()
         self._depth = 1 if policy == "latest" else depth
-        self._size = size
-        self._max_bytes = max_bytes
-        self._sizes: deque[int] = deque()
-        self._bytes = 0
         self._waiter: asyncio.Future[object] | None = None
         self._wake_pending = False
         self._closed = False
@@ -111,37 +91,24 @@ class Channel(Generic[T]):
     # -- zenoh thread side
     def push_threadsafe(self, item: T) -> None:
         """Buffer ``item`` (any thread, the loop's included); never blocks on the loop."""
-        evicted: list[T] = []
-        nbytes = self._size(item) if self._size is not None else 0
+        evicted = None
         with self._lock:
             if self._closed:
                 return
             self.received += 1
-            while self._items and (len(self._items) >= self._depth or self._bytes + nbytes > self._max_bytes):
-                evicted.append(self._popleft())
+            if len(self._items) >= self._depth:
+                evicted = self._items.popleft()
                 self.dropped += 1
             self._items.append(item)
-            self._sizes.append(nbytes)
-            self._bytes += nbytes
             wake = self._waiter is not None and not self._wake_pending
             if wake:
                 self._wake_pending = True
-        evicted.clear()  # a 1 MB payload is freed here, outside the lock
+        del evicted  # a 1 MB payload is freed here, outside the lock
         if wake:
             try:
                 self._loop.call_soon_threadsafe(self._wake)
             except RuntimeError:  # loop closed during shutdown: nothing left to deliver to
                 pass
-
-    def _popleft(self) -> T:
-        """The oldest item, out of the count of bytes (under the lock)."""
-        self._bytes -= self._sizes.popleft()
-        return self._items.popleft()
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes buffered now (by ``size``; 0 without one)."""
-        return self._bytes
 
     # -- loop side
     def _wake(self) -> None:
@@ -155,7 +122,7 @@ class Channel(Generic[T]):
         """The oldest item, or None; otherwise ``ChannelClosed`` once closed."""
         with self._lock:
             if self._items:
-                return self._popleft()
+                return self._items.popleft()
             if self._closed:
                 raise ChannelClosed
             return None
@@ -169,7 +136,7 @@ class Channel(Generic[T]):
             waiter = loop.create_future()
             with self._lock:  # check and register in one step: a push in between would be missed
                 if self._items:
-                    return self._popleft()
+                    return self._items.popleft()
                 if self._closed:
                     raise ChannelClosed
                 self._waiter = waiter
@@ -191,7 +158,7 @@ class Channel(Generic[T]):
 
     def get_nowait(self) -> T | None:
         with self._lock:
-            return self._popleft() if self._items else None
+            return self._items.popleft() if self._items else None
 
     def close(self) -> None:
         """Stop buffering; a waiting ``get`` returns what is left, then raises ``ChannelClosed``."""

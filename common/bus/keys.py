@@ -12,7 +12,6 @@ import string
 from dataclasses import dataclass
 from typing import Generic, Literal, TypeVar
 
-from common.bus.channel import FIFO_MAX_BYTES
 from common.errors import MobigraspError
 from common.schemas import (
     ActionStatus,
@@ -123,14 +122,12 @@ class _Key:
 @dataclass(frozen=True)
 class Topic(_Key, Generic[M]):
     """A pub/sub key. ``policy`` is the default for subscribers: ``latest`` keeps only the newest
-    sample (streams, setpoints), ``fifo`` a bounded queue of ``depth`` (commands, events) and of
-    ``max_bytes`` of payload (a flood of large samples on a command key holds a few, not ``depth``).
+    sample (streams, setpoints), ``fifo`` a bounded queue of ``depth`` (commands, events).
     ``reliable_block`` makes publishers wait rather than drop under congestion (commands)."""
 
     message: type[M] = Message  # type: ignore[assignment]
     policy: Policy = "latest"
     depth: int = 16
-    max_bytes: int = FIFO_MAX_BYTES
     reliable_block: bool = False
     express: bool = False
     priority: Literal["realtime", "interactive", "data", "background"] = "data"
@@ -182,8 +179,7 @@ class Liveliness(_Key):
 
 
 # ------------------------------------------------------------------------------------- vision
-CAMERA_RGBD = Topic(f"{ROOT}/{{robot}}/vision/camera/{{camera}}/rgbd", "RGB-D frames, depth aligned to color", RGBDFrame, priority="interactive",
-                    max_bytes=64 << 20)  # a fifo of them holds a dozen 1280x720 frames (4.6 MB each)
+CAMERA_RGBD = Topic(f"{ROOT}/{{robot}}/vision/camera/{{camera}}/rgbd", "RGB-D frames, depth aligned to color", RGBDFrame, priority="interactive")
 SEGMENT = Query(f"{ROOT}/{{robot}}/vision/segment", "promptable segmentation (may run on the GPU box)", SegmentationRequest, SegmentationResult, timeout_s=10.0)
 TRACK = Topic(f"{ROOT}/{{robot}}/vision/track", "the tracked target, once per frame", TrackUpdate, priority="interactive")
 

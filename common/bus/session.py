@@ -13,12 +13,11 @@ import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from operator import attrgetter
 from typing import Any, Generic, Literal, TypeVar
 
 from common.bus.access import AccessDenied, Op
 from common.bus.access import check as access_check
-from common.bus.channel import FIFO_MAX_BYTES, Channel, ChannelClosed, RawSample
+from common.bus.channel import Channel, ChannelClosed, RawSample
 from common.bus.config import BusConfig
 from common.bus.errors import BusConnectError, QueryTimeout, RemoteError
 from common.bus.keys import Query, Topic
@@ -94,13 +93,12 @@ class Publisher(Generic[M]):
 class _Subscriber:
     """Common machinery: a zenoh subscriber whose callback fills a channel."""
 
-    def __init__(self, bus: "Bus", keyexpr: str, policy: Literal["latest", "fifo"], depth: int, liveliness: bool = False,
-                 max_bytes: int = FIFO_MAX_BYTES) -> None:
+    def __init__(self, bus: "Bus", keyexpr: str, policy: Literal["latest", "fifo"], depth: int, liveliness: bool = False) -> None:
         import zenoh
 
         bus.check_access("watch" if liveliness else "subscribe", keyexpr)
         self.keyexpr = keyexpr
-        self._channel: Channel[RawSample] = Channel(bus.loop, policy, depth, max_bytes, attrgetter("nbytes"))
+        self._channel: Channel[RawSample] = Channel(bus.loop, policy, depth)
         push = self._channel.push_threadsafe
         delete = zenoh.SampleKind.DELETE
 
@@ -158,9 +156,8 @@ class Subscription(_Subscriber, Generic[M]):
     """Typed messages of one topic, as an async iterator. Malformed samples are dropped (and logged,
     rate-limited); ``malformed`` counts them."""
 
-    def __init__(self, bus: "Bus", topic: Topic[M], keyexpr: str, policy: Literal["latest", "fifo"], depth: int,
-                 max_bytes: int = FIFO_MAX_BYTES) -> None:
-        super().__init__(bus, keyexpr, policy, depth, max_bytes=max_bytes)
+    def __init__(self, bus: "Bus", topic: Topic[M], keyexpr: str, policy: Literal["latest", "fifo"], depth: int) -> None:
+        super().__init__(bus, keyexpr, policy, depth)
         self.topic = topic
         self.malformed = 0
         self._last: RawSample | None = None
@@ -388,19 +385,16 @@ class Bus:
         *,
         policy: Literal["latest", "fifo"] | None = None,
         depth: int | None = None,
-        max_bytes: int | None = None,
         **parts: str,
     ) -> Subscription[M]:
-        """Subscribe to ``topic``; missing key parts match any value. ``policy``, ``depth`` and
-        ``max_bytes`` (what a fifo buffers at most, by payload length) default to the topic's
-        declaration."""
+        """Subscribe to ``topic``; missing key parts match any value. ``policy`` and ``depth``
+        default to the topic's declaration."""
         keyexpr = topic.wildcard(self.robot, **parts)
-        return Subscription(self, topic, keyexpr, policy or topic.policy, depth or topic.depth, max_bytes or topic.max_bytes)
+        return Subscription(self, topic, keyexpr, policy or topic.policy, depth or topic.depth)
 
-    def subscribe_raw(self, keyexpr: str, *, policy: Literal["latest", "fifo"] = "fifo", depth: int = 1024,
-                      max_bytes: int = FIFO_MAX_BYTES) -> RawSubscription:
-        """Undecoded samples on any key expression (a fifo of ``depth`` samples and ``max_bytes`` of payload at most)."""
-        return RawSubscription(self, keyexpr, policy, depth, max_bytes=max_bytes)
+    def subscribe_raw(self, keyexpr: str, *, policy: Literal["latest", "fifo"] = "fifo", depth: int = 1024) -> RawSubscription:
+        """Undecoded samples on any key expression."""
+        return RawSubscription(self, keyexpr, policy, depth)
 
     # ------------------------------------------------------------------ query
     def serve(self, spec: Query[Req, Resp], handler: Callable[[Req], Awaitable[Resp]], **parts: str) -> Queryable:

@@ -133,8 +133,7 @@ class SubscribedStream:
         if self._sub is not None:
             return
         if self._raw:  # encoded samples, for a relay that forwards them without decoding
-            self._sub = self._bus.subscribe_raw(self._topic.key(self._bus.robot, **self._parts), policy=self._policy, depth=32,
-                                                max_bytes=self._topic.max_bytes)
+            self._sub = self._bus.subscribe_raw(self._topic.key(self._bus.robot, **self._parts), policy=self._policy, depth=32)
         else:
             self._sub = self._bus.subscribe(self._topic, policy=self._policy, depth=32, **self._parts)
 

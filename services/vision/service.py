@@ -180,8 +180,7 @@ class VisionService(Service[VisionSettings]):
             log.warning("track reported lost: the camera is frozen", extra={"track_id": last.track_id, "reason": detail})
 
     async def _cache_frames(self) -> None:
-        async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8,
-                                                    max_bytes=keys.CAMERA_RGBD.max_bytes):
+        async for sample in self.bus.subscribe_raw(keys.CAMERA_RGBD.wildcard(self.bus.robot), policy="fifo", depth=8):
             self.frames.add_raw(sample)
 
     async def run(self) -> None:
