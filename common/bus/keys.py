@@ -232,8 +232,8 @@ SIM_OBJECT_MOTION = Query(f"{ROOT}/{{robot}}/sim/object_motion", "push an object
                           SimObjectMotion, SimObjectMotion)
 SIM_RESET = Query(f"{ROOT}/{{robot}}/sim/reset", "rebuild the twin's world from a seed", SimReset, SimResetDone, timeout_s=30.0)
 
-PROBE_PING = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/ping", "round-trip probe to a service (diagnostics, tests, bench)", Probe, policy="fifo", depth=1024)
-PROBE_PONG = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/pong", "a service's answer to a probe", Probe, policy="fifo", depth=1024)
+PROBE_PING = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/ping", "round-trip probe to a service (diagnostics, tests, bench)", Probe, policy="fifo", depth=64)
+PROBE_PONG = Topic(f"{ROOT}/{{robot}}/diag/{{service}}/pong", "a service's answer to a probe", Probe, policy="fifo", depth=64)
 PROBE_QUERY = Query(f"{ROOT}/{{robot}}/diag/{{service}}/echo", "probe a service by query", Probe, Probe)
 ALIVE = Liveliness(f"{ROOT}/{{robot}}/alive/{{service}}/{{instance}}", "liveliness token of each service process")
 

@@ -103,6 +103,8 @@ class _Subscriber:
         delete = zenoh.SampleKind.DELETE
 
         def on_sample(sample: Any) -> None:  # zenoh thread: hand over and return; read on the loop
+            # nothing more is read here: even a payload's length lets go of the GIL and takes it
+            # back, up to 5 ms a sample beside a busy loop, and the link behind it backs up
             push(RawSample(sample, sample.kind == delete))
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
