@@ -271,7 +271,7 @@ def sample_messages() -> dict[str, Message]:
                      restarts=2, backoff_s=4.0, detail="segfault in can driver"),
         Odometry(stamp_ns=t, frame_id="map", pose=pose, linear_m_s=0.21, angular_rad_s=-0.05),
         VelocityCommand(stamp_ns=t, linear_m_s=0.3, angular_rad_s=-0.4, source="teleop"),
-        NavigationGoal(mode="approach", pose=pose, track_id="track-7", standoff_m=0.5, standoff_bearing_rad=0.1,
+        NavigationGoal(mode="approach", pose=pose, track_id="track-7", standoff_m=0.75, standoff_bearing_rad=0.1, reach_m=0.5,
                        position_tolerance_m=0.03, yaw_tolerance_rad=0.05, max_speed_m_s=0.25),
         OccupancyGridMap(stamp_ns=t, resolution_m=0.05, origin_x_m=-4.0, origin_y_m=-3.5,
                          cells=np.array([[-1, 0, 100], [100, 0, -1]], np.int8), path_xy_m=np.array([0.0, 0.0, 0.1, 0.02], np.float32),

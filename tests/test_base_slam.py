@@ -12,7 +12,7 @@ import pytest
 
 from common.schemas import LidarScan, NavigationGoal, Pose2D
 from services.base.grid import UNKNOWN, GridGeometry, MapFileError, OccupancyMap
-from services.base.navigation import NavigationEnded, NavigationParams, NavigationRun
+from services.base.navigation import MAX_DETOUR_M, STAND_SLACK_M, NavigationEnded, NavigationParams, NavigationRun
 from services.base.planner import Costmap
 from services.base.slam import LikelihoodField, Slam, SlamSettings, compose, inverse, match_scan, transform_points
 from services.sim.scene import make_scene
@@ -216,6 +216,54 @@ def test_an_approach_stands_where_the_base_has_room_round_the_target():
     assert run.goal_pose(np.array([-1.2, 0.7, 0.5]), lambda: costmap) == pytest.approx(stand)  # on the way round: the same line
 
 
+def test_a_far_approach_takes_a_line_with_room_at_the_reach_it_must_come_to_next():
+    """A target 10 cm in from a table's east edge, the base north of the table: the far view (0.75 m)
+    has room on the line from the base, but from there the base could not come within the arm's
+    reach (0.45 m: its front would be 29 cm into the table): with ``reach_m`` the line goes round to
+    the east side, where both stands have room; where no line has room, the base stands where it
+    stops nearest."""
+    g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
+    x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
+    table = Costmap(g, (x >= -0.6) & (x <= 0.1) & (y >= -0.4) & (y <= 0.4))
+    target, clock, north = np.array([0.0, 0.0]), [0.0], np.array([0.0, 1.5, -1.0])
+    lines = {}
+    for reach in (None, 0.45):
+        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.75, reach_m=reach), lambda: (target, 0.0, False), clock)
+        stand = run.goal_pose(north, lambda: table)
+        assert math.hypot(*stand[:2]) == pytest.approx(0.75, abs=1e-6)
+        lines[reach] = line = math.atan2(-stand[1], -stand[0])
+        assert run._short_of(target, line, 0.75, table) == 0.0
+    assert lines[None] == pytest.approx(-math.pi / 2)  # the line from the base
+    assert run._short_of(target, lines[None], 0.45, table) > 0.25  # ...from which it would stop 29 cm short of the reach
+    assert abs(lines[0.45]) > math.radians(150)  # from the east
+    assert run._short_of(target, lines[0.45], 0.45, table) <= STAND_SLACK_M
+    inside = np.array([-0.25, 0.05])  # 35 cm in from the table's edges (a table in the middle): nowhere has room
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.4), lambda: (inside, 0.0, False), clock)
+    base = np.array([1.5, 0.6, math.pi])
+    stand = run.goal_pose(base, lambda: table)
+    line = math.atan2(inside[1] - stand[1], inside[0] - stand[0])
+    heading = math.atan2(inside[1] - base[1], inside[0] - base[0])  # the lines tried: this one, and 10 deg steps round
+    shorts = [run._short_of(inside, heading + math.radians(d), 0.4, table) for d in range(-180, 180, 10)]
+    assert min(shorts) > STAND_SLACK_M and run._short_of(inside, line, 0.4, table) == min(shorts)
+
+
+def test_the_time_budget_grows_with_a_way_round_by_a_bounded_detour():
+    """The budget is given for the straight line; a plan round a wall adds the time of its extra
+    length, up to ``MAX_DETOUR_M`` more: a goal still never runs for ever."""
+    g = GridGeometry(0.05, -3.0, -3.0, 120, 120)
+    x, y = g.cell_to_world(*np.mgrid[0:120, 0:120])
+    for wall_to, capped in ((0.5, False), (1.5, True)):
+        wall = Costmap(g, (np.abs(x) <= 0.05) & (y <= wall_to))  # between start and goal, open above
+        clock = [0.0]
+        run = _run(NavigationGoal(mode="pose", pose=Pose2D(x_m=1.0, y_m=0.0, yaw_rad=0.0)), None, clock)
+        run.tick(np.array([-1.0, 0.0, 0.0]), (0.0, 0.0), lambda: wall, 0.05)
+        assert run.path is not None and run.path.length_m > 2.5  # round the wall's end
+        straight = run.p.time_budget_s + run.p.time_per_m_s * 2.0
+        extra = min(run.path.length_m - 2.0, MAX_DETOUR_M) if not capped else MAX_DETOUR_M
+        assert run._deadline == pytest.approx(straight + run.p.time_per_m_s * extra)
+    assert run.path.length_m - 2.0 > MAX_DETOUR_M  # the long way round: capped
+
+
 def test_a_lost_or_unseen_target_ends_the_approach_and_no_progress_ends_blocked():
     clock = [0.0]
     goal = NavigationGoal(mode="approach", track_id="t1", standoff_m=0.5)
@@ -338,7 +386,8 @@ def test_an_approach_round_a_corner_plans_instead_of_driving_the_straight_line_t
     x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
     post = Costmap(g, (x >= 0.15) & (x <= 0.25) & (y >= 0.4) & (y <= 0.5))
     clock = [0.0]
-    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.3), lambda: (np.array([0.6, 0.6]), 0.0, False), clock)
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.3), lambda: (np.array([0.6, 0.6]), 0.0, False), clock,
+               direct_m=0.7)  # the stand goes 10 deg round (its footprint 3 cm off the post): 0.61 m off
     start = np.array([0.0, 0.0, math.pi / 4])
     run.tick(start, (0.0, 0.0), lambda: post, 0.05)
     stand, path = run.stand, run.path

@@ -23,7 +23,8 @@ SUFFIX = ".msgpack"
 
 KNOWN_RETIRED: frozenset[str] = frozenset({
     "mg.TrackUpdate.v1", "mg.NavigationGoal.v1", "mg.SimReset.v1", "mg.SimReset.v2", "mg.TrackUpdate.v2", "mg.SimGroundTruth.v1", "mg.SimGroundTruth.v2", "mg.GraspResult.v1",
-    "mg.JointSetpoint.v1", "mg.VoiceTranscript.v1", "mg.ArmCommand.v1", "mg.GripperCommand.v1", "mg.GraspGoal.v1", "mg.NavigationGoal.v2", "mg.TrackUpdate.v3", "mg.TrackUpdate.v4"})
+    "mg.JointSetpoint.v1", "mg.VoiceTranscript.v1", "mg.ArmCommand.v1", "mg.GripperCommand.v1", "mg.GraspGoal.v1", "mg.NavigationGoal.v2", "mg.TrackUpdate.v3", "mg.TrackUpdate.v4",
+    "mg.NavigationGoal.v3"})
 """Schema ids whose golden files stay as history although no class decodes them anymore."""
 
 SAMPLES = sample_messages()

@@ -68,17 +68,22 @@ class NavigationGoal(Message):
     """Drive to ``pose`` (map frame), or ``approach`` the tracked target ``track_id``: stand with
     the target ``standoff_m`` from the base's origin (horizontally) at ``standoff_bearing_rad``
     in ``base_link`` (0: straight ahead), keeping it in the camera's view, replanning as the track
-    moves. ``max_speed_m_s`` caps the speed below the base's own limit.
-    Version 2 added ``standoff_bearing_rad`` and ``max_speed_m_s``; 3 ``deadline_ns`` and ``requester``."""
+    moves. ``max_speed_m_s`` caps the speed below the base's own limit. ``reach_m``: where an
+    approach stands first farther off than it must stand at last (``standoff_m`` where it looks from,
+    a far target), how near it must then come (the arm's reach): its line of approach has room for
+    the base at both.
+    Version 2 added ``standoff_bearing_rad`` and ``max_speed_m_s``; 3 ``deadline_ns`` and ``requester``;
+    4 ``reach_m``."""
 
     SCHEMA = "NavigationGoal"
-    VERSION = 3
+    VERSION = 4
 
     mode: Literal["pose", "approach"]
     pose: Pose2D | None = None
     track_id: Identifier | None = None
     standoff_m: float = Field(default=0.45, gt=0.0, le=5.0)
     standoff_bearing_rad: float = Field(default=0.0, ge=-1.6, le=1.6)
+    reach_m: float | None = Field(default=None, gt=0.0, le=5.0)
     position_tolerance_m: float = Field(default=0.05, gt=0.0)
     yaw_tolerance_rad: float = Field(default=0.1, gt=0.0)
     max_speed_m_s: float | None = Field(default=None, gt=0.0, le=5.0)

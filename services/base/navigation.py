@@ -4,8 +4,10 @@
 pure pursuit and replan every ``replan_s``. ``approach`` goals stand off a tracked target: the
 stand pose is computed from the target's latest position in the map (median of the newest fresh
 views) at every tick, so the goal moves with the track; it lies on the line from the base to the
-target, or, where the footprint has no room at its end (a table's side too near the target), on
-the nearest line round the target where it has. Far from it the base plans there, close to it
+target, or, where the footprint (grown by the collision monitor's stop margin) has no room at its
+end (a table's side too near the target), on the nearest line round the target where it has; a far
+approach's line (``reach_m``) has room at the reach the base must come to next too, and where no line
+has room, the base goes where it stops nearest. Far from it the base plans there, close to it
 (within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
 facing the target, so the wrist camera keeps it in view. A target the tracker reports lost stops the base until it is seen again (the
 tracker searches wider meanwhile); not found within ``lost_wait_s`` of standing, the goal ends
@@ -43,13 +45,21 @@ log = logging.getLogger("mobigrasp.base.navigation")
 
 RECOVERIES = ("back off", "turn in place")
 STAND_SLACK_M = 0.08
-"""A line of approach has room if the footprint is free of the costmap's obstacle cells this far
-back along it from the stand pose: the cells (5 cm) and the collision monitor's stop zone make a
-stand a few centimetres from a table edge look blocked, and the base creeps up as far as it can;
-a table's side 20 cm into the stand is what rules a line out."""
+"""A line of approach has room if the footprint, grown by the collision monitor's stop margin
+(``stand_padding_m``), is free of the costmap's obstacle cells at most this far back along it from
+the stand pose: the cells (5 cm) make a stand a few centimetres from a table edge look blocked, and
+the base creeps up as far as it can (the arm's tilted grasp makes up 12 cm); a table's side 20 cm
+into the stand is what rules a line out."""
+SHORT_STEP_M = 0.02
+SHORT_SCAN_M = 0.4
+"""How far back along a line with no room its shortfall is looked for (``_short_of``), in steps of
+``SHORT_STEP_M``: where no line has room, the one the base gets nearest on is taken."""
 AT_STAND_M = 0.1
 """An approach this near its stand pose whose turn in place is held (its corners would sweep the
 table) is as near as it gets: it ends ``blocked`` there, and the arm turns the rest."""
+MAX_DETOUR_M = 2.0
+"""A plan longer than the straight line the time budget was given for (round a table, to a line of
+approach on its other side) adds its time (``time_per_m_s``) for up to this much more."""
 STAND_STEP_RAD = math.radians(10.0)
 """The lines of approach tried round the target where the one from the base has no room."""
 
@@ -83,11 +93,15 @@ class NavigationParams:
     time_budget_s: float = 40.0
     time_per_m_s: float = 8.0
     """A goal ends ``failed`` when it has taken ``time_budget_s`` plus this per metre of the
-    straight line to it: a goal never runs for ever, whatever its recoveries keep trying."""
+    straight line to it (or of a longer plan, by ``MAX_DETOUR_M`` at most): a goal never runs for
+    ever, whatever its recoveries keep trying."""
     switch_m: float = 0.3
     """A new plan replaces a path still free only if it is this much shorter, m."""
     settle_s: float = 0.3
     """Arrived: the base must have stood still this long (the views after it are sharp), s."""
+    stand_padding_m: float = 0.03
+    """A stand has room if the footprint grown by this is free (the collision monitor's stop
+    margin: nearer than that the base is stopped), m."""
 
 
 @dataclass
@@ -135,9 +149,15 @@ class NavigationRun:
         self.stand: np.ndarray | None = None
         self._started = clock()
         self._deadline: float | None = None
+        self._budget_m = 0.0
+        """The length the time budget was given for: the first straight line, then the longest plan (``_plan``)."""
+        self._first_m = 0.0
         self._targets: deque[np.ndarray] = deque(maxlen=5)
         self._line: float | None = None
         """The line of approach chosen round the target where the one from the base had no room (``_free_heading``)."""
+        self._line_at = -math.inf
+        self._line_target: np.ndarray | None = None
+        """When that line was chosen, and where the target was then (the search is not repeated every tick)."""
         self.target_lost = False
         """The tracker says it lost the target: the base stands until a fresh view (``track_stale_s`` at most)."""
         self._lost_at = -math.inf
@@ -183,39 +203,71 @@ class NavigationRun:
         self.stand = stand
         return stand
 
-    def _stand_at(self, target: np.ndarray, heading: float) -> tuple[float, float, float]:
-        """The stand pose ``standoff_m`` short of ``target`` on the line ``heading``, at the goal's bearing to it."""
+    def _stand_at(self, target: np.ndarray, heading: float, standoff_m: float | None = None) -> tuple[float, float, float]:
+        """The stand pose ``standoff_m`` (the goal's) short of ``target`` on the line ``heading``, at the goal's bearing to it."""
         g = self.goal
-        return (float(target[0] - g.standoff_m * math.cos(heading)), float(target[1] - g.standoff_m * math.sin(heading)),
+        d = g.standoff_m if standoff_m is None else standoff_m
+        return (float(target[0] - d * math.cos(heading)), float(target[1] - d * math.sin(heading)),
                 wrap(heading - g.standoff_bearing_rad))
 
     def _free_heading(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
         """The line of approach (the direction from the stand pose to the target): ``heading``
-        (from where the base is) if the footprint has room on it (``STAND_SLACK_M``); else the
-        line last chosen, if it still has; else the free one nearest the line last chosen (or
+        (from where the base is) if the footprint has room on it (``_room``); else the line last
+        chosen, if it still has; else the one with room nearest the line last chosen (or
         ``heading``, the first time), in steps of ``STAND_STEP_RAD`` either way: a line that the
-        live scan closes moves to its neighbour, not to the far side of the target (nowhere free:
-        ``heading``, and the goal ends as it would have)."""
-        def free(h: float) -> bool:  # room to stand on the line STAND_SLACK_M back from the stand pose
-            x, y, yaw = self._stand_at(target, h)
-            return not costmap.pose_collides(x - STAND_SLACK_M * math.cos(h), y - STAND_SLACK_M * math.sin(h), yaw)
-        if free(heading):
+        live scan closes moves to its neighbour, not to the far side of the target. Nowhere with
+        room: the line the base would stop nearest on (``_short_of``). The full search runs at most
+        once a ``replan_s`` while the target stays where it was."""
+        if self._room(target, heading, costmap) <= STAND_SLACK_M:
             self._line = None
             return heading
-        if self._line is not None and free(self._line):
+        now = self.clock()
+        if self._line is not None and (now - self._line_at < self.p.replan_s and self._line_target is not None
+                                       and self._distance(target, self._line_target) < 0.05
+                                       or self._room(target, self._line, costmap) <= STAND_SLACK_M):
             return self._line
         steps = int(round(math.pi / STAND_STEP_RAD))
         centre = heading if self._line is None else self._line
+        best, best_short = heading, self._room(target, heading, costmap)
         for k in range(1, steps + 1):
-            for side in (1.0, -1.0):
+            for side in (1.0, -1.0) if k < steps else (1.0,):
                 h = wrap(centre + side * k * STAND_STEP_RAD)
-                if free(h):
-                    if self._line is None or abs(wrap(h - self._line)) > 1e-6:
-                        log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead",
-                                 self.goal.track_id, math.degrees(wrap(h - heading)))
-                    self._line = h
-                    return h
-        return heading
+                short = self._room(target, h, costmap)
+                if short < best_short:
+                    best, best_short = h, short
+                if short <= STAND_SLACK_M:
+                    break
+            if best_short <= STAND_SLACK_M:
+                break
+        if self._line is None or abs(wrap(best - self._line)) > 1e-6:
+            log.info("approach %s: no room to stand on the line from the base: %.0f deg round the target instead (%s)",
+                     self.goal.track_id, math.degrees(wrap(best - heading)),
+                     "room" if best_short <= STAND_SLACK_M else
+                     f"nowhere has room: {best_short:.2f} m short at best" if best_short < math.inf else "nowhere has room")
+        self._line, self._line_at, self._line_target = best, now, np.array(target, dtype=float)
+        return best
+
+    def _room(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
+        """How far short of its stand pose on the line ``heading`` the base would stop: at the
+        goal's standoff and, from far (``reach_m``), at the reach it must come to next, the larger
+        (``_short_of``)."""
+        short = self._short_of(target, heading, self.goal.standoff_m, costmap)
+        reach = self.goal.reach_m
+        if reach is not None and reach < self.goal.standoff_m and short <= STAND_SLACK_M:
+            short = max(short, self._short_of(target, heading, reach, costmap))
+        return short
+
+    def _short_of(self, target: np.ndarray, heading: float, standoff_m: float, costmap: Costmap) -> float:
+        """The least distance back along the line ``heading`` from the stand ``standoff_m`` off
+        ``target`` at which the footprint grown by ``stand_padding_m`` is free, in steps of
+        ``SHORT_STEP_M`` up to ``SHORT_SCAN_M`` (beyond: infinite)."""
+        x, y, yaw = self._stand_at(target, heading, standoff_m)
+        c, s = math.cos(heading), math.sin(heading)
+        for step in range(int(round(SHORT_SCAN_M / SHORT_STEP_M)) + 1):
+            back = step * SHORT_STEP_M
+            if not costmap.pose_collides(x - back * c, y - back * s, yaw, self.p.stand_padding_m):
+                return back
+        return math.inf
 
     @staticmethod
     def _distance(pose, goal) -> float:
@@ -232,6 +284,7 @@ class NavigationRun:
             return Tick(0.0, 0.0, "planning", remaining if self._targets else 0.0)  # waiting for a (first) view of the target
         if self._deadline is None:  # from the first goal pose known
             self._deadline = now + self.p.time_budget_s + self.p.time_per_m_s * remaining
+            self._budget_m = self._first_m = remaining
         elif now > self._deadline:
             raise NavigationEnded("failed", f"not there after {now - self._started:.0f} s ({remaining:.2f} m to go): "
                                             f"the time budget for this goal is spent")
@@ -300,6 +353,10 @@ class NavigationRun:
                 return
         self.path = path
         self._planned_at, self._planned_goal = self.clock(), goal.copy()
+        longer = min(path.length_m, self._first_m + MAX_DETOUR_M) - self._budget_m
+        if self._deadline is not None and longer > 0.0:  # the way round a table: its time, within MAX_DETOUR_M
+            self._deadline += self.p.time_per_m_s * longer
+            self._budget_m += longer
 
     def _line_free(self, pose, goal, costmap: Callable[[], Costmap]) -> bool:
         """Whether the footprint, facing along it, is free on the straight line from ``pose`` to

@@ -338,7 +338,7 @@ class BaseService(Service[BaseSettings]):
         s, goal = self.settings, ctx.goal
         params = NavigationParams(max_linear_m_s=s.max_linear_m_s, max_angular_rad_s=s.max_angular_rad_s, approach_speed_m_s=s.approach_speed_m_s,
                                   progress_timeout_s=s.progress_timeout_s, max_recoveries=s.max_recoveries, track_stale_s=s.approach_track_stale_s,
-                                  lost_wait_s=s.approach_lost_wait_s)
+                                  lost_wait_s=s.approach_lost_wait_s, stand_padding_m=s.stop_margin_m)
         loop = asyncio.get_running_loop()
         self._run_done, self._last_tick = loop.create_future(), None
         self._commanders = (goal.requester, self.heartbeats.fresh(goal.requester)) if goal.requester else None

@@ -759,12 +759,13 @@ class GraspRun:
         distance_m = math.hypot(grasp[0], grasp[1])
         bearing = float(np.clip(self.arm.current_q()[0], -MAX_BEARING_RAD, MAX_BEARING_RAD))
         far = distance_m > self.s.far_view_m + 0.1
-        if far:
-            standoff_m = self.s.far_view_m
+        reach_m = None
+        if far:  # from a line on which the base will have room to come into reach (the base's choice)
+            reach_m, standoff_m = standoff_m, self.s.far_view_m
             await self.feedback("approach_base", f"the target is {distance_m:.2f} m away: the base drives to {standoff_m:.2f} m from it to look closer")
         else:
             await self.feedback("approach_base", f"the target is out of reach: the base drives to {standoff_m:.2f} m from it")
-        goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m, standoff_bearing_rad=bearing,
+        goal = NavigationGoal(mode="approach", track_id=self.track_id, standoff_m=standoff_m, standoff_bearing_rad=bearing, reach_m=reach_m,
                               position_tolerance_m=0.02, yaw_tolerance_rad=APPROACH_YAW_TOL_RAD, max_speed_m_s=self.s.base_approach_speed_m_s,
                               requester="motion")
         self._gazed_at = -math.inf
