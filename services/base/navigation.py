@@ -248,9 +248,9 @@ class NavigationRun:
         return best
 
     def _room(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
-        """How far short of its stand pose on the line ``heading`` the base would stop: at the
-        goal's standoff and, from far (``reach_m``), at the reach it must come to next, the larger
-        (``_short_of``)."""
+        """How far short of its stand pose on the line ``heading`` the base would stop (``_short_of``)
+        at the goal's standoff; where that has room and the goal comes from far (``reach_m``), the
+        larger of that and how far short of the reach it must come to next."""
         short = self._short_of(target, heading, self.goal.standoff_m, costmap)
         reach = self.goal.reach_m
         if reach is not None and reach < self.goal.standoff_m and short <= STAND_SLACK_M:

@@ -751,8 +751,9 @@ class GraspRun:
         the arm's base frame), guided by the track, the target kept where the camera looks (the
         arm's base yaw as the goal's bearing); then wait for fresh views from there. A target
         farther than ``far_view_m`` is first driven to that far (the camera keeps it in view from
-        the pose it was found from), then looked at from the near look pose, and the grasp is
-        solved again from there (the next approach brings it into reach). True if the base ended
+        the pose it was found from), on a line where the base will have room to come into reach
+        (the goal's ``reach_m``: the table's free side), then looked at from the near look pose,
+        and the grasp is solved again from there (the next approach brings it into reach). True if the base ended
         blocked where it stands (not from far: the next approach would stop there too)."""
         grasp = target.grasp_m
         standoff_m = math.hypot(grasp[0] - stand.x_m, grasp[1] - stand.y_m) + ROBOT.base.arm_mount_xyz_m[0]
