@@ -247,6 +247,27 @@ def test_a_far_approach_takes_a_line_with_room_at_the_reach_it_must_come_to_next
     assert min(shorts) > STAND_SLACK_M and run._short_of(inside, line, 0.4, table) == min(shorts)
 
 
+def test_a_near_approach_by_the_table_keeps_the_line_from_the_base():
+    """The base by a table's near edge (its apron 10 cm before the base's front), the target on the
+    table 20 degrees to the left and 4 cm beyond the standoff (pushed out of the arm's reach): a near
+    goal stands on the line from the base and creeps up as far as the bare footprint goes (the arm's
+    tilt makes up the rest); the stop margin that a goal from far keeps at its stands would send it
+    round the table's corner for the few centimetres it keeps the base back."""
+    g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
+    x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
+    table = Costmap(g, (x >= 0.41) & (x <= 0.85) & (y >= -0.3) & (y <= 0.43))
+    target, clock, start = np.array([0.547, 0.214]), [0.0], np.array([0.0, 0.0, 0.0])
+    direct = math.atan2(target[1], target[0])
+    lines = {}
+    for reach in (None, 0.3):
+        run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.49, reach_m=reach), lambda: (target, 0.0, False), clock)
+        stand = run.goal_pose(start, lambda: table)
+        lines[reach] = math.atan2(target[1] - stand[1], target[0] - stand[0])
+        assert math.hypot(*(target - stand[:2])) == pytest.approx(0.49, abs=1e-6)
+    assert lines[None] == pytest.approx(direct)  # the near goal: the line from the base
+    assert abs(lines[0.3] - direct) > math.radians(20)  # the same stand kept by the stop margin: round the corner
+
+
 def test_the_time_budget_grows_with_a_way_round_by_a_bounded_detour():
     """The budget is given for the straight line; a plan round a wall adds the time of its extra
     length, up to ``MAX_DETOUR_M`` more: a goal still never runs for ever."""

@@ -4,8 +4,8 @@
 pure pursuit and replan every ``replan_s``. ``approach`` goals stand off a tracked target: the
 stand pose is computed from the target's latest position in the map (median of the newest fresh
 views) at every tick, so the goal moves with the track; it lies on the line from the base to the
-target, or, where the footprint (grown by the collision monitor's stop margin) has no room at its
-end (a table's side too near the target), on the nearest line round the target where it has; a far
+target, or, where the footprint (from far, grown by the collision monitor's stop margin) has no
+room at its end (a table's side too near the target), on the nearest line round the target where it has; a far
 approach's line (``reach_m``) has room at the reach the base must come to next too, and where no line
 has room, the base goes where it stops nearest. Far from it the base plans there, close to it
 (within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
@@ -46,10 +46,13 @@ log = logging.getLogger("mobigrasp.base.navigation")
 RECOVERIES = ("back off", "turn in place")
 STAND_SLACK_M = 0.08
 """A line of approach has room if the footprint, grown by the collision monitor's stop margin
-(``stand_padding_m``), is free of the costmap's obstacle cells at most this far back along it from
-the stand pose: the cells (5 cm) make a stand a few centimetres from a table edge look blocked, and
-the base creeps up as far as it can (the arm's tilted grasp makes up 12 cm); a table's side 20 cm
-into the stand is what rules a line out."""
+(``stand_padding_m``) where the goal comes from far (``reach_m``), is free of the costmap's obstacle
+cells at most this far back along it from the stand pose: the cells (5 cm) make a stand a few
+centimetres from a table edge look blocked, and the base creeps up as far as it can (the arm's tilted
+grasp makes up 12 cm); a table's side 20 cm into the stand is what rules a line out. A near goal
+(no ``reach_m``: the base by the table already, a few centimetres to go) looks at the bare footprint:
+the margin would send it round the table, a metre's drive, for the centimetres it keeps it back (a
+block pushed 2 cm out of the tilted reach, whose base went 90 degrees round and spent its time)."""
 SHORT_STEP_M = 0.02
 SHORT_SCAN_M = 0.4
 """How far back along a line with no room its shortfall is looked for (``_short_of``), in steps of
@@ -100,7 +103,7 @@ class NavigationParams:
     settle_s: float = 0.3
     """Arrived: the base must have stood still this long (the views after it are sharp), s."""
     stand_padding_m: float = 0.03
-    """A stand has room if the footprint grown by this is free (the collision monitor's stop
+    """A far approach's stand has room if the footprint grown by this is free (the collision monitor's stop
     margin: nearer than that the base is stopped), m."""
 
 
@@ -259,13 +262,14 @@ class NavigationRun:
 
     def _short_of(self, target: np.ndarray, heading: float, standoff_m: float, costmap: Costmap) -> float:
         """The least distance back along the line ``heading`` from the stand ``standoff_m`` off
-        ``target`` at which the footprint grown by ``stand_padding_m`` is free, in steps of
-        ``SHORT_STEP_M`` up to ``SHORT_SCAN_M`` (beyond: infinite)."""
+        ``target`` at which the footprint grown by ``stand_padding_m`` (a goal from far, ``reach_m``;
+        a near one's bare footprint) is free, in steps of ``SHORT_STEP_M`` up to ``SHORT_SCAN_M`` (beyond: infinite)."""
         x, y, yaw = self._stand_at(target, heading, standoff_m)
         c, s = math.cos(heading), math.sin(heading)
+        padding = self.p.stand_padding_m if self.goal.reach_m is not None else 0.0
         for step in range(int(round(SHORT_SCAN_M / SHORT_STEP_M)) + 1):
             back = step * SHORT_STEP_M
-            if not costmap.pose_collides(x - back * c, y - back * s, yaw, self.p.stand_padding_m):
+            if not costmap.pose_collides(x - back * c, y - back * s, yaw, padding):
                 return back
         return math.inf
 

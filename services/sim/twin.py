@@ -38,6 +38,7 @@ class UnknownObject(MobigraspError, KeyError):
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
 GRIPPER_COMMAND_TIMEOUT_S = 0.5
 PRESS_WINDOW_S = 0.01  # a press is the robot's downward force on an object averaged over this
+PRESS_LOG_STEP_N = 2.0  # a peak press this much above the last logged is logged (debug)
 TOUCH_QUIET_S = 0.5  # a contact of the hand with an object is logged again after this long apart (sim s)
 
 
@@ -105,6 +106,7 @@ class Twin:
         """The highest net downward force of the robot on each object (a finger landing on it,
         the object pushed into its support), N, as the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
         is not a press; what a finger holds for 10 ms is)."""
+        self._press_logged = [0.0] * len(spec.objects)  # the last press logged (``PRESS_LOG_STEP_N``)
         self._press = np.zeros((len(spec.objects), max(1, round(PRESS_WINDOW_S / self.dt))))
         self._press_at, self._pressing = 0, False
         self._object_joint = [(m.joint(o.name).qposadr[0], m.joint(o.name).dofadr[0]) for o in spec.objects]
@@ -336,6 +338,9 @@ class Twin:
             means = self._press.mean(axis=1)
             self._pressing = bool(means.any())
             for obj, force in enumerate(means):
+                if force >= self._press_logged[obj] + PRESS_LOG_STEP_N:  # the trace of how hard, and when
+                    log.debug("twin: %s pressed down with %.1f N (the %.0f ms mean)", self.object_names[obj], force, PRESS_WINDOW_S * 1000)
+                    self._press_logged[obj] = float(force)
                 self.peak_press_n[obj] = max(self.peak_press_n[obj], float(force))
                 if force > self.spec.objects[obj].crush_force_n:
                     self._crush(obj, f"pressed down with {force:.1f} N")
