@@ -127,7 +127,11 @@ FACE_PAN_RAD = 0.35  # a target found with the arm turned more than this: the ba
 MAX_BEARING_RAD = 1.5  # the most a base approach keeps the target off its nose (where the arm looks)
 TILT_INSTEAD_M = 0.12  # out of the top-down reach by less than this drive: the grasp tilts instead, where that reaches
 BASE_PROGRESS = 0.8  # a base approach that leaves the target more than this share of the last distance to go made no headway
-ONSET_M = 0.01  # contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is 6-12 cm above the grasp)
+ONSET_M = 0.01
+"""Contact sensing starts once the tool is this far down the approach line (the pre-grasp pose is
+6-12 cm above the grasp), measured or commanded: a finger that lands on something within the first
+centimetre holds the measured tool there while its setpoint goes on down (a cup pushed under a
+finger was pressed 12 N, unsensed, for 7 s, then crushed)."""
 REST_RAD_S = 0.05  # the arm is at rest below this joint speed (the reference for contact sensing)
 MOVING_M_S = 0.01  # a target whose newest views move faster than this is moving (their jitter at rest: 2-4 mm/s)
 STILL_WINDOW_S = 0.6  # ... over this much of them
@@ -1094,7 +1098,7 @@ class GraspRun:
                 return
             seen[0] = id(state)
             self.arm.limit_effort(tuple(self.arm.contact.compliant_limits(state.position[:n], COMPLIANT_FACTOR * self.contact_force_n)))
-            if watch.reference is not None and float(self.arm.tcp_m()[2]) > start_z - ONSET_M:
+            if watch.reference is not None and min(float(self.arm.tcp_m()[2]), self._commanded_z()) > start_z - ONSET_M:
                 return  # the arm getting under way (its own acceleration, a loaded machine's late setpoints): nothing to touch up here
             contact = watch.check(state.position[:n], state.effort[:n], state.velocity[:n] or None, state.stamp_ns * 1e-9)
             if contact is not None:
@@ -1120,6 +1124,10 @@ class GraspRun:
             self.arm.limit_effort(None)
         log.info("grasp %s: approach done, peak tool force change %.1f N (%.1f N steady; the limit %g N)", self.ctx.goal_id,
                  watch.peak_n, watch.peak_steady_n, self.contact_force_n)
+
+    def _commanded_z(self) -> float:
+        """The TCP's height where the arm is heading now (the streamer's setpoint while it moves), m."""
+        return float((T_base_arm() @ fk(self.arm.current_q(), "tcp"))[2, 3])
 
     async def _down(self, line: list[np.ndarray], feel: Callable[[], None], at_rest: Callable[[], JointState | None]) -> None:
         """The approach's motion: the line, then the arm settling at rest (``approach``). With
