@@ -365,8 +365,9 @@ class GraspRun:
             if age > self.s.track_stale_s:
                 raise GraspStop(LOST, f"no fresh track update for {age:.2f} s (limit {self.s.track_stale_s:g} s)", retry=True)
 
-    async def wait(self, condition: Callable[[], T | None], timeout_s: float, what: str) -> T:
-        """Watch every control period until ``condition()`` is truthy; its value."""
+    async def wait(self, condition: Callable[[], T | None], timeout_s: float, what: str, retry: bool = False) -> T:
+        """Watch every control period until ``condition()`` is truthy; its value. Not within
+        ``timeout_s``: the attempt ends (``retry``: a miss another attempt may overcome)."""
         deadline = time.monotonic() + timeout_s
         period = 1.0 / self.s.control_hz
         while True:
@@ -375,7 +376,8 @@ class GraspRun:
             if value:
                 return value
             if time.monotonic() > deadline:
-                raise GraspStop(FAILED, f"{what} did not happen within {timeout_s:g} s (track {self.track_id}: {self.track.describe()})")
+                raise GraspStop(FAILED, f"{what} did not happen within {timeout_s:g} s (track {self.track_id}: {self.track.describe()})",
+                                retry=retry)
             await asyncio.sleep(period)
 
     async def move(self, q: np.ndarray, scale: float, what: str, on_tick: Callable[[], None] | None = None) -> None:
@@ -1025,7 +1027,7 @@ class GraspRun:
         await self.wait(lambda: self.gripper is not None and self.gripper.phase in ("closing", "contact", "holding"), 1.0,
                         "the gripper starting to close")
         grip = await self.wait(lambda: self.gripper if self.gripper is not None and (self.gripper.holding or self.gripper.phase in ("idle", "fault"))
-                               else None, self.s.grip_timeout_s, "the grip")
+                               else None, self.s.grip_timeout_s, "the grip", retry=True)  # one that never settles: another attempt
         await self.feedback("verify")
         self.verify(grip)
         await self.feedback("lift")
