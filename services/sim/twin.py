@@ -38,7 +38,7 @@ class UnknownObject(MobigraspError, KeyError):
 BASE_COMMAND_TIMEOUT_S = 0.5  # the crawler's motor controllers stop when commands stop (their CAN timeout)
 GRIPPER_COMMAND_TIMEOUT_S = 0.5
 PRESS_WINDOW_S = 0.01  # a press is the robot's downward force on an object averaged over this
-PRESS_LOG_STEP_N = 2.0  # a peak press this much above the last logged is logged (debug)
+PRESS_LOG_STEP_N = 2.0  # a press this much above the highest one logged for the object is logged (debug): a trace of its rise
 TOUCH_QUIET_S = 0.5  # a contact of the hand with an object is logged again after this long apart (sim s)
 
 
