@@ -1100,7 +1100,8 @@ class GraspRun:
                 return
             seen[0] = id(state)
             self.arm.limit_effort(tuple(self.arm.contact.compliant_limits(state.position[:n], COMPLIANT_FACTOR * self.contact_force_n)))
-            if watch.reference is not None and min(float(self.arm.tcp_m()[2]), self._commanded_z()) > start_z - ONSET_M:
+            onset = start_z - ONSET_M
+            if watch.reference is not None and float(self.arm.tcp_m()[2]) > onset and self._commanded_z() > onset:
                 return  # the arm getting under way (its own acceleration, a loaded machine's late setpoints): nothing to touch up here
             contact = watch.check(state.position[:n], state.effort[:n], state.velocity[:n] or None, state.stamp_ns * 1e-9)
             if contact is not None:
