@@ -232,19 +232,19 @@ def test_a_far_approach_takes_a_line_with_room_at_the_reach_it_must_come_to_next
         stand = run.goal_pose(north, lambda: table)
         assert math.hypot(*stand[:2]) == pytest.approx(0.75, abs=1e-6)
         lines[reach] = line = math.atan2(-stand[1], -stand[0])
-        assert run._short_of(target, line, 0.75, table) == 0.0
+        assert run._short_of(target, line, 0.75, table, run.p.stand_padding_m) == 0.0
     assert lines[None] == pytest.approx(-math.pi / 2)  # the line from the base
-    assert run._short_of(target, lines[None], 0.45, table) > 0.25  # ...from which it would stop 29 cm short of the reach
+    assert run._short_of(target, lines[None], 0.45, table, run.p.stand_padding_m) > 0.25  # ...from which it would stop 29 cm short of the reach
     assert abs(lines[0.45]) > math.radians(150)  # from the east
-    assert run._short_of(target, lines[0.45], 0.45, table) <= STAND_SLACK_M
+    assert run._short_of(target, lines[0.45], 0.45, table, run.p.stand_padding_m) <= STAND_SLACK_M
     inside = np.array([-0.25, 0.05])  # 35 cm in from the table's edges (a table in the middle): nowhere has room
     run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.4), lambda: (inside, 0.0, False), clock)
     base = np.array([1.5, 0.6, math.pi])
     stand = run.goal_pose(base, lambda: table)
     line = math.atan2(inside[1] - stand[1], inside[0] - stand[0])
     heading = math.atan2(inside[1] - base[1], inside[0] - base[0])  # the lines tried: this one, and 10 deg steps round
-    shorts = [run._short_of(inside, heading + math.radians(d), 0.4, table) for d in range(-180, 180, 10)]
-    assert min(shorts) > STAND_SLACK_M and run._short_of(inside, line, 0.4, table) == min(shorts)
+    shorts = [run._short_of(inside, heading + math.radians(d), 0.4, table, run.p.stand_padding_m) for d in range(-180, 180, 10)]
+    assert min(shorts) > STAND_SLACK_M and run._short_of(inside, line, 0.4, table, run.p.stand_padding_m) == min(shorts)
 
 
 def test_a_near_approach_by_the_table_keeps_the_line_from_the_base():
@@ -252,7 +252,11 @@ def test_a_near_approach_by_the_table_keeps_the_line_from_the_base():
     table 20 degrees to the left and 4 cm beyond the standoff (pushed out of the arm's reach): a near
     goal stands on the line from the base and creeps up as far as the bare footprint goes (the arm's
     tilt makes up the rest); the stop margin that a goal from far keeps at its stands would send it
-    round the table's corner for the few centimetres it keeps the base back."""
+    round the table's corner for the few centimetres it keeps the base back. A line round the
+    target keeps the margin, near or far: with the apron 5 cm nearer, where the bare footprint has
+    no room on the line from the base either, the near goal goes round to a line whose stand has
+    room with the margin (a line the bare footprint only just fits, off the base's heading, is one
+    the base cannot turn onto without touching the table's edge)."""
     g = GridGeometry(0.05, -2.0, -2.0, 80, 80)
     x, y = g.cell_to_world(*np.mgrid[0:80, 0:80])
     table = Costmap(g, (x >= 0.41) & (x <= 0.85) & (y >= -0.3) & (y <= 0.43))
@@ -266,6 +270,13 @@ def test_a_near_approach_by_the_table_keeps_the_line_from_the_base():
         assert math.hypot(*(target - stand[:2])) == pytest.approx(0.49, abs=1e-6)
     assert lines[None] == pytest.approx(direct)  # the near goal: the line from the base
     assert abs(lines[0.3] - direct) > math.radians(20)  # the same stand kept by the stop margin: round the corner
+    nearer = Costmap(g, (x >= 0.36) & (x <= 0.85) & (y >= -0.3) & (y <= 0.43))
+    run = _run(NavigationGoal(mode="approach", track_id="t1", standoff_m=0.49), lambda: (target, 0.0, False), clock)
+    stand = run.goal_pose(start, lambda: nearer)
+    line = math.atan2(target[1] - stand[1], target[0] - stand[0])
+    assert run._short_of(target, direct, 0.49, nearer, 0.0) > STAND_SLACK_M  # no room on the line from the base
+    assert abs(line - direct) > math.radians(5)
+    assert run._short_of(target, line, 0.49, nearer, run.p.stand_padding_m) <= STAND_SLACK_M
 
 
 def test_the_time_budget_grows_with_a_way_round_by_a_bounded_detour():

@@ -4,8 +4,9 @@
 pure pursuit and replan every ``replan_s``. ``approach`` goals stand off a tracked target: the
 stand pose is computed from the target's latest position in the map (median of the newest fresh
 views) at every tick, so the goal moves with the track; it lies on the line from the base to the
-target, or, where the footprint (from far, grown by the collision monitor's stop margin) has no
-room at its end (a table's side too near the target), on the nearest line round the target where it has; a far
+target, or, where the footprint has no room at its end (a table's side too near the target), on
+the nearest line round the target where the footprint grown by the collision monitor's stop margin
+has (a near goal's line from the base needs room for the bare footprint only); a far
 approach's line (``reach_m``) has room at the reach the base must come to next too, and where no line
 has room, the base goes where it stops nearest. Far from it the base plans there, close to it
 (within ``direct_m``, where the footprint is free on it) it drives the straight line, slowly,
@@ -46,13 +47,16 @@ log = logging.getLogger("mobigrasp.base.navigation")
 RECOVERIES = ("back off", "turn in place")
 STAND_SLACK_M = 0.08
 """A line of approach has room if the footprint, grown by the collision monitor's stop margin
-(``stand_padding_m``) where the goal comes from far (``reach_m``), is free of the costmap's obstacle
-cells at most this far back along it from the stand pose: the cells (5 cm) make a stand a few
-centimetres from a table edge look blocked, and the base creeps up as far as it can (the arm's tilted
-grasp makes up 12 cm); a table's side 20 cm into the stand is what rules a line out. A near goal
-(no ``reach_m``: the base by the table already, a few centimetres to go) looks at the bare footprint:
-the margin would send it round the table, a metre's drive, for the centimetres it keeps it back (a
-block pushed 2 cm out of the tilted reach, whose base went 90 degrees round and spent its time)."""
+(``stand_padding_m``), is free of the costmap's obstacle cells at most this far back along it from
+the stand pose: the cells (5 cm) make a stand a few centimetres from a table edge look blocked, and
+the base creeps up as far as it can (the arm's tilted grasp makes up 12 cm); a table's side 20 cm
+into the stand is what rules a line out. A near goal's (no ``reach_m``: the base by the table
+already, a few centimetres to go) line from the base looks at the bare footprint: the margin would
+send it round the table, a metre's drive, for the centimetres it keeps it back (a block pushed 2 cm
+out of the tilted reach, whose base went 90 degrees round and spent its time). A line round the
+target keeps the margin, near goal or far: one the bare footprint only just fits, off the base's
+heading, is one it cannot turn onto without touching the table's edge (a black block behind a cup,
+whose base, on such a line 10 degrees round, turned and was blocked where it stood)."""
 SHORT_STEP_M = 0.02
 SHORT_SCAN_M = 0.4
 """How far back along a line with no room its shortfall is looked for (``_short_of``), in steps of
@@ -103,8 +107,9 @@ class NavigationParams:
     settle_s: float = 0.3
     """Arrived: the base must have stood still this long (the views after it are sharp), s."""
     stand_padding_m: float = 0.03
-    """A far approach's stand has room if the footprint grown by this is free (the collision monitor's stop
-    margin: nearer than that the base is stopped), m."""
+    """A stand has room if the footprint grown by this is free (the collision monitor's stop
+    margin: nearer than that the base is stopped; a near goal's line from the base excepted, see
+    ``STAND_SLACK_M``), m."""
 
 
 @dataclass
@@ -221,7 +226,7 @@ class NavigationRun:
         live scan closes moves to its neighbour, not to the far side of the target. Nowhere with
         room: the line the base would stop nearest on (``_short_of``). The full search runs at most
         once a ``replan_s`` while the target stays where it was."""
-        if self._room(target, heading, costmap) <= STAND_SLACK_M:
+        if self._room(target, heading, costmap, bare=self.goal.reach_m is None) <= STAND_SLACK_M:
             self._line = None
             return heading
         now = self.clock()
@@ -250,26 +255,27 @@ class NavigationRun:
         self._line, self._line_at, self._line_target = best, now, np.array(target, dtype=float)
         return best
 
-    def _room(self, target: np.ndarray, heading: float, costmap: Costmap) -> float:
+    def _room(self, target: np.ndarray, heading: float, costmap: Costmap, bare: bool = False) -> float:
         """How far short of its stand pose on the line ``heading`` the base would stop (``_short_of``)
-        at the goal's standoff; where that has room and the goal comes from far (``reach_m``), the
-        larger of that and how far short of the reach it must come to next."""
-        short = self._short_of(target, heading, self.goal.standoff_m, costmap)
+        at the goal's standoff, for the footprint grown by the stop margin (bare: the footprint
+        itself); where that has room and the goal comes from far (``reach_m``), the larger of that
+        and how far short of the reach it must come to next."""
+        padding = 0.0 if bare else self.p.stand_padding_m
+        short = self._short_of(target, heading, self.goal.standoff_m, costmap, padding)
         reach = self.goal.reach_m
         if reach is not None and reach < self.goal.standoff_m and short <= STAND_SLACK_M:
-            short = max(short, self._short_of(target, heading, reach, costmap))
+            short = max(short, self._short_of(target, heading, reach, costmap, padding))
         return short
 
-    def _short_of(self, target: np.ndarray, heading: float, standoff_m: float, costmap: Costmap) -> float:
+    def _short_of(self, target: np.ndarray, heading: float, standoff_m: float, costmap: Costmap, padding_m: float) -> float:
         """The least distance back along the line ``heading`` from the stand ``standoff_m`` off
-        ``target`` at which the footprint grown by ``stand_padding_m`` (a goal from far, ``reach_m``;
-        a near one's bare footprint) is free, in steps of ``SHORT_STEP_M`` up to ``SHORT_SCAN_M`` (beyond: infinite)."""
+        ``target`` at which the footprint grown by ``padding_m`` is free, in steps of
+        ``SHORT_STEP_M`` up to ``SHORT_SCAN_M`` (beyond: infinite)."""
         x, y, yaw = self._stand_at(target, heading, standoff_m)
         c, s = math.cos(heading), math.sin(heading)
-        padding = self.p.stand_padding_m if self.goal.reach_m is not None else 0.0
         for step in range(int(round(SHORT_SCAN_M / SHORT_STEP_M)) + 1):
             back = step * SHORT_STEP_M
-            if not costmap.pose_collides(x - back * c, y - back * s, yaw, padding):
+            if not costmap.pose_collides(x - back * c, y - back * s, yaw, padding_m):
                 return back
         return math.inf
 
