@@ -102,6 +102,7 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
     from bench.stack import pick_once, router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
+    from common.runtime.clock import bus_clock
     from common.schemas import PromptPoint, SegmentationPrompt, SimObjectMotion
     from services.sim.truth import view, visible_objects
     from tests.support.rooms import room_obstacles
@@ -111,11 +112,11 @@ async def picks(seeds: list[int], max_picks: int | None, moving: bool = False, c
     layout = "clutter" if clutter else "spread"
     services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", f"layout={layout}"], ["services.base"], ["services.vision"], ["services.gripper"],
                 ["services.motion", "--set", "search=true"]]  # a target out of view is searched for (in clutter, one hidden behind others)
-    with router_and(*services) as (port, _):
+    with router_and(*services, sim_time=True) as (port, _):  # as a sim deployment: a loaded machine's slower twin sets the pace
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "base", "vision", "gripper", "motion"):
                 await wait_alive(bus, name, timeout_s=60)
-            client = ActionClient(bus, keys.GRASP)
+            client = ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns)
             truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
             for seed in seeds:
                 _, _, geoms, twin = view(seed, layout=layout)

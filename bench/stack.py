@@ -14,16 +14,20 @@ from tests.support.stack import Stack
 
 
 @contextlib.contextmanager
-def router_and(*services: list[str], robot: str = "bench", log_dir: str | None = None, safety: bool = True) -> Iterator[tuple[int, list[subprocess.Popen]]]:
+def router_and(*services: list[str], robot: str = "bench", log_dir: str | None = None, safety: bool = True,
+               sim_time: bool = False) -> Iterator[tuple[int, list[subprocess.Popen]]]:
     """A router on a port it binds itself and one process per ``services`` entry (``python -m ...``
     argv), all clients of it; yields (port, [service processes]). Each process's output goes to
     ``<module>-<n>.log`` in ``log_dir`` (or the environment's ``MOBIGRASP_BENCH_LOGS``, else a
     temporary folder, named on stderr). When an actuator service (motion, base, gripper) is among
     them, the safety service is started first (its latch in that folder) and released, the
-    deliberate step that starts work; with ``safety=False`` it is not (a benchmark that starts its own)."""
+    deliberate step that starts work; with ``safety=False`` it is not (a benchmark that starts its own).
+    With ``sim_time`` every service but the twin runs on the twin's clock, as a sim deployment
+    runs them (the benchmark's goals then go out on that clock too: ``bus_clock``)."""
     folder = Path(log_dir or os.environ.get("MOBIGRASP_BENCH_LOGS") or tempfile.mkdtemp(prefix="mobigrasp-bench-"))
     with Stack(folder, robot, auto_safety=safety, requester="bench") as stack:
-        procs = [stack.start("-m", *argv, name=argv[0].rsplit(".", 1)[-1]) for argv in services]
+        clock = {"MOBIGRASP_USE_SIM_TIME": "1"} if sim_time else {}
+        procs = [stack.start("-m", *argv, name=argv[0].rsplit(".", 1)[-1], env=clock if argv[0] != "services.sim" else {}) for argv in services]
         yield stack.port, procs
 
 

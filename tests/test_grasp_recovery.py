@@ -15,6 +15,7 @@ import pytest
 from common.bus import keys
 from common.bus.action import ActionClient
 from common.robot.kinematics import T_base_arm, fk
+from common.runtime.clock import bus_clock
 from common.schemas import GraspGoal, SegmentationPrompt, SimObjectMotion, SimReset
 from tests.support.stack import grasp_stack, object_truth
 
@@ -57,8 +58,8 @@ def _held(result, before, after) -> None:
 
 
 async def test_a_missed_grip_a_finger_on_the_object_and_a_push_are_each_recovered(bus, procs):
-    await grasp_stack(bus, procs, seed=SEED)
-    client = ActionClient(bus, keys.GRASP)
+    await grasp_stack(bus, procs, seed=SEED, sim_time=True)  # as deployed: a loaded machine's slower twin sets the pace
+    client = ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns)
 
     # 1. moved 5 cm (towards the robot: nothing stands there) as the estimate becomes final: the
     #    fingers close on nothing, verify says so, the arm backs off, the track finds the block
@@ -99,8 +100,8 @@ async def test_a_target_the_tracker_loses_while_the_arm_reaches_is_looked_for_ag
     vision's key, beside vision's own updates: the twin cannot move an object faster than the
     tracker follows): the arm stops, goes back to the look pose, sees the block afresh and holds
     it on the next attempt. Lost is a miss to retry, also while the arm is still stopping."""
-    await grasp_stack(bus, procs, seed=SEED)
-    client = ActionClient(bus, keys.GRASP)
+    await grasp_stack(bus, procs, seed=SEED, sim_time=True)  # as deployed: a loaded machine's slower twin sets the pace
+    client = ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns)
     tracks = bus.subscribe(keys.TRACK, policy="latest")
 
     async def lose(bus) -> None:

@@ -13,6 +13,7 @@ import pytest
 
 from common.bus import keys, now_ns
 from common.robot.kinematics import T_base_arm, fk
+from common.runtime.clock import bus_clock
 from common.runtime.safety import request_release
 from common.schemas import ArmCommand, EStop
 from tests.support.stack import drain, recv_until, wait_alive
@@ -110,3 +111,27 @@ async def test_motion_streams_moves_and_refuses_what_it_must(bus, procs):
     assert np.abs(np.array(after[0].position) - resting).max() < 1e-3, (after[0].position, resting)
     with pytest.raises(TimeoutError):
         await applied.recv(timeout_s=1.0)
+
+
+async def test_on_the_twins_clock_the_arm_moves_at_the_planned_speed_in_the_twins_time(bus, procs):
+    """A twin at half real time (a loaded machine's): motion on its clock (as a sim deployment
+    runs it) streams the trajectory by the twin's time, so the move takes the planned time in the
+    twin's physics; one step per wall period would run it through in half of that, the arm at
+    twice the speed planned (a finger landing on an object pressed it that much harder)."""
+    states = bus.subscribe(keys.JOINT_STATE, policy="latest")
+    applied = bus.subscribe(keys.ARM_APPLIED, policy="fifo", depth=4096)
+    plans = bus.subscribe(keys.ARM_TRAJECTORY, policy="fifo")
+    procs.start("-m", "services.sim", "--set", "seed=3", "--set", "camera_hz=0", "--set", "lidar_hz=0", "--set", "realtime_factor=0.5", name="sim")
+    procs.start("-m", "services.motion", name="motion", env={"MOBIGRASP_USE_SIM_TIME": "1"})
+    await wait_alive(bus, "sim", timeout_s=30)
+    await wait_alive(bus, "motion", timeout_s=30)
+    start = np.array((await states.recv(timeout_s=10)).position[:5])
+    clock = await bus_clock(bus)
+    target = (0.3, 0.5, 0.9, 1.3, -0.4)
+    bus.publisher(keys.ARM_COMMAND).put(ArmCommand(stamp_ns=clock.now_ns(), command_id="j1", mode="joints", joint_target=target,
+                                                   speed_scale=0.3))  # as slow as an approach: twice that, the servos still follow
+    planned = (await plans.recv(timeout_s=5)).points[-1].time_from_start_s
+    first = await recv_until(applied, lambda sp: np.abs(np.array(sp.position) - start).max() > 1e-4)  # under way
+    reached = await recv_until(states, lambda s: np.abs(np.array(s.position[:5]) - target).max() < 0.01, timeout_s=20)
+    took = (reached.stamp_ns - first.stamp_ns) / 1e9  # both on the twin's clock
+    assert planned > 1.0 and 0.9 * planned < took < planned + 0.5, (took, planned)

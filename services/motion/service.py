@@ -50,6 +50,10 @@ from services.motion.trajectory import JointStreamer, TrajectoryError
 
 log = logging.getLogger("mobigrasp.motion")
 
+MAX_STEPS_PER_CYCLE = 3
+"""On the twin's clock, the most trajectory steps one control cycle streams (``_due_steps``): a
+twin faster than real time, or a cycle late, catches up this far; a longer lag is let slip."""
+
 
 def frozen(gap_s: float, cpu_s: float, computed_s: float, stall_s: float) -> bool:
     """Whether a gap of ``gap_s`` between two control cycles was this process not running (frozen,
@@ -73,6 +77,7 @@ class MotionService(Service[MotionSettings]):
         self.ik = ArmIK()
         self.contact = ContactSensor()
         self.effort_limit: tuple[float, ...] = ()  # torque caps streamed with the setpoints (a compliant approach)
+        self._streamed_ns: int | None = None  # on the twin's clock: the time the trajectory has been streamed up to
         self.streamer = JointStreamer(1.0 / s.control_hz, s.collaborative_speed_scale if s.collaborative else 1.0)
         self.state: JointState | None = None
         self._state_at = 0.0  # when the newest state arrived (monotonic)
@@ -379,7 +384,10 @@ class MotionService(Service[MotionSettings]):
                     self.streamer.halt()
                     self.last = self.controlled_stop = "controlled stop: joint state stale"
                     self._resync = True
-                self._step()
+                for _ in range(self._due_steps(period)):
+                    self._step()
+            else:
+                self._streamed_ns = None
             if self._resync and self._state_problem(now) is None:
                 self._hold_measured()
             grasp = f"grasp {self.grasp.ctx.goal_id}: {self.grasp.phase}" if self.grasp is not None else ""
@@ -388,6 +396,27 @@ class MotionService(Service[MotionSettings]):
             self.set_health("ready", (f"STOPPED ({self.estop}); " if self.estop else "") + detail)
             next_t = max(next_t + period, time.monotonic() - period)  # after a stall: on with the rate, no burst of catch-up steps
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _due_steps(self, period_s: float) -> int:
+        """How many trajectory steps (of ``period_s`` each) this control cycle streams: one on the
+        wall clock; on the twin's clock, as many periods as its time went on by since the last
+        (at most ``MAX_STEPS_PER_CYCLE``; a longer lag is let slip), so the arm runs at the
+        planned speed in the twin's physics. A loaded machine slows the twin below real time;
+        streamed at one step per wall period, the arm ran up to 1/(real-time factor) faster there
+        than planned (a finger landing on a block at the fragile approach's speed pressed it 18-22 N,
+        not the 11-12 N it does at the speed planned)."""
+        if self.clock.source != "sim":
+            return 1
+        now, period_ns = self.clock.now_ns(), int(period_s * 1e9)
+        if self._streamed_ns is None or now < self._streamed_ns - period_ns:  # under way from now (or the twin was reset)
+            self._streamed_ns = now
+            return 1
+        due = (now - self._streamed_ns) // period_ns
+        if due > MAX_STEPS_PER_CYCLE:
+            self._streamed_ns = now - MAX_STEPS_PER_CYCLE * period_ns
+            due = MAX_STEPS_PER_CYCLE
+        self._streamed_ns += due * period_ns
+        return int(due)
 
     def _hold_measured(self, why: str = "joint state back after a stale-state stop") -> None:
         """After a stop on a stale joint state, or on this process's own stall, a fresh state is in:

@@ -106,6 +106,7 @@ class Twin:
         """The highest net downward force of the robot on each object (a finger landing on it,
         the object pushed into its support), N, as the mean over ``PRESS_WINDOW_S`` (an impact's single-step spike of the soft contact model
         is not a press; what a finger holds for 10 ms is)."""
+        self._touch_velocity = np.zeros(6)  # a robot geom's (angular, linear) velocity where it touches an object: the trace's
         self._press_logged = [0.0] * len(spec.objects)  # the last press logged (``PRESS_LOG_STEP_N``)
         self._press = np.zeros((len(spec.objects), max(1, round(PRESS_WINDOW_S / self.dt))))
         self._press_at, self._pressing = 0, False
@@ -315,8 +316,9 @@ class Twin:
                 continue
             if d.time - self._handled_at.get((robot, obj), -math.inf) > TOUCH_QUIET_S:
                 # the trace of what the hand met: a finger landing on a neighbour, the palm on a tall one
-                log.debug("twin: %s touches %s at [%.3f, %.3f, %.3f] (world)", self.model.geom(robot).name,
-                          self.object_names[obj], *c.pos)
+                mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_GEOM, robot, self._touch_velocity, 0)
+                log.debug("twin: %s touches %s at [%.3f, %.3f, %.3f] (world), at %.3f m/s (%.3f m/s down)", self.model.geom(robot).name,
+                          self.object_names[obj], *c.pos, float(np.linalg.norm(self._touch_velocity[3:])), -float(self._touch_velocity[5]))
             self._handled_at[(robot, obj)] = float(d.time)
             mujoco.mj_contactForce(self.model, d, i, self._contact_force)
             # the contact's force on the object, in the world (the frame's rows: the normal, from
