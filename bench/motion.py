@@ -46,17 +46,18 @@ async def grasp_trials(seeds, max_grasps: int | None = None) -> list[dict]:
     from bench.stack import pick_once, router_and
     from common.bus import Bus, BusConfig, keys
     from common.bus.action import ActionClient
+    from common.runtime.clock import bus_clock
     from common.schemas import PromptPoint, SegmentationPrompt
     from services.sim.truth import view, visible_objects
 
     seeds = list(seeds)
     trials: list[dict] = []
     services = [["services.sim", "--set", f"seed={seeds[0]}", "--set", "lidar_hz=0"], ["services.vision"], ["services.gripper"], ["services.motion"]]
-    with router_and(*services) as (port, _):
+    with router_and(*services, sim_time=True) as (port, _):  # as a sim deployment: a loaded machine's slower twin sets the pace
         async with await Bus.open(BusConfig(robot="bench", connect=(f"tcp/127.0.0.1:{port}",)), retry_until_s=10) as bus:
             for name in ("sim", "vision", "gripper", "motion"):
                 await wait_alive(bus, name, timeout_s=60)
-            client, ik = ActionClient(bus, keys.GRASP), ArmIK()
+            client, ik = ActionClient(bus, keys.GRASP, clock_ns=(await bus_clock(bus)).now_ns), ArmIK()
             truth = bus.subscribe(keys.SIM_TRUTH, policy="latest")
             for seed in seeds:
                 _, _, geoms, twin = view(seed)

@@ -106,6 +106,41 @@ def test_a_target_moved_mid_motion_is_followed_without_stopping():
     assert speed[5:-5].min() > 0.05  # it never came to rest between start and arrival
 
 
+def test_a_step_ruckig_finds_no_trajectory_for_brakes_once_and_goes_on_to_the_target():
+    """ruckig once threw on its first step in a far pick (the arm gazing at the target while the
+    base drove: "error in step 1, dof: 3"), and the exception crashed the motion service. That
+    step brakes on the velocity interface within the limits instead, and the next goes on to the
+    target; ruckig failing on the brake too is a ``TrajectoryError`` (the service's controlled stop)."""
+    import ruckig
+
+    jmax = np.array([j.jerk_rad_s3 for j in ROBOT.joints])
+    target = np.array([0.8, 0.6, 0.6, 1.4, 0.5])
+
+    class Flaky:  # the streamer's ruckig, throwing ``fails`` times (on the position interface only, unless ``always``)
+        def __init__(self, real, fails: int, always: bool = False) -> None:
+            self.real, self.fails, self.always = real, fails, always
+
+        def update(self, inp, out):
+            if self.fails and (self.always or inp.control_interface == ruckig.ControlInterface.Position):
+                self.fails -= 1
+                raise ruckig.RuckigError("\n[ruckig] error in step 1, dof: 3 input: ...")
+            return self.real.update(inp, out)
+
+    s = JointStreamer(0.01)
+    s.reset([0.0, 0.3, 0.8, 1.2, 0.0])
+    s.set_target(target)
+    head = _run(s, steps=20)
+    s.otg = Flaky(s.otg, 1)
+    rows = np.vstack([head, _run(s)])
+    assert np.allclose(rows[-1, :5], target, atol=1e-6)  # there in the end
+    assert np.all(np.abs(np.diff(rows[:, 10:], axis=0)) / 0.01 <= jmax + 1e-3)  # the brake within the jerk limits too
+    s.set_target([0.0, 0.3, 0.8, 1.2, 0.0])
+    _run(s, steps=20)
+    s.otg = Flaky(s.otg, 2, always=True)
+    with pytest.raises(TrajectoryError, match="nor one braking: \\[ruckig\\] error in step 1"):
+        s.step()
+
+
 def test_halt_decelerates_to_rest_within_limits():
     s = JointStreamer(0.01)
     s.reset([0.0, 0.0, 0.0, 0.0, 0.0])

@@ -1001,9 +1001,12 @@ class GraspRun:
         try:
             try:
                 pregrasp, line = self.solve(self.target, seed=arm.current_q(), keep_mode=True)
-            except GraspStop as stop:  # the final estimate moved it just out of reach: tilted, if that reaches
-                if stop.outcome != OUT_OF_REACH or self.mode == "oblique":
+            except GraspStop as stop:  # the final estimate moved it just out of reach: tilted (or tilted more), if that reaches
+                if stop.outcome != OUT_OF_REACH:
                     raise
+                # an oblique plan at its tilt's edge (the line's start a few mm out of reach from
+                # the final estimate) would miss so again on every retry, planned afresh at the
+                # same least tilt: the next tilt that reaches, from here
                 pregrasp, line = self.solve_tilted(self.target, stop)
         except GraspStop as stop:  # the final estimate moved it out of reach: from the look pose, the next attempt may go to the base
             raise GraspStop(stop.outcome, stop.reason, stop.standoff, retry=True) from None

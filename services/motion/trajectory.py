@@ -12,12 +12,16 @@ velocity: the arm decelerates as fast as its limits allow and stays where it sto
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import MobigraspError
 from common.robot import ROBOT
+
+
+log = logging.getLogger("mobigrasp.motion.trajectory")
 
 
 class TrajectoryError(MobigraspError, ValueError):
@@ -53,6 +57,7 @@ class JointStreamer:
         self.inp.max_jerk = [j.jerk_rad_s3 for j in ROBOT.joints]
         self.inp.min_position, self.inp.max_position = self.lower.tolist(), self.upper.tolist()
         self.halted = True
+        self._braked = False  # the last step braked instead (``step``)
 
     def set_speed_scale(self, speed_scale: float) -> None:
         """Scale the velocity limits (collaborative mode, a goal's speed); takes effect at once."""
@@ -91,9 +96,45 @@ class JointStreamer:
         self.halted = True
 
     def step(self) -> Setpoint:
-        result = self.otg.update(self.inp, self.out)
-        if result not in (self._ruckig.Result.Working, self._ruckig.Result.Finished):
+        """The next setpoint. Where ruckig finds no profile to the target from the present state
+        (``RuckigError``: a numerical edge of its first step, seen once in a far pick, the arm
+        gazing at the target while the base drove; the same input, as printed, solves), this one
+        step brakes on the velocity interface and the next goes on to the target from the state
+        that leaves; failing again, or failing to brake, is a ``TrajectoryError``."""
+        ruckig = self._ruckig
+        try:
+            result = self.otg.update(self.inp, self.out)
+        except ruckig.RuckigError as exc:
+            if self.inp.control_interface != ruckig.ControlInterface.Position or self._braked:
+                raise TrajectoryError(f"ruckig found no trajectory: {_first_line(exc)}") from None
+            result = self._brake_once(exc)
+        else:
+            self._braked = False
+        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise TrajectoryError(f"ruckig: {result}")
         self.out.pass_to_input(self.inp)
         return Setpoint(np.array(self.out.new_position), np.array(self.out.new_velocity), np.array(self.out.new_acceleration),
-                        result == self._ruckig.Result.Finished)
+                        result == ruckig.Result.Finished and not self._braked)
+
+    def _brake_once(self, exc: Exception):
+        ruckig = self._ruckig
+        target = list(self.inp.target_position)
+        log.warning("ruckig found no trajectory to the target from the present state (%s): braking one step, then on to it",
+                    _first_line(exc))
+        self.inp.control_interface = ruckig.ControlInterface.Velocity
+        self.inp.target_velocity = [0.0] * len(target)
+        self.inp.target_acceleration = [0.0] * len(target)
+        try:
+            result = self.otg.update(self.inp, self.out)
+        except ruckig.RuckigError as again:
+            raise TrajectoryError(f"ruckig found no trajectory, nor one braking: {_first_line(again)}") from None
+        finally:  # the target stands: the next step goes on to it
+            self.inp.control_interface = ruckig.ControlInterface.Position
+            self.inp.target_position = target
+            self.inp.target_velocity = [0.0] * len(target)
+        self._braked = True
+        return ruckig.Result.Working if result == ruckig.Result.Finished else result
+
+
+def _first_line(exc: Exception) -> str:
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
