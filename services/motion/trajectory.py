@@ -20,7 +20,6 @@ import numpy as np
 from common.errors import MobigraspError
 from common.robot import ROBOT
 
-
 log = logging.getLogger("mobigrasp.motion.trajectory")
 
 
