@@ -386,6 +386,8 @@ class MotionService(Service[MotionSettings]):
                     self._resync = True
                 for _ in range(self._due_steps(period)):
                     self._step()
+                    if not self.moving:  # there, or streaming stopped
+                        break
             else:
                 self._streamed_ns = None
             if self._resync and self._state_problem(now) is None:
@@ -403,8 +405,9 @@ class MotionService(Service[MotionSettings]):
         (at most ``MAX_STEPS_PER_CYCLE``; a longer lag is let slip), so the arm runs at the
         planned speed in the twin's physics. A loaded machine slows the twin below real time;
         streamed at one step per wall period, the arm ran up to 1/(real-time factor) faster there
-        than planned (a finger landing on a block at the fragile approach's speed pressed it 18-22 N,
-        not the 11-12 N it does at the speed planned)."""
+        than planned (under four busy loops a finger landing on a block at the fragile approach's
+        speed came down at 0.05-0.07 m/s and pressed it 17.6 and 23.2 N; at the speed planned,
+        0.03 m/s and 8.5-11.6 N)."""
         if self.clock.source != "sim":
             return 1
         now, period_ns = self.clock.now_ns(), int(period_s * 1e9)
