@@ -141,6 +141,21 @@ def test_a_step_ruckig_finds_no_trajectory_for_brakes_once_and_goes_on_to_the_ta
         s.step()
 
 
+def test_a_motion_ruckig_finds_no_trajectory_for_is_a_rejected_plan(monkeypatch):
+    """The pre-execution check (``plan_motion``) of a motion ruckig cannot stream rejects it, as
+    its callers expect of any motion it cannot pass (a retarget is refused, the arm keeps its
+    target): a TrajectoryError out of a gaze's retarget in the base's drive aborted a far pick."""
+    import services.motion.check as check
+
+    class Failing(JointStreamer):
+        def step(self):
+            raise TrajectoryError("ruckig found no trajectory: [ruckig] error in step 1, dof: 3 input:")
+
+    monkeypatch.setattr(check, "JointStreamer", Failing)
+    with pytest.raises(check.PlanRejected, match="no trajectory to the target: ruckig found no trajectory"):
+        check.check_motion([0.0, 0.3, 0.8, 1.2, 0.0], [0.3, 0.3, 0.8, 1.4, 0.0])
+
+
 def test_halt_decelerates_to_rest_within_limits():
     s = JointStreamer(0.01)
     s.reset([0.0, 0.0, 0.0, 0.0, 0.0])

@@ -26,7 +26,7 @@ import numpy as np
 from common.errors import MobigraspError
 from common.robot import ROBOT
 from common.robot.kinematics import T_base_arm, T_flange_tcp, fk, link_frames
-from services.motion.trajectory import JointStreamer
+from services.motion.trajectory import JointStreamer, TrajectoryError
 
 MIN_SPEED_SCALE = 0.02  # the collaborative cap lowers the speed scale no further
 
@@ -138,7 +138,8 @@ def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.
     ``tool_speed_cap_m_s`` (collaborative mode; ``inf`` to measure only) the TCP's speed is
     measured every cycle, and the speed scale comes down until its peak along the motion is under
     the cap; without it ``peak_tool_speed_m_s`` is nan (no FK on the hot path of a plain check).
-    Raises ``PlanRejected``."""
+    Raises ``PlanRejected`` (also where ruckig finds no trajectory: a gaze's retarget that aborted
+    a far pick's goal so, in the base's drive)."""
     check_pose(start, obstacles, clearance_m, 0.0)
     measure = tool_speed_cap_m_s is not None
     T0 = T_base_arm()
@@ -149,7 +150,10 @@ def plan_motion(start, target, obstacles: tuple[Box, ...] = (), dt_s: float = 0.
         samples: list[tuple[float, tuple[float, ...]]] = [(0.0, tuple(float(v) for v in start))]
         previous, peak = (_tcp(T0, start), 0.0) if measure else (None, math.nan)
         for i in range(1, int(max_s / dt_s) + 1):
-            sp = streamer.step()
+            try:
+                sp = streamer.step()
+            except TrajectoryError as exc:  # ruckig found no trajectory: one this check cannot pass
+                raise PlanRejected(f"no trajectory to the target: {exc}") from None
             if measure:
                 tcp = _tcp(T0, sp.position)
                 peak, previous = max(peak, float(np.linalg.norm(tcp - previous)) / dt_s), tcp

@@ -831,16 +831,18 @@ class GraspRun:
             raise GraspStop(failed, f"the base did not take the goal: {exc}") from None
         result = asyncio.ensure_future(handle.result(timeout_s=self.s.base_approach_timeout_s))
         try:
-            while not result.done():
-                try:
+            try:
+                while not result.done():
                     self.watch()
-                except GraspStop:
-                    with contextlib.suppress(BusError, TimeoutError):
-                        await handle.cancel("the grasp stopped")
-                    raise
-                if on_tick is not None:
-                    await on_tick()
-                await asyncio.sleep(1.0 / self.s.control_hz)
+                    if on_tick is not None:
+                        await on_tick()
+                    await asyncio.sleep(1.0 / self.s.control_hz)
+            except BaseException as exc:  # a stop, the goal canceled, or a fault of its own: the base's goal goes too
+                # (a far pick's goal aborted on an error in the gaze's retarget left the base's
+                # goal running, and the next goal's base refused to start over)
+                with contextlib.suppress(BusError, TimeoutError):
+                    await handle.cancel("the grasp stopped" if isinstance(exc, GraspStop) else f"the grasp ended: {type(exc).__name__}")
+                raise
             try:
                 outcome = result.result()
             except (GoalFailed, BusError, TimeoutError) as exc:

@@ -105,6 +105,7 @@ class JointStreamer:
             result = self.otg.update(self.inp, self.out)
         except ruckig.RuckigError as exc:
             if self.inp.control_interface != ruckig.ControlInterface.Position or self._braked:
+                log.warning("ruckig found no trajectory (its input in full): %s", exc)
                 raise TrajectoryError(f"ruckig found no trajectory: {_first_line(exc)}") from None
             result = self._brake_once(exc)
         else:
@@ -118,8 +119,8 @@ class JointStreamer:
     def _brake_once(self, exc: Exception):
         ruckig = self._ruckig
         target = list(self.inp.target_position)
-        log.warning("ruckig found no trajectory to the target from the present state (%s): braking one step, then on to it",
-                    _first_line(exc))
+        log.warning("ruckig found no trajectory to the target from the present state: braking one step, then on to it (its input: %s)",
+                    exc)
         self.inp.control_interface = ruckig.ControlInterface.Velocity
         self.inp.target_velocity = [0.0] * len(target)
         self.inp.target_acceleration = [0.0] * len(target)
