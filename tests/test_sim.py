@@ -214,6 +214,25 @@ def test_scripted_grasp_lifts_the_cube_and_current_rises_on_contact():
     assert not twin.crushed[0]
 
 
+def test_the_fingers_go_to_a_position_no_faster_than_the_gripper_moves():
+    """The position loop under the motor controller's velocity limit (the ODrive driver sets the
+    gripper's top speed as vel_limit): opening from closed, the fingers go no faster than that
+    and end where told. Without the limit an opening finger swung out at 1 m/s and crushed the egg
+    beside it (bench/pick.py --moving)."""
+    g = ROBOT.gripper
+    twin = Twin(make_scene(1, n_objects=1))
+    twin.set_gripper(GripperCommand("position", width_m=0.0))
+    twin.step(int(1.5 / twin.dt))
+    assert twin.gripper_state()[0] < 0.002
+    twin.set_gripper(GripperCommand("position", width_m=0.08))
+    rates = []
+    for _ in range(int(1.5 / 0.01)):
+        twin.step(int(0.01 / twin.dt))
+        rates.append(twin.gripper_state()[1])
+    assert max(rates) <= g.velocity_m_s * 1.05 and max(rates) > 0.8 * g.velocity_m_s, max(rates)
+    assert twin.gripper_state()[0] == pytest.approx(0.08, abs=0.002)
+
+
 def test_gripper_watchdog_holds_when_commands_stop():
     twin = Twin(make_scene(1, n_objects=1))
     twin.set_gripper(GripperCommand("position", width_m=0.08))

@@ -117,6 +117,7 @@ class Twin:
         self.gripper = GripperCommand()
         self.applied_force_n = 0.0
         self._velocity_integral = 0.0
+        self._finger_ref: float | None = None  # the position loop's reference, each finger's (``_apply_gripper``)
         self._gripper_cmd_time = 0.0
         self._base_cmd = (0.0, 0.0)
         self._base_cmd_time = -math.inf
@@ -249,6 +250,7 @@ class Twin:
         q, qd = self.data.qpos[self._finger_qpos], self.data.qvel[self._finger_qvel]
         limit = min(cmd.force_limit_n, g.max_force_n)
         if cmd.mode == "velocity":
+            self._finger_ref = None
             # the motor controller's velocity loop: PI, so that at a stall (the fingers on an object)
             # the force keeps rising to the limit, as a real one does; the integral is clamped (no windup)
             error = cmd.velocity_m_s / 2 - qd
@@ -256,10 +258,19 @@ class Twin:
             force = 30.0 * error + self._velocity_integral
         else:
             self._velocity_integral = 0.0
+            if cmd.mode != "position":
+                self._finger_ref = None
             if cmd.mode == "force":
                 force = -cmd.force_n  # closing is towards smaller opening
             elif cmd.mode == "position":
-                force = 800.0 * (cmd.width_m / 2 - q) - 15.0 * qd
+                # the motor controller's position loop under its velocity limit (the ODrive driver
+                # sets the gripper's top speed as vel_limit): its reference moves to the goal no
+                # faster. Without it an opening finger swung out at 1 m/s, and one beside an egg crushed it
+                if self._finger_ref is None:
+                    self._finger_ref = float(q)
+                step = g.velocity_m_s / 2 * self.dt
+                self._finger_ref += float(np.clip(cmd.width_m / 2 - self._finger_ref, -step, step))
+                force = 800.0 * (self._finger_ref - q) - 15.0 * qd
             else:
                 force = 0.0
         self.applied_force_n = float(np.clip(force, -limit, limit))
