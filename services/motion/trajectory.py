@@ -96,8 +96,8 @@ class JointStreamer:
 
     def step(self) -> Setpoint:
         """The next setpoint. Where ruckig finds no profile to the target from the present state
-        (``RuckigError``: a numerical edge of its first step, seen once in a far pick, the arm
-        gazing at the target while the base drove; the same input, as printed, solves), this one
+        (``RuckigError``: "error in step 1", seen in a far pick with the arm gazing at the target
+        while the base drove; the same input, as printed, solves), this one
         step brakes on the velocity interface and the next goes on to the target from the state
         that leaves; failing again, or failing to brake, is a ``TrajectoryError``."""
         ruckig = self._ruckig
