@@ -249,8 +249,9 @@ class Twin:
             cmd = self.gripper = GripperCommand("position", width_m=width, force_limit_n=min(cmd.force_limit_n, 5.0))
         q, qd = self.data.qpos[self._finger_qpos], self.data.qvel[self._finger_qvel]
         limit = min(cmd.force_limit_n, g.max_force_n)
+        if cmd.mode != "position":
+            self._finger_ref = None  # a position command's loop starts from where the fingers are
         if cmd.mode == "velocity":
-            self._finger_ref = None
             # the motor controller's velocity loop: PI, so that at a stall (the fingers on an object)
             # the force keeps rising to the limit, as a real one does; the integral is clamped (no windup)
             error = cmd.velocity_m_s / 2 - qd
@@ -258,8 +259,6 @@ class Twin:
             force = 30.0 * error + self._velocity_integral
         else:
             self._velocity_integral = 0.0
-            if cmd.mode != "position":
-                self._finger_ref = None
             if cmd.mode == "force":
                 force = -cmd.force_n  # closing is towards smaller opening
             elif cmd.mode == "position":
